@@ -1,0 +1,105 @@
+"""The system config: one TOML file that every program reads its own part of.
+
+A file such as ``configs/sim.toml`` (simulation) or ``configs/lab.toml`` (the
+real robot) holds:
+
+* ``robot_file``: the robot geometry TOML (``[robot]``), relative to this file,
+  or an inline ``[robot]`` table;
+* ``[zenoh]``: the network every program shares (prefix, mode, scouting);
+* one table per program, ``[drives]``, ``[mocap]``, ``[motive_sim]``,
+  ``[control]``, ``[recorder]``, each with an optional ``[<program>.zenoh]``
+  that sets that program's own ``listen``/``connect`` endpoints.
+
+Going from the simulation to the robot is a change of this file, not of code.
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import TypeVar
+
+from .config import ConfigError, from_mapping, read_toml
+from .geometry import Geometry
+from .transport import ZenohConfig
+
+T = TypeVar("T")
+
+PROGRAMS = ("drives", "motive_sim", "mocap", "control", "recorder")
+
+
+class SystemConfig:
+    """A parsed system config file; each program asks for its own section."""
+
+    def __init__(self, path: str | Path, data: dict | None = None):
+        self.path = Path(path)
+        self.data = read_toml(self.path) if data is None else data
+
+    @property
+    def dir(self) -> Path:
+        return self.path.parent
+
+    def resolve(self, name: str | Path) -> Path:
+        """A path from the config, relative to the config file's folder."""
+        p = Path(name)
+        return p if p.is_absolute() else (self.dir / p)
+
+    def robot(self) -> Geometry:
+        """The robot geometry: inline ``[robot]`` or the file named by ``robot_file``."""
+        if "robot" in self.data:
+            return Geometry.from_mapping(self.data["robot"], "robot")
+        if "robot_file" not in self.data:
+            raise ConfigError(f"config file {str(self.path)!r} has neither robot_file nor a [robot] table")
+        return Geometry.from_toml(self.resolve(self.data["robot_file"]))
+
+    def zenoh(self, program: str) -> ZenohConfig:
+        """``[zenoh]`` merged with ``[<program>.zenoh]`` (the program's own endpoints win)."""
+        table = dict(self.data.get("zenoh", {}))
+        own = self.data.get(program, {}).get("zenoh", {})
+        if not isinstance(own, dict):
+            raise ConfigError(f"{program}.zenoh must be a table, got {own!r}")
+        table.update(own)
+        return from_mapping(ZenohConfig, table, f"{program}.zenoh")
+
+    def section(self, program: str, cls: type[T], required: bool = True) -> T:
+        """``[<program>]`` without its zenoh sub-table, as dataclass ``cls``."""
+        if program not in self.data:
+            if required:
+                raise ConfigError(f"config file {str(self.path)!r} has no [{program}] table")
+            table = {}
+        else:
+            table = {k: v for k, v in self.data[program].items() if k != "zenoh"}
+        return from_mapping(cls, table, program)
+
+    def raw(self, program: str) -> dict:
+        return {k: v for k, v in self.data.get(program, {}).items() if k != "zenoh"}
+
+
+def loopback_mesh(data: dict, port_base: int, programs=PROGRAMS) -> dict:
+    """A copy of a config whose programs are zenoh peers on 127.0.0.1 ports
+    ``port_base + i``, each connected to all the others, scouting off."""
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.items()}
+    zen = dict(out.get("zenoh", {}))
+    zen.update(mode="peer", multicast_scouting=False)
+    zen.pop("listen", None)
+    zen.pop("connect", None)
+    out["zenoh"] = zen
+    ports = {p: port_base + i for i, p in enumerate(programs)}
+    for p in programs:
+        section = dict(out.get(p, {}))
+        section["zenoh"] = {
+            "listen": [f"tcp/127.0.0.1:{ports[p]}"],
+            "connect": [f"tcp/127.0.0.1:{ports[o]}" for o in programs if o != p],
+        }
+        out[p] = section
+    return out
+
+
+def write_config(data: dict, path: str | Path) -> Path:
+    """Write a system config dict as TOML."""
+    from .config import dumps_toml
+    path = Path(path)
+    path.write_text(dumps_toml(data))
+    return path
+
+
+__all__ = ["SystemConfig", "loopback_mesh", "write_config", "PROGRAMS", "dataclasses"]

@@ -1,0 +1,148 @@
+"""Zenoh: the one place that builds session configs and the robot's key expressions.
+
+Two shapes of network:
+
+* ``peer`` on loopback with multicast scouting off (tests, the simulation, and
+  one-machine labs): each program listens on its own 127.0.0.1 port and connects
+  to the others' ports; nothing leaves the host.
+* a lab network: ``client`` sessions to a zenoh router, or peers that find each
+  other by multicast scouting. Only a lab config turns scouting on.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Callable, Literal
+
+import zenoh
+
+from .config import ConfigError, field
+from .messages import MESSAGE_TYPES, Message, MessageError, decode, encode, now_ns
+
+DEFAULT_PREFIX = "tse/tse1"
+
+
+def _prefix_ok(v: str) -> str | None:
+    if not v or v.startswith("/") or v.endswith("/") or any(c in v for c in "*$?#"):
+        return "must be a plain key expression like 'tse/tse1'"
+    return None
+
+
+@dataclasses.dataclass(frozen=True)
+class ZenohConfig:
+    """``[zenoh]``: how a program joins the zenoh network."""
+
+    mode: Literal["peer", "client", "router"] = field("peer", doc="zenoh session mode")
+    listen: tuple[str, ...] = field((), doc="endpoints to listen on, e.g. 'tcp/127.0.0.1:7447'")
+    connect: tuple[str, ...] = field((), doc="endpoints to connect to (other programs or a router)")
+    multicast_scouting: bool = field(False, doc="find peers by UDP multicast (lab networks only, never in tests)")
+    prefix: str = field(DEFAULT_PREFIX, doc="robot key prefix; several robots share a network by prefix", check=_prefix_ok)
+
+    def to_zenoh(self, listen: tuple[str, ...] | None = None) -> zenoh.Config:
+        """The zenoh.Config; ``listen`` overrides the configured listen endpoints."""
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(self.mode))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        if not self.multicast_scouting:
+            conf.insert_json5("scouting/gossip/enabled", "false")
+        conf.insert_json5("listen/endpoints", json.dumps(list(self.listen if listen is None else listen)))
+        conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        return conf
+
+
+def loopback_config(port: int, peer_ports: tuple[int, ...] = (), prefix: str = DEFAULT_PREFIX) -> ZenohConfig:
+    """A peer on 127.0.0.1:``port`` that connects to the given local peers; scouting off."""
+    return ZenohConfig(mode="peer", listen=(f"tcp/127.0.0.1:{port}",),
+                       connect=tuple(f"tcp/127.0.0.1:{p}" for p in peer_ports), prefix=prefix)
+
+
+def open_session(cfg: ZenohConfig) -> zenoh.Session:
+    """Open a zenoh session; a bad endpoint is a ConfigError naming it."""
+    try:
+        return zenoh.open(cfg.to_zenoh())
+    except zenoh.ZError as exc:
+        raise ConfigError(f"zenoh could not open a session with listen={list(cfg.listen)} "
+                          f"connect={list(cfg.connect)}: {exc}") from None
+
+
+class Keys:
+    """Key expressions under a robot prefix (``tse/<robot>/...``)."""
+
+    def __init__(self, prefix: str = DEFAULT_PREFIX):
+        self.prefix = prefix
+
+    def __call__(self, suffix: str) -> str:
+        return f"{self.prefix}/{suffix}"
+
+    @property
+    def all(self) -> str:
+        return f"{self.prefix}/**"
+
+    def suffix(self, key_expr: str) -> str:
+        """The part of a full key after the prefix ('tse/tse1/drives/state' -> 'drives/state')."""
+        k = str(key_expr)
+        return k[len(self.prefix) + 1:] if k.startswith(self.prefix + "/") else k
+
+    mocap_markers = property(lambda self: self("mocap/markers"))
+    drives_state = property(lambda self: self("drives/state"))
+    drives_command = property(lambda self: self("drives/command"))
+    estimate = property(lambda self: self("estimate"))
+    control_status = property(lambda self: self("control/status"))
+    estop = property(lambda self: self("estop"))
+    target = property(lambda self: self("target"))
+    sim_truth = property(lambda self: self("sim/truth"))
+
+
+class Publisher:
+    """Publishes one message type on its key, stamping ``publish_ns``."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, cls: type[Message]):
+        self.cls = cls
+        self._pub = session.declare_publisher(keys(cls.key))
+
+    def put(self, msg: Message) -> Message:
+        import msgspec
+        msg = msgspec.structs.replace(msg, publish_ns=now_ns())
+        self._pub.put(encode(msg))
+        return msg
+
+    def undeclare(self):
+        self._pub.undeclare()
+
+
+class RefusalCounter:
+    """Counts refused inputs by kind and keeps the last message, for status reports."""
+
+    def __init__(self, log: Callable[[str], None] | None = None):
+        self.counts: dict[str, int] = {}
+        self.last: str = ""
+        self._log = log
+
+    def refuse(self, kind: str, message: str) -> None:
+        self.counts[kind] = self.counts.get(kind, 0) + 1
+        self.last = message
+        if self._log is not None and (self.counts[kind] <= 10 or self.counts[kind] % 1000 == 0):
+            self._log(f"refused ({kind}, #{self.counts[kind]}): {message}")
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+def subscribe(session: zenoh.Session, keys: Keys, cls: type[Message],
+              handler: Callable[[Message], None], refusals: RefusalCounter):
+    """Subscribe to ``cls``'s key; decoded messages go to ``handler``, bad payloads are counted."""
+
+    def on_sample(sample):
+        try:
+            msg = decode(sample.payload.to_bytes(), cls)
+        except MessageError as exc:
+            refusals.refuse(f"malformed {cls.key}", str(exc))
+            return
+        handler(msg)
+
+    return session.declare_subscriber(keys(cls.key), on_sample)
+
+
+__all__ = ["ZenohConfig", "loopback_config", "open_session", "Keys", "Publisher", "subscribe",
+           "RefusalCounter", "MESSAGE_TYPES", "DEFAULT_PREFIX"]
