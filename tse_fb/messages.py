@@ -158,9 +158,10 @@ class Truth(Message, frozen=True):
     """``sim/truth``: the simulated plant's true plate pose and slides (simulation only)."""
 
     key: ClassVar[str] = "sim/truth"
-    finite_fields: ClassVar[tuple[str, ...]] = ("pose", "q_true_m")
+    finite_fields: ClassVar[tuple[str, ...]] = ("pose", "q_true_m", "markers_base_m")
     pose: Pose
     q_true_m: Six
+    markers_base_m: tuple[Vec3, Vec3, Vec3]  # true apex marker positions (plant's true geometry)
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
