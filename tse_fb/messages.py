@@ -75,6 +75,7 @@ class MarkerFrame(Message, frozen=True):
     latency_s: float = 0.0
     missing_frames: int = 0
     source: str = ""
+    received_ns: int = 0  # when the bridge received the frame (UDP arrival), host clock
 
 
 class DriveState(Message, frozen=True):
@@ -97,7 +98,8 @@ class DriveCommand(Message, frozen=True):
     """``drives/command``: target slide positions (m) for the six actuators.
 
     ``source_stamp_ns`` is the capture time of the mocap frame (or drive state)
-    the command was computed from, so that latency can be traced end to end.
+    the command was computed from, and ``source_received_ns`` when the mocap
+    bridge received that frame, so that latency can be traced end to end.
     """
 
     key: ClassVar[str] = "drives/command"
@@ -105,6 +107,7 @@ class DriveCommand(Message, frozen=True):
     q_target_m: Six
     sender: str = ""
     source_stamp_ns: int = 0
+    source_received_ns: int = 0  # MarkerFrame.received_ns of the frame behind it (0: none)
 
 
 class PoseEstimate(Message, frozen=True):
