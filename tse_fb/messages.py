@@ -138,6 +138,8 @@ class ControlStatus(Message, frozen=True):
     commanding: bool = False
     reason: str = ""
     loop_overruns: int = 0
+    plan_state: str = ""  # "waiting" (for drives/estimate), "running", "done", or "" without a plan
+    plan_time_s: float = 0.0  # seconds since the plan started
 
 
 class Estop(Message, frozen=True):
@@ -167,8 +169,18 @@ class Truth(Message, frozen=True):
     markers_base_m: tuple[Vec3, Vec3, Vec3]  # true apex marker positions (plant's true geometry)
 
 
+class SimControl(Message, frozen=True):
+    """``sim/control``: instructions to the simulation (never obeyed by real hardware)."""
+
+    key: ClassVar[str] = "sim/control"
+    finite_fields: ClassVar[tuple[str, ...]] = ("mocap_outage_s",)
+    mocap_outage_s: float = 0.0  # the simulated Motive sends no frames for this long from now
+    sender: str = ""
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    t.key: t for t in (MarkerFrame, DriveState, DriveCommand, PoseEstimate, ControlStatus, Estop, Target, Truth)
+    t.key: t for t in (MarkerFrame, DriveState, DriveCommand, PoseEstimate, ControlStatus, Estop, Target, Truth,
+                       SimControl)
 }
 """Key suffix (under the robot prefix) -> message type."""
 

@@ -91,6 +91,7 @@ class Keys:
     estop = property(lambda self: self("estop"))
     target = property(lambda self: self("target"))
     sim_truth = property(lambda self: self("sim/truth"))
+    sim_control = property(lambda self: self("sim/control"))
 
 
 class Publisher:
