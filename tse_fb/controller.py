@@ -1,0 +1,310 @@
+"""The controller: state estimation plus the feedback law, every cycle.
+
+``tse-fb control CONFIG [--mode open-loop|closed-loop] [--plan PLAN.toml] [--gains GAINS.toml]``
+
+Inputs (zenoh): ``drives/state`` (encoders), ``mocap/markers`` (apex markers),
+``target`` (a pose to go to when no plan runs). Outputs: ``drives/command``,
+``estimate``, ``control/status``.
+
+When it commands:
+
+* closed loop: on every fused mocap frame (lowest latency from camera to
+  command), and on drive-state ticks while mocap is silent (coasting on the
+  encoders, the estimator's offset held);
+* open loop (the paper's scheme): on drive-state ticks only. Each jog is one
+  inverse-Jacobian step from the model's pose, eq 19: q_goal += J_I(p_des) dp,
+  and the slides are ramped to q_goal at the slide speed limit.
+
+It stops commanding, and says why in ``control/status``, when the estimate is
+unhealthy, the error is beyond ``max_error_m``, or the pose leaves the
+workspace; the drive process's watchdog then stops the drives.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from estimators.pose_filter import EstimatorConfig, PoseFilter
+
+from . import kinematics
+from .config import ConfigError, field, from_mapping, positive
+from .feedback import OPEN_LOOP_GAINS, FeedbackLaw, Gains, ramp_towards
+from .geometry import Geometry
+from .messages import (ControlStatus, DriveCommand, DriveState, MarkerFrame, PoseEstimate, Target, now_ns)
+from .plan import Plan, check_reachable
+from .sysconfig import SystemConfig
+from .transport import Keys, Publisher, RefusalCounter, open_session, subscribe
+
+Mode = Literal["open-loop", "closed-loop"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ControlConfig:
+    """``[control]``: the controller's settings."""
+
+    mode: Mode = field("closed-loop", doc="open-loop (the paper's scheme) or closed-loop (mocap feedback)")
+    gains_file: str = field("", doc="gains TOML ([gains]); empty: the built-in defaults")
+    plan_file: str = field("", doc="experiment plan TOML run at start; empty: follow target messages")
+    mocap_rate_hz: float = field(100.0, doc="expected mocap frame rate; a slower update is a loop overrun", check=positive)
+    command_period_s: float = field(0.01, doc="command period while mocap is silent (drive SYNC period)", check=positive)
+    ready_frames: int = field(20, doc="closed loop: fused frames needed before the plan starts", check=lambda v: None if v >= 1 else "must be >= 1")
+    ready_timeout_s: float = field(20.0, doc="give up if drives/mocap are not ready by then", check=positive)
+    sender: str = field("controller", doc="name in the commands' sender field")
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig, doc="Kalman filter settings ([control.estimator])")
+
+
+class Controller:
+    """The control logic, free of transport: feed it messages, it returns what to publish."""
+
+    def __init__(self, geom: Geometry, cfg: ControlConfig, gains: Gains, plan: Plan | None = None):
+        self.geom = geom
+        self.cfg = cfg
+        self.mode: Mode = cfg.mode
+        self.gains = gains if self.mode == "closed-loop" else dataclasses.replace(
+            OPEN_LOOP_GAINS, max_slide_speed_m_s=gains.max_slide_speed_m_s)
+        self.plan = plan
+        self.targets = plan.targets() if plan is not None else None
+        self.filter = PoseFilter(geom, cfg.estimator)
+        self.law = FeedbackLaw(geom, self.gains)
+        self.refusals = RefusalCounter(log=lambda m: print(f"control: {m}", file=sys.stderr))
+        self.lock = threading.Lock()
+        self.seq = 0
+        self.q_meas: np.ndarray | None = None
+        self.plan_start_ns: int | None = None
+        self.plan_state = "waiting" if plan is not None else ""
+        self.goal = None  # pose the reference heads for (target message or plan step)
+        self.p_ref: np.ndarray | None = None
+        self.step_index = -1
+        self.last_command_ns = 0
+        self.stop_reason = ""
+        self.loop_overruns = 0
+        self.fused = 0
+        # open loop: the model's desired pose and the slide goal of the present jog
+        self.p_des: np.ndarray | None = None
+        self.q_goal: np.ndarray | None = None
+        self.last_error = np.zeros(6)
+
+    # --- inputs ---------------------------------------------------------------
+    def on_drive_state(self, msg: DriveState, now: int | None = None):
+        """Encoders: feed the estimator; command while mocap is silent or in open loop."""
+        now = now_ns() if now is None else now
+        self.q_meas = np.asarray(msg.q_m, float)
+        self.filter.on_drive_state(self.q_meas, msg.stamp_ns)
+        if self.mode == "open-loop" or now - self.last_command_ns > 1.5 * self.cfg.command_period_s * 1e9:
+            return self._cycle(now, source_stamp_ns=msg.stamp_ns, source_received_ns=0)
+        return None
+
+    def on_markers(self, msg: MarkerFrame, now: int | None = None):
+        """A mocap frame: fuse it at its capture time, then command (closed loop)."""
+        now = now_ns() if now is None else now
+        if self.q_meas is None:
+            self.refusals.refuse("mocap before encoders", f"mocap frame {msg.frame_number} before any drive state")
+            return None
+        self.filter.on_markers(np.asarray(msg.markers_base_m, float), np.asarray(msg.valid, bool), msg.stamp_ns)
+        if self.mode != "closed-loop":
+            return None
+        return self._cycle(now, source_stamp_ns=msg.stamp_ns, source_received_ns=msg.received_ns)
+
+    def on_target(self, msg: Target):
+        if self.plan is not None:
+            self.refusals.refuse("target during plan", f"target seq {msg.seq} ignored: a plan is running")
+            return
+        pose = np.asarray(msg.pose, float)
+        try:
+            kinematics.inverse(pose, self.geom)
+        except kinematics.WorkspaceError as exc:
+            self.refusals.refuse("unreachable target", f"target {np.round(pose, 6).tolist()} refused: {exc}")
+            return
+        with self.lock:
+            self.goal = pose
+            self.step_index += 1
+            if self.mode == "open-loop" and self.p_des is not None and self.q_goal is not None:
+                self._open_loop_jog(pose)
+
+    # --- the cycle ------------------------------------------------------------
+    def _estimate(self, now: int):
+        pose, cov, status = self.filter.estimate(now)
+        return np.asarray(pose, float), cov, status
+
+    def _ready(self) -> bool:
+        if self.q_meas is None:
+            return False
+        if self.mode == "closed-loop":
+            return self.filter.frames_fused >= self.cfg.ready_frames
+        return True
+
+    def _plan_goal(self, now: int):
+        """Advance the plan; returns the goal pose for this moment, or None when done."""
+        if self.plan_start_ns is None:
+            self.plan_start_ns = now
+            self.plan_state = "running"
+        t = (now - self.plan_start_ns) * 1e-9
+        for tgt in self.targets:
+            if t < tgt["end_s"]:
+                if tgt["index"] != self.step_index:
+                    self.step_index = tgt["index"]
+                    if self.mode == "open-loop":
+                        self._open_loop_jog(tgt["pose"])
+                return tgt["pose"]
+        self.plan_state = "done"
+        return self.targets[-1]["pose"]
+
+    def _open_loop_jog(self, pose_goal: np.ndarray) -> None:
+        """The paper's jog: one inverse-Jacobian step from the model's desired pose (eq 19)."""
+        if self.step_index == 0 or self.p_des is None:
+            # start: the known state of the paper's experiment, q = f(p) of the model
+            self.q_goal = kinematics.inverse(pose_goal, self.geom)
+        else:
+            dp = pose_goal - self.p_des
+            self.q_goal = self.q_goal + kinematics.inverse_jacobian(self.p_des, self.geom) @ dp
+        self.p_des = np.array(pose_goal, float)
+
+    def _cycle(self, now: int, source_stamp_ns: int, source_received_ns: int):
+        """One control update; returns (command or None, estimate msg, status msg)."""
+        t0 = time.perf_counter()
+        with self.lock:
+            pose, cov, status = self._estimate(now)
+            commanding = False
+            command = None
+            reason = ""
+            if self.plan is not None and self.plan_state == "waiting" and self._ready():
+                self.plan_state = "running"
+            if self.q_meas is None:
+                reason = "waiting for drive state"
+            elif self.plan is not None and self.plan_state == "waiting":
+                reason = "waiting for estimate" if self.mode == "closed-loop" else "waiting for drives"
+            elif status == "unhealthy" and self.mode == "closed-loop":
+                reason = f"estimate unhealthy ({self.filter.status_reason})"
+            else:
+                if self.plan is not None:
+                    self.goal = self._plan_goal(now)
+                if self.goal is None:
+                    self.goal = pose.copy()
+                reason, command = self._command(now, pose)
+                commanding = command is not None
+            if command is not None:
+                self.seq += 1
+                command = DriveCommand(seq=self.seq, stamp_ns=now, q_target_m=tuple(command.tolist()),
+                                       sender=self.cfg.sender, source_stamp_ns=source_stamp_ns,
+                                       source_received_ns=source_received_ns)
+                self.last_command_ns = now
+            self.stop_reason = reason
+            est = self.filter.to_message(self.seq, now)
+            target = self.goal if self.goal is not None else pose
+            elapsed = time.perf_counter() - t0
+            if elapsed > 1.0 / self.cfg.mocap_rate_hz:
+                self.loop_overruns += 1
+            stat = ControlStatus(
+                seq=self.seq, stamp_ns=now, mode=self.mode, target_pose=tuple(np.asarray(target).tolist()),
+                error_pose=tuple(self.last_error.tolist()), kp=self.gains.kp, ki=self.gains.ki,
+                step_index=self.step_index, commanding=commanding, reason=reason,
+                loop_overruns=self.loop_overruns, plan_state=self.plan_state,
+                plan_time_s=0.0 if self.plan_start_ns is None else (now - self.plan_start_ns) * 1e-9)
+        return command, est, stat
+
+    def _command(self, now: int, pose: np.ndarray):
+        """The slide targets for this cycle, or (reason, None) to stop commanding."""
+        if self.law.q_cmd is None:
+            self.law.reset(self.q_meas, pose if self.mode == "closed-loop" else self.goal)
+            self.p_ref = pose.copy()
+            self.last_cycle_ns = now
+        dt = min(max((now - self.last_cycle_ns) * 1e-9, 0.0), 0.05)
+        self.last_cycle_ns = now
+        if self.mode == "open-loop":
+            if self.q_goal is None:
+                self._open_loop_jog(self.goal)
+            step = self.gains.max_slide_speed_m_s * dt
+            self.law.q_cmd = self.law.q_cmd + np.clip(self.q_goal - self.law.q_cmd, -step, step)
+            self.last_error = np.asarray(self.goal) - pose
+            return "", self.law.q_cmd.copy()
+        self.p_ref = ramp_towards(self.p_ref, self.goal, dt, self.gains)
+        try:
+            q_cmd, e = self.law.step(self.p_ref, pose, dt)
+        except kinematics.WorkspaceError as exc:
+            return f"estimate outside the workspace: {exc}", None
+        self.last_error = np.asarray(self.goal) - pose
+        if np.linalg.norm(e[:3]) > self.gains.max_error_m:
+            return (f"position error {np.linalg.norm(e[:3]) * 1e3:.2f} mm exceeds max_error_m "
+                    f"{self.gains.max_error_m * 1e3:.2f} mm"), None
+        return "", q_cmd
+
+
+def load(config: SystemConfig, mode: str | None, plan_path: str | None, gains_path: str | None):
+    """The controller's geometry, config, gains and plan from files (CLI options win over [control])."""
+    geom = config.robot()
+    cfg = config.section("control", ControlConfig, required=False)
+    if mode is not None:
+        cfg = dataclasses.replace(cfg, mode=mode)
+    gains_path = gains_path or (str(config.resolve(cfg.gains_file)) if cfg.gains_file else None)
+    gains = Gains.from_toml(gains_path) if gains_path else Gains()
+    plan_path = plan_path or (str(config.resolve(cfg.plan_file)) if cfg.plan_file else None)
+    plan = Plan.from_toml(plan_path) if plan_path else None
+    if plan is not None:
+        check_reachable(plan, geom)
+    return geom, cfg, gains, plan
+
+
+def run(config: SystemConfig, controller: Controller, stop: threading.Event) -> Controller:
+    """Run the controller on zenoh until ``stop`` is set (or the plan is done and ``stop_when_done``)."""
+    zcfg = config.zenoh("control")
+    keys = Keys(zcfg.prefix)
+    with open_session(zcfg) as session:
+        pub_cmd = Publisher(session, keys, DriveCommand)
+        pub_est = Publisher(session, keys, PoseEstimate)
+        pub_stat = Publisher(session, keys, ControlStatus)
+
+        def publish(result):
+            if result is None:
+                return
+            command, est, stat = result
+            if command is not None:
+                pub_cmd.put(command)
+            pub_est.put(est)
+            pub_stat.put(stat)
+
+        subs = [
+            subscribe(session, keys, DriveState, lambda m: publish(controller.on_drive_state(m)), controller.refusals),
+            subscribe(session, keys, MarkerFrame, lambda m: publish(controller.on_markers(m)), controller.refusals),
+            subscribe(session, keys, Target, controller.on_target, controller.refusals),
+        ]
+        t_start = time.monotonic()
+        warned = False
+        while not stop.wait(0.05):
+            if (not warned and controller.plan_state == "waiting"
+                    and time.monotonic() - t_start > controller.cfg.ready_timeout_s):
+                warned = True
+                print(f"control: not ready after {controller.cfg.ready_timeout_s:.0f} s: {controller.stop_reason}",
+                      file=sys.stderr)
+        for s in subs:
+            s.undeclare()
+    return controller
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("config", help="system config TOML (uses [control], [zenoh] and the robot)")
+    p.add_argument("--mode", choices=["open-loop", "closed-loop"], help="override [control].mode")
+    p.add_argument("--plan", help="experiment plan TOML to run")
+    p.add_argument("--gains", help="gains TOML ([gains])")
+
+
+def main(args: argparse.Namespace) -> int:
+    config = SystemConfig(args.config)
+    geom, cfg, gains, plan = load(config, args.mode, args.plan, args.gains)
+    controller = Controller(geom, cfg, gains, plan)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    run(config, controller, stop)
+    print(f"control: stopped; {controller.seq} commands, refusals {controller.refusals.counts}", file=sys.stderr)
+    return 0
+
+
+__all__ = ["ControlConfig", "Controller", "load", "run", "ConfigError", "from_mapping", "Path"]

@@ -1,0 +1,278 @@
+"""Experiment runner: ``tse-fb experiment run PLAN.toml [--mode ...] [--plant ...] [--gains ...] [--out DIR]``.
+
+It starts the programs as separate OS processes that talk over zenoh on
+loopback (with ``--sim``: the drive process with simulated drives and plant,
+the simulated Motive, the mocap bridge, the controller and the recorder), runs
+the plan with a progress bar, stops everything, and writes into the run folder
+``log.mcap``, ``summary.json``, ``report.png``, the exact ``config.toml`` used
+and each program's output (``<program>.log``).
+
+With a lab config (``--config configs/lab.toml --no-sim``) it starts only the
+recorder and the controller here; the drive process and the mocap bridge run
+next to their hardware with the same config file.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from .config import ConfigError, read_toml
+from .messages import ControlStatus, MessageError, SimControl, decode, now_ns
+from .plan import Plan, check_reachable
+from .sysconfig import SystemConfig, loopback_mesh, write_config
+from .transport import Keys, Publisher, open_session
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_CONFIG = REPO / "configs" / "sim.toml"
+PROGRAMS_SIM = ("recorder", "drives", "motive_sim", "mocap", "control")
+MESH = PROGRAMS_SIM + ("runner",)
+
+
+def _free_port_block(n: int) -> int:
+    import socket
+    for _ in range(100):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            base = s.getsockname()[1]
+        if base + n > 65000:
+            continue
+        ok = True
+        for i in range(n):
+            with socket.socket() as s:
+                try:
+                    s.bind(("127.0.0.1", base + i))
+                except OSError:
+                    ok = False
+                    break
+        if ok:
+            return base
+    raise RuntimeError("no free block of loopback ports")
+
+
+def prepare_config(base: Path, run_dir: Path, sim: bool, plant: str | None = None, rate_hz: float | None = None,
+                   port_base: int | None = None) -> Path:
+    """The run's own config: ports, file paths made absolute, plant and rate overrides."""
+    data = read_toml(base)
+    cfg = SystemConfig(base, data)
+    if "robot_file" in data:
+        data["robot_file"] = str(cfg.resolve(data["robot_file"]).resolve())
+    for section, key in (("drives", "plant_file"), ("control", "gains_file"), ("control", "plan_file")):
+        value = data.get(section, {}).get(key)
+        if value:
+            data[section][key] = str(cfg.resolve(value).resolve())
+    if sim:
+        data = loopback_mesh(data, port_base or _free_port_block(len(MESH)), MESH)
+    if plant:
+        data.setdefault("drives", {})["plant_file"] = str(Path(plant).resolve())
+    if rate_hz:
+        data.setdefault("motive_sim", {})["rate_hz"] = float(rate_hz)
+        data.setdefault("control", {})["mocap_rate_hz"] = float(rate_hz)
+    return write_config(data, run_dir / "config.toml")
+
+
+class Programs:
+    """The child processes of a run; stopped in reverse order of start, politely then firmly."""
+
+    def __init__(self, run_dir: Path):
+        self.run_dir = run_dir
+        self.procs: list[tuple[str, subprocess.Popen, object]] = []
+
+    def start(self, name: str, argv: list[str]) -> None:
+        env = dict(os.environ)
+        env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+        env["PYTHONUNBUFFERED"] = "1"
+        out = open(self.run_dir / f"{name}.log", "w")
+        proc = subprocess.Popen([sys.executable, "-m", "tse_fb", *argv], stdout=out, stderr=subprocess.STDOUT,
+                                env=env, cwd=str(self.run_dir), start_new_session=True)
+        self.procs.append((name, proc, out))
+
+    def dead(self) -> list[str]:
+        return [f"{n} (exit {p.returncode})" for n, p, _ in self.procs if p.poll() is not None]
+
+    def stop(self, timeout_s: float = 8.0) -> dict[str, int]:
+        codes = {}
+        for name, proc, out in reversed(self.procs):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(timeout_s)
+                except subprocess.TimeoutExpired:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                    proc.wait()
+            codes[name] = proc.returncode
+            out.close()
+        return codes
+
+
+def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path: str | Path | None = None,
+                   plant: str | None = None, gains: str | None = None, out: str | Path | None = None,
+                   sim: bool = True, rate_hz: float | None = None, progress: bool = True,
+                   port_base: int | None = None) -> dict:
+    """Run one experiment end to end; returns the summary (also written to ``out/summary.json``)."""
+    from .recorder import read_log
+    from .report import plot_run
+    from .summary import summarize, write_summary
+
+    plan = Plan.from_toml(plan_path)
+    base = Path(config_path or DEFAULT_CONFIG)
+    system = SystemConfig(base)
+    geom = system.robot()
+    check_reachable(plan, geom)
+    run_dir = Path(out or Path("runs") / f"{plan.name}-{mode}-{time.strftime('%Y%m%d-%H%M%S')}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    run_cfg = prepare_config(base, run_dir, sim, plant, rate_hz, port_base)
+    system = SystemConfig(run_cfg)
+    log_path = run_dir / "log.mcap"
+
+    programs = Programs(run_dir)
+    cfg_arg = str(run_cfg)
+    programs.start("recorder", ["record", cfg_arg, "--out", str(log_path.resolve())])
+    if sim:
+        programs.start("drives", ["drives", cfg_arg, "--sim"])
+        programs.start("motive_sim", ["motive-sim", cfg_arg])
+        programs.start("mocap", ["mocap", cfg_arg])
+    control_argv = ["control", cfg_arg, "--mode", mode, "--plan", str(Path(plan_path).resolve())]
+    if gains:
+        control_argv += ["--gains", str(Path(gains).resolve())]
+    programs.start("control", control_argv)
+
+    failure = None
+    events = [{"at_s": e.at_s, "mocap_outage_s": e.mocap_outage_s} for e in plan.events]
+    try:
+        failure = _watch(system, plan, programs, events, progress, mode)
+    except KeyboardInterrupt:
+        failure = "interrupted"
+    finally:
+        time.sleep(0.3)  # let the recorder take the last messages
+        codes = programs.stop()
+
+    log = read_log(log_path, system.zenoh("runner").prefix)
+    summary = summarize(log, plan, geom, mode, events)
+    summary["run_dir"] = str(run_dir)
+    summary["exit_codes"] = codes
+    summary["failure"] = failure
+    summary["mocap_rate_hz"] = float(system.data.get("control", {}).get("mocap_rate_hz", 100.0))
+    write_summary(summary, run_dir / "summary.json")
+    try:
+        plot_run(log, plan, geom, f"{plan.name}: {mode}", run_dir / "report.png")
+    except Exception as exc:  # a report is not worth losing the summary for
+        print(f"experiment: report not drawn: {exc}", file=sys.stderr)
+    return summary
+
+
+def _watch(system: SystemConfig, plan: Plan, programs: Programs, events: list[dict], progress: bool, mode: str):
+    """Follow control/status until the plan is done; send timed sim events; returns a failure text or None."""
+    zcfg = system.zenoh("runner")
+    keys = Keys(zcfg.prefix)
+    latest: dict = {}
+    done = threading.Event()
+
+    def on_status(sample):
+        try:
+            s = decode(sample.payload.to_bytes(), ControlStatus)
+        except MessageError:
+            return
+        latest["status"] = s
+        if s.plan_state == "done":
+            done.set()
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=round(plan.duration_s, 1), unit="s", desc=f"{plan.name} {mode}", leave=True,
+                   bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} s {postfix}")
+    pending = sorted(events, key=lambda e: e["at_s"])
+    ready_deadline = time.monotonic() + 45.0
+    with open_session(zcfg) as session:
+        sub = session.declare_subscriber(keys("control/status"), on_status)
+        sim_pub = Publisher(session, keys, SimControl)
+        try:
+            while not done.wait(0.1):
+                dead = programs.dead()
+                if dead:
+                    return f"program(s) ended early: {', '.join(dead)}"
+                s = latest.get("status")
+                if s is None or s.plan_state == "waiting":
+                    if time.monotonic() > ready_deadline:
+                        return f"not ready after 45 s: {s.reason if s else 'no control/status received'}"
+                    continue
+                if bar is not None:
+                    bar.n = min(round(s.plan_time_s, 1), bar.total)
+                    bar.set_postfix_str(f"step {s.step_index} err {1e3 * sum(x * x for x in s.error_pose[:3]) ** 0.5:.3f} mm")
+                    bar.refresh()
+                while pending and s.plan_time_s >= pending[0]["at_s"]:
+                    ev = pending.pop(0)
+                    sim_pub.put(SimControl(seq=len(events) - len(pending), stamp_ns=now_ns(),
+                                           mocap_outage_s=ev["mocap_outage_s"], sender="experiment"))
+                if s.plan_time_s > plan.duration_s + 30:
+                    return "plan did not finish in time"
+        finally:
+            sub.undeclare()
+            if bar is not None:
+                if done.is_set():
+                    bar.n = bar.total
+                bar.close()
+    return None
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="action", required=True)
+    r = sub.add_parser("run", help="run a plan")
+    r.add_argument("plan", help="experiment plan TOML (e.g. experiments/paper_jog.toml)")
+    r.add_argument("--mode", choices=["open-loop", "closed-loop"], default="closed-loop")
+    r.add_argument("--config", help=f"system config (default {DEFAULT_CONFIG.relative_to(REPO)})")
+    r.add_argument("--plant", help="plant TOML for the simulated robot")
+    r.add_argument("--gains", help="gains TOML for the controller")
+    r.add_argument("--rate", type=float, help="simulated Motive frame rate (Hz)")
+    r.add_argument("--out", help="run folder (default runs/<plan>-<mode>-<time>)")
+    r.add_argument("--no-sim", dest="sim", action="store_false", help="real hardware: start only recorder and controller")
+    r.add_argument("--no-progress", dest="progress", action="store_false")
+
+
+def main(args: argparse.Namespace) -> int:
+    summary = run_experiment(args.plan, args.mode, args.config, args.plant, args.gains, args.out, args.sim,
+                             args.rate, args.progress)
+    print(format_table([summary]))
+    print(f"run folder: {summary['run_dir']}")
+    if summary["failure"]:
+        print(f"experiment: {summary['failure']}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _fmt(v, scale=1.0, digits=3):
+    return "-" if v is None else f"{v * scale:.{digits}f}"
+
+
+def format_table(summaries: list[dict]) -> str:
+    """Summaries side by side, one column per run."""
+    rows = [("mode", lambda s: s["mode"])]
+    for a in "xyz":
+        rows.append((f"achieved/desired {a}", lambda s, a=a: _fmt(s["ratio_achieved_over_desired"][a], 1, 4)))
+        rows.append((f"  spread (std) {a}", lambda s, a=a: _fmt(s["ratio_std"][a], 1, 4)))
+    rows += [
+        ("RMS final error (mm)", lambda s: _fmt(s["rms_final_error_truth_m"], 1e3, 4)),
+        ("steps settled (0.1 mm)", lambda s: f"{s['steps_settled']}/{len(s['steps'])}"),
+        ("slowest settle (s)", lambda s: _fmt(s["max_settle_s"], 1, 3)),
+        ("mocap->command p50 (ms)", lambda s: _fmt(s["latency_mocap_to_command_s"]["p50"], 1e3, 3)),
+        ("mocap->command p99 (ms)", lambda s: _fmt(s["latency_mocap_to_command_s"]["p99"], 1e3, 3)),
+        ("loop overruns", lambda s: str(s["loop_overruns"])),
+        ("mocap frames recv/used/rej/miss", lambda s: "{received}/{used}/{rejected}/{missing}".format(**s["mocap_frames"])),
+    ]
+    w0 = max(len(r[0]) for r in rows)
+    cols = [[fn(s) for _, fn in rows] for s in summaries]
+    w = [max(len(c) for c in col) for col in cols]
+    lines = []
+    for i, (name, _) in enumerate(rows):
+        lines.append(f"{name:<{w0}}  " + "  ".join(f"{col[i]:>{wi}}" for col, wi in zip(cols, w)))
+    return "\n".join(lines)
+
+
+__all__ = ["run_experiment", "format_table", "prepare_config", "ConfigError", "json"]

@@ -1,0 +1,126 @@
+"""The feedback law: the paper's inverse-Jacobian jog (eq 19), corrected by the pose error.
+
+Every control cycle (k, of length dt seconds)::
+
+    e_k     = p_ref_k - p_hat_k                                 pose error, base frame (m, rad)
+    I_k     = clip(I_{k-1} + e_k dt, -integral_limit, +integral_limit)
+    dp_k    = (p_ref_k - p_ref_{k-1}) + dt (K_p e_k + K_i I_k)  (the issue's law, gains in 1/s, 1/s^2)
+    dq_k    = J_I(p_hat_k) dp_k                                 eq 19, J_I recomputed every cycle
+    q_cmd_k = q_cmd_{k-1} + clip(dq_k, -v_max dt, +v_max dt)    rate limit per slide
+
+The command is incremental (a jog of the previous command), as in the paper's
+scheme, so ``K_p`` acts on position like an integrator: a constant pose error
+keeps moving the slides until it is gone. Gains are per second so that the same
+file works at 100 Hz and 360 Hz. Anti-windup: the integral is clamped, and it
+does not grow in a cycle where the rate limit cut the step.
+
+Open loop is the same law with ``K_p = K_i = 0`` and ``p_hat`` the model's pose
+from the encoders: exactly the paper's jogging.
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from . import kinematics
+from .config import dumps_toml, field, from_mapping, non_negative, positive, read_toml, to_mapping
+from .geometry import Geometry
+
+Six = tuple[float, float, float, float, float, float]
+
+
+def _all_non_negative(v) -> str | None:
+    return None if all(x >= 0 for x in v) else "must have no negative entry"
+
+
+def _all_positive(v) -> str | None:
+    return None if all(x > 0 for x in v) else "must have every entry > 0"
+
+
+@dataclasses.dataclass(frozen=True)
+class Gains:
+    """``[gains]`` of a gains TOML: the feedback law's gains and limits, per pose axis (x y z roll pitch yaw)."""
+
+    kp: Six = field((8.0,) * 6, doc="proportional gain on the pose error (1/s)", check=_all_non_negative)
+    ki: Six = field((0.0,) * 6, doc="integral gain on the pose error (1/s^2)", check=_all_non_negative)
+    integral_limit: Six = field((2e-3, 2e-3, 2e-3, 0.01, 0.01, 0.01),
+                                doc="anti-windup clamp on the integrated error (m s, rad s)", check=_all_positive)
+    max_slide_speed_m_s: float = field(0.015, doc="rate limit on each slide's commanded motion (m/s)", check=positive)
+    max_error_m: float = field(0.02, doc="a position error larger than this stops commanding (m)", check=positive)
+    ref_speed_m_s: float = field(0.03, doc="speed of the reference trajectory between plan targets (m/s)", check=positive)
+    ref_rot_speed_rad_s: float = field(0.1, doc="rotation speed of the reference trajectory (rad/s)", check=positive)
+    note: str = field("", doc="where these gains came from")
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> "Gains":
+        data = read_toml(path)
+        if "gains" not in data:
+            from .config import ConfigError
+            raise ConfigError(f"gains file {str(path)!r} has no [gains] table")
+        return from_mapping(cls, data["gains"], "gains")
+
+    def to_toml(self, path: str | Path | None = None, header: str = "") -> str:
+        text = header + dumps_toml({"gains": to_mapping(self)})
+        if path is not None:
+            Path(path).write_text(text)
+        return text
+
+
+OPEN_LOOP_GAINS = dataclasses.replace(Gains(), kp=(0.0,) * 6, ki=(0.0,) * 6)
+
+
+class FeedbackLaw:
+    """The corrected jog law above, with its state (last reference, integral, last command)."""
+
+    def __init__(self, geom: Geometry, gains: Gains):
+        self.geom = geom
+        self.gains = gains
+        self._kp = np.asarray(gains.kp, float)
+        self._ki = np.asarray(gains.ki, float)
+        self._ilim = np.asarray(gains.integral_limit, float)
+        self.integral = np.zeros(6)
+        self.p_ref_prev: np.ndarray | None = None
+        self.q_cmd: np.ndarray | None = None
+        self.rate_limited = 0
+
+    def reset(self, q_now: np.ndarray, p_ref: np.ndarray) -> None:
+        """Start from the slides' present position and the present reference."""
+        self.q_cmd = np.array(q_now, float)
+        self.p_ref_prev = np.array(p_ref, float)
+        self.integral[:] = 0.0
+
+    def step(self, p_ref: np.ndarray, p_hat: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """One cycle: returns (q_cmd, e). Raises kinematics.WorkspaceError if p_hat has no Jacobian."""
+        p_ref = np.asarray(p_ref, float)
+        e = p_ref - np.asarray(p_hat, float)
+        integral = np.clip(self.integral + e * dt, -self._ilim, self._ilim)
+        dp = (p_ref - self.p_ref_prev) + dt * (self._kp * e + self._ki * integral)
+        dq = kinematics.inverse_jacobian(p_hat, self.geom) @ dp  # eq 19
+        step_max = self.gains.max_slide_speed_m_s * dt
+        limited = np.abs(dq) > step_max
+        if limited.any():
+            # Scale the whole step (keeps its direction in pose space) and freeze the integral.
+            dq = dq * (step_max / np.max(np.abs(dq)))
+            self.rate_limited += 1
+        else:
+            self.integral = integral
+        self.q_cmd = self.q_cmd + dq
+        self.p_ref_prev = p_ref
+        return self.q_cmd.copy(), e
+
+
+def ramp_towards(p_now: np.ndarray, p_goal: np.ndarray, dt: float, gains: Gains) -> np.ndarray:
+    """The reference one cycle along a straight line from ``p_now`` to ``p_goal`` at the reference speeds."""
+    d = np.asarray(p_goal, float) - np.asarray(p_now, float)
+    lin, rot = np.linalg.norm(d[:3]), np.linalg.norm(d[3:])
+    frac = 1.0
+    if lin > 0:
+        frac = min(frac, gains.ref_speed_m_s * dt / lin)
+    if rot > 0:
+        frac = min(frac, gains.ref_rot_speed_rad_s * dt / rot)
+    return p_now + d * frac
+
+
+__all__ = ["Gains", "OPEN_LOOP_GAINS", "FeedbackLaw", "ramp_towards", "non_negative"]
