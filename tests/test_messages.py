@@ -1,0 +1,76 @@
+"""Messages: round trips, schemas, and refusal of malformed payloads with a clear error."""
+import json
+
+import pytest
+
+from tse_fb import messages as m
+
+
+def _frame(**kw):
+    base = dict(seq=3, stamp_ns=10, frame_number=7,
+                markers_base_m=((0.1, 0.0, 1.2), (-0.05, -0.0866, 1.2), (-0.05, 0.0866, 1.2)),
+                valid=(True, True, False), received_ns=11)
+    base.update(kw)
+    return m.MarkerFrame(**base)
+
+
+def test_round_trip_every_type():
+    samples = [
+        _frame(),
+        m.DriveState(seq=1, stamp_ns=2, q_m=(0.03,) * 6, qdot_m_s=(0.0,) * 6,
+                     cia402_state=("OPERATION ENABLED",) * 6, fault_codes=(0,) * 6, enabled=True),
+        m.DriveCommand(seq=1, stamp_ns=2, q_target_m=(0.031,) * 6, sender="t"),
+        m.PoseEstimate(seq=1, stamp_ns=2, pose=(0, 0, 1.17, 0, 0, 0), cov_pose=(0.0,) * 36, status="ok"),
+        m.ControlStatus(seq=1, stamp_ns=2, mode="closed-loop", target_pose=(0.0,) * 6, error_pose=(0.0,) * 6,
+                        kp=(1.0,) * 6, ki=(0.0,) * 6),
+        m.Estop(seq=1, stamp_ns=2, sender="me", reason="test"),
+        m.Target(seq=1, stamp_ns=2, pose=(0, 0, 1.17, 0, 0, 0)),
+        m.Truth(seq=1, stamp_ns=2, pose=(0,) * 6, q_true_m=(0.03,) * 6, markers_base_m=((0.0,) * 3,) * 3),
+        m.SimControl(seq=1, stamp_ns=2, mocap_outage_s=2.0),
+    ]
+    assert {type(s) for s in samples} == set(m.MESSAGE_TYPES.values())
+    for s in samples:
+        back = m.decode(m.encode(s), type(s))
+        assert back == s
+        assert m.MESSAGE_TYPES[type(s).key] is type(s)
+
+
+def test_schema_is_json_schema_with_required_fields():
+    sch = m.schema(m.MarkerFrame)
+    body = sch["$defs"]["MarkerFrame"]
+    assert "markers_base_m" in body["required"] and "valid" in body["required"]
+    assert body["properties"]["valid"]["minItems"] == 3
+    json.loads(m.schema_bytes(m.DriveState))
+
+
+@pytest.mark.parametrize("payload, expect", [
+    (b"garbage", "MarkerFrame: not valid JSON"),
+    (b'{"seq": 1}', "MarkerFrame: Object missing required field"),
+    (b"", "not valid JSON"),
+])
+def test_malformed_refused(payload, expect):
+    with pytest.raises(m.MessageError, match=expect):
+        m.decode(payload, m.MarkerFrame)
+
+
+def test_wrong_length_and_type_named():
+    d = json.loads(m.encode(_frame()))
+    d["markers_base_m"][2] = [1.0, 2.0]
+    with pytest.raises(m.MessageError, match=r"markers_base_m\[2\]"):
+        m.decode(json.dumps(d).encode(), m.MarkerFrame)
+    d = json.loads(m.encode(_frame()))
+    d["valid"] = [True, "yes", False]
+    with pytest.raises(m.MessageError, match=r"valid\[1\]"):
+        m.decode(json.dumps(d).encode(), m.MarkerFrame)
+
+
+def test_nan_and_inf_refused():
+    with pytest.raises(m.MessageError, match=r"Target.pose\[0\] = nan is not finite"):
+        m.encode(m.Target(seq=1, stamp_ns=1, pose=(float("nan"), 0, 0, 0, 0, 0)))
+    d = json.loads(m.encode(m.DriveCommand(seq=1, stamp_ns=1, q_target_m=(0.03,) * 6)))
+    raw = json.dumps(d).replace("0.03", "1e999", 1).encode()  # an overflow would be inf
+    with pytest.raises(m.MessageError, match=r"out of range - at `\$.q_target_m\[0\]`"):
+        m.decode(raw, m.DriveCommand)
+    raw = json.dumps(d).replace("0.03", "null", 1).encode()  # what a NaN becomes in JSON
+    with pytest.raises(m.MessageError, match=r"q_target_m\[0\]"):
+        m.decode(raw, m.DriveCommand)
