@@ -1,0 +1,483 @@
+"""Gains from a run's log: ``tse-fb tune RUN_DIR_OR_LOG [--out DIR] [--phase-margin 60] [--gains-out FILE]``.
+
+The loop per axis, at the mocap frame period ``Ts`` (python-control, ``dt = Ts``)
+------------------------------------------------------------------------------
+The feedback law (:mod:`tse_fb.feedback`) commands, each cycle, the pose
+increment ``dp_k = (r_k - r_{k-1}) + Ts (K_p e_k + K_i I_k)`` with
+``I_k = I_{k-1} + Ts e_k`` and ``e = r - y_fb``; the slides integrate it
+(eq 19), so the commanded pose is ``c = r + C(z) e`` with::
+
+    C(z) = Ts z / (z - 1) * (K_p + K_i Ts z / (z - 1))
+
+The identified models (:mod:`tse_fb.identify`) give the feedback signal
+``y_fb = P_fb(z) c`` (the estimate the controller feeds back) and the plate
+as the cameras see it ``y = P(z) c``. Then::
+
+    loop            L = C P_fb                       (margins, Bode)
+    reference       y / r = P (1 + C) / (1 + C P_fb)  (the jog response, feed-forward included)
+    noise           y / n = -P C / (1 + C P_fb)       (feedback-signal noise into the plate)
+
+The design
+----------
+For each ratio ``beta = K_i / K_p^2`` on a grid (0: proportional only), the
+largest ``K_p`` whose phase margin is the stated one (default 60 degrees) is
+found by bisection; it is lowered further if the plate jitter the noise would
+cause (the measured noise, white, through ``y / n``) exceeds a quarter of the
+settling tolerance, or if the jog overshoots more than the limit. Of these
+candidates the one whose predicted jog (the plan's ramped reference to a
+6.35 mm, or 1 degree, target) settles first into the tolerance band wins. The
+report gives, per axis: the identified gain, delay and noise with the fit,
+the gains, gain and phase margins, bandwidth, the predicted overshoot and
+settling time, the same for the logged gains, and the margins with the
+plant's gain error doubled.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .config import ConfigError
+from .feedback import Gains
+from .identify import AXES, ROTATION, AxisModel, Identification, LoopData, display_unit, identify, load_run
+
+SETTLE_TOL_M = 1e-4      # the summary's "enter and stay within 0.1 mm"
+SETTLE_TOL_RAD = 1e-3    # 0.1 mm at the 0.1 m from plate centre to apex
+JITTER_FRACTION = 0.25   # plate jitter from noise: at most this fraction of the tolerance (std)
+BETAS = (0.0, 0.02, 0.05, 0.08, 0.12, 0.16, 0.2, 0.25)
+
+
+# --- transfer functions ------------------------------------------------------------
+
+def _poly(m: AxisModel) -> tuple[np.ndarray, np.ndarray]:
+    t = m.tf()
+    return np.asarray(t.num[0][0], float), np.asarray(t.den[0][0], float)
+
+
+def controller_poly(kp: float, ki: float, ts: float) -> tuple[np.ndarray, np.ndarray]:
+    """C(z) = Ts z/(z-1) (Kp + Ki Ts z/(z-1)) = Ts z ((Kp + Ki Ts) z - Kp) / (z - 1)^2 as (num, den)."""
+    return ts * np.array([kp + ki * ts, -kp, 0.0]), np.array([1.0, -2.0, 1.0])
+
+
+def controller_tf(kp: float, ki: float, ts: float):
+    import control as ct
+    num, den = controller_poly(kp, ki, ts)
+    return ct.tf(np.trim_zeros(num, "b") if ki == 0 and kp == 0 else num, den, ts)
+
+
+def loop_tf(fb: AxisModel, kp: float, ki: float):
+    """Open loop L = C P_fb."""
+    import control as ct
+    nc, dc = controller_poly(kp, ki, fb.ts)
+    npf, dpf = _poly(fb)
+    return ct.tf(np.polymul(nc, npf), np.polymul(dc, dpf), fb.ts)
+
+
+def _closed(plant: AxisModel, fb: AxisModel, kp: float, ki: float, what: str):
+    """y/r or y/n with the controller's (z - 1)^2 cancelled by hand (exact, no numerical near-cancellation)."""
+    import control as ct
+    nc, dc = controller_poly(kp, ki, fb.ts)
+    npo, dpo = _poly(plant)
+    npf, dpf = _poly(fb)
+    char = np.polyadd(np.polymul(dc, dpf), np.polymul(nc, npf))  # Dc Dpf + Nc Npf
+    num = np.polymul(npo, dpf)
+    if what == "reference":
+        num = np.polymul(num, np.polyadd(dc, nc))
+    else:
+        num = -np.polymul(num, nc)
+    den = np.polymul(dpo, char)
+    return ct.tf(num, den, fb.ts)
+
+
+def reference_tf(plant: AxisModel, fb: AxisModel, kp: float, ki: float):
+    """Reference (the ramped plan target) to plate pose: P (1 + C) / (1 + C P_fb)."""
+    return _closed(plant, fb, kp, ki, "reference")
+
+
+def noise_tf(plant: AxisModel, fb: AxisModel, kp: float, ki: float):
+    """Feedback-signal noise to plate pose: -P C / (1 + C P_fb)."""
+    return _closed(plant, fb, kp, ki, "noise")
+
+
+def stable(fb: AxisModel, kp: float, ki: float) -> bool:
+    """Closed-loop poles inside the unit circle (the roots of Dc Dpf + Nc Npf)."""
+    nc, dc = controller_poly(kp, ki, fb.ts)
+    npf, dpf = _poly(fb)
+    char = np.polyadd(np.polymul(dc, dpf), np.polymul(nc, npf))
+    return bool(np.all(np.abs(np.roots(char)) < 1.0 - 1e-9))
+
+
+def margins(fb: AxisModel, kp: float, ki: float) -> dict:
+    """Gain margin (ratio, upper: the gain increase to instability), phase margin (deg), crossovers (rad/s)."""
+    import control as ct
+    if kp <= 0 and ki <= 0:
+        return {"gm": math.inf, "pm_deg": math.inf, "w_gc": 0.0, "w_pc": math.nan}
+    L = loop_tf(fb, kp, ki)
+    gm, pm, _, wpc, wgc, _ = ct.stability_margins(L, returnall=True)
+    gm, pm, wpc, wgc = (np.atleast_1d(np.asarray(v, float)) for v in (gm, pm, wpc, wgc))
+    ok = np.isfinite(pm) & (wgc > 0)
+    w_gc = float(np.max(wgc[ok])) if ok.any() else 0.0
+    pm_deg = float(np.min(pm[ok])) if ok.any() else math.inf
+    # the lower gain margin of a type-2 loop (phase -180 at w -> 0) is not a risk here: keep the upper one
+    up = np.isfinite(gm) & (wpc > max(w_gc, 1e-6) * 0.999)
+    g = float(np.min(gm[up])) if up.any() else math.inf
+    return {"gm": g, "pm_deg": pm_deg, "w_gc": w_gc, "w_pc": float(np.min(wpc[up])) if up.any() else math.nan}
+
+
+def bandwidth_hz(plant: AxisModel, fb: AxisModel, kp: float, ki: float) -> float:
+    """-3 dB bandwidth of the feedback loop L/(1+L) (Hz)."""
+    import control as ct
+    if kp <= 0 and ki <= 0:
+        return 0.0
+    T = ct.feedback(loop_tf(fb, kp, ki), 1)
+    w = np.logspace(-2, math.log10(math.pi / fb.ts), 600)
+    mag = np.abs(T(np.exp(1j * w * fb.ts)))
+    below = np.flatnonzero(mag < 1 / math.sqrt(2))
+    return float(w[below[0]] / (2 * math.pi)) if len(below) else float(w[-1] / (2 * math.pi))
+
+
+def ramp(jog: float, speed: float, ts: float, duration: float) -> tuple[np.ndarray, np.ndarray]:
+    """The controller's reference for a jog: a ramp at ``speed`` to ``jog`` then held (ramp_towards, per axis)."""
+    t = np.arange(int(round(duration / ts)) + 1) * ts
+    r = np.minimum(np.abs(jog), speed * t) * np.sign(jog)
+    r[0] = 0.0
+    return t, r
+
+
+def jog_response(plant: AxisModel, fb: AxisModel, kp: float, ki: float, jog: float, speed: float,
+                 duration: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted plate response (relative to the start) to a jog, with python-control's forced_response."""
+    import control as ct
+    t, r = ramp(jog, speed, plant.ts, duration)
+    resp = ct.forced_response(reference_tf(plant, fb, kp, ki), t, r)
+    return t, np.asarray(resp.outputs, float)
+
+
+def settle_time(t: np.ndarray, y: np.ndarray, goal: float, tol: float) -> float | None:
+    """Time to enter and stay within ``tol`` of ``goal``; None if it never stays."""
+    inside = np.abs(y - goal) <= tol
+    if not inside[-1]:
+        return None
+    outside = np.flatnonzero(~inside)
+    return float(t[0] if len(outside) == 0 else t[min(outside[-1] + 1, len(t) - 1)])
+
+
+def noise_jitter(plant: AxisModel, fb: AxisModel, kp: float, ki: float, n: int = 4000) -> float:
+    """Standard deviation of the plate motion caused by white feedback noise of std ``fb.noise_std``."""
+    import control as ct
+    if kp <= 0 and ki <= 0:
+        return 0.0
+    resp = ct.impulse_response(noise_tf(plant, fb, kp, ki), np.arange(n) * fb.ts)
+    h = np.asarray(resp.outputs, float) * fb.ts  # python-control scales a discrete impulse by 1/dt
+    return float(fb.noise_std * math.sqrt(np.sum(h * h)))
+
+
+# --- the design ------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class Prediction:
+    """What the models predict for one pair of gains on one axis."""
+
+    kp: float
+    ki: float
+    stable: bool
+    gain_margin: float
+    phase_margin_deg: float
+    crossover_hz: float
+    bandwidth_hz: float
+    overshoot_percent: float
+    settle_s: float | None
+    jitter: float           # plate std from feedback noise (m or rad)
+    step_settle_s: float | None = None   # python-control step_info of the unit step (2 %)
+    step_overshoot_percent: float | None = None
+
+
+def predict(plant: AxisModel, fb: AxisModel, kp: float, ki: float, jog: float, speed: float, tol: float,
+            duration: float = 1.5, full: bool = True) -> Prediction:
+    import control as ct
+    ok = stable(fb, kp, ki)
+    mg = margins(fb, kp, ki) if ok else {"gm": 0.0, "pm_deg": -math.inf, "w_gc": math.nan}
+    if ok:
+        t, y = jog_response(plant, fb, kp, ki, jog, speed, duration)
+        over = max(0.0, float(np.max(np.sign(jog) * y) - abs(jog))) / abs(jog) * 100.0
+        settle = settle_time(t, y, jog, tol)
+    else:
+        over, settle = math.inf, None
+    step_s = step_o = None
+    if ok and full and (kp > 0 or ki > 0):
+        info = ct.step_info(reference_tf(plant, fb, kp, ki), T=np.arange(int(duration / fb.ts)) * fb.ts)
+        step_s, step_o = float(info["SettlingTime"]), float(info["Overshoot"])
+    return Prediction(
+        kp=float(kp), ki=float(ki), stable=ok, gain_margin=float(mg["gm"]), phase_margin_deg=float(mg["pm_deg"]),
+        crossover_hz=float(mg["w_gc"]) / (2 * math.pi) if ok else math.nan,
+        bandwidth_hz=bandwidth_hz(plant, fb, kp, ki) if ok and full else math.nan,
+        overshoot_percent=over, settle_s=settle, jitter=noise_jitter(plant, fb, kp, ki) if ok else math.inf,
+        step_settle_s=step_s, step_overshoot_percent=step_o)
+
+
+def doubled_error(m: AxisModel) -> AxisModel:
+    """The model with its gain error doubled: g -> 1 + 2 (g - 1)."""
+    return m.with_gain(1.0 + 2.0 * (m.gain - 1.0))
+
+
+@dataclasses.dataclass(frozen=True)
+class AxisDesign:
+    axis: str
+    tuned: Prediction
+    logged: Prediction | None
+    doubled: Prediction
+    limited_by: str
+    jog: float
+    tol: float
+
+
+def _kp_for_margin(fb: AxisModel, beta: float, pm_target: float) -> float:
+    """Largest Kp with Ki = beta Kp^2 and phase margin >= pm_target (bisection on log Kp)."""
+    def pm(kp):
+        ki = beta * kp * kp
+        if not stable(fb, kp, ki):
+            return -math.inf
+        return margins(fb, kp, ki)["pm_deg"]
+
+    lo, hi = 1e-3, 2.0 / fb.ts
+    if pm(lo) < pm_target:
+        return 0.0
+    while pm(hi) >= pm_target and hi < 1e4 / fb.ts:
+        hi *= 2
+    for _ in range(40):
+        mid = math.sqrt(lo * hi)
+        if pm(mid) >= pm_target:
+            lo = mid
+        else:
+            hi = mid
+        if hi / lo < 1.002:
+            break
+    return lo
+
+
+def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed: float = 0.03, jog: float = 6.35e-3,
+                tol: float = SETTLE_TOL_M, max_overshoot: float = 10.0, logged: tuple[float, float] | None = None,
+                min_gain_margin: float = 2.0) -> AxisDesign:
+    """Kp, Ki for one axis (see the module doc): the fastest predicted jog at the stated phase margin."""
+    duration = max(1.5, 3 * abs(jog) / speed)
+    best = None
+    for beta in BETAS:
+        kp = _kp_for_margin(fb, beta, pm_target)
+        if kp <= 0:
+            continue
+        limit = "phase margin"
+        for _ in range(60):  # back off for noise, overshoot and gain margin
+            ki = beta * kp * kp
+            p = predict(plant, fb, kp, ki, jog, speed, tol, duration, full=False)
+            if p.stable and p.jitter > JITTER_FRACTION * tol:
+                limit = "noise"
+            elif p.stable and p.overshoot_percent > 0.8 * max_overshoot:
+                limit = "overshoot"
+            elif p.stable and p.gain_margin < min_gain_margin:
+                limit = "gain margin"
+            elif p.stable:
+                break
+            kp *= 0.93
+        else:
+            continue
+        key = (p.settle_s if p.settle_s is not None else math.inf, -kp)
+        if best is None or key < best[0]:
+            best = (key, kp, ki, limit)
+    if best is None:
+        raise ConfigError(f"axis {plant.axis}: no gains reach a {pm_target:g} deg phase margin on the identified loop "
+                          f"(delay {fb.delay_frames} frames, gain {fb.gain:.3g})")
+    _, kp, ki, limit = best
+    tuned = predict(plant, fb, kp, ki, jog, speed, tol, duration)
+    logged_p = predict(plant, fb, logged[0], logged[1], jog, speed, tol, duration) if logged else None
+    doubled = predict(doubled_error(plant), doubled_error(fb), kp, ki, jog, speed, tol, duration)
+    return AxisDesign(axis=plant.axis, tuned=tuned, logged=logged_p, doubled=doubled, limited_by=limit, jog=jog, tol=tol)
+
+
+# --- measured responses from the log -----------------------------------------------
+
+def measured_jogs(data: LoopData, axis: int, window_s: float = 1.0, min_jog: float = 1e-4):
+    """The logged responses to plan steps that moved this axis: (t (n,), [(jog, y - y_start) (n,)], source name).
+
+    Uses the simulation's truth when the log has it, else the mocap pose.
+    """
+    if data.target is None or not data.steps:
+        return None, [], ""
+    y = data.truth if data.truth is not None else data.m
+    name = "truth" if data.truth is not None else "mocap"
+    n = int(round(window_s / data.ts))
+    out = []
+    for _, k0, k1 in data.steps:
+        if k0 < 2 or k0 + n > data.n:
+            continue
+        before = data.target[k0 - 2, axis]
+        after = data.target[min(k0 + 2, data.n - 1), axis]
+        others = np.delete(data.target[min(k0 + 2, data.n - 1)] - data.target[k0 - 2], axis)
+        jog = after - before
+        if not (abs(jog) >= min_jog) or np.any(np.abs(others) > 0.05 * abs(jog)):
+            continue
+        seg = y[k0:k0 + n, axis]
+        base = np.nanmean(y[max(0, k0 - int(0.05 / data.ts)):k0, axis])
+        out.append((float(jog), seg - base))
+    return np.arange(n) * data.ts, out, name
+
+
+# --- the run -------------------------------------------------------------------------
+
+def _input_gains(path: Path, gains_file: str | None) -> Gains:
+    if gains_file:
+        return Gains.from_toml(gains_file)
+    run_dir = path if path.is_dir() else path.parent
+    cfg = run_dir / "config.toml"
+    if cfg.exists():
+        from .config import read_toml
+        g = read_toml(cfg).get("control", {}).get("gains_file")
+        if g and Path(g).exists():
+            return Gains.from_toml(g)
+    return Gains()
+
+
+def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 60.0, gains_out: str | Path | None = None,
+         gains_in: str | None = None, axes: tuple[str, ...] = AXES, jog_m: float = 6.35e-3,
+         jog_rad: float = math.radians(1.0), plot: bool = True, data: LoopData | None = None) -> dict:
+    """Identify, design, and write gains TOML, text report and PNG. Returns the result as a dict."""
+    run = Path(run)
+    out = Path(out) if out else (run if run.is_dir() else run.parent) / "tune"
+    out.mkdir(parents=True, exist_ok=True)
+    base = _input_gains(run, gains_in)
+    data = data if data is not None else load_run(run)
+    ident = identify(data, axes)
+    logged = None
+    if data.kp is not None and data.mode == "closed-loop":
+        logged = (data.kp, data.ki)
+    designs = {}
+    for name in axes:
+        i = AXES.index(name)
+        rot = ROTATION[i]
+        speed = base.ref_rot_speed_rad_s if rot else base.ref_speed_m_s
+        designs[name] = design_axis(
+            ident.plant[name], ident.feedback[name], phase_margin, speed, jog_rad if rot else jog_m,
+            SETTLE_TOL_RAD if rot else SETTLE_TOL_M,
+            logged=(float(logged[0][i]), float(logged[1][i])) if logged is not None else (base.kp[i], base.ki[i]))
+    kp, ki = list(base.kp), list(base.ki)
+    for name, d in designs.items():
+        i = AXES.index(name)
+        kp[i], ki[i] = round(d.tuned.kp, 3), round(d.tuned.ki, 3)
+    note = (f"tse-fb tune {data.source}: {', '.join(axes)} for {phase_margin:g} deg phase margin at "
+            f"{data.rate_hz:.0f} Hz" + (f"; others kept from the input gains" if len(axes) < 6 else ""))
+    gains = dataclasses.replace(base, kp=tuple(kp), ki=tuple(ki), note=note)
+    table = report_table(ident, designs, data)
+    gains_path = Path(gains_out) if gains_out else out / "gains.toml"
+    gains_path.parent.mkdir(parents=True, exist_ok=True)
+    gains.to_toml(gains_path, header="".join(f"# {line}\n" for line in table.splitlines()) + "\n")
+    (out / "tune_report.txt").write_text(table + "\n")
+    result = {
+        "source": data.source, "rate_hz": data.rate_hz, "mode": data.mode, "feedback_signal": ident.feedback_signal,
+        "phase_margin_target_deg": phase_margin, "gains_file": str(gains_path),
+        "axes": {name: _axis_json(ident, designs[name]) for name in axes},
+    }
+    (out / "tune.json").write_text(json.dumps(result, indent=2, default=_json_default))
+    if plot:
+        from .tune_report import plot_tuning
+        plot_tuning(data, ident, designs, out / "tune_report.png")
+        result["report_png"] = str(out / "tune_report.png")
+    result["table"] = table
+    return result
+
+
+def _json_default(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    raise TypeError(type(v))
+
+
+def _finite(v):
+    if v is None:
+        return None
+    return float(v) if math.isfinite(v) else None
+
+
+def _axis_json(ident: Identification, d: AxisDesign) -> dict:
+    def model(m: AxisModel):
+        return {"gain": m.gain, "gain_se": m.gain_se, "delay_frames": m.delay_frames, "delay_s": m.delay_s,
+                "lag_s": m.lag_s, "pole": m.pole, "noise_std": m.noise_std, "fit_percent": m.fit_percent,
+                "excitation_ptp": m.excitation, "samples": m.samples, "coupling": list(m.coupling)}
+
+    def pred(p: Prediction | None):
+        if p is None:
+            return None
+        return {k: (_finite(v) if isinstance(v, float) else v) for k, v in dataclasses.asdict(p).items()}
+
+    return {"plant": model(ident.plant[d.axis]), "feedback": model(ident.feedback[d.axis]),
+            "tuned": pred(d.tuned), "logged": pred(d.logged), "doubled_gain_error": pred(d.doubled),
+            "limited_by": d.limited_by, "jog": d.jog, "settle_tolerance": d.tol}
+
+
+def _f(v, fmt="{:.3g}", none="-"):
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return none
+    return fmt.format(v)
+
+
+def report_table(ident: Identification, designs: dict[str, AxisDesign], data: LoopData) -> str:
+    """The identification and design as a text table (one row per axis)."""
+    lines = [f"tse-fb tune: {data.source}",
+             f"{data.n} frames at {data.rate_hz:.1f} Hz ({data.n * data.ts:.1f} s), mode {data.mode or '?'}, "
+             f"feedback signal: {ident.feedback_signal}", ""]
+    hdr = ["axis", "gain", "delay", "lag ms", "noise", "fit %", "fb gain", "fb delay", "fb fit %",
+           "Kp 1/s", "Ki 1/s2", "PM deg", "GM", "BW Hz", "over %", "settle s", "logged settle s", "2x err PM", "limit"]
+    rows = []
+    for name, d in designs.items():
+        i = AXES.index(name)
+        unit, scale = display_unit(i)
+        p, fb, t = ident.plant[name], ident.feedback[name], d.tuned
+        rows.append([
+            name, f"{p.gain:.4f}", f"{p.delay_frames}", f"{p.lag_s * 1e3:.1f}", f"{p.noise_std * scale:.3f} {unit}",
+            f"{p.fit_percent:.1f}", f"{fb.gain:.4f}", f"{fb.delay_frames}", f"{fb.fit_percent:.1f}",
+            f"{t.kp:.2f}", f"{t.ki:.2f}", _f(t.phase_margin_deg, "{:.1f}"), _f(t.gain_margin, "{:.2f}"),
+            _f(t.bandwidth_hz, "{:.2f}"), _f(t.overshoot_percent, "{:.1f}"), _f(t.settle_s, "{:.3f}", "never"),
+            _f(d.logged.settle_s if d.logged else None, "{:.3f}", "never"),
+            _f(d.doubled.phase_margin_deg, "{:.1f}") if d.doubled.stable else "UNSTABLE", d.limited_by])
+    w = [max(len(h), *(len(r[j]) for r in rows)) for j, h in enumerate(hdr)]
+    lines.append("  ".join(h.rjust(w[j]) for j, h in enumerate(hdr)))
+    for r in rows:
+        lines.append("  ".join(c.rjust(w[j]) for j, c in enumerate(r)))
+    lines += ["", "gain/delay/lag/noise/fit: plant, commanded pose -> mocap pose; fb: commanded pose -> feedback signal.",
+              "delay in frames; settle: predicted jog (6.35 mm or 1 deg, ramped reference) into 0.1 mm (1 mrad).",
+              "logged settle: the same prediction for the gains the run used; 2x err: phase margin with the "
+              "plant's gain error doubled."]
+    return "\n".join(lines)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", help="run folder (with log.mcap) or an MCAP log")
+    p.add_argument("--out", help="report folder (default RUN/tune)")
+    p.add_argument("--phase-margin", type=float, default=60.0, help="phase margin to design for (deg, default 60)")
+    p.add_argument("--gains-out", help="gains TOML to write (default OUT/gains.toml)")
+    p.add_argument("--gains", help="gains TOML whose limits and speeds to keep (default: the run's, else built-in)")
+    p.add_argument("--axes", default=",".join(AXES), help="axes to tune, comma separated (default all six)")
+    p.add_argument("--no-plot", dest="plot", action="store_false", help="skip the PNG report")
+
+
+def main(args: argparse.Namespace) -> int:
+    axes = tuple(a.strip() for a in args.axes.split(",") if a.strip())
+    bad = [a for a in axes if a not in AXES]
+    if bad:
+        raise ConfigError(f"--axes: unknown axis {bad[0]!r} (axes are {', '.join(AXES)})")
+    if not 0 < args.phase_margin < 90:
+        raise ConfigError(f"--phase-margin = {args.phase_margin} must be between 0 and 90 degrees")
+    result = tune(args.run, args.out, args.phase_margin, args.gains_out, args.gains, axes, plot=args.plot)
+    print(result["table"])
+    print(f"gains: {result['gains_file']}")
+    if "report_png" in result:
+        print(f"report: {result['report_png']}")
+    return 0
+
+
+__all__ = ["AxisDesign", "Prediction", "design_axis", "loop_tf", "margins", "predict", "reference_tf", "tune"]
