@@ -191,7 +191,7 @@ def test_parallel_batch_equals_serial():
     Q = kin.inverse(P, GEOM)
     np.testing.assert_array_equal(Q[:100], kin.inverse(P[:100], GEOM))
     np.testing.assert_array_equal(Q[-100:], kin.inverse(P[-100:], GEOM))
-    F = kin.forward(Q[:300], GEOM)  # parallel forward path (>= 256 poses)
+    F = kin.forward(Q[:kin.FORWARD_PARALLEL_MIN_BATCH + 10], GEOM)  # parallel forward path
     np.testing.assert_array_equal(F[:10], kin.forward(Q[:10], GEOM))
 
 

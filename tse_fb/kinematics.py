@@ -21,6 +21,7 @@ solution; finite input) is part of every kernel and raises
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 from numba import njit, prange
@@ -41,6 +42,7 @@ FORWARD_MAX_ITER = 60
 INVERSE_MAX_ITER = 40
 PARALLEL_MIN_BATCH = 20000
 """Batches at least this large run on all cores (prange); smaller ones serially (no thread start-up)."""
+FORWARD_PARALLEL_MIN_BATCH = 256
 
 SQ3 = math.sqrt(3.0)
 
@@ -58,6 +60,9 @@ _CT = np.array([0.0, -SQ3 / 2.0, SQ3 / 2.0])
 _P_L, _P_L0, _P_LT, _P_D, _P_AMIN, _P_AMAX, _P_SMIN, _P_SMAX, _P_C, _P_WMIN, _P_WMAX = range(11)
 _P_MARK = 11  # 9 marker offsets (plate frame), row per apex
 _NPRM = 20
+
+# numba's fallback 'workqueue' threading layer aborts on concurrent parallel launches: serialise them.
+_PARALLEL_LOCK = threading.Lock()
 
 # Failure kinds returned by the kernels (code = 10 * kind + scissor, scissor 1..3 or 0).
 OK, NONFINITE, NO_SOLUTION, ALPHA_LOW, ALPHA_HIGH, SA_LOW, SA_HIGH, SB_LOW, SB_HIGH, NO_CONVERGENCE, \
@@ -725,7 +730,8 @@ def _run_inverse(P, prm):
     codes = np.empty(N, dtype=np.int64)
     vals = np.empty(N)
     if N >= PARALLEL_MIN_BATCH:
-        _inverse_batch_par(P, prm, Q, codes, vals)
+        with _PARALLEL_LOCK:
+            _inverse_batch_par(P, prm, Q, codes, vals)
     else:
         _inverse_batch(P, prm, Q, codes, vals)
     return Q, codes, vals
@@ -887,8 +893,9 @@ def forward(q, geom: Geometry, guess=None) -> np.ndarray:
     codes = np.empty(N, dtype=np.int64)
     vals = np.empty(N)
     prm = _params(geom)
-    if N >= 256:
-        _forward_batch_par(Qb, G, prm, P, codes, vals)
+    if N >= FORWARD_PARALLEL_MIN_BATCH:
+        with _PARALLEL_LOCK:
+            _forward_batch_par(Qb, G, prm, P, codes, vals)
     else:
         _forward_batch(Qb, G, prm, P, codes, vals)
     _raise_first(codes, vals, Qb, shape, "q", geom)
