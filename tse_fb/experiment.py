@@ -56,6 +56,13 @@ def _free_port_block(n: int) -> int:
     raise RuntimeError("no free block of loopback ports")
 
 
+def _free_udp_port() -> int:
+    import socket
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def prepare_config(base: Path, run_dir: Path, sim: bool, plant: str | None = None, rate_hz: float | None = None,
                    port_base: int | None = None) -> Path:
     """The run's own config: ports, file paths made absolute, plant and rate overrides."""
@@ -69,6 +76,12 @@ def prepare_config(base: Path, run_dir: Path, sim: bool, plant: str | None = Non
             data[section][key] = str(cfg.resolve(value).resolve())
     if sim:
         data = loopback_mesh(data, port_base or _free_port_block(len(MESH)), MESH)
+        # the simulated Motive's NatNet ports, free ones so that runs can go side by side
+        cmd_port, data_port = _free_udp_port(), _free_udp_port()
+        data.setdefault("motive_sim", {}).update(command_port=cmd_port, data_port=data_port)
+        natnet = dict(data.setdefault("mocap", {}).get("natnet", {}))
+        natnet.update(command_port=cmd_port, data_port=data_port)
+        data["mocap"]["natnet"] = natnet
     if plant:
         data.setdefault("drives", {})["plant_file"] = str(Path(plant).resolve())
     if rate_hz:
