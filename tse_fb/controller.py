@@ -40,6 +40,7 @@ from .feedback import OPEN_LOOP_GAINS, FeedbackLaw, Gains, ramp_towards
 from .geometry import Geometry
 from .messages import (ControlStatus, DriveCommand, DriveState, MarkerFrame, PoseEstimate, Target, now_ns)
 from .plan import Plan, check_reachable
+from .runtime import freeze_startup_objects
 from .sysconfig import SystemConfig
 from .transport import Keys, Publisher, RefusalCounter, open_session, subscribe
 
@@ -311,6 +312,7 @@ def main(args: argparse.Namespace) -> int:
     config = SystemConfig(args.config)
     geom, cfg, gains, plan = load(config, args.mode, args.plan, args.gains)
     controller = Controller(geom, cfg, gains, plan)
+    freeze_startup_objects()
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())

@@ -43,13 +43,13 @@ def _all_positive(v) -> str | None:
 class Gains:
     """``[gains]`` of a gains TOML: the feedback law's gains and limits, per pose axis (x y z roll pitch yaw)."""
 
-    kp: Six = field((8.0,) * 6, doc="proportional gain on the pose error (1/s)", check=_all_non_negative)
+    kp: Six = field((10.0,) * 6, doc="proportional gain on the pose error (1/s)", check=_all_non_negative)
     ki: Six = field((0.0,) * 6, doc="integral gain on the pose error (1/s^2)", check=_all_non_negative)
     integral_limit: Six = field((2e-3, 2e-3, 2e-3, 0.01, 0.01, 0.01),
                                 doc="anti-windup clamp on the integrated error (m s, rad s)", check=_all_positive)
     max_slide_speed_m_s: float = field(0.015, doc="rate limit on each slide's commanded motion (m/s)", check=positive)
     max_error_m: float = field(0.02, doc="a position error larger than this stops commanding (m)", check=positive)
-    ref_speed_m_s: float = field(0.03, doc="speed of the reference trajectory between plan targets (m/s)", check=positive)
+    ref_speed_m_s: float = field(0.04, doc="speed of the reference trajectory between plan targets (m/s)", check=positive)
     ref_rot_speed_rad_s: float = field(0.1, doc="rotation speed of the reference trajectory (rad/s)", check=positive)
     note: str = field("", doc="where these gains came from")
 
