@@ -128,6 +128,8 @@ class _Frame(msgspec.Struct):
     stamp_ns: int
     markers_base_m: tuple[Vec3, Vec3, Vec3]
     valid: tuple[bool, bool, bool]
+    latency_s: float = 0.0
+    received_ns: int = 0
 
 
 class _Command(msgspec.Struct):
@@ -216,14 +218,19 @@ def _hold(t_query: np.ndarray, t: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out
 
 
-def commanded_pose(q_cmd: np.ndarray, geom: Geometry, anchor_every: int = 8) -> np.ndarray:
+ANCHOR_TRAVEL_M = 5e-5
+"""Longest slide travel between two exact forward-kinematics solutions in :func:`commanded_pose`."""
+
+
+def commanded_pose(q_cmd: np.ndarray, geom: Geometry, anchor_every: int | None = None) -> np.ndarray:
     """Nominal forward kinematics of commanded slides (N, 6) -> (N, 6) poses, fast for long logs.
 
     The forward kinematics is solved exactly on every ``anchor_every``-th
-    sample; in between, one first-order step from the anchor before it,
-    ``c = f(q_a) + J_I(f(q_a))^-1 (q - q_a)`` (eq 19 inverted). Between anchors
-    the slides move by at most a few tenths of a millimetre, where the
-    second-order error is far below a micrometre.
+    sample (default: as often as keeps the slide travel between exact
+    solutions below ANCHOR_TRAVEL_M for 99.9 % of the samples); in between,
+    one first-order step from the anchor before it,
+    ``c = f(q_a) + J_I(f(q_a))^-1 (q - q_a)`` (eq 19 inverted), whose
+    second-order error over 50 um of slide is below 0.1 um and 1 urad.
     """
     from . import kinematics
 
@@ -231,6 +238,10 @@ def commanded_pose(q_cmd: np.ndarray, geom: Geometry, anchor_every: int = 8) -> 
     n = len(q_cmd)
     if n == 0:
         return np.empty((0, 6))
+    if anchor_every is None:
+        step = np.abs(np.diff(q_cmd, axis=0)).max(axis=1) if n > 1 else np.zeros(1)
+        fast = float(np.percentile(step, 99.9)) if len(step) else 0.0
+        anchor_every = int(np.clip(ANCHOR_TRAVEL_M // fast if fast > 0 else 16, 1, 16))
     idx = np.arange(0, n, anchor_every)
     anchors = kinematics.forward(q_cmd[idx], geom)
     if anchor_every == 1:
@@ -248,7 +259,12 @@ def commanded_pose(q_cmd: np.ndarray, geom: Geometry, anchor_every: int = 8) -> 
 def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
     """The loop signals of a run folder (``log.mcap`` inside) or of an MCAP file.
 
-    The geometry defaults to the run's ``config.toml`` robot, else the reference robot.
+    Slots are mocap frames (capture time ``t_ns``). A control cycle (command,
+    estimate, status: published together) belongs to the slot of the latest
+    frame the mocap bridge had received when it was published, so ``c_k`` is
+    the command computed from frame k (closed loop) and the whole physical
+    delay, latency included, lies in the identified plant. The geometry
+    defaults to the run's ``config.toml`` robot, else the reference robot.
     Raises ConfigError when the log lacks mocap frames or commands.
     """
     from .recorder import read_topics
@@ -269,28 +285,34 @@ def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
     if len(cmds.items) < 2:
         raise ConfigError(f"log {str(log_path)!r} has no drive commands: nothing was commanded, nothing to identify")
 
-    stamps = np.fromiter((f.stamp_ns for f in frames.items), np.int64, len(frames.items))
+    fr = frames.items
+    stamps = np.fromiter((f.stamp_ns for f in fr), np.int64, len(fr))
     order = np.argsort(stamps, kind="stable")
     stamps = stamps[order]
     slot, ts, t0 = _frame_grid(stamps)
     n = int(slot[-1]) + 1
     t_ns = t0 + np.round(np.arange(n) * ts * 1e9).astype(np.int64)
 
-    valid = np.array([f.valid for f in frames.items], bool)[order].all(axis=1)
-    markers = np.array([f.markers_base_m for f in frames.items], float)[order]
+    valid = np.array([f.valid for f in fr], bool)[order].all(axis=1)
+    markers = np.array([f.markers_base_m for f in fr], float)[order]
     m = np.full((n, 6), np.nan)
-    keep = valid & (slot >= 0)
-    m[slot[keep]] = pose_from_markers(markers[keep], geom)
+    m[slot[valid]] = pose_from_markers(markers[valid], geom)
 
-    # a command (or estimate) counts from when it was published; c_k is the one in effect just before frame k+1
-    t_hold = t_ns + int(round(ts * 1e9)) - 1
+    received = np.fromiter((f.received_ns for f in fr), np.int64, len(fr))[order]
+    latency = np.fromiter((f.latency_s for f in fr), float, len(fr))[order]
+    received = np.where(received > 0, received, stamps + np.round(latency * 1e9).astype(np.int64))
+    by_recv = np.argsort(received, kind="stable")
+    recv_sorted, recv_slot = received[by_recv], np.maximum.accumulate(slot[by_recv])
+
+    def cycle_slot(t_pub: np.ndarray) -> np.ndarray:
+        j = np.searchsorted(recv_sorted, t_pub, side="right") - 1
+        return np.where(j >= 0, recv_slot[np.clip(j, 0, None)], -1)
+
     ct_ns = _times(cmds)
-    q = np.array([c.q_target_m for c in cmds.items], float)
     o = np.argsort(ct_ns, kind="stable")
-    c_pose = commanded_pose(q[o], geom)
-    c = _hold(t_hold, ct_ns[o], c_pose)
-    first = np.flatnonzero(np.isfinite(c[:, 0]))
-    if len(first) == 0:
+    q = np.array([c.q_target_m for c in cmds.items], float)[o]
+    c = _fill2(_per_slot(cycle_slot(ct_ns[o]), commanded_pose(q, geom), n))
+    if not np.isfinite(c).any():
         raise ConfigError(f"log {str(log_path)!r}: no command was published during the mocap frames")
 
     h = None
@@ -299,9 +321,12 @@ def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
         et = _times(est)
         o = np.argsort(et, kind="stable")
         pose = np.array([e.pose for e in est.items], float)[o]
-        bad = np.array([e.status == "unhealthy" for e in est.items], bool)[o]
-        pose[bad] = np.nan
-        h = _hold(t_hold, et[o], pose)
+        pose[np.array([e.status == "unhealthy" for e in est.items], bool)[o]] = np.nan
+        es = cycle_slot(et[o])
+        h = _per_slot(es, pose, n)
+        held = _fill2(h)
+        none = ~np.isfinite(_per_slot(es, np.ones((len(es), 1)), n)[:, 0])  # slots without any estimate
+        h[none] = held[none]
 
     truth = None
     tr = data["sim/truth"]
@@ -321,30 +346,52 @@ def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
         mode = running[-1].mode
         kp = np.asarray(running[-1].kp, float)
         ki = np.asarray(running[-1].ki, float)
-        target = _hold(t_hold, stt, np.array([s.target_pose for s in items], float))
+        sl = cycle_slot(stt)
+        target = _fill2(_per_slot(sl, np.array([s.target_pose for s in items], float), n))
         idx = np.array([s.step_index if s.plan_state == "running" else -1 for s in items])
-        steps = _step_slots(stt, idx, t_ns)
+        steps = _step_slots(sl, idx, n)
     return LoopData(ts=ts, t_ns=t_ns, c=c, m=m, h=h, truth=truth, target=target, mode=mode, kp=kp, ki=ki,
                     steps=steps, source=str(log_path))
 
 
+def _fill2(x: np.ndarray) -> np.ndarray:
+    """Forward-fill NaN rows of (N, k) (rows before the first value stay NaN)."""
+    ok = np.isfinite(x).all(axis=1)
+    if not ok.any():
+        return x
+    idx = np.where(ok, np.arange(len(x)), -1)
+    np.maximum.accumulate(idx, out=idx)
+    out = x[np.clip(idx, 0, None)]
+    out[idx < 0] = np.nan
+    return out
+
+
 def _times(topic) -> np.ndarray:
+    """When each message was published (its publish_ns, else the recorder's receive time), ns."""
     pub = np.fromiter((getattr(x, "publish_ns", 0) for x in topic.items), np.int64, len(topic.items))
     return np.where(pub > 0, pub, topic.log_time_ns)
 
 
-def _step_slots(t_status: np.ndarray, step_index: np.ndarray, t_ns: np.ndarray) -> list[tuple[int, int, int]]:
-    """(step index, first slot, end slot) of each plan step from control/status."""
+def _per_slot(slot: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """(n, ...) grid holding, at each slot, the last value assigned to it, held over slots without one."""
+    out = np.full((n,) + values.shape[1:], np.nan)
+    last = len(slot) - 1 - np.unique(slot[::-1], return_index=True)[1]
+    keep = slot[last] >= 0
+    out[slot[last][keep]] = values[last][keep]
+    return out
+
+
+def _step_slots(slots: np.ndarray, step_index: np.ndarray, n: int) -> list[tuple[int, int, int]]:
+    """(step index, first slot, end slot) of each plan step, from the slots of control/status messages."""
     out = []
     change = np.flatnonzero(np.diff(step_index) != 0) + 1
     bounds = np.concatenate([[0], change, [len(step_index)]])
     for a, b in zip(bounds[:-1], bounds[1:]):
-        if step_index[a] < 0:
+        if step_index[a] < 0 or slots[a] < 0:
             continue
-        k0 = int(np.searchsorted(t_ns, t_status[a]))
-        k1 = int(np.searchsorted(t_ns, t_status[b - 1]))
+        k0, k1 = int(slots[a]), int(min(slots[b - 1] + 1, n))
         if k1 > k0:
-            out.append((int(step_index[a]), k0, min(k1, len(t_ns))))
+            out.append((int(step_index[a]), k0, k1))
     return out
 
 
@@ -414,6 +461,15 @@ class AxisModel:
     def simulate(self, c: np.ndarray) -> np.ndarray:
         """The model's response (without offset) to a command sequence c (N,) of this axis."""
         return self.gain * _lag_delay(np.asarray(c, float), self.pole, self.delay_frames)
+
+    def predict(self, c: np.ndarray) -> np.ndarray:
+        """The model's output for the commanded pose c (N, 6): offset, this axis and the coupling terms."""
+        c = np.asarray(c, float)
+        y = self.offset + self.simulate(_fill(c[:, self.index]))
+        for j, k in enumerate(self.coupling):
+            if k != 0.0 and j != self.index:
+                y = y + k * _lag_delay(_fill(c[:, j]), self.pole, self.delay_frames)
+        return y
 
 
 def _lag_delay(u: np.ndarray, a: float, d: int) -> np.ndarray:
@@ -513,7 +569,8 @@ def _search_structure(u: np.ndarray, y: np.ndarray, ok: np.ndarray, max_delay: i
 
 
 def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str = "plant",
-                  max_delay: int | None = None, check: bool = True) -> AxisModel:
+                  max_delay: int | None = None, check: bool = True,
+                  couple_from: tuple[bool, ...] | None = None) -> AxisModel:
     """Identify one axis' model ``c -> y`` (see the module doc).
 
     Parameters
@@ -524,6 +581,7 @@ def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str 
     axis : 0..5
     max_delay : longest delay searched (frames); default 0.25 s
     check : refuse a badly excited axis (ExcitationError)
+    couple_from : (6,) other axes whose commands enter as coupling regressors (default: none)
     """
     name = AXES[axis]
     c = np.asarray(c, float)
@@ -554,7 +612,8 @@ def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str 
     regs = {}
     for j in range(6):
         uj = _fill(c[:, j])
-        if j != axis and np.ptp(uj) <= 0:
+        # coupling only from axes that are themselves excited: a barely moving axis' coefficient is noise
+        if j != axis and not (couple_from is not None and couple_from[j] and np.ptp(uj) > 0):
             continue
         regs[j] = len(cols)
         cols.append(_lag_delay(uj, a, d))
@@ -605,12 +664,15 @@ def identify(data: LoopData, axes: tuple[str, ...] = AXES, check: bool = True) -
     """
     plant, fb = {}, {}
     use_h = data.h is not None and np.isfinite(data.h).any()
+    start = int(np.argmax(np.isfinite(data.c).all(axis=1)))
+    excited = tuple(bool(np.ptp(_fill(data.c[start:, j])) >= MIN_SNR * robust_noise(data.m[start:, j]))
+                    for j in range(6))
     for name in axes:
         if name not in AXES:
             raise ConfigError(f"unknown axis {name!r} (axes are {', '.join(AXES)})")
         i = AXES.index(name)
-        plant[name] = identify_axis(data.c, data.m, data.ts, i, "plant", check=check)
-        fb[name] = (identify_axis(data.c, data.h, data.ts, i, "feedback", check=check) if use_h
+        plant[name] = identify_axis(data.c, data.m, data.ts, i, "plant", check=check, couple_from=excited)
+        fb[name] = (identify_axis(data.c, data.h, data.ts, i, "feedback", check=check, couple_from=excited) if use_h
                     else dataclasses.replace(plant[name], path="feedback"))
     return Identification(plant=plant, feedback=fb, ts=data.ts, source=data.source,
                           feedback_signal="estimate" if use_h else "mocap")

@@ -60,14 +60,18 @@ def _poly(m: AxisModel) -> tuple[np.ndarray, np.ndarray]:
 
 
 def controller_poly(kp: float, ki: float, ts: float) -> tuple[np.ndarray, np.ndarray]:
-    """C(z) = Ts z/(z-1) (Kp + Ki Ts z/(z-1)) = Ts z ((Kp + Ki Ts) z - Kp) / (z - 1)^2 as (num, den)."""
+    """C(z) = Ts z/(z-1) (Kp + Ki Ts z/(z-1)) = Ts z ((Kp + Ki Ts) z - Kp) / (z - 1)^2 as (num, den).
+
+    Without an integral term the common factor (z - 1) is cancelled: Ts Kp z / (z - 1).
+    """
+    if ki == 0:
+        return ts * np.array([kp, 0.0]), np.array([1.0, -1.0])
     return ts * np.array([kp + ki * ts, -kp, 0.0]), np.array([1.0, -2.0, 1.0])
 
 
 def controller_tf(kp: float, ki: float, ts: float):
     import control as ct
-    num, den = controller_poly(kp, ki, ts)
-    return ct.tf(np.trim_zeros(num, "b") if ki == 0 and kp == 0 else num, den, ts)
+    return ct.tf(*controller_poly(kp, ki, ts), ts)
 
 
 def loop_tf(fb: AxisModel, kp: float, ki: float):
@@ -79,19 +83,9 @@ def loop_tf(fb: AxisModel, kp: float, ki: float):
 
 
 def _closed(plant: AxisModel, fb: AxisModel, kp: float, ki: float, what: str):
-    """y/r or y/n with the controller's (z - 1)^2 cancelled by hand (exact, no numerical near-cancellation)."""
+    """y/r or y/n with the controller's poles at z = 1 cancelled by hand (exact, no numerical near-cancellation)."""
     import control as ct
-    nc, dc = controller_poly(kp, ki, fb.ts)
-    npo, dpo = _poly(plant)
-    npf, dpf = _poly(fb)
-    char = np.polyadd(np.polymul(dc, dpf), np.polymul(nc, npf))  # Dc Dpf + Nc Npf
-    num = np.polymul(npo, dpf)
-    if what == "reference":
-        num = np.polymul(num, np.polyadd(dc, nc))
-    else:
-        num = -np.polymul(num, nc)
-    den = np.polymul(dpo, char)
-    return ct.tf(num, den, fb.ts)
+    return ct.tf(*_closed_poly(plant, fb, kp, ki, what), fb.ts)
 
 
 def reference_tf(plant: AxisModel, fb: AxisModel, kp: float, ki: float):
@@ -112,21 +106,41 @@ def stable(fb: AxisModel, kp: float, ki: float) -> bool:
     return bool(np.all(np.abs(np.roots(char)) < 1.0 - 1e-9))
 
 
+def frequency_grid(ts: float, n: int = 3000) -> np.ndarray:
+    """Frequencies (rad/s) from 1e-3 rad/s to the Nyquist frequency pi/ts, log spaced."""
+    return np.logspace(-3, math.log10(math.pi / ts * 0.9999), n)
+
+
+def loop_response(fb: AxisModel, kp: float, ki: float, w: np.ndarray | None = None):
+    """(magnitude, phase in deg, w) of L on the unit circle, phase continuous from its low-frequency value."""
+    w = frequency_grid(fb.ts) if w is None else w
+    resp = loop_tf(fb, kp, ki).frequency_response(w)
+    h = np.asarray(resp.complex).ravel()
+    phase = np.degrees(np.unwrap(np.angle(h)))
+    phase -= 360.0 * math.ceil(phase[0] / 360.0)  # low-frequency phase in (-360, 0]: -90 per integrator
+    return np.abs(h), phase, w
+
+
 def margins(fb: AxisModel, kp: float, ki: float) -> dict:
-    """Gain margin (ratio, upper: the gain increase to instability), phase margin (deg), crossovers (rad/s)."""
+    """Gain margin (ratio, upper: the gain increase to instability), phase margin (deg), crossovers (rad/s).
+
+    python-control's ``stability_margins`` on the loop's frequency response
+    (a long dead time makes the polynomial method inaccurate). A loop with an
+    integral term has a phase near -180 deg at low frequency; the "lower" gain
+    margin found there (a gain *decrease* to instability) is left out.
+    """
     import control as ct
     if kp <= 0 and ki <= 0:
         return {"gm": math.inf, "pm_deg": math.inf, "w_gc": 0.0, "w_pc": math.nan}
-    L = loop_tf(fb, kp, ki)
-    gm, pm, _, wpc, wgc, _ = ct.stability_margins(L, returnall=True)
+    mag, phase, w = loop_response(fb, kp, ki)
+    gm, pm, _, wpc, wgc, _ = ct.stability_margins((mag, phase, w), returnall=True)
     gm, pm, wpc, wgc = (np.atleast_1d(np.asarray(v, float)) for v in (gm, pm, wpc, wgc))
     ok = np.isfinite(pm) & (wgc > 0)
     w_gc = float(np.max(wgc[ok])) if ok.any() else 0.0
     pm_deg = float(np.min(pm[ok])) if ok.any() else math.inf
-    # the lower gain margin of a type-2 loop (phase -180 at w -> 0) is not a risk here: keep the upper one
-    up = np.isfinite(gm) & (wpc > max(w_gc, 1e-6) * 0.999)
-    g = float(np.min(gm[up])) if up.any() else math.inf
-    return {"gm": g, "pm_deg": pm_deg, "w_gc": w_gc, "w_pc": float(np.min(wpc[up])) if up.any() else math.nan}
+    up = np.isfinite(gm) & (gm > 1.0) & (wpc > w_gc)
+    return {"gm": float(np.min(gm[up])) if up.any() else math.inf, "pm_deg": pm_deg, "w_gc": w_gc,
+            "w_pc": float(np.min(wpc[up])) if up.any() else math.nan}
 
 
 def bandwidth_hz(plant: AxisModel, fb: AxisModel, kp: float, ki: float) -> float:
@@ -141,6 +155,45 @@ def bandwidth_hz(plant: AxisModel, fb: AxisModel, kp: float, ki: float) -> float
     return float(w[below[0]] / (2 * math.pi)) if len(below) else float(w[-1] / (2 * math.pi))
 
 
+def _closed_poly(plant: AxisModel, fb: AxisModel, kp: float, ki: float, what: str):
+    nc, dc = controller_poly(kp, ki, fb.ts)
+    npo, dpo = _poly(plant)
+    npf, dpf = _poly(fb)
+    char = np.polyadd(np.polymul(dc, dpf), np.polymul(nc, npf))
+    num = np.polymul(npo, dpf)
+    num = np.polymul(num, np.polyadd(dc, nc)) if what == "reference" else -np.polymul(num, nc)
+    return num, np.polymul(dpo, char)
+
+
+def _filter(num: np.ndarray, den: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """y = num/den (in z, causal) applied to u from rest: scipy's lfilter on z^-1 coefficients."""
+    import scipy.signal
+    pad = len(den) - len(num)
+    b = np.r_[np.zeros(pad), num] / den[0]
+    return scipy.signal.lfilter(b, den / den[0], u)
+
+
+def _fast_margins(fb: AxisModel, kp: float, ki: float, w: np.ndarray) -> tuple[float, float]:
+    """(phase margin deg, upper gain margin) straight from L(e^jwT) on a grid: the search's inner loop."""
+    nc, dc = controller_poly(kp, ki, fb.ts)
+    npf, dpf = _poly(fb)
+    zz = np.exp(1j * w * fb.ts)
+    h = np.polyval(np.polymul(nc, npf), zz) / np.polyval(np.polymul(dc, dpf), zz)
+    mag = np.abs(h)
+    phase = np.degrees(np.unwrap(np.angle(h)))
+    phase -= 360.0 * math.ceil(phase[0] / 360.0)
+    cross = np.flatnonzero((mag[:-1] >= 1) & (mag[1:] < 1))
+    if not len(cross):
+        return math.inf, math.inf
+    i = cross[-1]
+    f = (mag[i] - 1) / (mag[i] - mag[i + 1])
+    pm = 180.0 + phase[i] + f * (phase[i + 1] - phase[i])
+    k = (phase + 180.0) / 360.0
+    pc = np.flatnonzero((np.floor(k[:-1]) != np.floor(k[1:])) & (np.arange(len(w) - 1) > i))
+    gm = 1.0 / mag[pc[0]] if len(pc) else math.inf
+    return float(pm), float(gm)
+
+
 def ramp(jog: float, speed: float, ts: float, duration: float) -> tuple[np.ndarray, np.ndarray]:
     """The controller's reference for a jog: a ramp at ``speed`` to ``jog`` then held (ramp_towards, per axis)."""
     t = np.arange(int(round(duration / ts)) + 1) * ts
@@ -150,10 +203,13 @@ def ramp(jog: float, speed: float, ts: float, duration: float) -> tuple[np.ndarr
 
 
 def jog_response(plant: AxisModel, fb: AxisModel, kp: float, ki: float, jog: float, speed: float,
-                 duration: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
-    """Predicted plate response (relative to the start) to a jog, with python-control's forced_response."""
-    import control as ct
+                 duration: float = 1.5, fast: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted plate response (relative to the start) to a jog: python-control's forced_response
+    (``fast``: the same difference equation through scipy's lfilter, for the search)."""
     t, r = ramp(jog, speed, plant.ts, duration)
+    if fast:
+        return t, _filter(*_closed_poly(plant, fb, kp, ki, "reference"), r)
+    import control as ct
     resp = ct.forced_response(reference_tf(plant, fb, kp, ki), t, r)
     return t, np.asarray(resp.outputs, float)
 
@@ -167,13 +223,15 @@ def settle_time(t: np.ndarray, y: np.ndarray, goal: float, tol: float) -> float 
     return float(t[0] if len(outside) == 0 else t[min(outside[-1] + 1, len(t) - 1)])
 
 
-def noise_jitter(plant: AxisModel, fb: AxisModel, kp: float, ki: float, n: int = 4000) -> float:
-    """Standard deviation of the plate motion caused by white feedback noise of std ``fb.noise_std``."""
-    import control as ct
+def noise_jitter(plant: AxisModel, fb: AxisModel, kp: float, ki: float, n: int | None = None) -> float:
+    """Standard deviation of the plate motion caused by white feedback noise of std ``fb.noise_std``
+    (the H2 norm of the noise path: root sum of squares of its impulse response)."""
     if kp <= 0 and ki <= 0:
         return 0.0
-    resp = ct.impulse_response(noise_tf(plant, fb, kp, ki), np.arange(n) * fb.ts)
-    h = np.asarray(resp.outputs, float) * fb.ts  # python-control scales a discrete impulse by 1/dt
+    n = n or int(round(4.0 / fb.ts))
+    imp = np.zeros(n)
+    imp[0] = 1.0
+    h = _filter(*_closed_poly(plant, fb, kp, ki, "noise"), imp)
     return float(fb.noise_std * math.sqrt(np.sum(h * h)))
 
 
@@ -197,26 +255,31 @@ class Prediction:
     step_overshoot_percent: float | None = None
 
 
+def _jog_metrics(t, y, jog, tol):
+    over = max(0.0, float(np.max(np.sign(jog) * y) - abs(jog))) / abs(jog) * 100.0
+    return over, settle_time(t, y, jog, tol)
+
+
 def predict(plant: AxisModel, fb: AxisModel, kp: float, ki: float, jog: float, speed: float, tol: float,
-            duration: float = 1.5, full: bool = True) -> Prediction:
+            duration: float = 1.5) -> Prediction:
+    """Margins (python-control), bandwidth, the predicted jog and unit step, and the noise jitter for one pair of gains."""
     import control as ct
     ok = stable(fb, kp, ki)
-    mg = margins(fb, kp, ki) if ok else {"gm": 0.0, "pm_deg": -math.inf, "w_gc": math.nan}
-    if ok:
-        t, y = jog_response(plant, fb, kp, ki, jog, speed, duration)
-        over = max(0.0, float(np.max(np.sign(jog) * y) - abs(jog))) / abs(jog) * 100.0
-        settle = settle_time(t, y, jog, tol)
-    else:
-        over, settle = math.inf, None
+    if not ok:
+        return Prediction(kp=float(kp), ki=float(ki), stable=False, gain_margin=0.0, phase_margin_deg=-math.inf,
+                          crossover_hz=math.nan, bandwidth_hz=math.nan, overshoot_percent=math.inf, settle_s=None,
+                          jitter=math.inf)
+    mg = margins(fb, kp, ki)
+    t, y = jog_response(plant, fb, kp, ki, jog, speed, duration)
+    over, settle = _jog_metrics(t, y, jog, tol)
     step_s = step_o = None
-    if ok and full and (kp > 0 or ki > 0):
+    if kp > 0 or ki > 0:
         info = ct.step_info(reference_tf(plant, fb, kp, ki), T=np.arange(int(duration / fb.ts)) * fb.ts)
         step_s, step_o = float(info["SettlingTime"]), float(info["Overshoot"])
     return Prediction(
-        kp=float(kp), ki=float(ki), stable=ok, gain_margin=float(mg["gm"]), phase_margin_deg=float(mg["pm_deg"]),
-        crossover_hz=float(mg["w_gc"]) / (2 * math.pi) if ok else math.nan,
-        bandwidth_hz=bandwidth_hz(plant, fb, kp, ki) if ok and full else math.nan,
-        overshoot_percent=over, settle_s=settle, jitter=noise_jitter(plant, fb, kp, ki) if ok else math.inf,
+        kp=float(kp), ki=float(ki), stable=True, gain_margin=float(mg["gm"]), phase_margin_deg=float(mg["pm_deg"]),
+        crossover_hz=float(mg["w_gc"]) / (2 * math.pi), bandwidth_hz=bandwidth_hz(plant, fb, kp, ki),
+        overshoot_percent=over, settle_s=settle, jitter=noise_jitter(plant, fb, kp, ki),
         step_settle_s=step_s, step_overshoot_percent=step_o)
 
 
@@ -232,60 +295,64 @@ class AxisDesign:
     logged: Prediction | None
     doubled: Prediction
     limited_by: str
-    jog: float
-    tol: float
+    jog: float     # the jog the prediction is for (m or rad)
+    tol: float     # settling tolerance (m or rad)
+    speed: float   # reference speed of the ramp (m/s or rad/s)
 
 
-def _kp_for_margin(fb: AxisModel, beta: float, pm_target: float) -> float:
-    """Largest Kp with Ki = beta Kp^2 and phase margin >= pm_target (bisection on log Kp)."""
-    def pm(kp):
+def _kp_for_margin(fb: AxisModel, beta: float, pm_target: float, w: np.ndarray) -> float:
+    """Largest Kp with Ki = beta Kp^2, a stable loop and phase margin >= pm_target (bisection on log Kp)."""
+    def ok(kp):
         ki = beta * kp * kp
-        if not stable(fb, kp, ki):
-            return -math.inf
-        return margins(fb, kp, ki)["pm_deg"]
+        return stable(fb, kp, ki) and _fast_margins(fb, kp, ki, w)[0] >= pm_target
 
-    lo, hi = 1e-3, 2.0 / fb.ts
-    if pm(lo) < pm_target:
+    lo, hi = 1e-3, 0.5 / fb.ts
+    if not ok(lo):
         return 0.0
-    while pm(hi) >= pm_target and hi < 1e4 / fb.ts:
-        hi *= 2
-    for _ in range(40):
+    if ok(hi):
+        return hi
+    while hi / lo > 1.002:
         mid = math.sqrt(lo * hi)
-        if pm(mid) >= pm_target:
-            lo = mid
-        else:
-            hi = mid
-        if hi / lo < 1.002:
-            break
+        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
     return lo
 
 
 def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed: float = 0.03, jog: float = 6.35e-3,
                 tol: float = SETTLE_TOL_M, max_overshoot: float = 10.0, logged: tuple[float, float] | None = None,
                 min_gain_margin: float = 2.0) -> AxisDesign:
-    """Kp, Ki for one axis (see the module doc): the fastest predicted jog at the stated phase margin."""
+    """Kp, Ki for one axis (see the module doc): the fastest predicted jog at the stated phase margin.
+
+    Each candidate is also held to: plate jitter from noise <= JITTER_FRACTION of
+    ``tol``, jog overshoot <= 0.8 ``max_overshoot`` (room for model error) and
+    gain margin >= ``min_gain_margin``; ``limited_by`` says which bound set Kp.
+    """
     duration = max(1.5, 3 * abs(jog) / speed)
+    w = frequency_grid(fb.ts, 1500)
     best = None
     for beta in BETAS:
-        kp = _kp_for_margin(fb, beta, pm_target)
+        kp = _kp_for_margin(fb, beta, pm_target, w)
         if kp <= 0:
             continue
         limit = "phase margin"
-        for _ in range(60):  # back off for noise, overshoot and gain margin
+        for _ in range(80):  # back off for noise, overshoot and gain margin
             ki = beta * kp * kp
-            p = predict(plant, fb, kp, ki, jog, speed, tol, duration, full=False)
-            if p.stable and p.jitter > JITTER_FRACTION * tol:
+            if not stable(fb, kp, ki):
+                kp *= 0.95
+                continue
+            t, y = jog_response(plant, fb, kp, ki, jog, speed, duration, fast=True)
+            over, settle = _jog_metrics(t, y, jog, tol)
+            if noise_jitter(plant, fb, kp, ki) > JITTER_FRACTION * tol:
                 limit = "noise"
-            elif p.stable and p.overshoot_percent > 0.8 * max_overshoot:
+            elif over > 0.8 * max_overshoot:
                 limit = "overshoot"
-            elif p.stable and p.gain_margin < min_gain_margin:
+            elif _fast_margins(fb, kp, ki, w)[1] < min_gain_margin:
                 limit = "gain margin"
-            elif p.stable:
+            else:
                 break
-            kp *= 0.93
+            kp *= 0.95
         else:
             continue
-        key = (p.settle_s if p.settle_s is not None else math.inf, -kp)
+        key = (settle if settle is not None else math.inf, -kp)
         if best is None or key < best[0]:
             best = (key, kp, ki, limit)
     if best is None:
@@ -295,7 +362,8 @@ def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed:
     tuned = predict(plant, fb, kp, ki, jog, speed, tol, duration)
     logged_p = predict(plant, fb, logged[0], logged[1], jog, speed, tol, duration) if logged else None
     doubled = predict(doubled_error(plant), doubled_error(fb), kp, ki, jog, speed, tol, duration)
-    return AxisDesign(axis=plant.axis, tuned=tuned, logged=logged_p, doubled=doubled, limited_by=limit, jog=jog, tol=tol)
+    return AxisDesign(axis=plant.axis, tuned=tuned, logged=logged_p, doubled=doubled, limited_by=limit, jog=jog, tol=tol,
+                      speed=speed)
 
 
 # --- measured responses from the log -----------------------------------------------
