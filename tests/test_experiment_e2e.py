@@ -1,0 +1,73 @@
+"""End to end: the experiment runner starts the five programs as OS processes that talk
+over real zenoh sessions on loopback (simulated drives on a virtual CAN bus, simulated
+Motive over UDP), runs a plan, and writes log, summary and report."""
+import json
+
+import numpy as np
+import pytest
+
+from tse_fb.experiment import run_experiment
+from tse_fb.recorder import read_log
+from conftest import REPO
+
+PLANS = REPO / "experiments"
+
+
+@pytest.fixture(scope="module")
+def closed_loop(tmp_path_factory):
+    out = tmp_path_factory.mktemp("closed")
+    return run_experiment(PLANS / "short_jog.toml", "closed-loop", out=out, progress=False), out
+
+
+@pytest.fixture(scope="module")
+def open_loop(tmp_path_factory):
+    out = tmp_path_factory.mktemp("open")
+    return run_experiment(PLANS / "short_jog.toml", "open-loop", out=out, progress=False), out
+
+
+def test_closed_loop_run_reaches_every_target(closed_loop):
+    s, out = closed_loop
+    assert s["failure"] is None, s["failure"]
+    assert set(s["exit_codes"].values()) == {0}, s["exit_codes"]
+    assert s["plan_completed"]
+    assert len(s["steps"]) == 6
+    assert s["rms_final_error_truth_m"] <= 1e-4
+    assert s["steps_settled"] == 6
+    for a in "xyz":
+        assert s["ratio_achieved_over_desired"][a] == pytest.approx(1.0, abs=0.03)
+    assert s["latency_mocap_to_command_s"]["n"] > 300
+    assert s["mocap_frames"]["used"] > 300
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["rms_final_error_truth_m"] == s["rms_final_error_truth_m"]
+    assert (out / "report.png").stat().st_size > 10_000
+
+
+def test_closed_loop_log_reads_back(closed_loop):
+    s, out = closed_loop
+    log = read_log(out / "log.mcap")
+    for key in ("mocap/markers", "drives/state", "drives/command", "estimate", "control/status", "sim/truth"):
+        assert len(log[key]) > 100, key
+    seqs = [c.seq for c in log["drives/command"]]
+    assert seqs == sorted(seqs)
+    assert len(log["drives/command"]) == s["commands"]
+
+
+def test_open_loop_shows_the_papers_systematic_error(open_loop):
+    s, _ = open_loop
+    assert s["failure"] is None, s["failure"]
+    ratios = s["ratio_achieved_over_desired"]
+    for a in "xyz":
+        r = ratios[a]
+        assert abs(r - 1.0) > 0.02, f"{a}: open loop should miss, ratio {r}"
+        assert s["ratio_std"][a] < 0.01, f"{a}: jogs should move consistently, spread {s['ratio_std'][a]}"
+    assert s["rms_final_error_truth_m"] > 2e-4
+
+
+def test_mocap_outage_coasts_and_recovers(tmp_path):
+    s = run_experiment(PLANS / "outage_jog.toml", "closed-loop", out=tmp_path, progress=False)
+    assert s["failure"] is None, s["failure"]
+    (outage,) = s["outages"]
+    assert outage["coasted"] and outage["recovered"], outage
+    assert not outage["stopped_commanding"]
+    assert outage["max_drift_truth_m"] < 1e-4  # held position on the encoders
+    assert s["rms_final_error_truth_m"] <= 1e-4
