@@ -286,3 +286,9 @@ def test_nan_and_inf_refused_with_batch_index():
 def test_bad_shape_refused():
     with pytest.raises(ValueError, match="shape"):
         kin.inverse([0, 0, 1], GEOM)
+
+
+def test_warmup_and_empty_batch():
+    kin.warmup(GEOM)
+    assert kin.inverse(np.zeros((0, 6)), GEOM).shape == (0, 6)
+    assert kin.forward(np.zeros((0, 6)), GEOM).shape == (0, 6)

@@ -31,7 +31,7 @@ from .geometry import CENTRE_POSE, Geometry
 __all__ = [
     "WorkspaceError", "apexes", "markers", "markers_jacobian", "rotation", "inverse", "forward",
     "inverse_jacobian", "gear_ratios", "check_q", "check_pose", "reachable", "alphas",
-    "LIMIT_TOL", "FORWARD_TOL", "FORWARD_MAX_ITER",
+    "warmup", "LIMIT_TOL", "FORWARD_TOL", "FORWARD_MAX_ITER",
 ]
 
 LIMIT_TOL = 1e-10
@@ -244,49 +244,75 @@ def _constraint_partials(sA, sB, x, y, z, prm, Gs, GX):
     GX[1, 2] = -2.0 * z
 
 
-@njit(cache=True)
-def _scissor_inverse(x, y, z, prm):
-    """Slides (sA, sB) of one scissor from its apex in local coordinates: eq 13 and 17.
+@njit(cache=True, inline="always")
+def _newton_start(y, c0, c):
+    """Centre-line root u = 2s of eq 17 (x = 0, sA = sB): (3c - 1) s^2 + y s + c0 = 0, 3c - 1 < 0.
 
-    eq 13 reads v (u - y) = sqrt(3) x u with u = sA + sB, v = sA - sB; substituting
-    v(u) into eq 17 leaves one equation F(u) = 0, solved by Newton from the
-    centre-line root (x = 0, where eq 17 is a quadratic in s = u/2 with one
-    positive root). Returns (sA, sB, kind) with kind OK or NO_SOLUTION.
+    c0 = L^2 - |C_local|^2. Returns NaN when there is no real root (apex out of reach).
     """
-    L2 = prm[_P_L] ** 2
-    c = prm[_P_C]
-    r2 = x * x + y * y + z * z
-    # Centre-line start: (3c - 1) s^2 + y s + L^2 - r2 = 0, 3c - 1 < 0: the positive root.
     a = 3.0 * c - 1.0
-    disc = y * y - 4.0 * a * (L2 - r2)
-    if disc < 0.0:
-        return math.nan, math.nan, NO_SOLUTION
-    u = 2.0 * (-y - math.sqrt(disc)) / (2.0 * a)
+    disc = y * y - 4.0 * a * c0
+    return (-y - math.sqrt(disc)) / a if disc >= 0.0 else math.nan
+
+
+@njit(cache=True, inline="always")
+def _newton_step(u, x, y, c0, c):
+    """One Newton step on eq 17 after eliminating v = sA - sB with eq 13.
+
+    eq 13 reads v (u - y) = sqrt(3) x u with u = sA + sB, so v(u) = sqrt(3) x u / (u - y);
+    F(u) is eq 17 with sA = (u + v)/2, sB = (u - v)/2. Returns F/F'. Branch-free, so
+    three scissors interleave; a bad iterate gives NaN, caught afterwards.
+    """
     k3 = SQ3 * x
-    for _ in range(INVERSE_MAX_ITER):
-        den = u - y
-        if not den > 0.0:
-            return math.nan, math.nan, NO_SOLUTION
-        v = k3 * u / den
-        dv = -k3 * y / (den * den)
-        sA = 0.5 * (u + v)
-        sB = 0.5 * (u - v)
-        dsA = 0.5 * (1.0 + dv)
-        dsB = 0.5 * (1.0 - dv)
-        F = L2 - r2 - sA * sA + sA * (k3 + y) + c * (sA * sA + sA * sB + sB * sB)
-        dF = ((-2.0 * sA + k3 + y) * dsA
-              + c * ((2.0 * sA + sB) * dsA + (sA + 2.0 * sB) * dsB))
-        if dF == 0.0:
-            return math.nan, math.nan, NO_SOLUTION
-        step = F / dF
-        u -= step
-        if abs(step) <= 1e-15 + 1e-13 * abs(u):
-            den = u - y
-            if not den > 0.0:
-                return math.nan, math.nan, NO_SOLUTION
-            v = k3 * u / den
-            return 0.5 * (u + v), 0.5 * (u - v), OK
-    return math.nan, math.nan, NO_SOLUTION
+    iden = 1.0 / (u - y)
+    v = k3 * u * iden
+    dv = -k3 * y * iden * iden
+    sA = 0.5 * (u + v)
+    sB = 0.5 * (u - v)
+    dsA = 0.5 * (1.0 + dv)
+    dsB = 0.5 * (1.0 - dv)
+    F = c0 - sA * sA + sA * (k3 + y) + c * (sA * sA + sA * sB + sB * sB)
+    dF = (-2.0 * sA + k3 + y) * dsA + c * ((2.0 * sA + sB) * dsA + (sA + 2.0 * sB) * dsB)
+    return F / dF
+
+
+NEWTON_FIXED = 4
+"""Newton steps taken in lockstep by all three scissors before each finishes on its own."""
+NEWTON_TOL = 1e-10
+"""A scissor's Newton stops after a step below this (m); quadratic convergence leaves ~1e-19 m."""
+
+
+@njit(cache=True, inline="always")
+def _scissors_inverse(Lc, prm, q, U, S):
+    """Slides q (6,) of all three scissors from their apexes in local coordinates Lc (3, 3): eq 13, 17.
+
+    Returns 0, or 10 * NO_SOLUTION + scissor. Scratch U, S (3,).
+    """
+    c = prm[_P_C]
+    L2 = prm[_P_L] * prm[_P_L]
+    for i in range(3):
+        U[i] = _newton_start(Lc[i, 1], L2 - (Lc[i, 0] ** 2 + Lc[i, 1] ** 2 + Lc[i, 2] ** 2), c)
+    for _ in range(NEWTON_FIXED):
+        for i in range(3):
+            st = _newton_step(U[i], Lc[i, 0], Lc[i, 1], L2 - (Lc[i, 0] ** 2 + Lc[i, 1] ** 2 + Lc[i, 2] ** 2), c)
+            U[i] -= st
+            S[i] = st
+    for i in range(3):
+        x, y = Lc[i, 0], Lc[i, 1]
+        c0 = L2 - (x * x + y * y + Lc[i, 2] ** 2)
+        n = NEWTON_FIXED
+        while abs(S[i]) > NEWTON_TOL and n < INVERSE_MAX_ITER:
+            S[i] = _newton_step(U[i], x, y, c0, c)
+            U[i] -= S[i]
+            n += 1
+        u = U[i]
+        # Only the branch u > y of v(u) is the scissor; NaN or no convergence: no real solution.
+        if not (abs(S[i]) <= NEWTON_TOL and u - y > 0.0):
+            return 10 * NO_SOLUTION + i + 1
+        v = SQ3 * x * u / (u - y)
+        q[2 * i] = 0.5 * (u + v)
+        q[2 * i + 1] = 0.5 * (u - v)
+    return 0
 
 
 @njit(cache=True)
@@ -299,17 +325,22 @@ def _alpha(sA, sB, prm):
     return math.acos(ca)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _check_slides(sA, sB, prm, i):
-    """Workspace check of one scissor's slides: alpha hard stops, then slide travel. Returns (code, value)."""
+    """Workspace check of one scissor's slides: alpha hard stops, then slide travel. Returns (code, value).
+
+    The alpha stops are tested on w (eq 5, 11), which falls as alpha rises; acos only for the message.
+    """
     sc = i + 1
-    al = _alpha(sA, sB, prm)
-    if not (al == al):
-        return 10 * NO_SOLUTION + sc, math.sqrt(sA * sA + sA * sB + sB * sB)
-    if al < prm[_P_AMIN] - LIMIT_TOL:
-        return 10 * ALPHA_LOW + sc, al
-    if al > prm[_P_AMAX] + LIMIT_TOL:
-        return 10 * ALPHA_HIGH + sc, al
+    w = math.sqrt(sA * sA + sA * sB + sB * sB)
+    if not (prm[_P_WMIN] <= w <= prm[_P_WMAX]):  # inside: alpha is within its stops
+        al = _alpha(sA, sB, prm)
+        if not (al == al):
+            return 10 * NO_SOLUTION + sc, w
+        if al < prm[_P_AMIN] - LIMIT_TOL:
+            return 10 * ALPHA_LOW + sc, al
+        if al > prm[_P_AMAX] + LIMIT_TOL:
+            return 10 * ALPHA_HIGH + sc, al
     if sA < prm[_P_SMIN] - LIMIT_TOL:
         return 10 * SA_LOW + sc, sA
     if sA > prm[_P_SMAX] + LIMIT_TOL:
@@ -323,65 +354,64 @@ def _check_slides(sA, sB, prm, i):
 
 @njit(cache=True)
 def _nonfinite(v):
-    """Index of the first non-finite entry of v, or -1."""
-    for k in range(v.shape[0]):
+    """Index of the first non-finite entry of v (6,), or -1."""
+    # x * 0 is 0 for finite x and NaN otherwise: one branch for the common case.
+    t = 0.0
+    for k in range(6):
+        t += v[k] * 0.0
+    if t == 0.0:
+        return -1
+    for k in range(6):
         if not math.isfinite(v[k]):
             return k
     return -1
 
 
-@njit(cache=True)
-def _inverse_pose(p, prm, q, R, C):
-    """q (6,) from pose p (6,), with the workspace check. Scratch R (3, 3), C (3,). Returns (code, value)."""
+@njit(cache=True, inline="always")
+def _inverse_pose(p, prm, q, R, C, Lc, U, S):
+    """q (6,) from pose p (6,), with the workspace check. Returns (code, value).
+
+    Leaves the apexes' local coordinates in Lc (3, 3). Scratch R (3, 3), C (3,), U, S (3,).
+    """
     k = _nonfinite(p)
     if k >= 0:
         return 10 * NONFINITE, float(k)
     _rot(p[3], p[4], p[5], R)
     for i in range(3):
-        _plate_point(p, R, prm, i, False, C)
-        x, y, z = _to_local(C, prm, i)
-        sA, sB, kind = _scissor_inverse(x, y, z, prm)
-        if kind != OK:
-            return 10 * kind + i + 1, z
-        code, val = _check_slides(sA, sB, prm, i)
+        _plate_point(p, R, prm, i, False, C)  # eq 4
+        Lc[i, 0], Lc[i, 1], Lc[i, 2] = _to_local(C, prm, i)
+    code = _scissors_inverse(Lc, prm, q, U, S)
+    if code != 0:
+        return code, Lc[code % 10 - 1, 2]
+    for i in range(3):
+        code, val = _check_slides(q[2 * i], q[2 * i + 1], prm, i)
         if code != 0:
             return code, val
-        q[2 * i] = sA
-        q[2 * i + 1] = sB
     return 0, 0.0
 
 
 @njit(cache=True)
-def _inverse_jacobian_pose(p, prm, J, q, R, dR, C, Gs, GX, JC):
+def _inverse_jacobian_pose(p, prm, J, q, R, dR, C, Lc, U, S, Gs, GX, JC):
     """J_I = dq/dp (6, 6) at pose p (eq 19-25) by implicit differentiation of eq 13 and 17."""
-    code, val = _inverse_pose(p, prm, q, R, C)
+    code, val = _inverse_pose(p, prm, q, R, C, Lc, U, S)
     if code != 0:
         return code, val
     _rot_derivs(p[3], p[4], p[5], dR)
     for i in range(3):
-        _plate_point(p, R, prm, i, False, C)
-        x, y, z = _to_local(C, prm, i)
-        sA = q[2 * i]
-        sB = q[2 * i + 1]
-        _constraint_partials(sA, sB, x, y, z, prm, Gs, GX)
+        _constraint_partials(q[2 * i], q[2 * i + 1], Lc[i, 0], Lc[i, 1], Lc[i, 2], prm, Gs, GX)
         # Scissor Jacobian in local coordinates, J_S = -Gs^-1 GX (eq 23-25).
         det = Gs[0, 0] * Gs[1, 1] - Gs[0, 1] * Gs[1, 0]
-        i00 = Gs[1, 1] / det
-        i01 = -Gs[0, 1] / det
-        i10 = -Gs[1, 0] / det
-        i11 = Gs[0, 0] / det
-        # Local -> base: d(local)/dC has rows x_i, u_i, z.
-        _plate_point_jac(R, dR, prm, i, False, JC)  # J_C block of apex i (eq 20)
+        inv = ((Gs[1, 1] / det, -Gs[0, 1] / det), (-Gs[1, 0] / det, Gs[0, 0] / det))
+        _plate_point_jac(R, dR, prm, i, False, JC)  # apex i's block of J_C (eq 20)
         for r in range(2):
-            ja = -(i00 * GX[0, 0] + i01 * GX[1, 0]) if r == 0 else -(i10 * GX[0, 0] + i11 * GX[1, 0])
-            jb = -(i00 * GX[0, 1] + i01 * GX[1, 1]) if r == 0 else -(i10 * GX[0, 1] + i11 * GX[1, 1])
-            jc = -(i00 * GX[0, 2] + i01 * GX[1, 2]) if r == 0 else -(i10 * GX[0, 2] + i11 * GX[1, 2])
-            # J_S row in base coordinates
+            ja = -(inv[r][0] * GX[0, 0] + inv[r][1] * GX[1, 0])
+            jb = -(inv[r][0] * GX[0, 1] + inv[r][1] * GX[1, 1])
+            jc = -(inv[r][0] * GX[0, 2] + inv[r][1] * GX[1, 2])
+            # Local -> base: d(local)/dC has rows x_i, u_i, z.
             bx = ja * _XX[i] + jb * _UX[i]
             by = ja * _XY[i] + jb * _UY[i]
-            bz = jc
             for col in range(6):  # eq 22: J_I = J_S J_C
-                J[2 * i + r, col] = bx * JC[0, col] + by * JC[1, col] + bz * JC[2, col]
+                J[2 * i + r, col] = bx * JC[0, col] + by * JC[1, col] + jc * JC[2, col]
     return 0, 0.0
 
 
@@ -497,24 +527,31 @@ def _forward_pose(qv, guess, prm, p, scratch6, A, dp, R, dR, C, Gs, GX, JC, ptry
 # ---------------------------------------------------------------------------
 # Batch kernels (one loop inside numba; serial and parallel variants share the per-pose kernels)
 # ---------------------------------------------------------------------------
+_CHUNKS = 64  # parallel work items: enough to balance a few cores, few enough to amortise scratch
+
+
 @njit(cache=True)
-def _inverse_batch(P, prm, Q, codes, vals):
+def _inverse_range(P, prm, Q, codes, vals, start, stop):
     R = np.empty((3, 3))
     C = np.empty(3)
-    for n in range(P.shape[0]):
-        codes[n], vals[n] = _inverse_pose(P[n], prm, Q[n], R, C)
+    Lc = np.empty((3, 3))
+    U = np.empty(3)
+    S = np.empty(3)
+    for n in range(start, stop):
+        codes[n], vals[n] = _inverse_pose(P[n], prm, Q[n], R, C, Lc, U, S)
+
+
+@njit(cache=True)
+def _inverse_batch(P, prm, Q, codes, vals):
+    _inverse_range(P, prm, Q, codes, vals, 0, P.shape[0])
 
 
 @njit(cache=True, parallel=True)
 def _inverse_batch_par(P, prm, Q, codes, vals):
-    nth = 64
     N = P.shape[0]
-    chunk = (N + nth - 1) // nth
-    for t in prange(nth):
-        R = np.empty((3, 3))
-        C = np.empty(3)
-        for n in range(t * chunk, min(N, (t + 1) * chunk)):
-            codes[n], vals[n] = _inverse_pose(P[n], prm, Q[n], R, C)
+    chunk = (N + _CHUNKS - 1) // _CHUNKS
+    for t in prange(_CHUNKS):
+        _inverse_range(P, prm, Q, codes, vals, min(N, t * chunk), min(N, (t + 1) * chunk))
 
 
 @njit(cache=True)
@@ -523,15 +560,18 @@ def _jacobian_batch(P, prm, J, codes, vals):
     R = np.empty((3, 3))
     dR = np.empty((3, 3, 3))
     C = np.empty(3)
+    Lc = np.empty((3, 3))
+    U = np.empty(3)
+    S = np.empty(3)
     Gs = np.empty((2, 2))
     GX = np.empty((2, 3))
     JC = np.empty((3, 6))
     for n in range(P.shape[0]):
-        codes[n], vals[n] = _inverse_jacobian_pose(P[n], prm, J[n], q, R, dR, C, Gs, GX, JC)
+        codes[n], vals[n] = _inverse_jacobian_pose(P[n], prm, J[n], q, R, dR, C, Lc, U, S, Gs, GX, JC)
 
 
 @njit(cache=True)
-def _forward_one(qv, guess, prm, p, codes, vals, n):
+def _forward_range(Qb, G, prm, P, codes, vals, start, stop):
     res = np.empty(6)
     A = np.empty((6, 6))
     dp = np.empty(6)
@@ -542,19 +582,21 @@ def _forward_one(qv, guess, prm, p, codes, vals, n):
     GX = np.empty((2, 3))
     JC = np.empty((3, 6))
     ptry = np.empty(6)
-    codes[n], vals[n] = _forward_pose(qv, guess, prm, p, res, A, dp, R, dR, C, Gs, GX, JC, ptry)
+    for n in range(start, stop):
+        codes[n], vals[n] = _forward_pose(Qb[n], G[n], prm, P[n], res, A, dp, R, dR, C, Gs, GX, JC, ptry)
 
 
 @njit(cache=True)
 def _forward_batch(Qb, G, prm, P, codes, vals):
-    for n in range(Qb.shape[0]):
-        _forward_one(Qb[n], G[n], prm, P[n], codes, vals, n)
+    _forward_range(Qb, G, prm, P, codes, vals, 0, Qb.shape[0])
 
 
 @njit(cache=True, parallel=True)
 def _forward_batch_par(Qb, G, prm, P, codes, vals):
-    for n in prange(Qb.shape[0]):
-        _forward_one(Qb[n], G[n], prm, P[n], codes, vals, n)
+    N = Qb.shape[0]
+    chunk = (N + _CHUNKS - 1) // _CHUNKS
+    for t in prange(_CHUNKS):
+        _forward_range(Qb, G, prm, P, codes, vals, min(N, t * chunk), min(N, (t + 1) * chunk))
 
 
 @njit(cache=True)
@@ -900,3 +942,25 @@ def forward(q, geom: Geometry, guess=None) -> np.ndarray:
         _forward_batch(Qb, G, prm, P, codes, vals)
     _raise_first(codes, vals, Qb, shape, "q", geom)
     return P.reshape(shape + (6,))
+
+
+def warmup(geom: Geometry | None = None, parallel: bool = False) -> None:
+    """Load (or compile, on a fresh checkout) every kernel now, so a control loop's first cycle is fast.
+
+    Kernels are cached on disk (numba ``cache=True``); a fresh checkout compiles them
+    once, in about 10-20 s. ``parallel`` also loads the multi-core batch kernels.
+    """
+    geom = Geometry.reference() if geom is None else geom
+    p = np.asarray(CENTRE_POSE)
+    q = inverse(p, geom)
+    inverse_jacobian(p, geom)
+    forward(q, geom)
+    check_q(q, geom)
+    alphas(q, geom)
+    markers(p, geom)
+    markers_jacobian(p, geom)
+    apexes(p, geom)
+    rotation(p)
+    if parallel:
+        inverse(np.broadcast_to(p, (PARALLEL_MIN_BATCH, 6)), geom)
+        forward(np.broadcast_to(q, (FORWARD_PARALLEL_MIN_BATCH, 6)), geom)
