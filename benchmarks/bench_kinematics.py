@@ -7,7 +7,8 @@ numpy: inverse = fsolve on the six slides from the centre slides, inverse Jacobi
 central differences of that inverse, forward = fsolve on the six pose numbers from
 the centre pose; both at xtol = 1e-12 and with fsolve's own finite-difference
 Jacobian. Single-pose times are medians of individually timed calls; batch
-figures are poses per second over one call (tse_fb) or a Python loop (fsolve).
+figures are poses per second, best of several runs of one call (tse_fb) or of a Python
+loop over the poses (fsolve).
 Prints a markdown table.
 """
 from __future__ import annotations
@@ -154,12 +155,20 @@ def main(argv=None):
     Pb = P[:n_batch]
     inv_rate = throughput(lambda a: kin.inverse(a, GEOM), Pb, n_batch)
     Pf = P[:n_fs]
-    inv_fs_rate = throughput(lambda a: [fsolve_inverse(p) for p in a], Pf, n_fs, repeat=1)
+    inv_fs_rate = throughput(lambda a: [fsolve_inverse(p) for p in a], Pf, n_fs, repeat=3)
     rows.append((f"batch inverse ({n_batch:,} poses)", f"{inv_rate / 1e6:.2f} M poses/s",
                  f"{inv_fs_rate:.0f} poses/s", inv_rate / inv_fs_rate, ">= 2 M/s, >= 1000x fsolve"))
+    import numba
+
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    inv_rate1 = throughput(lambda a: kin.inverse(a, GEOM), Pb, n_batch)
+    numba.set_num_threads(threads)
+    rows.append((f"batch inverse, one thread ({n_batch:,} poses)", f"{inv_rate1 / 1e6:.2f} M poses/s",
+                 f"{inv_fs_rate:.0f} poses/s", inv_rate1 / inv_fs_rate, ""))
     Qf = Q[:n_fwd]
     fwd_rate = throughput(lambda a: kin.forward(a, GEOM), Qf, n_fwd, repeat=3)
-    fwd_fs_rate = throughput(lambda a: [fsolve_forward(q) for q in a], Q[:n_fs], n_fs, repeat=1)
+    fwd_fs_rate = throughput(lambda a: [fsolve_forward(q) for q in a], Q[:n_fs], n_fs, repeat=3)
     rows.append((f"batch forward ({n_fwd:,} poses)", f"{fwd_rate / 1e3:.0f} k poses/s", f"{fwd_fs_rate:.0f} poses/s",
                  fwd_rate / fwd_fs_rate, ""))
 

@@ -16,7 +16,15 @@ All equations are implemented once, as numba kernels for one pose; the public
 functions loop over the batch inside numba. The workspace check (alpha hard
 stops from ``w = |AB| = 2 l0 cos(alpha)``, eq 5 and 11; slide travel; a real
 solution; finite input) is part of every kernel and raises
-:class:`WorkspaceError`.
+:class:`WorkspaceError`. Call :func:`warmup` at a program's start so the first
+control cycle does not pay for loading the compiled kernels.
+
+The model has no ball-joint or collision limits, so at large rotations several
+poses share one q (other assembly modes). :func:`forward` returns the one its
+Newton iteration reaches from ``guess``: from the centre pose that is the pose
+the slides came from for every sampled reachable pose with all three angles
+below 0.8 rad (the tests check 3000 seeded poses up to 0.5 rad). A controller
+should pass its last estimate as ``guess``.
 """
 from __future__ import annotations
 
@@ -277,42 +285,46 @@ def _newton_step(u, x, y, c0, c):
 
 
 NEWTON_FIXED = 4
-"""Newton steps taken in lockstep by all three scissors before each finishes on its own."""
+"""Newton steps taken in lockstep by all scissors of a block before each finishes on its own."""
 NEWTON_TOL = 1e-10
 """A scissor's Newton stops after a step below this (m); quadratic convergence leaves ~1e-19 m."""
+INVERSE_BLOCK = 4
+"""Poses solved together: 3 x 4 independent Newton iterations overlap in the CPU's pipelines."""
 
 
 @njit(cache=True, inline="always")
-def _scissors_inverse(Lc, prm, q, U, S):
-    """Slides q (6,) of all three scissors from their apexes in local coordinates Lc (3, 3): eq 13, 17.
+def _scissors_inverse(Lc, m, prm, U, S):
+    """Slides of m scissors from their apexes in local coordinates (rows of Lc): eq 13 and 17.
 
-    Returns 0, or 10 * NO_SOLUTION + scissor. Scratch U, S (3,).
+    Fixed branch-free Newton steps for all m at once, then each finishes alone.
+    Writes sA, sB into U[j], S[j]; a scissor without a real solution gets NaN.
     """
     c = prm[_P_C]
     L2 = prm[_P_L] * prm[_P_L]
-    for i in range(3):
-        U[i] = _newton_start(Lc[i, 1], L2 - (Lc[i, 0] ** 2 + Lc[i, 1] ** 2 + Lc[i, 2] ** 2), c)
+    for j in range(m):
+        U[j] = _newton_start(Lc[j, 1], L2 - (Lc[j, 0] ** 2 + Lc[j, 1] ** 2 + Lc[j, 2] ** 2), c)
     for _ in range(NEWTON_FIXED):
-        for i in range(3):
-            st = _newton_step(U[i], Lc[i, 0], Lc[i, 1], L2 - (Lc[i, 0] ** 2 + Lc[i, 1] ** 2 + Lc[i, 2] ** 2), c)
-            U[i] -= st
-            S[i] = st
-    for i in range(3):
-        x, y = Lc[i, 0], Lc[i, 1]
-        c0 = L2 - (x * x + y * y + Lc[i, 2] ** 2)
+        for j in range(m):
+            st = _newton_step(U[j], Lc[j, 0], Lc[j, 1], L2 - (Lc[j, 0] ** 2 + Lc[j, 1] ** 2 + Lc[j, 2] ** 2), c)
+            U[j] -= st
+            S[j] = st
+    for j in range(m):
+        x, y = Lc[j, 0], Lc[j, 1]
+        c0 = L2 - (x * x + y * y + Lc[j, 2] ** 2)
         n = NEWTON_FIXED
-        while abs(S[i]) > NEWTON_TOL and n < INVERSE_MAX_ITER:
-            S[i] = _newton_step(U[i], x, y, c0, c)
-            U[i] -= S[i]
+        while abs(S[j]) > NEWTON_TOL and n < INVERSE_MAX_ITER:
+            S[j] = _newton_step(U[j], x, y, c0, c)
+            U[j] -= S[j]
             n += 1
-        u = U[i]
+        u = U[j]
         # Only the branch u > y of v(u) is the scissor; NaN or no convergence: no real solution.
-        if not (abs(S[i]) <= NEWTON_TOL and u - y > 0.0):
-            return 10 * NO_SOLUTION + i + 1
-        v = SQ3 * x * u / (u - y)
-        q[2 * i] = 0.5 * (u + v)
-        q[2 * i + 1] = 0.5 * (u - v)
-    return 0
+        if abs(S[j]) <= NEWTON_TOL and u - y > 0.0:
+            v = SQ3 * x * u / (u - y)
+            U[j] = 0.5 * (u + v)
+            S[j] = 0.5 * (u - v)
+        else:
+            U[j] = math.nan
+            S[j] = math.nan
 
 
 @njit(cache=True)
@@ -368,34 +380,51 @@ def _nonfinite(v):
 
 
 @njit(cache=True, inline="always")
-def _inverse_pose(p, prm, q, R, C, Lc, U, S):
-    """q (6,) from pose p (6,), with the workspace check. Returns (code, value).
+def _inverse_block(P, n0, nb, prm, Q, codes, vals, R, C, Lc, U, S):
+    """q = Q[n] from pose P[n] for n in n0 .. n0+nb-1, with the workspace check into codes, vals.
 
-    Leaves the apexes' local coordinates in Lc (3, 3). Scratch R (3, 3), C (3,), U, S (3,).
+    Leaves the apexes' local coordinates in Lc (3 nb, 3). Scratch R (3, 3), C (3,),
+    U, S (3 nb,).
     """
-    k = _nonfinite(p)
-    if k >= 0:
-        return 10 * NONFINITE, float(k)
-    _rot(p[3], p[4], p[5], R)
-    for i in range(3):
-        _plate_point(p, R, prm, i, False, C)  # eq 4
-        Lc[i, 0], Lc[i, 1], Lc[i, 2] = _to_local(C, prm, i)
-    code = _scissors_inverse(Lc, prm, q, U, S)
-    if code != 0:
-        return code, Lc[code % 10 - 1, 2]
-    for i in range(3):
-        code, val = _check_slides(q[2 * i], q[2 * i + 1], prm, i)
-        if code != 0:
-            return code, val
-    return 0, 0.0
+    for b in range(nb):
+        p = P[n0 + b]
+        k = _nonfinite(p)
+        if k >= 0:
+            codes[n0 + b], vals[n0 + b] = 10 * NONFINITE, float(k)
+            for i in range(3):  # a harmless apex keeps the block's lockstep finite
+                Lc[3 * b + i, 0], Lc[3 * b + i, 1], Lc[3 * b + i, 2] = 0.0, 0.0, 0.0
+            continue
+        codes[n0 + b], vals[n0 + b] = 0, 0.0
+        _rot(p[3], p[4], p[5], R)
+        for i in range(3):
+            _plate_point(p, R, prm, i, False, C)  # eq 4
+            Lc[3 * b + i, 0], Lc[3 * b + i, 1], Lc[3 * b + i, 2] = _to_local(C, prm, i)
+    _scissors_inverse(Lc, 3 * nb, prm, U, S)
+    for b in range(nb):
+        n = n0 + b
+        if codes[n] != 0:
+            continue
+        for i in range(3):
+            j = 3 * b + i
+            if not (U[j] == U[j]):
+                codes[n], vals[n] = 10 * NO_SOLUTION + i + 1, Lc[j, 2]
+                break
+            code, val = _check_slides(U[j], S[j], prm, i)
+            if code != 0:
+                codes[n], vals[n] = code, val
+                break
+            Q[n, 2 * i] = U[j]
+            Q[n, 2 * i + 1] = S[j]
 
 
 @njit(cache=True)
-def _inverse_jacobian_pose(p, prm, J, q, R, dR, C, Lc, U, S, Gs, GX, JC):
-    """J_I = dq/dp (6, 6) at pose p (eq 19-25) by implicit differentiation of eq 13 and 17."""
-    code, val = _inverse_pose(p, prm, q, R, C, Lc, U, S)
-    if code != 0:
-        return code, val
+def _inverse_jacobian_pose(P, n, prm, J, Q, codes, vals, R, dR, C, Lc, U, S, Gs, GX, JC):
+    """J_I = dq/dp (6, 6) at pose P[n] (eq 19-25) by implicit differentiation of eq 13 and 17."""
+    _inverse_block(P, n, 1, prm, Q, codes, vals, R, C, Lc, U, S)
+    if codes[n] != 0:
+        return
+    p = P[n]
+    q = Q[n]
     _rot_derivs(p[3], p[4], p[5], dR)
     for i in range(3):
         _constraint_partials(q[2 * i], q[2 * i + 1], Lc[i, 0], Lc[i, 1], Lc[i, 2], prm, Gs, GX)
@@ -411,8 +440,7 @@ def _inverse_jacobian_pose(p, prm, J, q, R, dR, C, Lc, U, S, Gs, GX, JC):
             bx = ja * _XX[i] + jb * _UX[i]
             by = ja * _XY[i] + jb * _UY[i]
             for col in range(6):  # eq 22: J_I = J_S J_C
-                J[2 * i + r, col] = bx * JC[0, col] + by * JC[1, col] + jc * JC[2, col]
-    return 0, 0.0
+                J[n, 2 * i + r, col] = bx * JC[0, col] + by * JC[1, col] + jc * JC[2, col]
 
 
 @njit(cache=True)
@@ -534,11 +562,11 @@ _CHUNKS = 64  # parallel work items: enough to balance a few cores, few enough t
 def _inverse_range(P, prm, Q, codes, vals, start, stop):
     R = np.empty((3, 3))
     C = np.empty(3)
-    Lc = np.empty((3, 3))
-    U = np.empty(3)
-    S = np.empty(3)
-    for n in range(start, stop):
-        codes[n], vals[n] = _inverse_pose(P[n], prm, Q[n], R, C, Lc, U, S)
+    Lc = np.empty((3 * INVERSE_BLOCK, 3))
+    U = np.empty(3 * INVERSE_BLOCK)
+    S = np.empty(3 * INVERSE_BLOCK)
+    for n0 in range(start, stop, INVERSE_BLOCK):
+        _inverse_block(P, n0, min(INVERSE_BLOCK, stop - n0), prm, Q, codes, vals, R, C, Lc, U, S)
 
 
 @njit(cache=True)
@@ -556,7 +584,7 @@ def _inverse_batch_par(P, prm, Q, codes, vals):
 
 @njit(cache=True)
 def _jacobian_batch(P, prm, J, codes, vals):
-    q = np.empty(6)
+    Q = np.empty((P.shape[0], 6))
     R = np.empty((3, 3))
     dR = np.empty((3, 3, 3))
     C = np.empty(3)
@@ -567,7 +595,7 @@ def _jacobian_batch(P, prm, J, codes, vals):
     GX = np.empty((2, 3))
     JC = np.empty((3, 6))
     for n in range(P.shape[0]):
-        codes[n], vals[n] = _inverse_jacobian_pose(P[n], prm, J[n], q, R, dR, C, Lc, U, S, Gs, GX, JC)
+        _inverse_jacobian_pose(P, n, prm, J, Q, codes, vals, R, dR, C, Lc, U, S, Gs, GX, JC)
 
 
 @njit(cache=True)
