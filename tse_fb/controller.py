@@ -62,22 +62,11 @@ class ControlConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig, doc="Kalman filter settings ([control.estimator])")
 
 
-def warm_up(geom: Geometry) -> None:
-    """Run each kinematic function once, so that JIT compilation (or loading its cache)
-    happens before the first mocap frame rather than inside the loop."""
-    p = np.array([0.0, 0.0, 1.17316, 0.0, 0.0, 0.0])
-    q = kinematics.inverse(p, geom)
-    kinematics.forward(q, geom)
-    kinematics.inverse_jacobian(p, geom)
-    kinematics.markers(p, geom)
-    kinematics.markers_jacobian(p, geom)
-
-
 class Controller:
     """The control logic, free of transport: feed it messages, it returns what to publish."""
 
     def __init__(self, geom: Geometry, cfg: ControlConfig, gains: Gains, plan: Plan | None = None):
-        warm_up(geom)
+        kinematics.warmup(geom)  # JIT compile / cache load before the first frame, not inside the loop
         self.geom = geom
         self.cfg = cfg
         self.mode: Mode = cfg.mode
