@@ -1,0 +1,209 @@
+"""tse-fb tune: identification of known plants, the design's margins, refusals, the gains file into the controller.
+
+The logs are synthetic (tse_fb.simlog): the per-axis loop with a known gain,
+delay, lag and noise, written as a real run's MCAP log. The full simulation's
+run is the README's proof, not a unit test.
+"""
+import dataclasses
+import math
+import subprocess
+import sys
+
+import control as ct
+import numpy as np
+import pytest
+
+from tse_fb import kinematics
+from tse_fb.config import ConfigError
+from tse_fb.feedback import Gains
+from tse_fb.geometry import CENTRE_POSE, Geometry
+from tse_fb.identify import (AXES, AxisModel, ExcitationError, commanded_pose, identify, identify_axis, load_run,
+                             pose_from_markers)
+from tse_fb.plan import Plan
+from tse_fb.simlog import LoopPlant, write_log
+from tse_fb.tune import design_axis, loop_tf, margins, tune
+
+from conftest import REPO, subprocess_env
+
+IDENTIFY_PLAN = REPO / "experiments" / "identify.toml"
+TRUE = LoopPlant(gain=(0.95, 0.96, 1.04, 0.97, 0.93, 1.03), delay_frames=3, pole=0.5)
+
+
+@pytest.fixture(scope="module")
+def closed_log(tmp_path_factory):
+    """A closed-loop run of the identification plan at 100 Hz on a known plant."""
+    path = tmp_path_factory.mktemp("closed") / "log.mcap"
+    write_log(path, Plan.from_toml(IDENTIFY_PLAN), 100.0, "closed-loop", Gains(kp=(6.0,) * 6), TRUE, seed=3)
+    return path
+
+
+@pytest.fixture(scope="module")
+def closed_data(closed_log):
+    return load_run(closed_log.parent)
+
+
+def test_identification_recovers_gain_delay_lag_and_noise(closed_data):
+    assert closed_data.ts == pytest.approx(0.01, rel=1e-9)
+    assert closed_data.mode == "closed-loop"
+    ident = identify(closed_data)
+    for i, name in enumerate(AXES):
+        m = ident.plant[name]
+        assert m.gain == pytest.approx(TRUE.gain[i], abs=max(0.005, 3 * m.gain_se)), name
+        # dead time plus the lag's mean delay a/(1-a): what a ramp (the rotations' slow reference) can tell
+        assert m.delay_frames + m.pole / (1 - m.pole) == pytest.approx(4.0, abs=0.5), name
+        if i < 3:  # the translations' faster ramps separate the dead time from the lag
+            assert m.delay_frames == TRUE.delay_frames, name
+            assert m.pole == pytest.approx(TRUE.pole, abs=0.08), name
+        assert m.noise_std == pytest.approx(TRUE.noise[i], rel=0.1), name
+        # the fit is all the noise allows: 1 - |noise| / |y - mean y|
+        y, noise = closed_data.m[:, i], closed_data.m[:, i] - closed_data.truth[:, i]
+        best = 100 * (1 - np.nanstd(noise) / np.nanstd(y))
+        assert best - 1.5 < m.fit_percent < best + 1.5, name
+        assert m.gain_se < 0.01
+    # the log feeds back the mocap pose, so the feedback path is the same plant
+    assert ident.feedback["x"].gain == pytest.approx(TRUE.gain[0], abs=0.01)
+
+
+def test_identification_from_an_open_loop_log(tmp_path):
+    plant = dataclasses.replace(TRUE, delay_frames=5, pole=0.2)
+    path = tmp_path / "log.mcap"
+    write_log(path, Plan.from_toml(IDENTIFY_PLAN), 100.0, "open-loop", Gains(), plant, seed=5)
+    data = load_run(path)
+    assert data.mode == "open-loop"
+    for i in (0, 2, 3):  # x, z, roll
+        m = identify_axis(data.c, data.m, data.ts, i)
+        assert m.gain == pytest.approx(plant.gain[i], abs=0.01)
+        assert m.delay_frames == 5
+        assert m.pole == pytest.approx(0.2, abs=0.1)
+
+
+def test_model_transfer_function_matches_its_simulation():
+    m = AxisModel(axis="x", path="plant", ts=0.01, gain=0.9, delay_frames=4, pole=0.6, offset=0.0, noise_std=1e-4,
+                  fit_percent=100, gain_se=0, excitation=1, samples=1)
+    u = np.r_[np.zeros(5), np.ones(40)]
+    resp = ct.forced_response(m.tf(), np.arange(len(u)) * 0.01, u)
+    assert np.allclose(resp.outputs, m.simulate(u), atol=1e-12)
+
+
+def test_design_meets_its_phase_margin_on_the_identified_model(closed_data):
+    ident = identify(closed_data, ("x",))
+    quiet = dataclasses.replace(ident.feedback["x"], noise_std=1e-6)  # noise no limit: the margin sets Kp
+    d = design_axis(ident.plant["x"], quiet, pm_target=60.0, speed=0.04, max_overshoot=100.0)
+    assert d.limited_by == "phase margin"
+    # check with python-control directly, independently of the design's own search
+    gm, pm, wcg, wcp = ct.margin(loop_tf(quiet, d.tuned.kp, d.tuned.ki))
+    assert pm == pytest.approx(60.0, abs=1.0)
+    assert gm > 2.0
+    assert d.tuned.phase_margin_deg == pytest.approx(pm, abs=0.5)
+    assert np.all(np.abs(ct.feedback(loop_tf(quiet, d.tuned.kp, d.tuned.ki), 1).poles()) < 1)
+    # a larger margin asks for a smaller gain
+    d70 = design_axis(ident.plant["x"], quiet, pm_target=70.0, speed=0.04, max_overshoot=100.0)
+    assert d70.tuned.phase_margin_deg >= 69.0 and d70.tuned.kp < d.tuned.kp
+    # the doubled gain error stays stable
+    assert d.doubled.stable and d.doubled.phase_margin_deg > 45
+
+
+def test_noise_limits_the_gain(closed_data):
+    ident = identify(closed_data, ("y",))
+    fb = ident.feedback["y"]
+    quiet = design_axis(ident.plant["y"], dataclasses.replace(fb, noise_std=1e-6), max_overshoot=100.0)
+    noisy = design_axis(ident.plant["y"], dataclasses.replace(fb, noise_std=1e-3), max_overshoot=100.0)
+    assert noisy.limited_by == "noise"
+    assert noisy.tuned.kp < quiet.tuned.kp
+    assert noisy.tuned.jitter <= 0.25e-4 * 1.001
+
+
+def test_margins_of_a_known_loop():
+    """An integrator with a delay: PM = 90 deg - w_c * delay (continuous-time estimate) to within a degree."""
+    m = AxisModel(axis="x", path="feedback", ts=0.001, gain=1.0, delay_frames=20, pole=0.0, offset=0.0,
+                  noise_std=0.0, fit_percent=100, gain_se=0, excitation=1, samples=1)
+    mg = margins(m, 10.0, 0.0)
+    assert mg["w_gc"] == pytest.approx(10.0, rel=0.01)
+    assert mg["pm_deg"] == pytest.approx(90.0 - math.degrees(10.0 * (0.020 + 0.0005)), abs=1.0)
+
+
+def test_flat_log_is_refused_with_the_axis_and_the_numbers(tmp_path):
+    flat = tmp_path / "flat.toml"
+    flat.write_text('name = "flat"\nstart_pose = [0.0, 0.0, 1.17316, 0.0, 0.0, 0.0]\nhold_s = 4.0\n'
+                    '[[steps]]\njog_mm = [0.0, 0.0, 0.0]\n')
+    log = tmp_path / "run" / "log.mcap"
+    write_log(log, Plan.from_toml(flat), 100.0, "closed-loop", Gains(), TRUE, seed=1)
+    with pytest.raises(ExcitationError, match=r"axis x is not excited enough .* peak to peak, needs >= "):
+        identify(load_run(log))
+    proc = subprocess.run([sys.executable, "-m", "tse_fb", "tune", str(log.parent), "--out", str(tmp_path / "t")],
+                          capture_output=True, text=True, env=subprocess_env(), timeout=120)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "axis x" in lines[0] and "mm peak to peak" in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "t" / "gains.toml").exists()
+
+
+def test_one_axis_unexcited_names_that_axis(closed_log, tmp_path):
+    """The paper's jog excites only translations: tuning all six axes refuses at roll."""
+    path = tmp_path / "log.mcap"
+    write_log(path, Plan.from_toml(REPO / "experiments" / "short_jog.toml"), 100.0, "closed-loop", Gains(), TRUE)
+    with pytest.raises(ExcitationError, match=r"axis roll .* mrad peak to peak"):
+        identify(load_run(path))
+    ident = identify(load_run(path), ("x", "y", "z"))
+    assert set(ident.plant) == {"x", "y", "z"}
+
+
+def test_gains_file_round_trips_into_the_controller(closed_log, tmp_path):
+    from tse_fb.controller import Controller, load
+    from tse_fb.sysconfig import SystemConfig
+
+    base = Gains(max_slide_speed_m_s=0.012, ref_speed_m_s=0.035, note="lab")
+    base_path = tmp_path / "base.toml"
+    base.to_toml(base_path)
+    out = tmp_path / "tune"
+    result = tune(closed_log.parent, out=out, gains_in=str(base_path), axes=("x", "y", "z"), plot=False)
+    gains = Gains.from_toml(out / "gains.toml")
+    tuned = result["axes"]
+    assert gains.kp[:3] == tuple(round(tuned[a]["tuned"]["kp"], 3) for a in "xyz")
+    assert gains.kp[3:] == base.kp[3:] and gains.ki[3:] == base.ki[3:]  # untuned axes kept
+    assert (gains.max_slide_speed_m_s, gains.ref_speed_m_s) == (0.012, 0.035)  # non-gain fields kept
+    assert "tse-fb tune" in gains.note
+    assert (out / "tune_report.txt").read_text().count("\n") > 5
+    # the controller reads it with --gains
+    cfg = SystemConfig(REPO / "configs" / "sim.toml")
+    geom, ccfg, g2, plan = load(cfg, "closed-loop", None, str(out / "gains.toml"))
+    assert g2 == gains
+    ctl = Controller(geom, ccfg, g2)
+    assert ctl.gains.kp == gains.kp and np.allclose(ctl.law._kp, gains.kp)
+
+
+def test_report_png_is_written(closed_log, tmp_path):
+    result = tune(closed_log.parent, out=tmp_path, axes=("x", "roll"))
+    png = tmp_path / "tune_report.png"
+    assert png.exists() and png.stat().st_size > 20_000
+    roll = result["axes"]["roll"]["plant"]
+    assert roll["delay_frames"] + roll["pole"] / (1 - roll["pole"]) == pytest.approx(4.0, abs=0.5)
+
+
+def test_pose_from_markers_inverts_the_marker_model():
+    geom = Geometry.reference()
+    rng = np.random.default_rng(0)
+    p = np.array(CENTRE_POSE) + rng.normal(size=(50, 6)) * [5e-3, 5e-3, 5e-3, 0.05, 0.05, 0.05]
+    assert np.allclose(pose_from_markers(kinematics.markers(p, geom), geom), p, atol=1e-12)
+    assert pose_from_markers(kinematics.markers(p[0], geom), geom).shape == (6,)
+
+
+def test_commanded_pose_is_the_forward_kinematics():
+    geom = Geometry.reference()
+    t = np.arange(2000) * 0.01
+    p = np.array(CENTRE_POSE) + np.stack([0.006 * np.sin(t), 0.004 * np.cos(0.7 * t), 0.003 * np.sin(0.3 * t),
+                                          0.02 * np.sin(t), 0.01 * np.sin(0.5 * t), 0.03 * np.cos(t)], axis=1)
+    q = kinematics.inverse(p, geom)
+    for every in (None, 1):  # None: exact solutions as often as the slide speed needs
+        assert np.abs(commanded_pose(q, geom, every) - p).max() < 1e-6
+    assert np.abs(commanded_pose(q, geom, 8) - p).max() < 5e-5  # forced sparse: first-order steps show
+
+
+def test_bad_arguments_are_one_line_errors(closed_log, tmp_path):
+    for extra, text in ((["--axes", "x,w"], "unknown axis 'w'"), (["--phase-margin", "95"], "phase-margin")):
+        proc = subprocess.run([sys.executable, "-m", "tse_fb", "tune", str(closed_log), "--out", str(tmp_path), *extra],
+                              capture_output=True, text=True, env=subprocess_env(), timeout=60)
+        assert proc.returncode == 2 and text in proc.stderr and "Traceback" not in proc.stderr
+    with pytest.raises(ConfigError, match="no log at"):
+        load_run(tmp_path / "nothing")
