@@ -195,9 +195,11 @@ def test_commanded_pose_is_the_forward_kinematics():
     p = np.array(CENTRE_POSE) + np.stack([0.006 * np.sin(t), 0.004 * np.cos(0.7 * t), 0.003 * np.sin(0.3 * t),
                                           0.02 * np.sin(t), 0.01 * np.sin(0.5 * t), 0.03 * np.cos(t)], axis=1)
     q = kinematics.inverse(p, geom)
-    for every in (None, 1):  # None: exact solutions as often as the slide speed needs
-        assert np.abs(commanded_pose(q, geom, every) - p).max() < 1e-6
-    assert np.abs(commanded_pose(q, geom, 8) - p).max() < 5e-5  # forced sparse: first-order steps show
+    assert np.abs(commanded_pose(q, geom, 1) - p).max() < 1e-12  # exact everywhere
+    # default: exact solutions every 0.1 mm of slide travel, first-order steps between (< 1 um, 10 urad)
+    err = np.abs(commanded_pose(q, geom) - p).max(axis=0)
+    assert np.all(err[:3] < 1e-6) and np.all(err[3:] < 1e-5)
+    assert np.abs(commanded_pose(q, geom, 8) - p).max() < 5e-5  # forced sparse: the second order shows
 
 
 def test_bad_arguments_are_one_line_errors(closed_log, tmp_path):

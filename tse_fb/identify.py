@@ -52,7 +52,7 @@ import dataclasses
 import math
 from pathlib import Path
 
-import msgspec
+import numba
 import numpy as np
 import scipy.signal
 
@@ -84,8 +84,87 @@ class ExcitationError(ConfigError):
 
 # --- poses from markers ------------------------------------------------------
 
+@numba.njit(cache=True)
+def _cross(a0, a1, a2, b0, b1, b2):
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+
+
+@numba.njit(parallel=True, cache=True)
+def _fit_triangles(P, A, out):
+    """Rigid fit of a model triangle A (rows 0-2 centred, plate frame; row 3 its centroid) onto each P[k]: poses.
+
+    Three points are coplanar, so the least-squares rotation (Kabsch) takes the
+    model's normal onto the measured one and then turns about it by the 2-D
+    Procrustes angle (exact when the measured triangle keeps the model's
+    orientation, as any real frame does). Written out in scalars: no
+    allocation per frame.
+    """
+    x0, y0, z0 = _cross(A[1, 0] - A[0, 0], A[1, 1] - A[0, 1], A[1, 2] - A[0, 2],
+                        A[2, 0] - A[0, 0], A[2, 1] - A[0, 1], A[2, 2] - A[0, 2])
+    nn = np.sqrt(x0 * x0 + y0 * y0 + z0 * z0)
+    na0, na1, na2 = x0 / nn, y0 / nn, z0 / nn
+    for k in numba.prange(P.shape[0]):
+        c0 = (P[k, 0, 0] + P[k, 1, 0] + P[k, 2, 0]) / 3.0
+        c1 = (P[k, 0, 1] + P[k, 1, 1] + P[k, 2, 1]) / 3.0
+        c2 = (P[k, 0, 2] + P[k, 1, 2] + P[k, 2, 2]) / 3.0
+        B = np.empty((3, 3))
+        for i in range(3):
+            B[i, 0] = P[k, i, 0] - c0
+            B[i, 1] = P[k, i, 1] - c1
+            B[i, 2] = P[k, i, 2] - c2
+        x, y, z = _cross(B[1, 0] - B[0, 0], B[1, 1] - B[0, 1], B[1, 2] - B[0, 2],
+                         B[2, 0] - B[0, 0], B[2, 1] - B[0, 1], B[2, 2] - B[0, 2])
+        nn = np.sqrt(x * x + y * y + z * z)
+        nb0, nb1, nb2 = x / nn, y / nn, z / nn
+        # R1 = I + [v]x + [v]x^2 / (1 + cos): the shortest rotation taking na to nb (Rodrigues)
+        v0, v1, v2 = _cross(na0, na1, na2, nb0, nb1, nb2)
+        f = 1.0 / (1.0 + na0 * nb0 + na1 * nb1 + na2 * nb2)
+        R1 = np.empty((3, 3))
+        R1[0, 0] = 1.0 - f * (v1 * v1 + v2 * v2)
+        R1[1, 1] = 1.0 - f * (v0 * v0 + v2 * v2)
+        R1[2, 2] = 1.0 - f * (v0 * v0 + v1 * v1)
+        R1[0, 1] = -v2 + f * v0 * v1
+        R1[1, 0] = v2 + f * v0 * v1
+        R1[0, 2] = v1 + f * v0 * v2
+        R1[2, 0] = -v1 + f * v0 * v2
+        R1[1, 2] = -v0 + f * v1 * v2
+        R1[2, 1] = v0 + f * v1 * v2
+        # the angle about nb that best aligns R1 A with B
+        sn = 0.0
+        cs = 0.0
+        for i in range(3):
+            a0 = R1[0, 0] * A[i, 0] + R1[0, 1] * A[i, 1] + R1[0, 2] * A[i, 2]
+            a1 = R1[1, 0] * A[i, 0] + R1[1, 1] * A[i, 1] + R1[1, 2] * A[i, 2]
+            a2 = R1[2, 0] * A[i, 0] + R1[2, 1] * A[i, 1] + R1[2, 2] * A[i, 2]
+            w0, w1, w2 = _cross(a0, a1, a2, B[i, 0], B[i, 1], B[i, 2])
+            sn += nb0 * w0 + nb1 * w1 + nb2 * w2
+            cs += a0 * B[i, 0] + a1 * B[i, 1] + a2 * B[i, 2]
+        th = np.arctan2(sn, cs)
+        st, ct = np.sin(th), np.cos(th)
+        # R2 = cos I + sin [n]x + (1 - cos) n n^T; R = R2 R1
+        n = (nb0, nb1, nb2)
+        R2 = np.empty((3, 3))
+        for i in range(3):
+            for j in range(3):
+                R2[i, j] = (1.0 - ct) * n[i] * n[j] + (ct if i == j else 0.0)
+        R2[0, 1] -= st * nb2
+        R2[1, 0] += st * nb2
+        R2[0, 2] += st * nb1
+        R2[2, 0] -= st * nb1
+        R2[1, 2] -= st * nb0
+        R2[2, 1] += st * nb0
+        R = R2 @ R1
+        out[k, 3] = np.arctan2(-R[1, 2], R[2, 2])                 # roll
+        out[k, 4] = np.arcsin(min(1.0, max(-1.0, R[0, 2])))       # pitch
+        out[k, 5] = np.arctan2(-R[0, 1], R[0, 0])                 # yaw (R = Rx Ry Rz, eq 1)
+        # the plate centre is the model origin: marker centroid = R (model centroid) + centre
+        out[k, 0] = c0 - (R[0, 0] * A[3, 0] + R[0, 1] * A[3, 1] + R[0, 2] * A[3, 2])
+        out[k, 1] = c1 - (R[1, 0] * A[3, 0] + R[1, 1] * A[3, 1] + R[1, 2] * A[3, 2])
+        out[k, 2] = c2 - (R[2, 0] * A[3, 0] + R[2, 1] * A[3, 1] + R[2, 2] * A[3, 2])
+
+
 def pose_from_markers(markers_base: np.ndarray, geom: Geometry) -> np.ndarray:
-    """Plate poses from the three apex markers by a rigid fit (Kabsch), base frame.
+    """Plate poses from the three apex markers by a least-squares rigid fit, base frame.
 
     Parameters
     ----------
@@ -98,65 +177,33 @@ def pose_from_markers(markers_base: np.ndarray, geom: Geometry) -> np.ndarray:
     """
     markers_base = np.asarray(markers_base, float)
     batch = markers_base.shape[:-2]
-    P = markers_base.reshape(-1, 3, 3)
-    if len(P) > 1 << 17:  # bounded memory on long logs
-        return np.concatenate([pose_from_markers(P[i:i + (1 << 17)], geom)
-                               for i in range(0, len(P), 1 << 17)]).reshape(batch + (6,))
+    P = np.ascontiguousarray(markers_base.reshape(-1, 3, 3))
     model = marker_model_plate(geom)
     mc = model.mean(axis=0)
-    pc = P.mean(axis=1)
-    H = np.einsum("ki,nkj->nij", model - mc, P - pc[:, None, :])
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(U @ Vt))
-    Vt[:, 2, :] *= d[:, None]  # proper rotation (D = diag(1, 1, det)) folded into V
-    R = np.swapaxes(Vt, 1, 2) @ np.swapaxes(U, 1, 2)  # plate -> base
-    pos = pc - np.einsum("nij,j->ni", R, mc)
-    # R = Rx(roll) Ry(pitch) Rz(yaw): R[0,2] = sin(pitch), R[1,2] = -sin(roll)cos(pitch), ...
-    pitch = np.arcsin(np.clip(R[:, 0, 2], -1.0, 1.0))
-    roll = np.arctan2(-R[:, 1, 2], R[:, 2, 2])
-    yaw = np.arctan2(-R[:, 0, 1], R[:, 0, 0])
-    return np.concatenate([pos, np.stack([roll, pitch, yaw], axis=1)], axis=1).reshape(batch + (6,))
+    A = np.concatenate([model - mc, mc[None]])  # rows 0-2: centred model, row 3: its centroid
+    out = np.empty((len(P), 6))
+    if len(P):
+        _fit_triangles(P, A, out)
+    return out.reshape(batch + (6,))
 
 
 # --- the loop's signals from a log --------------------------------------------
 
-Six = tuple[float, float, float, float, float, float]
-Vec3 = tuple[float, float, float]
+def _specs():
+    from .recorder import Field
+    return {
+        "mocap/markers": (Field("markers_base_m", count=9), Field("valid", "bool", 3), Field("latency_s"),
+                          Field("received_ns", "int"), Field("stamp_ns", "int")),
+        "drives/command": (Field("q_target_m", count=6), Field("publish_ns", "int")),
+        "estimate": (Field("pose", count=6), Field("status", "text"), Field("publish_ns", "int")),
+        "control/status": (Field("mode", "text", last=True), Field("target_pose", count=6),
+                           Field("kp", count=6, last=True), Field("ki", count=6, last=True),
+                           Field("step_index", "int"), Field("plan_state", "text"), Field("publish_ns", "int")),
+        "sim/truth": (Field("pose", count=6), Field("stamp_ns", "int")),
+    }
 
 
-class _Frame(msgspec.Struct):
-    stamp_ns: int
-    markers_base_m: tuple[Vec3, Vec3, Vec3]
-    valid: tuple[bool, bool, bool]
-    latency_s: float = 0.0
-    received_ns: int = 0
-
-
-class _Command(msgspec.Struct):
-    q_target_m: Six
-    publish_ns: int = 0
-
-
-class _Estimate(msgspec.Struct):
-    pose: Six
-    status: str
-    publish_ns: int = 0
-
-
-class _Status(msgspec.Struct):
-    stamp_ns: int
-    mode: str
-    target_pose: Six
-    kp: Six
-    ki: Six
-    step_index: int = -1
-    plan_state: str = ""
-    publish_ns: int = 0
-
-
-class _Truth(msgspec.Struct):
-    stamp_ns: int
-    pose: Six
+_MODES = ("closed-loop", "open-loop")
 
 
 @dataclasses.dataclass
@@ -218,7 +265,7 @@ def _hold(t_query: np.ndarray, t: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out
 
 
-ANCHOR_TRAVEL_M = 5e-5
+ANCHOR_TRAVEL_M = 1e-4
 """Longest slide travel between two exact forward-kinematics solutions in :func:`commanded_pose`."""
 
 
@@ -230,7 +277,8 @@ def commanded_pose(q_cmd: np.ndarray, geom: Geometry, anchor_every: int | None =
     solutions below ANCHOR_TRAVEL_M for 99.9 % of the samples); in between,
     one first-order step from the anchor before it,
     ``c = f(q_a) + J_I(f(q_a))^-1 (q - q_a)`` (eq 19 inverted), whose
-    second-order error over 50 um of slide is below 0.1 um and 1 urad.
+    second-order error over 0.1 mm of slide is below 1 um and 10 urad, far
+    below the mocap noise. Worked in chunks: bounded memory on long logs.
     """
     from . import kinematics
 
@@ -242,17 +290,18 @@ def commanded_pose(q_cmd: np.ndarray, geom: Geometry, anchor_every: int | None =
         step = np.abs(np.diff(q_cmd, axis=0)).max(axis=1) if n > 1 else np.zeros(1)
         fast = float(np.percentile(step, 99.9)) if len(step) else 0.0
         anchor_every = int(np.clip(ANCHOR_TRAVEL_M // fast if fast > 0 else 16, 1, 16))
-    idx = np.arange(0, n, anchor_every)
-    anchors = kinematics.forward(q_cmd[idx], geom)
-    if anchor_every == 1:
-        return anchors
-    j_inv = np.linalg.inv(kinematics.inverse_jacobian(anchors, geom))  # dp = J_I^-1 dq
     out = np.empty((n, 6))
-    chunk = 1 << 18
+    chunk = anchor_every * (1 << 16)
     for lo in range(0, n, chunk):
-        k = np.arange(lo, min(n, lo + chunk)) // anchor_every
-        dq = q_cmd[lo:lo + chunk] - q_cmd[idx[k]]
-        out[lo:lo + chunk] = anchors[k] + np.einsum("nij,nj->ni", j_inv[k], dq)
+        q = q_cmd[lo:lo + chunk]
+        idx = np.arange(0, len(q), anchor_every)
+        anchors = kinematics.forward(q[idx], geom)
+        if anchor_every == 1:
+            out[lo:lo + len(q)] = anchors
+            continue
+        j_inv = np.linalg.inv(kinematics.inverse_jacobian(anchors, geom))  # dp = J_I^-1 dq
+        k = np.arange(len(q)) // anchor_every
+        out[lo:lo + len(q)] = anchors[k] + np.einsum("nij,nj->ni", j_inv[k], q - q[idx][k])
     return out
 
 
@@ -267,7 +316,7 @@ def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
     defaults to the run's ``config.toml`` robot, else the reference robot.
     Raises ConfigError when the log lacks mocap frames or commands.
     """
-    from .recorder import read_topics
+    from .recorder import read_columns, text_code
 
     path = Path(path)
     log_path = path / "log.mcap" if path.is_dir() else path
@@ -275,34 +324,30 @@ def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
         raise ConfigError(f"no log at {str(log_path)!r}")
     if geom is None:
         geom = _run_geometry(log_path.parent)
-    data = read_topics(log_path, {"mocap/markers": _Frame, "drives/command": _Command, "estimate": _Estimate,
-                                  "control/status": _Status, "sim/truth": _Truth})
-    frames = data["mocap/markers"]
-    if len(frames.items) < 50:
-        raise ConfigError(f"log {str(log_path)!r} has {len(frames.items)} mocap frames; identification needs a run "
-                          f"of some seconds (at least 50 frames)")
+    data = read_columns(log_path, _specs())
+    fr = data["mocap/markers"]
+    if len(fr) < 50:
+        raise ConfigError(f"log {str(log_path)!r} has {len(fr)} mocap frames; identification needs a run of some "
+                          f"seconds (at least 50 frames)")
     cmds = data["drives/command"]
-    if len(cmds.items) < 2:
+    if len(cmds) < 2:
         raise ConfigError(f"log {str(log_path)!r} has no drive commands: nothing was commanded, nothing to identify")
 
-    fr = frames.items
-    stamps = np.fromiter((f.stamp_ns for f in fr), np.int64, len(fr))
-    order = np.argsort(stamps, kind="stable")
-    stamps = stamps[order]
+    order = np.argsort(fr["stamp_ns"], kind="stable")
+    stamps = fr["stamp_ns"][order]
     slot, ts, t0 = _frame_grid(stamps)
     n = int(slot[-1]) + 1
     t_ns = t0 + np.round(np.arange(n) * ts * 1e9).astype(np.int64)
 
-    valid = np.array([f.valid for f in fr], bool)[order].all(axis=1)
-    markers = np.array([f.markers_base_m for f in fr], float)[order]
+    valid = fr["valid"].all(axis=1)[order]
     m = np.full((n, 6), np.nan)
-    m[slot[valid]] = pose_from_markers(markers[valid], geom)
+    m[slot[valid]] = pose_from_markers(fr["markers_base_m"][order[valid]].reshape(-1, 3, 3), geom)
 
-    received = np.fromiter((f.received_ns for f in fr), np.int64, len(fr))[order]
-    latency = np.fromiter((f.latency_s for f in fr), float, len(fr))[order]
-    received = np.where(received > 0, received, stamps + np.round(latency * 1e9).astype(np.int64))
+    received = fr["received_ns"][order]
+    received = np.where(received > 0, received, stamps + np.round(fr["latency_s"][order] * 1e9).astype(np.int64))
     by_recv = np.argsort(received, kind="stable")
     recv_sorted, recv_slot = received[by_recv], np.maximum.accumulate(slot[by_recv])
+    del fr, received, valid, order, stamps
 
     def cycle_slot(t_pub: np.ndarray) -> np.ndarray:
         j = np.searchsorted(recv_sorted, t_pub, side="right") - 1
@@ -310,18 +355,17 @@ def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
 
     ct_ns = _times(cmds)
     o = np.argsort(ct_ns, kind="stable")
-    q = np.array([c.q_target_m for c in cmds.items], float)[o]
-    c = _fill2(_per_slot(cycle_slot(ct_ns[o]), commanded_pose(q, geom), n))
+    c = _fill2(_per_slot(cycle_slot(ct_ns[o]), commanded_pose(cmds["q_target_m"][o], geom), n))
     if not np.isfinite(c).any():
         raise ConfigError(f"log {str(log_path)!r}: no command was published during the mocap frames")
 
     h = None
     est = data["estimate"]
-    if len(est.items) > 1:
+    if len(est) > 1:
         et = _times(est)
         o = np.argsort(et, kind="stable")
-        pose = np.array([e.pose for e in est.items], float)[o]
-        pose[np.array([e.status == "unhealthy" for e in est.items], bool)[o]] = np.nan
+        pose = est["pose"][o]
+        pose[est["status"][o] == text_code("unhealthy")] = np.nan
         es = cycle_slot(et[o])
         h = _per_slot(es, pose, n)
         held = _fill2(h)
@@ -330,26 +374,22 @@ def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
 
     truth = None
     tr = data["sim/truth"]
-    if len(tr.items) > 1:
-        tt = np.fromiter((x.stamp_ns for x in tr.items), np.int64, len(tr.items))
-        o = np.argsort(tt, kind="stable")
-        truth = _hold(t_ns, tt[o], np.array([x.pose for x in tr.items], float)[o])
+    if len(tr) > 1:
+        o = np.argsort(tr["stamp_ns"], kind="stable")
+        truth = _hold(t_ns, tr["stamp_ns"][o], tr["pose"][o])
 
     mode, kp, ki, steps, target = "", None, None, [], None
     st = data["control/status"]
-    if st.items:
+    if len(st):
         stt = _times(st)
         o = np.argsort(stt, kind="stable")
-        items = [st.items[i] for i in o]
-        stt = stt[o]
-        running = [s for s in items if s.plan_state in ("running", "done")] or items
-        mode = running[-1].mode
-        kp = np.asarray(running[-1].kp, float)
-        ki = np.asarray(running[-1].ki, float)
-        sl = cycle_slot(stt)
-        target = _fill2(_per_slot(sl, np.array([s.target_pose for s in items], float), n))
-        idx = np.array([s.step_index if s.plan_state == "running" else -1 for s in items])
-        steps = _step_slots(sl, idx, n)
+        code = int(st["mode"][-1]) if len(st["mode"]) else 0
+        mode = next((name for name in _MODES if text_code(name) == code), "")
+        kp, ki = st["kp"][-1].astype(float), st["ki"][-1].astype(float)
+        sl = cycle_slot(stt[o])
+        target = _fill2(_per_slot(sl, st["target_pose"][o], n))
+        running = st["plan_state"][o] == text_code("running")
+        steps = _step_slots(sl, np.where(running, st["step_index"][o], -1), n)
     return LoopData(ts=ts, t_ns=t_ns, c=c, m=m, h=h, truth=truth, target=target, mode=mode, kp=kp, ki=ki,
                     steps=steps, source=str(log_path))
 
@@ -368,14 +408,17 @@ def _fill2(x: np.ndarray) -> np.ndarray:
 
 def _times(topic) -> np.ndarray:
     """When each message was published (its publish_ns, else the recorder's receive time), ns."""
-    pub = np.fromiter((getattr(x, "publish_ns", 0) for x in topic.items), np.int64, len(topic.items))
+    pub = topic["publish_ns"]
     return np.where(pub > 0, pub, topic.log_time_ns)
 
 
 def _per_slot(slot: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     """(n, ...) grid holding, at each slot, the last value assigned to it, held over slots without one."""
     out = np.full((n,) + values.shape[1:], np.nan)
-    last = len(slot) - 1 - np.unique(slot[::-1], return_index=True)[1]
+    if len(slot) and np.all(slot[1:] >= slot[:-1]):  # sorted (the usual case): the last of each run
+        last = np.flatnonzero(np.r_[slot[1:] != slot[:-1], True])
+    else:
+        last = len(slot) - 1 - np.unique(slot[::-1], return_index=True)[1]
     keep = slot[last] >= 0
     out[slot[last][keep]] = values[last][keep]
     return out
@@ -448,15 +491,17 @@ class AxisModel:
     def with_gain(self, gain: float) -> "AxisModel":
         return dataclasses.replace(self, gain=float(gain))
 
+    def poly(self) -> tuple[np.ndarray, np.ndarray]:
+        """(numerator, denominator) in z of ``g (1 - a) z^-d / (1 - a z^-1) = g (1 - a) / (z^(d-1) (z - a))``."""
+        den = np.zeros(max(self.delay_frames, 1) + 1)
+        den[0], den[1] = 1.0, -self.pole
+        num = np.array([self.gain * (1.0 - self.pole)] + ([0.0] if self.delay_frames == 0 else []))
+        return num, den
+
     def tf(self):
         """The model as a python-control discrete transfer function (dt = ts), input c, output y."""
         import control as ct
-        # g (1 - a) z^-d / (1 - a z^-1) = g (1 - a) / (z^(d-1) (z - a))
-        den = np.polymul([1.0, -self.pole], np.r_[1.0, np.zeros(max(self.delay_frames - 1, 0))])
-        num = [self.gain * (1.0 - self.pole)]
-        if self.delay_frames == 0:
-            num = [self.gain * (1.0 - self.pole), 0.0]
-        return ct.tf(num, den, self.ts)
+        return ct.tf(*self.poly(), self.ts)
 
     def simulate(self, c: np.ndarray) -> np.ndarray:
         """The model's response (without offset) to a command sequence c (N,) of this axis."""
@@ -500,72 +545,85 @@ def _fill(x: np.ndarray) -> np.ndarray:
 
 def robust_noise(y: np.ndarray) -> float:
     """White-noise standard deviation of a signal from its second differences (median-based, ignores steps)."""
-    y = y[np.isfinite(y)]
-    if len(y) < 5:
-        return float("nan")
+    y = np.asarray(y, float)
     d2 = y[2:] - 2 * y[1:-1] + y[:-2]
+    d2 = d2[np.isfinite(d2)]
+    if len(d2) < 3:
+        return float("nan")
+    if len(d2) > 400_000:  # the medians of a long log from a spread subset
+        d2 = d2[:: len(d2) // 200_000]
     return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / math.sqrt(6.0))
 
 
+POLE_GRID = (0.0, 0.3, 0.5, 0.65, 0.75, 0.82, 0.87, 0.9, 0.93, 0.95, 0.97, 0.985)
+
+
 def _search_structure(u: np.ndarray, y: np.ndarray, ok: np.ndarray, max_delay: int,
-                      max_rows: int = 200_000, seed: int = 0) -> tuple[int, float]:
+                      max_rows: int = 25_000, seed: int = 0) -> tuple[int, float]:
     """Delay (1..max_delay) and pole of the lag that best explain y by ``b + g lagdelay(u)`` (least squares).
 
-    The residual of the two-parameter fit is searched over a grid of delays and
-    poles, then the pole is refined by golden section. On levels (not
-    differences) the measurement noise is white and a command depends only on
-    earlier measurements, so the fit is consistent in closed loop too. Long
-    logs are searched on a random subset of rows (the regressors are filtered
-    over the whole log first).
+    The residual of the two-parameter fit is evaluated for every delay at once
+    on a grid of poles, then the pole is refined by golden section at the best
+    delay. On levels (not differences) the measurement noise is white and a
+    command depends only on earlier measurements, so the fit stays consistent
+    in closed loop. Long logs are searched on a random subset of rows (the
+    regressors are filtered over the whole log first).
     """
+    if len(u) > 4 * max_rows:
+        # a long log: search on evenly spread segments, each after a warm-up stretch for the lag filter
+        # (its memory a^warm_up is below 1e-6 for every pole searched), not over the whole log
+        seg, warm = 2000, 3000
+        starts = np.linspace(warm, len(u) - seg, max(1, 2 * max_rows // seg)).astype(np.int64)
+        pos = np.arange(-warm, seg)
+        idx = (starts[:, None] + pos[None, :]).ravel()
+        inside = np.tile(pos >= max_delay, len(starts))  # v[r - d] then lies in the warmed part
+        u, y, ok = u[idx], y[idx], ok[idx] & inside
     rows = np.flatnonzero(ok)
     rows = rows[rows >= max_delay]
     if len(rows) > max_rows:
         rows = np.sort(np.random.default_rng(seed).choice(rows, max_rows, replace=False))
-    yr = y[rows] - y[rows].mean()
-    yy = yr @ yr
+    coarse = rows[::2] if len(rows) > max_rows // 2 else rows  # every delay at once: half the rows do
+    delays = np.arange(1, max_delay + 1)
 
-    def costs(a: float) -> np.ndarray:
+    def costs(a: float, ds: np.ndarray = delays, rows: np.ndarray = rows) -> np.ndarray:
+        """Residual sum of squares for each delay in ``ds`` (pole ``a``) over ``rows``."""
         v = _lag_delay(u, a, 0)
-        out = np.empty(max_delay + 1)
-        out[0] = np.inf
-        for d in range(1, max_delay + 1):
-            x = v[rows - d]
-            x = x - x.mean()
-            xx = x @ x
-            out[d] = yy - (x @ yr) ** 2 / xx if xx > 0 else yy
-        return out
+        yr = y[rows] - y[rows].mean()
+        X = v[rows[:, None] - ds[None, :]]
+        X -= X.mean(axis=0)
+        xx = np.einsum("ij,ij->j", X, X)
+        xy = X.T @ yr
+        return np.where(xx > 0, yr @ yr - xy * xy / np.where(xx > 0, xx, 1.0), yr @ yr)
 
     best = (np.inf, 1, 0.0)
-    for a in (0.0, 0.3, 0.5, 0.65, 0.75, 0.82, 0.87, 0.9, 0.93, 0.95, 0.97):
-        cst = costs(a)
-        d = int(np.argmin(cst))
-        if cst[d] < best[0]:
-            best = (float(cst[d]), d, a)
+    for a in POLE_GRID:
+        c = costs(a, delays, coarse)
+        j = int(np.argmin(c))
+        if c[j] < best[0]:
+            best = (float(c[j]), int(delays[j]), a)
     _, d, a = best
-    # golden section on the pole for the best delay and its neighbours
+    cost = float(costs(a, np.array([d]))[0])
+    # golden section on the pole at that delay and its neighbours (dead time and lag trade off)
     gr = (math.sqrt(5) - 1) / 2
-    for dd in sorted({max(1, d - 1), d, min(max_delay, d + 1)}):
-        lo, hi = max(0.0, a - 0.2), min(0.995, a + 0.2)
-        f = lambda aa: costs(aa)[dd]  # noqa: E731
-        x1, x2 = hi - gr * (hi - lo), lo + gr * (hi - lo)
-        f1, f2 = f(x1), f(x2)
-        for _ in range(18):
-            if f1 < f2:
-                hi, x2, f2 = x2, x1, f1
-                x1 = hi - gr * (hi - lo)
-                f1 = f(x1)
-            else:
-                lo, x1, f1 = x1, x2, f2
-                x2 = lo + gr * (hi - lo)
-                f2 = f(x2)
-        aa, fa = (x1, f1) if f1 < f2 else (x2, f2)
-        f0 = f(0.0)
-        if f0 <= fa:
-            aa, fa = 0.0, f0
-        if fa < best[0]:
-            best = (fa, dd, aa)
-    return int(best[1]), float(best[2])
+    near = np.array(sorted({max(1, d - 1), d, min(max_delay, d + 1)}))
+    f = lambda aa: costs(aa, near)  # noqa: E731
+    lo, hi = max(0.0, a - 0.15), min(0.995, a + 0.15)
+    x1, x2 = hi - gr * (hi - lo), lo + gr * (hi - lo)
+    f1, f2 = f(x1), f(x2)
+    for _ in range(12):
+        if f1.min() < f2.min():
+            hi, x2, f2 = x2, x1, f1
+            x1 = hi - gr * (hi - lo)
+            f1 = f(x1)
+        else:
+            lo, x1, f1 = x1, x2, f2
+            x2 = lo + gr * (hi - lo)
+            f2 = f(x2)
+    for aa, fa in ((x1, f1), (x2, f2)):
+        j = int(np.argmin(fa))
+        if fa[j] < cost:
+            cost, d, a = float(fa[j]), int(near[j]), aa
+    return int(d), float(a)
 
 
 def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str = "plant",
@@ -607,35 +665,47 @@ def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str 
 
     d, a = _search_structure(u, y, ok, max_delay)
 
-    # levels: y = b + g * lagdelay(c_axis) + sum_other gamma_j * lagdelay(c_j)
-    cols = [np.ones_like(u)]
-    regs = {}
+    # levels: y = b + g * lagdelay(c_axis) + sum_other gamma_j * lagdelay(c_j), by the normal equations
+    # on regressors centred over the measured rows (no n x k design matrix on long logs)
+    okf = ok.astype(float)
+    nok = float(okf.sum())
+    y0 = np.where(ok, y, 0.0)
+    ymean = y0.sum() / nok
+    yc = np.where(ok, y - ymean, 0.0)
+    regs, cols, means = {}, [], []
     for j in range(6):
         uj = _fill(c[:, j])
         # coupling only from axes that are themselves excited: a barely moving axis' coefficient is noise
         if j != axis and not (couple_from is not None and couple_from[j] and np.ptp(uj) > 0):
             continue
+        v = _lag_delay(uj, a, d)
+        mu = float(v @ okf / nok)
         regs[j] = len(cols)
-        cols.append(_lag_delay(uj, a, d))
-    X = np.stack(cols, axis=1)[ok]
-    Xc = X - np.r_[0.0, X[:, 1:].mean(axis=0)]  # centred: better conditioned normal equations
-    theta, *_ = np.linalg.lstsq(Xc, y[ok], rcond=None)
-    resid = y[ok] - Xc @ theta
-    dof = max(len(resid) - X.shape[1], 1)
-    sigma = float(math.sqrt(resid @ resid / dof))
-    g = float(theta[regs[axis]])
-    offset = float(theta[0] - X[:, 1:].mean(axis=0) @ theta[1:])
+        cols.append((v - mu) * okf)
+        means.append(mu)
+    k = len(cols)
+    G = np.empty((k, k))
+    for i in range(k):
+        for j in range(i, k):
+            G[i, j] = G[j, i] = cols[i] @ cols[j]
+    rhs = np.array([col @ yc for col in cols])
     try:
-        cov = np.linalg.inv(Xc.T @ Xc) * sigma**2
-        gain_se = float(math.sqrt(max(cov[regs[axis], regs[axis]], 0.0)))
+        G_inv = np.linalg.inv(G)
+        theta = G_inv @ rhs
     except np.linalg.LinAlgError:
-        gain_se = float("inf")
+        G_inv = None
+        theta = np.linalg.lstsq(G, rhs, rcond=None)[0]
+    rss = max(float(yc @ yc - theta @ rhs), 0.0)  # residual sum of squares of the fit
+    sigma = float(math.sqrt(rss / max(nok - k - 1, 1.0)))
+    g = float(theta[regs[axis]])
+    offset = float(ymean - np.asarray(means) @ theta)
+    gain_se = float(math.sqrt(max(G_inv[regs[axis], regs[axis]], 0.0)) * sigma) if G_inv is not None else math.inf
     coupling = [0.0] * 6
     for j, col in regs.items():
         if j != axis:
             coupling[j] = float(theta[col])
-    sim = offset + X[:, 1:] @ theta[1:]
-    fit = 100.0 * (1.0 - np.linalg.norm(y[ok] - sim) / max(np.linalg.norm(y[ok] - y[ok].mean()), 1e-300))
+    # the model is simulated from the command (not predicted one step ahead): the fit of its output
+    fit = 100.0 * (1.0 - math.sqrt(rss) / max(math.sqrt(float(yc @ yc)), 1e-300))
     if check and not (abs(g) > 0 and gain_se <= MAX_GAIN_SE * abs(g)):
         raise ExcitationError(
             name, f"axis {name} is not excited enough to identify the {path}: gain {g:.4g} +- {gain_se:.2g} "
@@ -665,14 +735,16 @@ def identify(data: LoopData, axes: tuple[str, ...] = AXES, check: bool = True) -
     plant, fb = {}, {}
     use_h = data.h is not None and np.isfinite(data.h).any()
     start = int(np.argmax(np.isfinite(data.c).all(axis=1)))
-    excited = tuple(bool(np.ptp(_fill(data.c[start:, j])) >= MIN_SNR * robust_noise(data.m[start:, j]))
-                    for j in range(6))
+    c = np.stack([_fill(data.c[start:, j]) for j in range(6)], axis=1)  # once, for every axis and path
+    m = data.m[start:]
+    h = data.h[start:] if use_h else None
+    excited = tuple(bool(np.ptp(c[:, j]) >= MIN_SNR * robust_noise(m[:, j])) for j in range(6))
     for name in axes:
         if name not in AXES:
             raise ConfigError(f"unknown axis {name!r} (axes are {', '.join(AXES)})")
         i = AXES.index(name)
-        plant[name] = identify_axis(data.c, data.m, data.ts, i, "plant", check=check, couple_from=excited)
-        fb[name] = (identify_axis(data.c, data.h, data.ts, i, "feedback", check=check, couple_from=excited) if use_h
+        plant[name] = identify_axis(c, m, data.ts, i, "plant", check=check, couple_from=excited)
+        fb[name] = (identify_axis(c, h, data.ts, i, "feedback", check=check, couple_from=excited) if use_h
                     else dataclasses.replace(plant[name], path="feedback"))
     return Identification(plant=plant, feedback=fb, ts=data.ts, source=data.source,
                           feedback_signal="estimate" if use_h else "mocap")

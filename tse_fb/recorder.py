@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import signal
 import sys
 import threading
@@ -169,18 +170,17 @@ def _scan_block(buf, n, pos, msgs, others):
 @numba.njit(cache=True)
 def _gather_json_array(buf, msgs, rows, out):
     """Payloads ``msgs[rows]`` joined as one JSON array ``[p0,p1,...]`` into ``out``; returns its length."""
-    k = 0
-    out[k] = 91  # '['
-    k += 1
+    k = 1
+    out[0] = 91  # '['
     for j in range(rows.shape[0]):
         r = rows[j]
         if j > 0:
             out[k] = 44  # ','
             k += 1
-        off = msgs[r, _M_OFF]
-        for i in range(msgs[r, _M_LEN]):
-            out[k + i] = buf[off + i]
-        k += msgs[r, _M_LEN]
+        off = msgs[r, 3]
+        n = msgs[r, 4]
+        out[k:k + n] = buf[off:off + n]
+        k += n
     out[k] = 93  # ']'
     return k + 1
 
@@ -200,7 +200,21 @@ class _ChunkedLog(Exception):
 class _Block:
     buf: np.ndarray      # uint8, the block's bytes
     msgs: np.ndarray     # (n, 5) int64 scanned messages (columns _M_*)
-    topics: np.ndarray   # (n,) object: topic of each message (None: channel unknown)
+    channels: dict       # channel id -> topic, as known at this block
+
+    @property
+    def topics(self) -> np.ndarray:
+        """(n,) object: the topic of each message (None: channel unknown)."""
+        ids = self.msgs[:, _M_CH]
+        lookup = np.unique(ids)
+        names = np.array([self.channels.get(int(c)) for c in lookup], dtype=object)
+        return names[np.searchsorted(lookup, ids)]
+
+    def first_topic(self) -> str | None:
+        for cid in np.unique(self.msgs[:, _M_CH]):
+            if int(cid) in self.channels:
+                return self.channels[int(cid)]
+        return None
 
 
 def _scan_blocks(path: str | Path) -> Iterator[_Block]:
@@ -233,10 +247,7 @@ def _scan_blocks(path: str | Path) -> Iterator[_Block]:
                     elif op == _OP_CHUNK:
                         raise _ChunkedLog
                 if nm:
-                    ids = msgs[:nm, _M_CH]
-                    topics = np.array([channels.get(int(c)) for c in np.unique(ids)], dtype=object)
-                    lookup = np.unique(ids)
-                    yield _Block(buf, msgs[:nm], topics[np.searchsorted(lookup, ids)])
+                    yield _Block(buf, msgs[:nm], channels)
                 pos = end
             if state == 1 or eof:
                 return
@@ -292,6 +303,15 @@ def _guess_prefix(topic: str) -> str | None:
     return None
 
 
+def _prefix_of(block: _Block) -> str | None:
+    """The robot prefix of the first message in a block whose topic ends in a known key suffix."""
+    for cid in block.msgs[:, _M_CH]:
+        topic = block.channels.get(int(cid))
+        if topic is not None and _guess_prefix(topic):
+            return _guess_prefix(topic)
+    return None
+
+
 def read_log(path: str | Path, prefix: str | None = None) -> dict[str, list[Message]]:
     """A log's messages decoded by type: {'mocap/markers': [MarkerFrame, ...], ...}.
 
@@ -316,82 +336,519 @@ def read_log(path: str | Path, prefix: str | None = None) -> dict[str, list[Mess
 
 @dataclasses.dataclass
 class TopicData:
-    """The messages of one topic decoded into a lean type, with the log's times (ns)."""
+    """The messages of one topic decoded into a lean type, with the log's times (ns).
+
+    ``items``: the decoded messages, or empty when the topic had a converter;
+    then ``columns`` holds the converter's arrays concatenated over the log.
+    """
 
     items: list
     log_time_ns: np.ndarray      # (n,) int64, when the recorder received each message
     publish_time_ns: np.ndarray  # (n,) int64
+    columns: dict = dataclasses.field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.log_time_ns)
 
 
-def read_topics(path: str | Path, types: dict[str, type], prefix: str | None = None) -> dict[str, TopicData]:
+def read_topics(path: str | Path, types: dict[str, type], prefix: str | None = None,
+                convert: dict | None = None) -> dict[str, TopicData]:
     """Only the topics ``types`` names (key suffix -> msgspec Struct type), decoded in bulk.
 
     The fast way to read a long log: a type may declare only the fields a caller
     needs (msgspec skips the rest), and each block's payloads of a topic are
-    decoded as one JSON array. A message that does not decode is skipped (as in
-    :func:`read_log`). ``prefix`` defaults to the first topic's robot prefix.
+    decoded as one JSON array. ``convert`` (suffix -> function of a list of
+    decoded messages returning a dict of arrays) turns each block's messages
+    into arrays at once, so that an hour of messages never lives as Python
+    objects. A message that does not decode is skipped (as in :func:`read_log`).
+    ``prefix`` defaults to the first topic's robot prefix.
     """
+    convert = convert or {}
     decoders = {s: msgspec.json.Decoder(list[t]) for s, t in types.items()}
     singles = {s: msgspec.json.Decoder(t) for s, t in types.items()}
     parts: dict[str, list] = {s: [] for s in types}
+    cols: dict[str, list] = {s: [] for s in types}
     times: dict[str, list] = {s: [] for s in types}
     scratch = np.empty(_BLOCK_BYTES + 2 * (_BLOCK_BYTES // 31 + 2), np.uint8)
 
     def add(suffix, items, log_t, pub_t):
-        parts[suffix].extend(items)
+        if not len(items):
+            return
+        if suffix in convert:
+            cols[suffix].append(convert[suffix](items))
+        else:
+            parts[suffix].extend(items)
         times[suffix].append(np.stack([log_t, pub_t], axis=1))
 
+    gc_was = gc.isenabled()
+    gc.disable()  # millions of short-lived message objects: the cyclic collector would rescan them all
     try:
-        blocks = _scan_blocks(path)
-        for block in blocks:
-            if prefix is None:
-                first = next((t for t in block.topics if t is not None and _guess_prefix(t)), None)
-                if first is None:
+        try:
+            for block in _scan_blocks(path):
+                if prefix is None:
+                    prefix = _prefix_of(block)
+                    if prefix is None:
+                        continue
+                keys = Keys(prefix)
+                ids = block.msgs[:, _M_CH]
+                for suffix in types:
+                    want = [cid for cid, topic in block.channels.items() if topic == keys(suffix)]
+                    if not want:
+                        continue
+                    rows = np.flatnonzero(ids == want[0]) if len(want) == 1 else np.flatnonzero(np.isin(ids, want))
+                    if not len(rows):
+                        continue
+                    need = int(block.msgs[rows, _M_LEN].sum()) + len(rows) + 2
+                    if need > len(scratch):
+                        scratch = np.empty(need, np.uint8)
+                    n = _gather_json_array(block.buf, block.msgs, rows, scratch)
+                    try:
+                        items = decoders[suffix].decode(memoryview(scratch)[:n])
+                        keep = rows
+                    except (msgspec.ValidationError, msgspec.DecodeError):
+                        items, kept = [], []
+                        for r in rows:
+                            off, ln = block.msgs[r, _M_OFF], block.msgs[r, _M_LEN]
+                            try:
+                                items.append(singles[suffix].decode(block.buf[off:off + ln].tobytes()))
+                                kept.append(r)
+                            except (msgspec.ValidationError, msgspec.DecodeError):
+                                continue
+                        keep = np.asarray(kept, np.int64)
+                    add(suffix, items, block.msgs[keep, _M_LOG], block.msgs[keep, _M_PUB])
+        except _ChunkedLog:
+            for s in types:
+                parts[s], cols[s], times[s] = [], [], []
+            pending: dict[str, list] = {s: [] for s in types}
+            for rec in iter_log(path):
+                if prefix is None:
+                    prefix = _guess_prefix(rec.topic)
+                    if prefix is None:
+                        continue
+                suffix = Keys(prefix).suffix(rec.topic)
+                if suffix not in types:
                     continue
-                prefix = _guess_prefix(first)
-            keys = Keys(prefix)
-            for suffix in types:
-                rows = np.flatnonzero(block.topics == keys(suffix))
-                if not len(rows):
-                    continue
-                need = int(block.msgs[rows, _M_LEN].sum()) + len(rows) + 2
-                if need > len(scratch):
-                    scratch = np.empty(need, np.uint8)
-                n = _gather_json_array(block.buf, block.msgs, rows, scratch)
                 try:
-                    items = decoders[suffix].decode(memoryview(scratch)[:n])
-                    keep = rows
+                    pending[suffix].append((singles[suffix].decode(rec.data), rec.log_time_ns, rec.publish_time_ns))
                 except (msgspec.ValidationError, msgspec.DecodeError):
-                    items, kept = [], []
-                    for r in rows:
-                        off, ln = block.msgs[r, _M_OFF], block.msgs[r, _M_LEN]
-                        try:
-                            items.append(singles[suffix].decode(block.buf[off:off + ln].tobytes()))
-                            kept.append(r)
-                        except (msgspec.ValidationError, msgspec.DecodeError):
-                            continue
-                    keep = np.asarray(kept, np.int64)
-                add(suffix, items, block.msgs[keep, _M_LOG], block.msgs[keep, _M_PUB])
+                    continue
+            for s, got in pending.items():
+                if got:
+                    add(s, [g[0] for g in got], np.array([g[1] for g in got]), np.array([g[2] for g in got]))
+    finally:
+        if gc_was:
+            gc.enable()
+    out = {}
+    for s in types:
+        t = np.concatenate(times[s]) if times[s] else np.empty((0, 2), np.int64)
+        columns = {}
+        if cols[s]:
+            columns = {k: np.concatenate([c[k] for c in cols[s]]) for k in cols[s][0]}
+        out[s] = TopicData(parts[s], t[:, 0], t[:, 1], columns)
+    return out
+
+
+# --- columns: numeric fields straight from the JSON bytes --------------------------
+# For the long logs the tuner reads: chosen top-level fields of each message are
+# parsed in compiled code from the block buffer into arrays, with no Python
+# object per message. A message the fast parser cannot read (a field missing,
+# a value of another shape, a number it does not handle) is decoded with
+# msgspec instead, and skipped if that fails too.
+
+_POW10 = np.array([10.0 ** k for k in range(23)])
+_WS = (32, 9, 10, 13)
+KINDS = {"float": 0, "int": 1, "bool": 2, "text": 3}
+
+
+@dataclasses.dataclass(frozen=True)
+class Field:
+    """A top-level JSON field to read into a column.
+
+    ``kind``: "float", "int", "bool" or "text" (the first 8 bytes of a string,
+    packed little-endian into an int64: compare with :func:`text_code`);
+    ``count``: how many values (a nested array is read flat, in order);
+    ``last``: keep only the value of the newest message read (saves memory
+    for settings repeated in every message).
+    """
+
+    name: str
+    kind: str = "float"
+    count: int = 1
+    last: bool = False  # keep only the newest value (a setting, not a signal): an array of one row
+
+
+def text_code(text: str) -> int:
+    """The int64 a "text" column holds for ``text`` (its first 8 UTF-8 bytes)."""
+    return int.from_bytes(text.encode()[:8].ljust(8, b"\0"), "little", signed=True)
+
+
+@numba.njit(cache=True)
+def _is_ws(c):
+    return c == 32 or c == 9 or c == 10 or c == 13
+
+
+@numba.njit(cache=True)
+def _find_key(buf, pos, end, key):
+    """Index just after ``"key" :`` (and spaces) in buf[pos:end], or -1."""
+    k = key.shape[0]
+    i = pos
+    while i + k < end:
+        if buf[i] == 34:  # '"'
+            match = True
+            for j in range(k):
+                if buf[i + 1 + j] != key[j]:
+                    match = False
+                    break
+            if match and buf[i + 1 + k] == 34:
+                p = i + k + 2
+                while p < end and _is_ws(buf[p]):
+                    p += 1
+                if p < end and buf[p] == 58:  # ':'
+                    p += 1
+                    while p < end and _is_ws(buf[p]):
+                        p += 1
+                    return p
+        i += 1
+    return -1
+
+
+@numba.njit(cache=True)
+def _parse_scalar(buf, p, end, kind):
+    """(float value, int value, next index, ok) of a number or true/false at p."""
+    if p >= end:
+        return 0.0, 0, p, False
+    c = buf[p]
+    if c == 116 and p + 4 <= end:  # true
+        return 1.0, 1, p + 4, kind == 2
+    if c == 102 and p + 5 <= end:  # false
+        return 0.0, 0, p + 5, kind == 2
+    neg = False
+    if c == 45:
+        neg = True
+        p += 1
+    mant = np.int64(0)
+    digits = 0
+    exp10 = 0
+    any_digit = False
+    while p < end and 48 <= buf[p] <= 57:
+        any_digit = True
+        d = buf[p] - 48
+        if mant < 922337203685477580 or (mant == 922337203685477580 and d <= 7):  # fits int64
+            mant = mant * 10 + d
+            if mant > 0:
+                digits += 1
+        else:
+            exp10 += 1
+        p += 1
+    is_int = True
+    if p < end and buf[p] == 46:  # '.'
+        is_int = False
+        p += 1
+        while p < end and 48 <= buf[p] <= 57:
+            any_digit = True
+            if mant < 92233720368547758:  # room for one more digit
+                mant = mant * 10 + (buf[p] - 48)
+                exp10 -= 1
+                if mant > 0:
+                    digits += 1
+            p += 1
+    if p < end and (buf[p] == 101 or buf[p] == 69):  # e E
+        is_int = False
+        p += 1
+        eneg = False
+        if p < end and (buf[p] == 45 or buf[p] == 43):
+            eneg = buf[p] == 45
+            p += 1
+        e = 0
+        edig = False
+        while p < end and 48 <= buf[p] <= 57:
+            e = e * 10 + (buf[p] - 48)
+            edig = True
+            p += 1
+        if not edig:
+            return 0.0, 0, p, False
+        exp10 += -e if eneg else e
+    if not any_digit or kind == 2:
+        return 0.0, 0, p, False
+    if kind == 1:
+        if not is_int or exp10 != 0:
+            return 0.0, 0, p, False
+        return float(mant), -mant if neg else mant, p, True
+    v = float(mant)
+    if exp10 > 0:
+        v = v * _POW10[exp10] if exp10 <= 22 else v * 10.0 ** exp10
+    elif exp10 < 0:
+        v = v / _POW10[-exp10] if exp10 >= -22 else v / 10.0 ** (-exp10)
+    return (-v if neg else v), 0, p, True
+
+
+@numba.njit(cache=True)
+def _parse_values(buf, p, end, kind, count, out_f, out_i, row, col):
+    """Read ``count`` scalars (flat, any nesting) into out_f/out_i[row, col:]; returns the next index or -1."""
+    depth = 0
+    got = 0
+    while got < count:
+        while p < end and (_is_ws(buf[p]) or buf[p] == 44):
+            p += 1
+        if p >= end:
+            return -1
+        c = buf[p]
+        if c == 91:
+            depth += 1
+            p += 1
+            continue
+        if c == 93:
+            depth -= 1
+            if depth <= 0:
+                return -1  # the array ended before count values
+            p += 1
+            continue
+        fv, iv, p, ok = _parse_scalar(buf, p, end, kind)
+        if not ok:
+            return -1
+        if kind == 0:
+            out_f[row, col + got] = fv
+        else:
+            out_i[row, col + got] = iv
+        got += 1
+        if depth == 0 and got < count:
+            return -1
+    while depth > 0:  # close the arrays; anything else means more values than count
+        while p < end and _is_ws(buf[p]):
+            p += 1
+        if p >= end or buf[p] != 93:
+            return -1
+        depth -= 1
+        p += 1
+    while p < end and _is_ws(buf[p]):
+        p += 1
+    if p >= end or not (buf[p] == 44 or buf[p] == 125):
+        return -1
+    return p
+
+
+@numba.njit(cache=True)
+def _parse_text(buf, p, end, out_i, row, col):
+    if p >= end or buf[p] != 34:
+        return -1
+    p += 1
+    v = np.int64(0)
+    n = 0
+    while p < end and buf[p] != 34:
+        if buf[p] == 92:  # an escape: not a plain code
+            return -1
+        if n < 8:
+            v |= np.int64(buf[p]) << (8 * n)
+            n += 1
+        p += 1
+    if p >= end:
+        return -1
+    out_i[row, col] = v
+    return p + 1
+
+
+@numba.njit(parallel=True, cache=True)
+def _extract(buf, offs, lens, keys, key_off, kinds, counts, cols, out_f, out_i, ok, row0):
+    """Fields of payload buf[offs[j]:offs[j]+lens[j]] into row row0 + j of out_f/out_i; ok[row] = all parsed."""
+    nf = kinds.shape[0]
+    for jj in numba.prange(offs.shape[0]):
+        j = row0 + jj
+        start = offs[jj]
+        end = start + lens[jj]
+        pos = start
+        good = True
+        for f in range(nf):
+            key = keys[key_off[f]:key_off[f + 1]]
+            p = _find_key(buf, pos, end, key)
+            if p < 0:
+                p = _find_key(buf, start, end, key)  # fields out of the usual order
+            if p < 0:
+                good = False
+                break
+            if kinds[f] == 3:
+                p = _parse_text(buf, p, end, out_i, j, cols[f])
+            else:
+                p = _parse_values(buf, p, end, kinds[f], counts[f], out_f, out_i, j, cols[f])
+            if p < 0:
+                good = False
+                break
+            pos = p
+        ok[j] = good
+
+
+class _Table:
+    """The rows of one topic: float and int matrices that grow (capacity doubling) as blocks are parsed."""
+
+    def __init__(self, nf: int, ni: int):
+        self.f = np.empty((4096, nf))
+        self.i = np.zeros((4096, ni), np.int64)
+        self.ok = np.zeros(4096, np.bool_)
+        self.t = np.empty((4096, 2), np.int64)
+        self.n = 0
+
+    def reserve(self, k: int) -> int:
+        """Room for k more rows; returns the first of them."""
+        if self.n + k > len(self.ok):
+            cap = max(2 * len(self.ok), self.n + k)
+            for name in ("f", "i", "ok", "t"):
+                old = getattr(self, name)
+                new = np.zeros((cap,) + old.shape[1:], old.dtype)
+                new[:self.n] = old[:self.n]
+                setattr(self, name, new)
+        row = self.n
+        self.n += k
+        return row
+
+
+@dataclasses.dataclass
+class Columns:
+    """Columns of one topic: ``data[name]`` (n,) or (n, count), and the log's times (ns)."""
+
+    data: dict
+    log_time_ns: np.ndarray
+    publish_time_ns: np.ndarray
+    fallback: int = 0  # messages read by msgspec after the fast parser gave up on them
+
+    def __len__(self) -> int:
+        return len(self.log_time_ns)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.data[name]
+
+
+def _flatten(v) -> list:
+    if isinstance(v, (list, tuple)):
+        return [x for item in v for x in _flatten(item)]
+    return [v]
+
+
+def _fallback(payload: bytes, fields: tuple[Field, ...]):
+    """One message's fields through msgspec (generic JSON), or None if it does not have them."""
+    try:
+        obj = msgspec.json.decode(payload)
+    except msgspec.DecodeError:
+        return None
+    if not isinstance(obj, dict):
+        return None
+    out = []
+    for f in fields:
+        v = obj.get(f.name)
+        if f.kind == "text":
+            if not isinstance(v, str):
+                return None
+            out.append([text_code(v)])
+            continue
+        flat = _flatten(v)
+        if len(flat) != f.count:
+            return None
+        if f.kind == "bool" and not all(isinstance(x, bool) for x in flat):
+            return None
+        if f.kind == "int" and not all(isinstance(x, int) and not isinstance(x, bool) for x in flat):
+            return None
+        if f.kind == "float" and not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in flat):
+            return None
+        out.append(flat)
+    return out
+
+
+def read_columns(path: str | Path, specs: dict[str, tuple[Field, ...]], prefix: str | None = None) -> dict[str, Columns]:
+    """Chosen fields of chosen topics (key suffix -> fields) as arrays: the fast reader for long logs.
+
+    Float fields come out as float64, int, bool and text fields as int64
+    (bool as 0/1; text as :func:`text_code`). A field of ``count`` 1 is an
+    (n,) column, else (n, count). Messages that lack a field or do not parse
+    are skipped, as :func:`read_log` skips undecodable ones.
+    """
+    plan = {}
+    for suffix, fields in specs.items():
+        cls = MESSAGE_TYPES.get(suffix)
+        if cls is not None:  # parse in the order the encoder writes the fields: one pass over each payload
+            order = {name: i for i, name in enumerate(cls.__struct_fields__)}
+            fields = tuple(sorted(fields, key=lambda f: order.get(f.name, len(order))))
+        kinds = np.array([KINDS[f.kind] for f in fields], np.int64)
+        counts = np.array([1 if f.kind == "text" else f.count for f in fields], np.int64)
+        keys = [f.name.encode() for f in fields]
+        key_off = np.cumsum([0] + [len(k) for k in keys]).astype(np.int64)
+        key_buf = np.frombuffer(b"".join(keys), np.uint8).copy()
+        is_f = kinds == 0
+        cols = np.zeros(len(fields), np.int64)
+        cols[is_f] = np.cumsum(np.r_[0, counts[is_f]])[:-1]
+        cols[~is_f] = np.cumsum(np.r_[0, counts[~is_f]])[:-1]
+        plan[suffix] = (fields, key_buf, key_off, kinds, counts, cols, int(counts[is_f].sum()), int(counts[~is_f].sum()))
+    def fresh():
+        return {suffix: _Table(nf, ni) for suffix, (_, _, _, _, _, _, nf, ni) in plan.items()}
+
+    tables = fresh()
+    fallbacks = {s: 0 for s in specs}
+
+    def run(suffix, buf, offs, lens, log_t, pub_t):
+        fields, key_buf, key_off, kinds, counts, cols, nf, ni = plan[suffix]
+        tab = tables[suffix]
+        row = tab.reserve(len(offs))
+        _extract(buf, offs, lens, key_buf, key_off, kinds, counts, cols, tab.f, tab.i, tab.ok, row)
+        tab.t[row:row + len(offs), 0] = log_t
+        tab.t[row:row + len(offs), 1] = pub_t
+        for j in np.flatnonzero(~tab.ok[row:row + len(offs)]):
+            vals = _fallback(buf[offs[j]:offs[j] + lens[j]].tobytes(), fields)
+            if vals is None:
+                continue
+            for f, v, col in zip(fields, vals, cols):
+                if f.kind == "float":
+                    tab.f[row + j, col:col + len(v)] = v
+                else:
+                    tab.i[row + j, col:col + len(v)] = [int(x) for x in v]
+            tab.ok[row + j] = True
+            fallbacks[suffix] += 1
+
+    try:
+        for block in _scan_blocks(path):
+            if prefix is None:
+                prefix = _prefix_of(block)
+                if prefix is None:
+                    continue
+            keys = Keys(prefix)
+            ids = block.msgs[:, _M_CH]
+            for suffix in specs:
+                want = [cid for cid, topic in block.channels.items() if topic == keys(suffix)]
+                if not want:
+                    continue
+                rows = np.flatnonzero(ids == want[0]) if len(want) == 1 else np.flatnonzero(np.isin(ids, want))
+                if len(rows):
+                    sel = block.msgs[rows]
+                    run(suffix, block.buf, sel[:, _M_OFF], sel[:, _M_LEN], sel[:, _M_LOG], sel[:, _M_PUB])
     except _ChunkedLog:
-        for s in types:
-            parts[s], times[s] = [], []
+        tables = fresh()
+        fallbacks = {s: 0 for s in specs}
         for rec in iter_log(path):
             if prefix is None:
                 prefix = _guess_prefix(rec.topic)
                 if prefix is None:
                     continue
             suffix = Keys(prefix).suffix(rec.topic)
-            if suffix not in types:
-                continue
-            try:
-                item = singles[suffix].decode(rec.data)
-            except (msgspec.ValidationError, msgspec.DecodeError):
-                continue
-            add(suffix, [item], np.array([rec.log_time_ns]), np.array([rec.publish_time_ns]))
+            if suffix in specs:
+                buf = np.frombuffer(rec.data, np.uint8)
+                run(suffix, buf, np.array([0]), np.array([len(buf)]), np.array([rec.log_time_ns]),
+                    np.array([rec.publish_time_ns]))
     out = {}
-    for s in types:
-        t = np.concatenate(times[s]) if times[s] else np.empty((0, 2), np.int64)
-        out[s] = TopicData(parts[s], t[:, 0], t[:, 1])
+    for suffix in specs:
+        fields, _, _, kinds, counts, cols, nf, ni = plan[suffix]
+        tab = tables.pop(suffix)
+        ok = tab.ok[:tab.n]
+        rows = slice(0, tab.n) if ok.all() else np.flatnonzero(ok)
+        data = {}
+        for f, kind, cnt, col in zip(fields, kinds, counts, cols):
+            src = tab.f if kind == 0 else tab.i
+            if f.last:
+                last = np.flatnonzero(ok)[-1:]
+                v = src[last, col:col + cnt].copy()
+            else:
+                v = np.ascontiguousarray(src[rows, col:col + cnt])
+            if kind == 2:
+                v = v.astype(bool)
+            data[f.name] = v[:, 0] if f.count == 1 or f.kind == "text" else v
+        t = tab.t[rows]
+        del tab
+        out[suffix] = Columns(data, t[:, 0].copy(), t[:, 1].copy(), fallbacks[suffix])
     return out
 
 

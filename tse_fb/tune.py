@@ -55,8 +55,7 @@ BETAS = (0.0, 0.02, 0.05, 0.08, 0.12, 0.16, 0.2, 0.25)
 # --- transfer functions ------------------------------------------------------------
 
 def _poly(m: AxisModel) -> tuple[np.ndarray, np.ndarray]:
-    t = m.tf()
-    return np.asarray(t.num[0][0], float), np.asarray(t.den[0][0], float)
+    return m.poly()
 
 
 def controller_poly(kp: float, ki: float, ts: float) -> tuple[np.ndarray, np.ndarray]:
@@ -329,35 +328,40 @@ def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed:
     duration = max(1.5, 3 * abs(jog) / speed)
     w = frequency_grid(fb.ts, 1500)
     best = None
+    why = f"no gain reaches a {pm_target:g} deg phase margin"
     for beta in BETAS:
         kp = _kp_for_margin(fb, beta, pm_target, w)
         if kp <= 0:
             continue
         limit = "phase margin"
-        for _ in range(80):  # back off for noise, overshoot and gain margin
+        found = False
+        while kp > 1e-3:  # back off for noise, overshoot and gain margin
             ki = beta * kp * kp
-            if not stable(fb, kp, ki):
-                kp *= 0.95
-                continue
-            t, y = jog_response(plant, fb, kp, ki, jog, speed, duration, fast=True)
-            over, settle = _jog_metrics(t, y, jog, tol)
-            if noise_jitter(plant, fb, kp, ki) > JITTER_FRACTION * tol:
-                limit = "noise"
-            elif over > 0.8 * max_overshoot:
-                limit = "overshoot"
-            elif _fast_margins(fb, kp, ki, w)[1] < min_gain_margin:
-                limit = "gain margin"
-            else:
-                break
+            if stable(fb, kp, ki):
+                t, y = jog_response(plant, fb, kp, ki, jog, speed, duration, fast=True)
+                over, settle = _jog_metrics(t, y, jog, tol)
+                jitter = noise_jitter(plant, fb, kp, ki)
+                if jitter > JITTER_FRACTION * tol:
+                    limit = "noise"
+                    why = (f"the feedback noise {fb.noise_std:.3g} moves the plate by {jitter:.3g} (std) even at "
+                           f"Kp {kp:.3g}, more than {JITTER_FRACTION:g} of the tolerance {tol:.3g}")
+                elif over > 0.8 * max_overshoot:
+                    limit = "overshoot"
+                    why = f"the jog overshoots {over:.1f} % > {0.8 * max_overshoot:g} % even at Kp {kp:.3g}"
+                elif _fast_margins(fb, kp, ki, w)[1] < min_gain_margin:
+                    limit = "gain margin"
+                else:
+                    found = True
+                    break
             kp *= 0.95
-        else:
+        if not found:
             continue
         key = (settle if settle is not None else math.inf, -kp)
         if best is None or key < best[0]:
             best = (key, kp, ki, limit)
     if best is None:
-        raise ConfigError(f"axis {plant.axis}: no gains reach a {pm_target:g} deg phase margin on the identified loop "
-                          f"(delay {fb.delay_frames} frames, gain {fb.gain:.3g})")
+        raise ConfigError(f"axis {plant.axis}: no gains for the identified loop (gain {fb.gain:.3g}, delay "
+                          f"{fb.delay_frames} frames): {why}")
     _, kp, ki, limit = best
     tuned = predict(plant, fb, kp, ki, jog, speed, tol, duration)
     logged_p = predict(plant, fb, logged[0], logged[1], jog, speed, tol, duration) if logged else None
