@@ -61,6 +61,7 @@ def main() -> int:
     # warm the numba caches (first compile) outside the timing, as a user's second run would be
     subprocess.run([sys.executable, "-c", "import tse_fb.recorder, tse_fb.kinematics, tse_fb.simlog"], env=env,
                    check=True)
+    load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "tse_fb", "tune", str(log), "--out", str(out), "--axes", args.axes],
                           env=env, capture_output=True, text=True)
@@ -70,11 +71,14 @@ def main() -> int:
     if proc.returncode != 0:
         print(proc.stderr, file=sys.stderr)
         return proc.returncode
+    import json
+    timings = json.loads((out / "tune.json").read_text()).get("timings_s", {})
+    print("stages (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()))
     size = log.stat().st_size
     frames = int(round(args.minutes * 60 * args.rate))
     print(f"log: {size / 2**30:.2f} GiB, ~{frames} mocap frames, {args.minutes:g} min at {args.rate:g} Hz")
     print(f"tse-fb tune: {wall:.1f} s wall (target < 30 s), peak RSS {peak_mib:.0f} MiB (target < 2048 MiB), "
-          f"on {os.cpu_count()} cores")
+          f"on {os.cpu_count()} cores, load average before/after {load0:.2f}/{os.getloadavg()[0]:.2f}")
     ok = wall < 30 and peak_mib < 2048
     print("PASS" if ok else "FAIL")
     return 0 if ok else 1

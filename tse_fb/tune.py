@@ -417,12 +417,21 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
          gains_in: str | None = None, axes: tuple[str, ...] = AXES, jog_m: float = 6.35e-3,
          jog_rad: float = math.radians(1.0), plot: bool = True, data: LoopData | None = None) -> dict:
     """Identify, design, and write gains TOML, text report and PNG. Returns the result as a dict."""
+    import time
+    clock = [time.perf_counter()]
+    timings = {}
+
+    def lap(name):
+        clock.append(time.perf_counter())
+        timings[name] = round(clock[-1] - clock[-2], 3)
+
     run = Path(run)
     out = Path(out) if out else (run if run.is_dir() else run.parent) / "tune"
-    out.mkdir(parents=True, exist_ok=True)
     base = _input_gains(run, gains_in)
     data = data if data is not None else load_run(run)
+    lap("read_log")
     ident = identify(data, axes)
+    lap("identify")
     logged = None
     if data.kp is not None and data.mode == "closed-loop":
         logged = (data.kp, data.ki)
@@ -435,6 +444,7 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
             ident.plant[name], ident.feedback[name], phase_margin, speed, jog_rad if rot else jog_m,
             SETTLE_TOL_RAD if rot else SETTLE_TOL_M,
             logged=(float(logged[0][i]), float(logged[1][i])) if logged is not None else (base.kp[i], base.ki[i]))
+    lap("design")
     kp, ki = list(base.kp), list(base.ki)
     for name, d in designs.items():
         i = AXES.index(name)
@@ -443,6 +453,7 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
             f"{data.rate_hz:.0f} Hz" + (f"; others kept from the input gains" if len(axes) < 6 else ""))
     gains = dataclasses.replace(base, kp=tuple(kp), ki=tuple(ki), note=note)
     table = report_table(ident, designs, data)
+    out.mkdir(parents=True, exist_ok=True)
     gains_path = Path(gains_out) if gains_out else out / "gains.toml"
     gains_path.parent.mkdir(parents=True, exist_ok=True)
     gains.to_toml(gains_path, header="".join(f"# {line}\n" for line in table.splitlines()) + "\n")
@@ -452,11 +463,13 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
         "phase_margin_target_deg": phase_margin, "gains_file": str(gains_path),
         "axes": {name: _axis_json(ident, designs[name]) for name in axes},
     }
-    (out / "tune.json").write_text(json.dumps(result, indent=2, default=_json_default))
     if plot:
         from .tune_report import plot_tuning
         plot_tuning(data, ident, designs, out / "tune_report.png")
         result["report_png"] = str(out / "tune_report.png")
+        lap("report")
+    result["timings_s"] = timings
+    (out / "tune.json").write_text(json.dumps(result, indent=2, default=_json_default))
     result["table"] = table
     return result
 

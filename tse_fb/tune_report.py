@@ -51,8 +51,11 @@ def plot_tuning(data: LoopData, ident: Identification, designs: dict[str, AxisDe
     from matplotlib.gridspec import GridSpec
 
     names = list(designs)
-    fig = plt.figure(figsize=(17, 4.2 * len(names)), constrained_layout=True)
-    gs = GridSpec(2 * len(names), 3, figure=fig, width_ratios=[1.1, 1, 1])
+    fig = plt.figure(figsize=(17, 4.2 * len(names)))
+    # fixed margins (a constrained layout of 4 panels x 6 axes costs seconds of text measuring)
+    gs = GridSpec(2 * len(names), 3, figure=fig, width_ratios=[1.1, 1, 1], left=0.05, right=0.985,
+                  top=1 - 0.6 / (4.2 * len(names)), bottom=0.45 / (4.2 * len(names)), wspace=0.22,
+                  hspace=0.55)
     w_lim = [0.05, math.pi / data.ts]
     for row, name in enumerate(names):
         i = AXES.index(name)
@@ -75,6 +78,7 @@ def plot_tuning(data: LoopData, ident: Identification, designs: dict[str, AxisDe
         ax_m.axhline(0, color="k", lw=0.6)
         ax_p.axhline(-180, color="k", lw=0.6)
         ax_m.legend(fontsize=7, loc="lower left")
+        ax_p.set_ylim(max(ax_p.get_ylim()[0], -720), ax_p.get_ylim()[1])
 
         # (2) the plant model on the logged command
         ax = fig.add_subplot(gs[2 * row:2 * row + 2, 1])
@@ -94,7 +98,11 @@ def plot_tuning(data: LoopData, ident: Identification, designs: dict[str, AxisDe
         ax = fig.add_subplot(gs[2 * row:2 * row + 2, 2])
         speed_jog = d.jog
         tm, segs, src = measured_jogs(data, i)
-        if segs:
+        if segs:  # the most common jog size only: a longer jog ramps longer
+            sizes = np.round(np.abs([j for j, _ in segs]), 6)
+            vals, counts = np.unique(sizes, return_counts=True)
+            common = vals[np.argmax(counts)]
+            segs = [(j, y) for j, y in segs if abs(abs(j) - common) <= 0.05 * common]
             norm = np.array([s / j for j, s in segs])
             for s in norm[:12]:
                 ax.plot(tm, s, color="C0", lw=0.4, alpha=0.35)
