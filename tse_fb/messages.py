@@ -119,6 +119,9 @@ class PoseEstimate(Message, frozen=True):
     frames_fused: int = 0
     frames_rejected: int = 0
     source_stamp_ns: int = 0
+    reason: str = ""  # why the status is not "ok" (empty when it is)
+    nis_dof: int = 0  # dimension of the last fused innovation (3, 6 or 9 marker coordinates)
+    markers_rejected: int = 0  # single markers left out of otherwise fused frames by the gate
 
 
 class ControlStatus(Message, frozen=True):

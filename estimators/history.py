@@ -1,0 +1,117 @@
+"""A ring buffer of stamped encoder states, read back at any past instant.
+
+Mocap frames arrive tens of milliseconds after their capture; the filter needs
+the slide positions q of that past instant. :class:`EncoderHistory` keeps the
+last ``capacity`` drive states with their host-clock stamps, interpolates q
+linearly between the two samples that bracket a query time, and also keeps the
+cumulative slide path ``sum |dq|`` (m), which drives the motion part of the
+process noise (see :mod:`estimators.models`).
+
+Storage is a doubled array: sample k is written at ``k % N`` and ``k % N + N``,
+so the newest ``n`` samples are always one contiguous, time-sorted slice and a
+lookup is one ``searchsorted`` with no copies.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+class HistoryError(ValueError):
+    """A query time the history cannot answer (before the oldest or too far after the newest sample)."""
+
+
+class EncoderHistory:
+    """The last ``capacity`` encoder states (q in m, stamps in ns, host clock).
+
+    Parameters
+    ----------
+    capacity : int
+        Number of samples kept (at 1 kHz drive state, 4096 is about 4 s).
+    max_extrapolation_ns : int
+        How far past the newest sample :meth:`at` extrapolates (linearly from
+        the last two samples) before it refuses.
+    """
+
+    def __init__(self, capacity: int, max_extrapolation_ns: int):
+        if capacity < 2:
+            raise ValueError(f"history capacity must be >= 2, got {capacity}")
+        self.capacity = int(capacity)
+        self.max_extrapolation_ns = int(max_extrapolation_ns)
+        self._stamps = np.zeros(2 * self.capacity, np.int64)
+        self._q = np.zeros((2 * self.capacity, 6))
+        self._path = np.zeros(2 * self.capacity)
+        self.count = 0  # samples ever appended (the newest is number count - 1)
+
+    def __len__(self) -> int:
+        return min(self.count, self.capacity)
+
+    @property
+    def newest_stamp_ns(self) -> int:
+        return int(self._stamps[self._end - 1]) if self.count else -1
+
+    @property
+    def oldest_stamp_ns(self) -> int:
+        return int(self._stamps[self._end - len(self)]) if self.count else -1
+
+    @property
+    def _end(self) -> int:
+        # One past the newest sample in the upper copy.
+        return (self.count - 1) % self.capacity + self.capacity + 1 if self.count else self.capacity
+
+    def newest(self) -> tuple[np.ndarray, int, float]:
+        """(q (6,) m, stamp ns, cumulative slide path m) of the newest sample. A view: do not modify."""
+        i = self._end - 1
+        return self._q[i], int(self._stamps[i]), float(self._path[i])
+
+    def append(self, q_m: np.ndarray, stamp_ns: int) -> None:
+        """Add a sample; the caller has checked that q is finite and the stamp is newer."""
+        if self.count:
+            i = self._end - 1
+            dq = q_m - self._q[i]
+            path = self._path[i] + math.sqrt(float(dq @ dq))
+        else:
+            path = 0.0
+        k = self.count % self.capacity
+        for j in (k, k + self.capacity):
+            self._stamps[j] = stamp_ns
+            self._q[j] = q_m
+            self._path[j] = path
+        self.count += 1
+
+    def at(self, stamp_ns: int) -> tuple[np.ndarray, float]:
+        """q (6,) m and cumulative slide path (m) at ``stamp_ns``, interpolated.
+
+        Raises
+        ------
+        HistoryError
+            If the history is empty, the time is before the oldest sample, or
+            more than ``max_extrapolation_ns`` after the newest.
+        """
+        n = len(self)
+        if n == 0:
+            raise HistoryError("no encoder state received yet")
+        end = self._end
+        start = end - n
+        t_new = int(self._stamps[end - 1])
+        if stamp_ns >= t_new:
+            late = stamp_ns - t_new
+            if late > self.max_extrapolation_ns:
+                raise HistoryError(f"capture time is {late / 1e6:.1f} ms after the newest encoder state "
+                                   f"(limit {self.max_extrapolation_ns / 1e6:.1f} ms)")
+            if n == 1 or late == 0:
+                return self._q[end - 1].copy(), float(self._path[end - 1])
+            i0 = end - 2  # extrapolate along the last segment
+        else:
+            t_old = int(self._stamps[start])
+            if stamp_ns < t_old:
+                raise HistoryError(f"capture time is {(t_old - stamp_ns) / 1e6:.1f} ms older than the oldest "
+                                   f"encoder state kept ({n} samples)")
+            # stamps[start:end] is sorted; i0 is the last sample at or before stamp_ns.
+            i0 = start + int(np.searchsorted(self._stamps[start:end], stamp_ns, side="right")) - 1
+        t0 = int(self._stamps[i0])
+        w = (stamp_ns - t0) / (int(self._stamps[i0 + 1]) - t0)
+        q = self._q[i0] + w * (self._q[i0 + 1] - self._q[i0])
+        path = self._path[i0] + w * (self._path[i0 + 1] - self._path[i0])
+        return q, float(path)

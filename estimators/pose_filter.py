@@ -1,0 +1,544 @@
+"""The pose filter: an extended Kalman filter fusing mocap markers with the encoder-predicted pose.
+
+What it estimates
+-----------------
+The state is the model error ``delta = p_true - forward(q_encoder)`` (6: x, y,
+z in m; roll, pitch, yaw in rad; base frame), so the pose estimate is
+``forward(q_now) + delta``: the encoders and the nominal kinematics carry the
+fast motion, the markers correct what the model gets wrong (the paper's
+systematic jog error). The process model (a random walk whose noise grows with
+time and with slide travel) and the measurement model (the valid markers'
+coordinates through ``kinematics.markers``) are written out with their noises
+in :mod:`estimators.models`.
+
+Why an extended (not unscented) Kalman filter
+---------------------------------------------
+The process model is linear (identity plus noise), so only the measurement is
+nonlinear, and only through the rotation of a 0.1 m plate: over the filter's
+uncertainty (below 1e-2 rad once running) the second-order term is
+``lt * theta**2 / 2 < 5e-6 m``, a hundredth of the 0.3 mm marker noise. The
+kinematics provide the analytic marker Jacobian, so an EKF update costs one
+``markers`` and one ``markers_jacobian`` evaluation, where a UKF would need 13
+sigma-point evaluations for no gain in accuracy, against a budget of ~300 us
+per frame at 360 Hz. For the first frames, when the prior is wide (1 cm,
+0.05 rad), the update is iterated (Gauss-Newton relinearisation, an iterated
+EKF) while the rotation correction exceeds ``relinearise_above_rad``. The update
+itself is filterpy's ``ExtendedKalmanFilter.update`` (Joseph form).
+
+Late frames
+-----------
+The state is kept at the capture time ``t_c`` of the last frame considered.
+A new frame, captured at ``t_c' > t_c``, is predicted from ``t_c`` to ``t_c'``
+with the process noise of the time and slide path between them (read from the
+encoder history), compared with ``markers(forward(q(t_c')) + delta)`` where
+``q(t_c')`` is interpolated in a ring buffer of drive states, and fused there.
+:meth:`PoseFilter.estimate` then carries the covariance forward to "now" with
+the noise of the time and travel since ``t_c'``, and adds ``delta`` to the
+forward kinematics of the newest encoder state. For a random walk this is the
+exact treatment of a delayed measurement, not an approximation. A frame
+captured before the last one considered is refused (out of order).
+
+Outliers
+--------
+A frame is fused when its normalised innovation squared
+``NIS = nu' S^-1 nu`` is below the chi-square quantile ``gate_probability``
+for its dimension (3, 6 or 9). Otherwise, with two or three valid markers, each
+marker is left out in turn (the sub-blocks of the same ``nu`` and ``S``) and the
+subset with the smallest NIS is fused if it passes its own gate; the marker
+left out is counted in ``markers_rejected``. If no subset passes, the frame is
+rejected (``frames_rejected``). A swapped pair of markers spoils every subset
+that still holds either of them, so such a frame is rejected as a whole. If
+frames keep arriving and all are rejected for ``reset_after_s`` (at least
+``reset_after_frames`` of them), the covariance is reset to its initial value so
+that the filter can reacquire rather than trust a stale estimate for ever.
+
+Health
+------
+``status`` (:meth:`PoseFilter.estimate`) is ``"unhealthy"`` without an encoder
+state, when the newest one is older than ``drive_timeout_s``, before the first
+fused frame, when the last fused frame was captured more than
+``unhealthy_after_s`` ago, or when the position standard deviation exceeds
+``max_position_sigma_m``; ``"coasting"`` (encoders only, covariance growing)
+when the last fused frame is older than ``coast_after_s``; else ``"ok"``. A
+fused frame brings it back to ``"ok"``.
+
+Bad input
+---------
+No method raises on bad data. A non-finite or mis-shaped input, a frame with
+no valid marker, a capture time the encoder history cannot answer, or a
+kinematics failure is refused: the call returns ``False`` (drive state) or a
+:class:`FuseResult` with ``fused=False`` and ``reason``, the refusal is counted
+in ``counters.refusals[category]`` and kept in ``last_refusal``. A marker that
+is flagged invalid may hold anything (NaN included); it is ignored.
+
+Threads: every public method takes a lock, so drive states and frames may come
+from different (zenoh callback) threads.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from scipy.stats import chi2
+
+from tse_fb import kinematics
+from tse_fb.config import field, from_mapping, non_negative, positive
+from tse_fb.messages import DriveState, MarkerFrame, PoseEstimate
+
+from .history import EncoderHistory, HistoryError
+from .models import marker_rows, measure, process_variances
+
+_ROWS_ALL = tuple(marker_rows(v) for v in
+                  [(a, b, c) for a in (False, True) for b in (False, True) for c in (False, True)])
+
+
+def _probability(v) -> str | None:
+    return None if 0.0 < v < 1.0 else "must be strictly between 0 and 1"
+
+
+def _at_least_2(v) -> str | None:
+    return None if v >= 2 else "must be >= 2"
+
+
+def _at_least_1(v) -> str | None:
+    return None if v >= 1 else "must be >= 1"
+
+
+@dataclasses.dataclass(frozen=True)
+class EstimatorConfig:
+    """Noises, gate and health limits of :class:`PoseFilter` (TOML table ``[control.estimator]``)."""
+
+    marker_sigma_m: float = field(
+        0.3e-3, doc="standard deviation of each marker coordinate from mocap, base frame (m)", check=positive)
+    drift_m_per_sqrt_s: float = field(
+        2e-5, doc="random-walk density of the position model error in time (m/sqrt(s))", check=non_negative)
+    drift_rad_per_sqrt_s: float = field(
+        2e-4, doc="random-walk density of the rotation model error in time (rad/sqrt(s))", check=non_negative)
+    motion_m_per_sqrt_m: float = field(
+        1e-2, doc="random-walk density of the position model error per slide travel (m/sqrt(m of sum|dq|))",
+        check=non_negative)
+    motion_rad_per_sqrt_m: float = field(
+        5e-2, doc="random-walk density of the rotation model error per slide travel (rad/sqrt(m))",
+        check=non_negative)
+    initial_sigma_m: float = field(
+        1e-2, doc="prior standard deviation of the position model error before any frame (m)", check=positive)
+    initial_sigma_rad: float = field(
+        5e-2, doc="prior standard deviation of the rotation model error before any frame (rad)", check=positive)
+    gate_probability: float = field(
+        0.999, doc="chi-square probability of the NIS gate; a frame (or subset) above it is rejected",
+        check=_probability)
+    leave_one_out: bool = field(
+        True, doc="when a frame fails the gate, try it without each marker and fuse the best passing subset")
+    coast_after_s: float = field(
+        0.1, doc="status 'coasting' when the last fused frame was captured longer ago than this (s)",
+        check=positive)
+    unhealthy_after_s: float = field(
+        3.0, doc="status 'unhealthy' when the last fused frame was captured longer ago than this (s)",
+        check=positive)
+    max_position_sigma_m: float = field(
+        2e-3, doc="status 'unhealthy' when the largest position standard deviation exceeds this (m)",
+        check=positive)
+    drive_timeout_s: float = field(
+        0.5, doc="status 'unhealthy' when the newest encoder state is older than this (s)", check=positive)
+    history_length: int = field(
+        4096, doc="encoder states kept to look up a frame's capture time (samples)", check=_at_least_2)
+    max_extrapolation_s: float = field(
+        0.05, doc="how far past the newest encoder state a capture time may lie (extrapolated) (s)",
+        check=non_negative)
+    max_iterations: int = field(
+        3, doc="most relinearisations of one update (iterated EKF, for wide priors)", check=_at_least_1)
+    relinearise_above_rad: float = field(
+        1e-2, doc="relinearise the update when its rotation correction exceeds this (rad)", check=positive)
+    reset_after_s: float = field(
+        1.0, doc="reset the covariance to its prior when every frame for this long was rejected (s)",
+        check=positive)
+    reset_after_frames: int = field(
+        10, doc="... and at least this many consecutive frames were rejected", check=_at_least_1)
+
+    def __post_init__(self):
+        if not self.unhealthy_after_s > self.coast_after_s:
+            raise ValueError(f"unhealthy_after_s ({self.unhealthy_after_s}) must be > coast_after_s "
+                             f"({self.coast_after_s})")
+
+    @classmethod
+    def from_mapping(cls, table: dict, where: str = "estimator") -> "EstimatorConfig":
+        """Build from a TOML table, refusing unknown keys and bad values (ConfigError names the field)."""
+        return from_mapping(cls, table, where)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class FuseResult:
+    """What :meth:`PoseFilter.on_markers` did with one frame.
+
+    ``fused``: the state was updated. ``used[i]``: marker i entered the update.
+    ``rejected[i]``: marker i was valid but left out by the gate. ``nis`` and
+    ``dof``: the NIS of the fused subset and its dimension (of the full valid
+    set if the frame was rejected; 0 if refused). ``reason``: empty when all
+    valid markers were fused, else why not.
+    """
+
+    fused: bool
+    used: tuple[bool, bool, bool]
+    rejected: tuple[bool, bool, bool]
+    nis: float
+    dof: int
+    reason: str
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Estimate:
+    """The pose estimate at a given time (:meth:`PoseFilter.estimate`).
+
+    ``pose`` (6,): plate pose, base frame (m, rad); NaN before any encoder
+    state. ``cov_pose`` (6, 6): its covariance (m^2, rad^2). ``status``: "ok",
+    "coasting" or "unhealthy"; ``reason`` says why when not "ok".
+    ``stamp_ns``: the encoder stamp the pose refers to. ``source_stamp_ns``:
+    capture time of the last fused mocap frame (0 if none).
+    """
+
+    pose: np.ndarray
+    cov_pose: np.ndarray
+    status: str
+    reason: str
+    stamp_ns: int
+    source_stamp_ns: int
+
+    def __iter__(self):  # ``pose, cov, status = f.estimate(now)``
+        return iter((self.pose, self.cov_pose, self.status))
+
+
+@dataclasses.dataclass
+class Counters:
+    """What the filter has done since it started (all counts)."""
+
+    drive_states: int = 0
+    frames_received: int = 0
+    frames_fused: int = 0
+    frames_partial: int = 0  # fused with fewer markers than were valid (leave-one-out)
+    frames_rejected: int = 0  # failed the gate as a whole
+    markers_rejected: int = 0  # left out of otherwise fused frames
+    resets: int = 0
+    refusals: dict[str, int] = dataclasses.field(default_factory=dict)  # category -> count
+
+    @property
+    def refused(self) -> int:
+        return sum(self.refusals.values())
+
+
+class PoseFilter:
+    """Extended Kalman filter of the plate pose from encoders, kinematics and mocap markers.
+
+    Parameters
+    ----------
+    geom : tse_fb.geometry.Geometry
+        The nominal geometry the kinematics use.
+    config : EstimatorConfig
+        Noises, gate and health limits.
+    """
+
+    def __init__(self, geom, config: EstimatorConfig | None = None):
+        self.geom = geom
+        self.config = cfg = config if config is not None else EstimatorConfig()
+        self.counters = Counters()
+        self.last_refusal = ""
+        self._lock = threading.Lock()
+        self._history = EncoderHistory(cfg.history_length, int(round(cfg.max_extrapolation_s * 1e9)))
+        self._P0 = np.diag([cfg.initial_sigma_m ** 2] * 3 + [cfg.initial_sigma_rad ** 2] * 3)
+        self._ekf = ExtendedKalmanFilter(dim_x=6, dim_z=9)
+        self._ekf.x = np.zeros(6)  # 1-D state, so K @ y stays 1-D
+        self._ekf.P = self._P0.copy()
+        self._var_marker = cfg.marker_sigma_m ** 2
+        self._gate = {m: float(chi2.ppf(cfg.gate_probability, m)) for m in (3, 6, 9)}
+        self._noise = (cfg.drift_m_per_sqrt_s, cfg.drift_rad_per_sqrt_s,
+                       cfg.motion_m_per_sqrt_m, cfg.motion_rad_per_sqrt_m)
+        self._t_fix_ns: int | None = None  # time the state refers to
+        self._path_fix = 0.0  # cumulative slide path at that time (m)
+        self._last_fused_ns: int | None = None  # capture time of the last fused frame
+        self._last_nis = 0.0
+        self._last_dof = 0
+        self._consecutive_rejected = 0
+        self._p_guess: np.ndarray | None = None  # last forward solution, Newton's start
+        self._model_key = -1  # history.count the cached forward pose belongs to
+        self._model_pose: np.ndarray | None = None
+        self._model_error = ""
+
+    # ------------------------------------------------------------------ inputs
+    def _refuse(self, category: str, detail: str) -> None:
+        self.counters.refusals[category] = self.counters.refusals.get(category, 0) + 1
+        self.last_refusal = f"{category}: {detail}"
+
+    def on_drive_state(self, q_m, stamp_ns: int) -> bool:
+        """Record the slides' encoder positions ``q_m`` (6,) m at host time ``stamp_ns``.
+
+        Returns False (and counts the reason) for a non-finite or mis-shaped q
+        or a stamp not newer than the previous one.
+        """
+        with self._lock:
+            try:
+                q = np.asarray(q_m, dtype=float).reshape(6)
+                stamp = int(stamp_ns)
+            except (TypeError, ValueError) as exc:
+                self._refuse("bad drive state", f"q_m must be 6 numbers and stamp_ns an integer ({exc})")
+                return False
+            if not np.isfinite(q).all():
+                bad = int(np.flatnonzero(~np.isfinite(q))[0])
+                self._refuse("non-finite drive state", f"q_m[{bad}] = {q[bad]!r}")
+                return False
+            if self._history.count and stamp <= self._history.newest_stamp_ns:
+                self._refuse("stale drive state", f"stamp_ns {stamp} is not after the previous "
+                                                  f"{self._history.newest_stamp_ns}")
+                return False
+            self._history.append(q, stamp)
+            self.counters.drive_states += 1
+            if self._t_fix_ns is None:
+                self._t_fix_ns = stamp
+                self._path_fix = 0.0
+            return True
+
+    def on_markers(self, markers_base_m, valid, stamp_ns: int) -> FuseResult:
+        """Fuse one mocap frame captured at ``stamp_ns`` (host clock).
+
+        Parameters
+        ----------
+        markers_base_m : (3, 3) array_like
+            Apex markers 1..3, base frame (m); rows where ``valid`` is false are ignored.
+        valid : (3,) bools
+            Which markers Motive saw.
+        stamp_ns : int
+            Capture time (mid-exposure) on the host clock (ns).
+        """
+        with self._lock:
+            self.counters.frames_received += 1
+            try:
+                return self._on_markers(markers_base_m, valid, stamp_ns)
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+                # A kinematics or linear-algebra failure must not escape into the control loop.
+                self._refuse("update failed", f"{type(exc).__name__}: {exc}")
+                return FuseResult(False, (False,) * 3, (False,) * 3, 0.0, 0, self.last_refusal)
+
+    def feed(self, msg):
+        """Feed a :class:`~tse_fb.messages.DriveState` or :class:`~tse_fb.messages.MarkerFrame` message."""
+        if isinstance(msg, MarkerFrame):
+            return self.on_markers(msg.markers_base_m, msg.valid, msg.stamp_ns)
+        if isinstance(msg, DriveState):
+            return self.on_drive_state(msg.q_m, msg.stamp_ns)
+        raise TypeError(f"PoseFilter.feed takes DriveState or MarkerFrame, got {type(msg).__name__}")
+
+    def _refused(self, category: str, detail: str) -> FuseResult:
+        self._refuse(category, detail)
+        return FuseResult(False, (False,) * 3, (False,) * 3, 0.0, 0, self.last_refusal)
+
+    def _on_markers(self, markers_base_m, valid, stamp_ns) -> FuseResult:
+        cfg = self.config
+        try:
+            m = np.asarray(markers_base_m, dtype=float).reshape(9)
+            ok = tuple(bool(v) for v in valid)
+            stamp = int(stamp_ns)
+        except (TypeError, ValueError) as exc:
+            return self._refused("bad frame", f"markers_base_m must be 3x3 numbers, valid 3 bools ({exc})")
+        if len(ok) != 3:
+            return self._refused("bad frame", f"valid must have 3 entries, got {len(ok)}")
+        rows = _ROWS_ALL[4 * ok[0] + 2 * ok[1] + ok[2]]
+        if rows.size == 0:
+            return self._refused("no valid marker", "frame has no valid marker")
+        z = m[rows]
+        if not np.isfinite(z).all():
+            i = int(rows[np.flatnonzero(~np.isfinite(z))[0]])
+            return self._refused("non-finite marker", f"marker {i // 3 + 1} coordinate {i % 3} = {m[i]!r}")
+        if self._history.count == 0:
+            return self._refused("no encoder state", "no drive state received yet")
+        try:
+            q_c, path_c = self._history.at(stamp)
+        except HistoryError as exc:
+            return self._refused("capture time outside encoder history", str(exc))
+        if stamp <= self._t_fix_ns:
+            return self._refused("out of order", f"capture time {stamp} is not after the state's time "
+                                                 f"{self._t_fix_ns} ({(self._t_fix_ns - stamp) / 1e6:.3f} ms earlier)")
+        try:
+            p_model = np.asarray(kinematics.forward(q_c, self.geom, guess=self._p_guess), dtype=float)
+        except ValueError as exc:  # WorkspaceError included
+            return self._refused("forward kinematics", str(exc))
+        if not np.isfinite(p_model).all():
+            return self._refused("forward kinematics", f"non-finite pose {p_model.tolist()}")
+        self._p_guess = p_model
+
+        # Predict the random walk from the state's time to the capture time.
+        ekf = self._ekf
+        vt, vr = process_variances((stamp - self._t_fix_ns) * 1e-9, path_c - self._path_fix, *self._noise)
+        ekf.Q = np.diag([vt, vt, vt, vr, vr, vr])
+        ekf.predict()
+        self._t_fix_ns = stamp
+        self._path_fix = path_c
+
+        # Innovation and its covariance for all valid markers.
+        x0 = ekf.x.copy()
+        h, H = measure(x0, p_model, self.geom, rows)
+        nu = z - h
+        S = H @ ekf.P @ H.T
+        S[np.diag_indices_from(S)] += self._var_marker
+        nis = nis_full = float(nu @ np.linalg.solve(S, nu))
+        k = rows.size // 3
+        use = np.arange(rows.size)
+        dropped = -1
+        if nis > self._gate[rows.size]:
+            best = None
+            if cfg.leave_one_out and k >= 2:
+                for j in range(k):
+                    sub = np.concatenate([use[:3 * j], use[3 * j + 3:]])
+                    nis_j = float(nu[sub] @ np.linalg.solve(S[np.ix_(sub, sub)], nu[sub]))
+                    if best is None or nis_j < best[0]:
+                        best = (nis_j, j, sub)
+            if best is None or best[0] > self._gate[best[2].size]:
+                return self._reject(stamp, ok, nis, rows.size)
+            nis, dropped, use = best
+        self._fuse(x0, z[use], h[use], H[use], p_model, rows[use])
+
+        valid_idx = [i for i in range(3) if ok[i]]
+        used = list(ok)
+        rejected = [False] * 3
+        reason = ""
+        if dropped >= 0:
+            bad = valid_idx[dropped]
+            used[bad] = False
+            rejected[bad] = True
+            self.counters.frames_partial += 1
+            self.counters.markers_rejected += 1
+            reason = f"marker {bad + 1} rejected by the gate (NIS {nis_full:.1f} with it)"
+        self.counters.frames_fused += 1
+        self._last_fused_ns = stamp
+        self._last_nis = nis
+        self._last_dof = int(use.size)
+        self._consecutive_rejected = 0
+        return FuseResult(True, tuple(used), tuple(rejected), nis, int(use.size), reason)
+
+    def _reject(self, stamp: int, ok, nis: float, dof: int) -> FuseResult:
+        cfg = self.config
+        self.counters.frames_rejected += 1
+        self._consecutive_rejected += 1
+        reason = f"frame rejected by the gate: NIS {nis:.1f} > {self._gate[dof]:.1f} ({dof} dof)"
+        since = (stamp - (self._last_fused_ns if self._last_fused_ns is not None else self._history.oldest_stamp_ns))
+        if self._consecutive_rejected >= cfg.reset_after_frames and since * 1e-9 >= cfg.reset_after_s:
+            # Every frame for a while disagrees: stop trusting the estimate, widen to the prior, reacquire.
+            self._ekf.P = self._P0.copy()
+            self.counters.resets += 1
+            self._consecutive_rejected = 0
+            reason += "; covariance reset to its prior to reacquire"
+        return FuseResult(False, (False,) * 3, tuple(ok), nis, dof, reason)
+
+    def _fuse(self, x0, z, h, H, p_model, rows) -> None:
+        """Iterated EKF update from the prior (x0, P) with the linearisation (h, H) at x0."""
+        cfg = self.config
+        ekf = self._ekf
+        P0 = ekf.P.copy()
+        R = np.eye(z.size) * self._var_marker
+        x_lin = x0
+        for it in range(cfg.max_iterations):
+            if it:
+                ekf.x = x0.copy()
+                ekf.P = P0.copy()
+            # Linearised about x_lin: h(x) ~ h(x_lin) + H (x - x_lin), evaluated at the prior x0.
+            hx = h if it == 0 else h + H @ (x0 - x_lin)
+            ekf.update(z, HJacobian=lambda _x, H=H: H, Hx=lambda _x, hx=hx: hx, R=R)
+            step = ekf.x - x_lin
+            if it + 1 >= cfg.max_iterations or np.abs(step[3:]).max() <= cfg.relinearise_above_rad:
+                break
+            x_lin = ekf.x.copy()
+            h, H = measure(x_lin, p_model, self.geom, rows)
+        ekf.P = 0.5 * (ekf.P + ekf.P.T)
+
+    # ------------------------------------------------------------------ outputs
+    def _model_now(self) -> np.ndarray | None:
+        """forward(q) of the newest encoder state, cached per sample."""
+        if self._history.count != self._model_key:
+            q, _, _ = self._history.newest()
+            self._model_key = self._history.count
+            try:
+                p = np.asarray(kinematics.forward(q, self.geom, guess=self._p_guess), dtype=float)
+                if not np.isfinite(p).all():
+                    raise ValueError(f"non-finite pose {p.tolist()}")
+                self._model_pose = p
+                self._p_guess = p
+                self._model_error = ""
+            except ValueError as exc:
+                self._model_error = f"forward kinematics failed at the newest encoder state: {exc}"
+        return self._model_pose
+
+    def estimate(self, now_ns: int) -> Estimate:
+        """Pose, covariance and status at host time ``now_ns``.
+
+        The pose is ``forward(q_newest) + delta``; its covariance is the
+        state's, carried from the last frame's capture time to ``now_ns``
+        with the noise of the elapsed time and the slide travel since.
+        """
+        with self._lock:
+            return self._estimate(int(now_ns))
+
+    def _estimate(self, now: int) -> Estimate:
+        cfg = self.config
+        src = self._last_fused_ns or 0
+        if self._history.count == 0:
+            return Estimate(np.full(6, np.nan), np.full((6, 6), np.nan), "unhealthy",
+                            "no encoder state received yet", 0, src)
+        p_model = self._model_now()
+        _, t_new, path_new = self._history.newest()
+        if p_model is None:
+            return Estimate(np.full(6, np.nan), np.full((6, 6), np.nan), "unhealthy", self._model_error, t_new, src)
+        vt, vr = process_variances((max(now, t_new) - self._t_fix_ns) * 1e-9, path_new - self._path_fix,
+                                   *self._noise)
+        cov = self._ekf.P.copy()
+        cov[0, 0] += vt; cov[1, 1] += vt; cov[2, 2] += vt
+        cov[3, 3] += vr; cov[4, 4] += vr; cov[5, 5] += vr
+        pose = p_model + self._ekf.x
+        sigma_pos = math.sqrt(max(cov[0, 0], cov[1, 1], cov[2, 2]))
+        status, reason = "ok", ""
+        if self._model_error:
+            status, reason = "unhealthy", self._model_error
+        elif (now - t_new) * 1e-9 > cfg.drive_timeout_s:
+            status, reason = "unhealthy", f"newest encoder state is {(now - t_new) * 1e-9:.3f} s old"
+        elif self._last_fused_ns is None:
+            status, reason = "unhealthy", "no mocap frame fused yet"
+        else:
+            age = (now - self._last_fused_ns) * 1e-9
+            if age > cfg.unhealthy_after_s:
+                status, reason = "unhealthy", f"no mocap frame fused for {age:.3f} s"
+            elif sigma_pos > cfg.max_position_sigma_m:
+                status, reason = "unhealthy", (f"position sigma {sigma_pos * 1e3:.3f} mm > "
+                                               f"{cfg.max_position_sigma_m * 1e3:.3f} mm")
+            elif age > cfg.coast_after_s:
+                status, reason = "coasting", f"no mocap frame fused for {age:.3f} s, on encoders"
+        return Estimate(pose, cov, status, reason, t_new, src)
+
+    def to_message(self, seq: int, now_ns: int) -> PoseEstimate | None:
+        """The ``estimate`` message at ``now_ns``; None before the first encoder state (no pose to give).
+
+        ``stamp_ns`` is the encoder stamp the pose refers to and
+        ``source_stamp_ns`` the capture time of the last fused frame.
+        """
+        est = self.estimate(now_ns)
+        if not np.isfinite(est.pose).all():
+            return None
+        c = self.counters
+        return PoseEstimate(seq=int(seq), stamp_ns=est.stamp_ns, pose=tuple(est.pose.tolist()),
+                            cov_pose=tuple(est.cov_pose.ravel().tolist()), status=est.status,
+                            nis=self._last_nis, frames_fused=c.frames_fused, frames_rejected=c.frames_rejected,
+                            source_stamp_ns=est.source_stamp_ns, reason=est.reason, nis_dof=self._last_dof,
+                            markers_rejected=c.markers_rejected)
+
+    # ------------------------------------------------------------------ introspection
+    @property
+    def delta(self) -> np.ndarray:
+        """The model-error state (6,) m, rad (a copy)."""
+        with self._lock:
+            return self._ekf.x.copy()
+
+    @property
+    def last_nis(self) -> tuple[float, int]:
+        """(NIS, dof) of the last fused frame."""
+        return self._last_nis, self._last_dof
+
+    @property
+    def history(self) -> EncoderHistory:
+        return self._history
