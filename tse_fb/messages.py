@@ -75,6 +75,7 @@ class MarkerFrame(Message, frozen=True):
     latency_s: float = 0.0
     missing_frames: int = 0
     source: str = ""
+    received_ns: int = 0  # when the bridge received the frame (UDP arrival), host clock
 
 
 class DriveState(Message, frozen=True):
@@ -97,7 +98,8 @@ class DriveCommand(Message, frozen=True):
     """``drives/command``: target slide positions (m) for the six actuators.
 
     ``source_stamp_ns`` is the capture time of the mocap frame (or drive state)
-    the command was computed from, so that latency can be traced end to end.
+    the command was computed from, and ``source_received_ns`` when the mocap
+    bridge received that frame, so that latency can be traced end to end.
     """
 
     key: ClassVar[str] = "drives/command"
@@ -105,6 +107,7 @@ class DriveCommand(Message, frozen=True):
     q_target_m: Six
     sender: str = ""
     source_stamp_ns: int = 0
+    source_received_ns: int = 0  # MarkerFrame.received_ns of the frame behind it (0: none)
 
 
 class PoseEstimate(Message, frozen=True):
@@ -138,6 +141,8 @@ class ControlStatus(Message, frozen=True):
     commanding: bool = False
     reason: str = ""
     loop_overruns: int = 0
+    plan_state: str = ""  # "waiting" (for drives/estimate), "running", "done", or "" without a plan
+    plan_time_s: float = 0.0  # seconds since the plan started
 
 
 class Estop(Message, frozen=True):
@@ -167,8 +172,18 @@ class Truth(Message, frozen=True):
     markers_base_m: tuple[Vec3, Vec3, Vec3]  # true apex marker positions (plant's true geometry)
 
 
+class SimControl(Message, frozen=True):
+    """``sim/control``: instructions to the simulation (never obeyed by real hardware)."""
+
+    key: ClassVar[str] = "sim/control"
+    finite_fields: ClassVar[tuple[str, ...]] = ("mocap_outage_s",)
+    mocap_outage_s: float = 0.0  # the simulated Motive sends no frames for this long from now
+    sender: str = ""
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    t.key: t for t in (MarkerFrame, DriveState, DriveCommand, PoseEstimate, ControlStatus, Estop, Target, Truth)
+    t.key: t for t in (MarkerFrame, DriveState, DriveCommand, PoseEstimate, ControlStatus, Estop, Target, Truth,
+                       SimControl)
 }
 """Key suffix (under the robot prefix) -> message type."""
 
