@@ -250,6 +250,7 @@ class PoseFilter:
         self._ekf = ExtendedKalmanFilter(dim_x=6, dim_z=9)
         self._ekf.x = np.zeros(6)  # 1-D state, so K @ y stays 1-D
         self._ekf.P = self._P0.copy()
+        self._ekf.Q = np.zeros((6, 6))
         self._var_marker = cfg.marker_sigma_m ** 2
         self._gate = {m: float(chi2.ppf(cfg.gate_probability, m)) for m in (3, 6, 9)}
         self._noise = (cfg.drift_m_per_sqrt_s, cfg.drift_rad_per_sqrt_s,
@@ -264,6 +265,7 @@ class PoseFilter:
         self._model_key = -1  # history.count the cached forward pose belongs to
         self._model_pose: np.ndarray | None = None
         self._model_error = ""
+        self._status = ("unhealthy", "no estimate computed yet")  # of the last estimate() call
 
     # ------------------------------------------------------------------ inputs
     def _refuse(self, category: str, detail: str) -> None:
@@ -285,7 +287,7 @@ class PoseFilter:
                 return False
             if not np.isfinite(q).all():
                 bad = int(np.flatnonzero(~np.isfinite(q))[0])
-                self._refuse("non-finite drive state", f"q_m[{bad}] = {q[bad]!r}")
+                self._refuse("non-finite drive state", f"q_m[{bad}] = {float(q[bad])!r}")
                 return False
             if self._history.count and stamp <= self._history.newest_stamp_ns:
                 self._refuse("stale drive state", f"stamp_ns {stamp} is not after the previous "
@@ -347,7 +349,7 @@ class PoseFilter:
         z = m[rows]
         if not np.isfinite(z).all():
             i = int(rows[np.flatnonzero(~np.isfinite(z))[0]])
-            return self._refused("non-finite marker", f"marker {i // 3 + 1} coordinate {i % 3} = {m[i]!r}")
+            return self._refused("non-finite marker", f"marker {i // 3 + 1} coordinate {i % 3} = {float(m[i])!r}")
         if self._history.count == 0:
             return self._refused("no encoder state", "no drive state received yet")
         try:
@@ -368,7 +370,8 @@ class PoseFilter:
         # Predict the random walk from the state's time to the capture time.
         ekf = self._ekf
         vt, vr = process_variances((stamp - self._t_fix_ns) * 1e-9, path_c - self._path_fix, *self._noise)
-        ekf.Q = np.diag([vt, vt, vt, vr, vr, vr])
+        ekf.Q.flat[0:21:7] = vt  # Q is diagonal: (0,0), (1,1), (2,2) ...
+        ekf.Q.flat[21:36:7] = vr  # ... (3,3), (4,4), (5,5)
         ekf.predict()
         self._t_fix_ns = stamp
         self._path_fix = path_c
@@ -378,7 +381,7 @@ class PoseFilter:
         h, H = measure(x0, p_model, self.geom, rows)
         nu = z - h
         S = H @ ekf.P @ H.T
-        S[np.diag_indices_from(S)] += self._var_marker
+        S.flat[::rows.size + 1] += self._var_marker
         nis = nis_full = float(nu @ np.linalg.solve(S, nu))
         k = rows.size // 3
         use = np.arange(rows.size)
@@ -480,12 +483,13 @@ class PoseFilter:
         cfg = self.config
         src = self._last_fused_ns or 0
         if self._history.count == 0:
-            return Estimate(np.full(6, np.nan), np.full((6, 6), np.nan), "unhealthy",
-                            "no encoder state received yet", 0, src)
+            self._status = ("unhealthy", "no encoder state received yet")
+            return Estimate(np.full(6, np.nan), np.full((6, 6), np.nan), *self._status, 0, src)
         p_model = self._model_now()
         _, t_new, path_new = self._history.newest()
         if p_model is None:
-            return Estimate(np.full(6, np.nan), np.full((6, 6), np.nan), "unhealthy", self._model_error, t_new, src)
+            self._status = ("unhealthy", self._model_error)
+            return Estimate(np.full(6, np.nan), np.full((6, 6), np.nan), *self._status, t_new, src)
         vt, vr = process_variances((max(now, t_new) - self._t_fix_ns) * 1e-9, path_new - self._path_fix,
                                    *self._noise)
         cov = self._ekf.P.copy()
@@ -509,6 +513,7 @@ class PoseFilter:
                                                f"{cfg.max_position_sigma_m * 1e3:.3f} mm")
             elif age > cfg.coast_after_s:
                 status, reason = "coasting", f"no mocap frame fused for {age:.3f} s, on encoders"
+        self._status = (status, reason)
         return Estimate(pose, cov, status, reason, t_new, src)
 
     def to_message(self, seq: int, now_ns: int) -> PoseEstimate | None:
@@ -533,6 +538,24 @@ class PoseFilter:
         """The model-error state (6,) m, rad (a copy)."""
         with self._lock:
             return self._ekf.x.copy()
+
+    @property
+    def frames_fused(self) -> int:
+        return self.counters.frames_fused
+
+    @property
+    def frames_rejected(self) -> int:
+        return self.counters.frames_rejected
+
+    @property
+    def status(self) -> str:
+        """Status of the last :meth:`estimate` call."""
+        return self._status[0]
+
+    @property
+    def status_reason(self) -> str:
+        """Why the last :meth:`estimate` was not "ok" (empty when it was)."""
+        return self._status[1]
 
     @property
     def last_nis(self) -> tuple[float, int]:
