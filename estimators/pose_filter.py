@@ -252,6 +252,10 @@ class PoseFilter:
         self._ekf.P = self._P0.copy()
         self._ekf.Q = np.zeros((6, 6))
         self._var_marker = cfg.marker_sigma_m ** 2
+        self._R = {m: np.eye(m) * self._var_marker for m in (3, 6, 9)}
+        self._ALL = np.arange(9)
+        # _LOO[k][j]: rows of a k-marker innovation without its j-th marker.
+        self._LOO = {k: [np.array([r for r in range(3 * k) if r // 3 != j]) for j in range(k)] for k in (2, 3)}
         self._gate = {m: float(chi2.ppf(cfg.gate_probability, m)) for m in (3, 6, 9)}
         self._noise = (cfg.drift_m_per_sqrt_s, cfg.drift_rad_per_sqrt_s,
                        cfg.motion_m_per_sqrt_m, cfg.motion_rad_per_sqrt_m)
@@ -376,28 +380,31 @@ class PoseFilter:
         self._t_fix_ns = stamp
         self._path_fix = path_c
 
-        # Innovation and its covariance for all valid markers.
-        x0 = ekf.x.copy()
+        # First update with every valid marker; its innovation nu and covariance S give the gate.
+        x0, P0 = ekf.x, ekf.P  # filterpy rebinds x and P to new arrays, so the prior survives
         h, H = measure(x0, p_model, self.geom, rows)
-        nu = z - h
-        S = H @ ekf.P @ H.T
-        S.flat[::rows.size + 1] += self._var_marker
-        nis = nis_full = float(nu @ np.linalg.solve(S, nu))
-        k = rows.size // 3
-        use = np.arange(rows.size)
+        ekf.update(z, HJacobian=lambda _x: H, Hx=lambda _x: h, R=self._R[rows.size])
+        nu, S = ekf.y, ekf.S
+        nis = nis_full = float(nu @ ekf.SI @ nu)
+        use = self._ALL
         dropped = -1
         if nis > self._gate[rows.size]:
+            ekf.x, ekf.P = x0, P0  # undo
+            k = rows.size // 3
             best = None
             if cfg.leave_one_out and k >= 2:
                 for j in range(k):
-                    sub = np.concatenate([use[:3 * j], use[3 * j + 3:]])
+                    sub = self._LOO[k][j]
                     nis_j = float(nu[sub] @ np.linalg.solve(S[np.ix_(sub, sub)], nu[sub]))
                     if best is None or nis_j < best[0]:
                         best = (nis_j, j, sub)
             if best is None or best[0] > self._gate[best[2].size]:
                 return self._reject(stamp, ok, nis, rows.size)
             nis, dropped, use = best
-        self._fuse(x0, z[use], h[use], H[use], p_model, rows[use])
+            ekf.update(z[use], HJacobian=lambda _x: H[use], Hx=lambda _x: h[use], R=self._R[use.size])
+        else:
+            use = use[:rows.size]
+        self._relinearise(x0, P0, z[use], h[use], H[use], p_model, rows[use])
 
         valid_idx = [i for i in range(3) if ok[i]]
         used = list(ok)
@@ -431,25 +438,20 @@ class PoseFilter:
             reason += "; covariance reset to its prior to reacquire"
         return FuseResult(False, (False,) * 3, tuple(ok), nis, dof, reason)
 
-    def _fuse(self, x0, z, h, H, p_model, rows) -> None:
-        """Iterated EKF update from the prior (x0, P) with the linearisation (h, H) at x0."""
+    def _relinearise(self, x0, P0, z, h, H, p_model, rows) -> None:
+        """Iterated EKF: after the first update (done, linearised at the prior x0), relinearise while
+        the rotation correction is large (wide priors at start-up), always from the prior (x0, P0)."""
         cfg = self.config
         ekf = self._ekf
-        P0 = ekf.P.copy()
-        R = np.eye(z.size) * self._var_marker
         x_lin = x0
-        for it in range(cfg.max_iterations):
-            if it:
-                ekf.x = x0.copy()
-                ekf.P = P0.copy()
-            # Linearised about x_lin: h(x) ~ h(x_lin) + H (x - x_lin), evaluated at the prior x0.
-            hx = h if it == 0 else h + H @ (x0 - x_lin)
-            ekf.update(z, HJacobian=lambda _x, H=H: H, Hx=lambda _x, hx=hx: hx, R=R)
-            step = ekf.x - x_lin
-            if it + 1 >= cfg.max_iterations or np.abs(step[3:]).max() <= cfg.relinearise_above_rad:
+        for _ in range(cfg.max_iterations - 1):
+            if np.abs(ekf.x[3:] - x_lin[3:]).max() <= cfg.relinearise_above_rad:
                 break
-            x_lin = ekf.x.copy()
+            x_lin = ekf.x
             h, H = measure(x_lin, p_model, self.geom, rows)
+            hx = h + H @ (x0 - x_lin)  # h(x) ~ h(x_lin) + H (x - x_lin), at the prior x0
+            ekf.x, ekf.P = x0, P0
+            ekf.update(z, HJacobian=lambda _x: H, Hx=lambda _x: hx, R=self._R[z.size])
         ekf.P = 0.5 * (ekf.P + ekf.P.T)
 
     # ------------------------------------------------------------------ outputs
