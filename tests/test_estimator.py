@@ -403,3 +403,13 @@ def test_encoder_history_interpolates_extrapolates_and_wraps():
         h.at(10**9 + 11 * 10**6)
     with pytest.raises(HistoryError, match="after the newest"):
         h.at(10**9 + 19 * 10**6 + 6_000_000)
+
+
+@pytest.mark.parametrize("name", ["sim.toml", "lab.toml"])
+def test_system_configs_carry_the_estimator_table(name):
+    from pathlib import Path
+
+    from tse_fb.config import read_toml
+
+    table = read_toml(Path(__file__).resolve().parents[1] / "configs" / name)["control"]["estimator"]
+    assert EstimatorConfig.from_mapping(table, "control.estimator") == EstimatorConfig()
