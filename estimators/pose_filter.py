@@ -89,7 +89,7 @@ from tse_fb.config import field, from_mapping, non_negative, positive
 from tse_fb.messages import DriveState, MarkerFrame, PoseEstimate
 
 from .history import EncoderHistory, HistoryError
-from .models import marker_rows, measure, process_variances
+from .models import fit_pose, marker_rows, measure, process_variances
 
 _ROWS_ALL = tuple(marker_rows(v) for v in
                   [(a, b, c) for a in (False, True) for b in (False, True) for c in (False, True)])
@@ -157,6 +157,11 @@ class EstimatorConfig:
         check=positive)
     reset_after_frames: int = field(
         10, doc="... and at least this many consecutive frames were rejected", check=_at_least_1)
+    nis_window_frames: int = field(
+        100, doc="frames in the moving average of NIS/dof that watches the model's consistency", check=_at_least_1)
+    max_mean_nis: float = field(
+        3.0, doc="status 'unhealthy' when that average exceeds this (1 when consistent; each frame counts "
+                 "at most 10)", check=positive)
 
     def __post_init__(self):
         if not self.unhealthy_after_s > self.coast_after_s:
@@ -221,6 +226,7 @@ class Counters:
     frames_rejected: int = 0  # failed the gate as a whole
     markers_rejected: int = 0  # left out of otherwise fused frames
     resets: int = 0
+    initialisations: int = 0  # states taken from a full frame's pose fit (start, and after each reset)
     refusals: dict[str, int] = dataclasses.field(default_factory=dict)  # category -> count
 
     @property
@@ -265,6 +271,9 @@ class PoseFilter:
         self._last_nis = 0.0
         self._last_dof = 0
         self._consecutive_rejected = 0
+        self._acquiring = True  # no frame fused yet (or reset): initialise from a full frame's pose fit
+        self._acquire_problem = ""  # why the last acquisition fit failed
+        self._mean_nis = 1.0  # moving average of NIS/dof (1 for a consistent filter)
         self._p_guess: np.ndarray | None = None  # last forward solution, Newton's start
         self._model_key = -1  # history.count the cached forward pose belongs to
         self._model_pose: np.ndarray | None = None
@@ -380,6 +389,11 @@ class PoseFilter:
         self._t_fix_ns = stamp
         self._path_fix = path_c
 
+        if self._acquiring and rows.size == 9:
+            res = self._initialise(z, p_model, stamp)
+            if res is not None:
+                return res
+
         # First update with every valid marker; its innovation nu and covariance S give the gate.
         x0, P0 = ekf.x, ekf.P  # filterpy rebinds x and P to new arrays, so the prior survives
         h, H = measure(x0, p_model, self.geom, rows)
@@ -417,25 +431,65 @@ class PoseFilter:
             self.counters.frames_partial += 1
             self.counters.markers_rejected += 1
             reason = f"marker {bad + 1} rejected by the gate (NIS {nis_full:.1f} with it)"
+        self._accept(stamp, nis, int(use.size), nis_full, rows.size)
+        return FuseResult(True, tuple(used), tuple(rejected), nis, int(use.size), reason)
+
+    def _initialise(self, z: np.ndarray, p_model: np.ndarray, stamp: int) -> FuseResult | None:
+        """Acquisition: take the state from a least-squares pose fit of one full frame, if the fit is good.
+
+        The fit's covariance ``sigma^2 (J'J)^-1`` is the exact posterior of a
+        flat prior, so the frame is not also fused as an update. None if the
+        three markers do not fit a plate (residual above the 3-dof gate).
+        """
+        p_fit, info_inv, ss = fit_pose(z, p_model + self._ekf.x, self.geom)
+        nis = ss / self._var_marker
+        if not (np.isfinite(p_fit).all() and nis <= self._gate[3]):
+            # Say what does not fit: the measured triangle against the model's (lt, marker offsets).
+            zm = z.reshape(3, 3)
+            mm = np.asarray(kinematics.markers(p_model, self.geom))
+            side = lambda m: [float(np.linalg.norm(m[i] - m[(i + 1) % 3])) * 1e3 for i in range(3)]  # noqa: E731
+            self._acquire_problem = (
+                f"the three markers do not fit the plate model (pose-fit residual NIS {nis:.1f} > "
+                f"{self._gate[3]:.1f}, 3 dof): sides 1-2, 2-3, 3-1 measured "
+                f"{', '.join(f'{v:.2f}' for v in side(zm))} mm, model {', '.join(f'{v:.2f}' for v in side(mm))} mm "
+                f"(check lt, marker_offsets_plate, marker_sigma_m, marker labels)")
+            return None
+        self._acquire_problem = ""
+        self._ekf.x = p_fit - p_model
+        self._ekf.P = 0.5 * (info_inv + info_inv.T) * self._var_marker
+        self._acquiring = False
+        self._accept(stamp, nis, 3)
+        self.counters.initialisations += 1
+        return FuseResult(True, (True,) * 3, (False,) * 3, nis, 3,
+                          f"state initialised from this frame's pose fit (residual NIS {nis:.1f}, 3 dof)")
+
+    def _watch_nis(self, nis: float, dof: int) -> None:
+        # Exponential moving average of NIS/dof over every gated frame, each capped so one outlier counts little.
+        self._mean_nis += (min(nis / dof, 10.0) - self._mean_nis) / self.config.nis_window_frames
+
+    def _accept(self, stamp: int, nis: float, dof: int, nis_full: float | None = None, dof_full: int = 0) -> None:
+        self._watch_nis(nis if nis_full is None else nis_full, dof if nis_full is None else dof_full)
         self.counters.frames_fused += 1
         self._last_fused_ns = stamp
         self._last_nis = nis
-        self._last_dof = int(use.size)
+        self._last_dof = dof
         self._consecutive_rejected = 0
-        return FuseResult(True, tuple(used), tuple(rejected), nis, int(use.size), reason)
+        self._acquiring = False
 
     def _reject(self, stamp: int, ok, nis: float, dof: int) -> FuseResult:
         cfg = self.config
         self.counters.frames_rejected += 1
         self._consecutive_rejected += 1
+        self._watch_nis(nis, dof)
         reason = f"frame rejected by the gate: NIS {nis:.1f} > {self._gate[dof]:.1f} ({dof} dof)"
         since = (stamp - (self._last_fused_ns if self._last_fused_ns is not None else self._history.oldest_stamp_ns))
         if self._consecutive_rejected >= cfg.reset_after_frames and since * 1e-9 >= cfg.reset_after_s:
             # Every frame for a while disagrees: stop trusting the estimate, widen to the prior, reacquire.
             self._ekf.P = self._P0.copy()
+            self._acquiring = True
             self.counters.resets += 1
             self._consecutive_rejected = 0
-            reason += "; covariance reset to its prior to reacquire"
+            reason += "; filter reset to reacquire from the next good frame"
         return FuseResult(False, (False,) * 3, tuple(ok), nis, dof, reason)
 
     def _relinearise(self, x0, P0, z, h, H, p_model, rows) -> None:
@@ -506,10 +560,17 @@ class PoseFilter:
             status, reason = "unhealthy", f"newest encoder state is {(now - t_new) * 1e-9:.3f} s old"
         elif self._last_fused_ns is None:
             status, reason = "unhealthy", "no mocap frame fused yet"
+            if self._acquire_problem:
+                reason += f": {self._acquire_problem}"
         else:
             age = (now - self._last_fused_ns) * 1e-9
             if age > cfg.unhealthy_after_s:
                 status, reason = "unhealthy", f"no mocap frame fused for {age:.3f} s"
+            elif self._mean_nis > cfg.max_mean_nis:
+                status, reason = "unhealthy", (
+                    f"mean NIS/dof {self._mean_nis:.2f} over the last ~{cfg.nis_window_frames} frames > "
+                    f"{cfg.max_mean_nis:.2f}: the markers disagree with the model more than marker_sigma_m "
+                    f"allows (check lt, marker_offsets_plate, marker_sigma_m, the mocap calibration)")
             elif sigma_pos > cfg.max_position_sigma_m:
                 status, reason = "unhealthy", (f"position sigma {sigma_pos * 1e3:.3f} mm > "
                                                f"{cfg.max_position_sigma_m * 1e3:.3f} mm")
@@ -558,6 +619,11 @@ class PoseFilter:
     def status_reason(self) -> str:
         """Why the last :meth:`estimate` was not "ok" (empty when it was)."""
         return self._status[1]
+
+    @property
+    def mean_nis(self) -> float:
+        """Moving average of NIS/dof over about ``nis_window_frames`` frames (1 when consistent)."""
+        return self._mean_nis
 
     @property
     def last_nis(self) -> tuple[float, int]:

@@ -138,7 +138,8 @@ def test_frames_with_one_or_two_markers_missing():
     f = PoseFilter(GEOM)
     rep = sim.replay(f, sc)
     partial = 0
-    for r, v in zip(rep.results, sc.valid):
+    assert "initialised" in rep.results[0].reason
+    for r, v in zip(rep.results[1:], sc.valid[1:]):
         assert r.fused and r.dof == 3 * sum(r.used) and all(v[i] or not r.used[i] for i in range(3))
         partial += r.used != tuple(v)
     assert partial <= 3  # the 0.999 gate may drop a good marker now and then (2 here, of ~300 full frames)
@@ -167,6 +168,41 @@ def test_single_marker_keeps_translation_and_lets_rotation_grow():
     m_est = kinematics.markers(rep.pose[i0:], GEOM)[:, 0]
     m_true = kinematics.markers(rep.pose_true[i0:], TRUE_GEOM)[:, 0]
     assert np.sqrt(((m_est - m_true) ** 2).sum(-1).mean()) < 0.25e-3
+
+
+def test_acquires_a_large_model_error_from_the_first_full_frame():
+    """Leads 10 % long: the model is 93 mm low. The first frame's pose fit sets the state; it then tracks."""
+    enc = sim.EncoderErrors(lead_scale=(1.1,) * 6)
+    sc = sim.geometry_error_scenario(GEOM, GEOM, enc, trajectory, DURATION_S, np.random.default_rng(11))
+    f = PoseFilter(GEOM)
+    rep = sim.replay(f, sc)
+    assert np.abs(rep.model_pose - rep.pose_true)[:, 2].max() > 0.09
+    assert "initialised" in rep.results[0].reason and f.counters.initialisations == 1
+    assert f.counters.frames_fused == sc.capture_ns.size
+    t = since_start(rep)
+    hold_end = np.zeros(t.size, bool)
+    for k in range(len(JOGS)):
+        te = 0.5 + (k + 1) * 0.6  # end of jog k's hold
+        hold_end |= (t > te - 0.1) & (t < te)
+    assert np.linalg.norm(rep.error[hold_end, :3], axis=1).max() < 0.1e-3
+    assert 0.8 < f.mean_nis < 1.3
+
+
+def test_marker_triangle_mismatch_is_flagged():
+    """The real plate 1 % (1 mm) larger than the model: frames fit badly; the NIS watch says unhealthy."""
+    sc = sim.geometry_error_scenario(GEOM, dataclasses.replace(GEOM, lt=GEOM.lt * 1.01), sim.EncoderErrors(),
+                                     trajectory, 2.5, np.random.default_rng(12))
+    f = PoseFilter(GEOM)
+    rep = sim.replay(f, sc)
+    assert f.mean_nis > 3 and rep.status[-1] == "unhealthy" and "mean NIS/dof" in f.status_reason
+    # 5 % (5 mm): no frame fits at all, and the reason gives the measured and the model's triangle.
+    sc = sim.geometry_error_scenario(GEOM, dataclasses.replace(GEOM, lt=GEOM.lt * 1.05), sim.EncoderErrors(),
+                                     trajectory, 1.0, np.random.default_rng(13))
+    f = PoseFilter(GEOM)
+    rep = sim.replay(f, sc)
+    assert f.counters.frames_fused == 0 and set(rep.status) == {"unhealthy"}
+    assert "do not fit the plate model" in f.status_reason and "model 173.21" in f.status_reason
+    assert "measured 181." in f.status_reason  # sqrt(3) * 105 mm, noisy
 
 
 # ---------------------------------------------------------------- outliers

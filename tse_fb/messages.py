@@ -123,7 +123,7 @@ class PoseEstimate(Message, frozen=True):
     frames_rejected: int = 0
     source_stamp_ns: int = 0
     reason: str = ""  # why the status is not "ok" (empty when it is)
-    nis_dof: int = 0  # dimension of the last fused innovation (3, 6 or 9 marker coordinates)
+    nis_dof: int = 0  # degrees of freedom of nis: 3, 6 or 9 marker coordinates (3 for an initialising pose fit)
     markers_rejected: int = 0  # single markers left out of otherwise fused frames by the gate
 
 
