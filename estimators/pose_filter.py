@@ -20,10 +20,26 @@ uncertainty (below 1e-2 rad once running) the second-order term is
 kinematics provide the analytic marker Jacobian, so an EKF update costs one
 ``markers`` and one ``markers_jacobian`` evaluation, where a UKF would need 13
 sigma-point evaluations for no gain in accuracy, against a budget of ~300 us
-per frame at 360 Hz. For the first frames, when the prior is wide (1 cm,
-0.05 rad), the update is iterated (Gauss-Newton relinearisation, an iterated
-EKF) while the rotation correction exceeds ``relinearise_above_rad``. The update
-itself is filterpy's ``ExtendedKalmanFilter.update`` (Joseph form).
+per frame at 360 Hz. The one time the linearisation is poor, at the start
+when the model error is unknown (centimetres, tens of mrad), is handled by
+acquisition (below), not by the filter's update. (An iterated update was tried
+for starts from partial frames under the wide prior: it did not help, because
+there the error is dominated by the rotation the one or two markers cannot
+see, not by the linearisation.) The update itself is filterpy's
+``ExtendedKalmanFilter.update`` (Joseph form); the gate reads its ``y``, ``S``
+and ``SI``, and undoes the update of a rejected frame.
+
+Acquisition
+-----------
+Until the first frame is fused (and after a reset) the filter initialises
+from the first full frame that fits a plate: a least-squares pose fit of the
+three markers (Gauss-Newton, :func:`estimators.models.fit_pose`) gives
+``delta = p_fit - forward(q(t_c))`` with covariance ``sigma_m**2 (J' J)^-1``,
+the exact posterior of a flat prior, so any model error (a 10 % lead error
+puts the model 93 mm off) is acquired in one frame. A fit whose residual
+fails the 3-dof gate (swapped labels, a stray marker, or a plate model that
+does not match the real marker triangle) is not used, and the status reason
+says which triangle was measured and which the model expects.
 
 Late frames
 -----------
@@ -49,18 +65,22 @@ left out is counted in ``markers_rejected``. If no subset passes, the frame is
 rejected (``frames_rejected``). A swapped pair of markers spoils every subset
 that still holds either of them, so such a frame is rejected as a whole. If
 frames keep arriving and all are rejected for ``reset_after_s`` (at least
-``reset_after_frames`` of them), the covariance is reset to its initial value so
-that the filter can reacquire rather than trust a stale estimate for ever.
+``reset_after_frames`` of them), the filter resets (covariance back to its
+prior) and reacquires from the next full frame that fits, rather than trust a
+stale estimate for ever (``counters.resets``).
 
 Health
 ------
 ``status`` (:meth:`PoseFilter.estimate`) is ``"unhealthy"`` without an encoder
 state, when the newest one is older than ``drive_timeout_s``, before the first
 fused frame, when the last fused frame was captured more than
-``unhealthy_after_s`` ago, or when the position standard deviation exceeds
+``unhealthy_after_s`` ago, when the moving average of NIS/dof over about
+``nis_window_frames`` gated frames exceeds ``max_mean_nis`` (it is 1 for a
+consistent filter: above 3 the markers and the model disagree, e.g. a wrong
+``lt`` or marker offsets), or when the position standard deviation exceeds
 ``max_position_sigma_m``; ``"coasting"`` (encoders only, covariance growing)
 when the last fused frame is older than ``coast_after_s``; else ``"ok"``. A
-fused frame brings it back to ``"ok"``.
+fused frame brings it back to ``"ok"``. ``status_reason`` says why.
 
 Bad input
 ---------
@@ -148,10 +168,6 @@ class EstimatorConfig:
     max_extrapolation_s: float = field(
         0.05, doc="how far past the newest encoder state a capture time may lie (extrapolated) (s)",
         check=non_negative)
-    max_iterations: int = field(
-        3, doc="most relinearisations of one update (iterated EKF, for wide priors)", check=_at_least_1)
-    relinearise_above_rad: float = field(
-        1e-2, doc="relinearise the update when its rotation correction exceeds this (rad)", check=positive)
     reset_after_s: float = field(
         1.0, doc="reset the covariance to its prior when every frame for this long was rejected (s)",
         check=positive)
@@ -418,7 +434,7 @@ class PoseFilter:
             ekf.update(z[use], HJacobian=lambda _x: H[use], Hx=lambda _x: h[use], R=self._R[use.size])
         else:
             use = use[:rows.size]
-        self._relinearise(x0, P0, z[use], h[use], H[use], p_model, rows[use])
+        ekf.P = 0.5 * (ekf.P + ekf.P.T)
 
         valid_idx = [i for i in range(3) if ok[i]]
         used = list(ok)
@@ -492,22 +508,6 @@ class PoseFilter:
             reason += "; filter reset to reacquire from the next good frame"
         return FuseResult(False, (False,) * 3, tuple(ok), nis, dof, reason)
 
-    def _relinearise(self, x0, P0, z, h, H, p_model, rows) -> None:
-        """Iterated EKF: after the first update (done, linearised at the prior x0), relinearise while
-        the rotation correction is large (wide priors at start-up), always from the prior (x0, P0)."""
-        cfg = self.config
-        ekf = self._ekf
-        x_lin = x0
-        for _ in range(cfg.max_iterations - 1):
-            if np.abs(ekf.x[3:] - x_lin[3:]).max() <= cfg.relinearise_above_rad:
-                break
-            x_lin = ekf.x
-            h, H = measure(x_lin, p_model, self.geom, rows)
-            hx = h + H @ (x0 - x_lin)  # h(x) ~ h(x_lin) + H (x - x_lin), at the prior x0
-            ekf.x, ekf.P = x0, P0
-            ekf.update(z, HJacobian=lambda _x: H, Hx=lambda _x: hx, R=self._R[z.size])
-        ekf.P = 0.5 * (ekf.P + ekf.P.T)
-
     # ------------------------------------------------------------------ outputs
     def _model_now(self) -> np.ndarray | None:
         """forward(q) of the newest encoder state, cached per sample."""
@@ -533,7 +533,13 @@ class PoseFilter:
         with the noise of the elapsed time and the slide travel since.
         """
         with self._lock:
-            return self._estimate(int(now_ns))
+            try:
+                now = int(now_ns)
+            except (TypeError, ValueError, OverflowError):
+                self._status = ("unhealthy", f"estimate asked for at a bad time now_ns = {now_ns!r}")
+                return Estimate(np.full(6, np.nan), np.full((6, 6), np.nan), *self._status, 0,
+                                self._last_fused_ns or 0)
+            return self._estimate(now)
 
     def _estimate(self, now: int) -> Estimate:
         cfg = self.config
