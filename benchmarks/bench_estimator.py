@@ -3,10 +3,13 @@
 Runs the realistic simulated scenario (true geometry L +0.5 %, encoder lead and
 zero errors, paper jogs, 0.3 mm marker noise, 20 ms mocap latency) through a
 :class:`~estimators.pose_filter.PoseFilter` and times each call with
-``time.perf_counter_ns``: ``on_drive_state``, ``on_markers`` (normal frames,
+``time.perf_counter_ns`` (wall clock; on a busy machine its tail includes
+preemption, so the per-frame sum is also given in thread CPU time):
+``on_drive_state``, ``on_markers`` (normal frames,
 frames with a stray marker that take the leave-one-out path, and frames with
-one or two markers missing), ``estimate`` and ``to_message``, and the sum a
-controller pays per frame (on_markers + to_message, which includes estimate).
+one or two markers missing), ``estimate`` and ``to_message``, and what the
+controller pays per frame (on_markers, then estimate, then to_message, which
+reuses the forward kinematics that estimate cached).
 
     python benchmarks/bench_estimator.py [--rate 360] [--seconds 4.5] [--repeat 3]
 """
@@ -27,6 +30,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from estimators import sim  # noqa: E402
 from estimators.pose_filter import PoseFilter  # noqa: E402
 from tse_fb.geometry import Geometry  # noqa: E402
+
+
+PER_FRAME = "per frame (on_markers, estimate, to_message)"
+PER_FRAME_CPU = "  the same, thread CPU time (no preemption)"
 
 
 def stats(us: list[float]) -> str:
@@ -59,7 +66,7 @@ def run(rate_hz: float, seconds: float, seed: int) -> dict[str, list[float]]:
             kind[j] = "one marker"
     f = PoseFilter(geom)
     t = {k: [] for k in ("on_drive_state", "on_markers full", "on_markers stray", "on_markers two markers",
-                         "on_markers one marker", "estimate", "to_message", "per frame (on_markers + to_message)")}
+                         "on_markers one marker", "estimate", "to_message", PER_FRAME, PER_FRAME_CPU)}
     j = 0
     seq = 0
     gc.disable()  # as the controller should in its loop; collections show up as rare outliers otherwise
@@ -74,6 +81,7 @@ def run(rate_hz: float, seconds: float, seed: int) -> dict[str, list[float]]:
             while j < len(m) and sc.arrival_ns[j] < t_next:
                 now = int(sc.arrival_ns[j])
                 mj, vj = m[j], valid[j]  # the controller hands over arrays, as here
+                cpu = time.thread_time_ns()
                 a = time.perf_counter_ns()
                 f.on_markers(mj, vj, int(sc.capture_ns[j]))
                 b = time.perf_counter_ns()
@@ -82,11 +90,13 @@ def run(rate_hz: float, seconds: float, seed: int) -> dict[str, list[float]]:
                 seq += 1
                 f.to_message(seq, now)
                 d = time.perf_counter_ns()
-                if f.frames_fused > 20:  # after the start-up (iterated updates of the wide prior)
+                cpu = time.thread_time_ns() - cpu
+                if f.frames_fused > 20:  # after the start-up
                     t[f"on_markers {kind[j]}"].append((b - a) / 1e3)
                     t["estimate"].append((c - b) / 1e3)
                     t["to_message"].append((d - c) / 1e3)
-                    t["per frame (on_markers + to_message)"].append(((b - a) + (d - c)) / 1e3)
+                    t[PER_FRAME].append((d - a) / 1e3)
+                    t[PER_FRAME_CPU].append(cpu / 1e3)
                 j += 1
     finally:
         gc.enable()
@@ -108,7 +118,7 @@ def main() -> int:
         for k, v in t.items():
             total.setdefault(k, []).extend(v)
     for k, v in total.items():
-        print(f"{k:38s} {stats(v)}")
+        print(f"{k:46s} {stats(v)}")
     c = f.counters
     print(f"last run: fused {c.frames_fused}, partial {c.frames_partial}, rejected {c.frames_rejected}, "
           f"markers rejected {c.markers_rejected}, refused {c.refused}")
