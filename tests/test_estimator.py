@@ -113,14 +113,17 @@ def test_late_frames_fused_at_capture_time_beat_ignoring_the_delay(run1):
     assert rms < 0.12e-3 and rms < 0.4 * rms_naive, (rms, rms_naive)
 
 
-def test_longer_latency_and_capture_between_encoder_samples():
-    # 45 ms late, encoders at 200 Hz: the capture time falls between samples and is interpolated.
-    sc = realistic(3, latency_s=0.045, enc_rate_hz=200.0)
+@pytest.mark.parametrize("latency_s, enc_rate_hz, mocap_rate_hz", [
+    (0.045, 200.0, 100.0),  # 45 ms late, capture times between encoder samples: interpolated
+    (0.003, 100.0, 360.0),  # 3 ms late, encoders slower than mocap: capture after the newest sample, extrapolated
+])
+def test_latency_and_rates(latency_s, enc_rate_hz, mocap_rate_hz):
+    sc = realistic(3, latency_s=latency_s, enc_rate_hz=enc_rate_hz, mocap_rate_hz=mocap_rate_hz)
     f = PoseFilter(GEOM)
     rep = sim.replay(f, sc)
     late = since_start(rep) > CONVERGED_S
-    assert np.sqrt((rep.error[late, :3] ** 2).mean()) < 0.1e-3
-    assert f.counters.frames_rejected == 0
+    assert np.sqrt((np.linalg.norm(rep.error[late, :3], axis=1) ** 2).mean()) < 0.1e-3
+    assert f.counters.frames_fused == sc.capture_ns.size and f.counters.refused == 0
 
 
 # ---------------------------------------------------------------- partial frames
