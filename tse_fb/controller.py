@@ -40,6 +40,7 @@ from .feedback import OPEN_LOOP_GAINS, FeedbackLaw, Gains, ramp_towards
 from .geometry import Geometry
 from .messages import (ControlStatus, DriveCommand, DriveState, MarkerFrame, PoseEstimate, Target, now_ns)
 from .plan import Plan, check_reachable
+from .runtime import freeze_startup_objects
 from .sysconfig import SystemConfig
 from .transport import Keys, Publisher, RefusalCounter, open_session, subscribe
 
@@ -61,10 +62,22 @@ class ControlConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig, doc="Kalman filter settings ([control.estimator])")
 
 
+def warm_up(geom: Geometry) -> None:
+    """Run each kinematic function once, so that JIT compilation (or loading its cache)
+    happens before the first mocap frame rather than inside the loop."""
+    p = np.array([0.0, 0.0, 1.17316, 0.0, 0.0, 0.0])
+    q = kinematics.inverse(p, geom)
+    kinematics.forward(q, geom)
+    kinematics.inverse_jacobian(p, geom)
+    kinematics.markers(p, geom)
+    kinematics.markers_jacobian(p, geom)
+
+
 class Controller:
     """The control logic, free of transport: feed it messages, it returns what to publish."""
 
     def __init__(self, geom: Geometry, cfg: ControlConfig, gains: Gains, plan: Plan | None = None):
+        warm_up(geom)
         self.geom = geom
         self.cfg = cfg
         self.mode: Mode = cfg.mode
@@ -299,6 +312,7 @@ def main(args: argparse.Namespace) -> int:
     config = SystemConfig(args.config)
     geom, cfg, gains, plan = load(config, args.mode, args.plan, args.gains)
     controller = Controller(geom, cfg, gains, plan)
+    freeze_startup_objects()
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
