@@ -283,6 +283,7 @@ class PoseFilter:
                        cfg.motion_m_per_sqrt_m, cfg.motion_rad_per_sqrt_m)
         self._t_fix_ns: int | None = None  # time the state refers to
         self._path_fix = 0.0  # cumulative slide path at that time (m)
+        self._t_frame_ns: int | None = None  # capture time of the last frame considered (fused or rejected)
         self._last_fused_ns: int | None = None  # capture time of the last fused frame
         self._last_nis = 0.0
         self._last_dof = 0
@@ -385,9 +386,10 @@ class PoseFilter:
             q_c, path_c = self._history.at(stamp)
         except HistoryError as exc:
             return self._refused("capture time outside encoder history", str(exc))
-        if stamp <= self._t_fix_ns:
-            return self._refused("out of order", f"capture time {stamp} is not after the state's time "
-                                                 f"{self._t_fix_ns} ({(self._t_fix_ns - stamp) / 1e6:.3f} ms earlier)")
+        if self._t_frame_ns is not None and stamp <= self._t_frame_ns:
+            return self._refused("out of order", f"capture time {stamp} is not after the previous frame's "
+                                                 f"{self._t_frame_ns} ({(self._t_frame_ns - stamp) / 1e6:.3f} ms "
+                                                 f"earlier)")
         try:
             p_model = np.asarray(kinematics.forward(q_c, self.geom, guess=self._p_guess), dtype=float)
         except ValueError as exc:  # WorkspaceError included
@@ -404,6 +406,7 @@ class PoseFilter:
         ekf.predict()
         self._t_fix_ns = stamp
         self._path_fix = path_c
+        self._t_frame_ns = stamp
 
         if self._acquiring and rows.size == 9:
             res = self._initialise(z, p_model, stamp)

@@ -324,7 +324,7 @@ def test_unhealthy_before_first_frame_and_when_encoders_stop():
     assert np.allclose(e.pose, CENTRE_POSE, atol=1e-9)
     m = kinematics.markers(np.array(CENTRE_POSE), GEOM)
     f.on_drive_state(q, t0 + 10**7)
-    assert f.on_markers(m, (True, True, True), t0 + 5 * 10**6).fused
+    assert f.on_markers(m, (True, True, True), t0).fused  # captured with the first encoder state: fine
     assert f.estimate(t0 + 2 * 10**7).status == "ok"
     e = f.estimate(t0 + 10**9)  # 1 s without any encoder state
     assert e.status == "unhealthy" and "encoder state" in e.reason
