@@ -36,8 +36,11 @@ The nine marker coordinates (base frame, m) of a frame captured at ``t_c``::
 ``markers`` is apexes (eq 4) plus the rotated marker offsets; only the rows of
 valid markers enter (3 per marker). Its Jacobian with respect to ``delta`` is
 ``markers_jacobian`` at ``forward(q(t_c)) + delta`` (the pose offset enters
-additively). With one marker only the three translation directions along
-which that marker moves are observed; the filter's covariance says so.
+additively). One marker (``X + R r``) constrains translation and rotation
+jointly, so the plate centre is known only as well as the rotation is; two
+markers leave the rotation about the line through them unseen. The update
+needs no special case for either: the Jacobian has only the seen markers'
+rows, and the covariance carries what is not observed.
 """
 from __future__ import annotations
 
