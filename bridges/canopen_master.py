@@ -1,0 +1,506 @@
+"""The CANopen master for the six slide drives, on ``canopen`` over python-can.
+
+The same code runs on a Kvaser Leaf (the paper's adapter), SocketCAN, PEAK or
+python-can's ``virtual`` interface; :class:`CanBusConfig` picks one.
+
+Start-up (:meth:`DriveMaster.start`), per drive: NMT reset communication and
+wait for the boot-up; SDO checks (device type CiA 402, supported modes) and
+configuration (mode of operation, interpolation period 0x60C2 = SYNC period,
+quick-stop option "stay in quick stop", decelerations, following-error window
+and fault distance, software position limits, profile velocity); PDO mapping
+(RPDO1 = controlword + target position, TPDO1 = statusword + position actual,
+TPDO2 = velocity actual + following error, all synchronous, every other PDO
+switched off); NMT start.
+
+Each cycle the caller sends the RPDOs (:meth:`DriveMaster.send_rpdos`), a SYNC
+(:meth:`DriveMaster.sync`) and waits for the TPDOs of that SYNC
+(:meth:`DriveMaster.wait_tpdos`). The CiA 402 state of every drive is walked
+towards a *goal* (enabled, quick-stopped, disabled) one controlword per cycle
+with :func:`bridges.cia402.next_command`; while a drive is not enabled its
+target is its actual position, so enabling never jumps.
+
+Units: slide metres <-> encoder counts with ``counts_per_m``, ``zero_counts``
+and ``direction`` of :class:`tse_fb.geometry.Actuators` (:class:`Units`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Sequence
+
+import can
+import canopen
+import numpy as np
+from canopen.sdo import SdoAbortedError, SdoArray, SdoCommunicationError, SdoRecord
+
+from tse_fb.geometry import Actuators
+
+from . import cia402
+from .cia402 import Command, State
+
+log = logging.getLogger(__name__)
+
+CIA402_DEVICE_TYPE = 0x0192  # low 16 bits of 0x1000 for a CiA 402 drive
+
+
+class DriveError(RuntimeError):
+    """A drive did not answer or refused its configuration (names the node and the object)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CanBusConfig:
+    """Which CAN adapter: any python-can interface."""
+
+    interface: str = "virtual"   # "kvaser", "socketcan", "pcan", "virtual", ...
+    channel: str | int = "tse-fb"
+    bitrate: int = 1_000_000
+
+    def open(self) -> can.BusABC:
+        kwargs = {"interface": self.interface, "channel": self.channel}
+        if self.interface == "virtual":
+            kwargs["receive_own_messages"] = False
+        else:
+            kwargs["bitrate"] = self.bitrate
+        try:
+            return can.Bus(**kwargs)
+        except (can.CanError, OSError, ImportError, ValueError) as exc:
+            raise DriveError(f"cannot open CAN interface {self.interface!r} channel {self.channel!r}: {exc}") from None
+
+
+class Units:
+    """Slide metres <-> drive counts, per actuator in q order (sA1, sB1, ..., sB3).
+
+    ``counts = zero_counts + direction * counts_per_m * q``; velocities in the
+    drive's velocity unit (``velocity_unit_counts_s`` counts/s per unit, 0.1 on
+    an Accelnet), accelerations in ``accel_unit_counts_s2``.
+    """
+
+    def __init__(self, actuators: Actuators, velocity_unit_counts_s: float = 0.1,
+                 accel_unit_counts_s2: float = 10.0):
+        self.counts_per_m = np.asarray(actuators.counts_per_m, dtype=float)
+        self.zero_counts = np.asarray(actuators.zero_counts, dtype=float)
+        self.direction = np.asarray(actuators.direction, dtype=float)
+        self.velocity_unit = float(velocity_unit_counts_s)
+        self.accel_unit = float(accel_unit_counts_s2)
+
+    def q_to_counts(self, q_m) -> np.ndarray:
+        """Slide positions (..., 6) in m -> int64 encoder counts (..., 6)."""
+        q = np.asarray(q_m, dtype=float)
+        return np.rint(self.zero_counts + self.direction * self.counts_per_m * q).astype(np.int64)
+
+    def counts_to_q(self, counts) -> np.ndarray:
+        """Encoder counts (..., 6) -> slide positions in m (..., 6)."""
+        c = np.asarray(counts, dtype=float)
+        return (c - self.zero_counts) * self.direction / self.counts_per_m
+
+    def velocity_to_m_s(self, vel_units) -> np.ndarray:
+        """Drive velocity (0x606C, drive units) -> slide velocity in m/s."""
+        return np.asarray(vel_units, dtype=float) * self.velocity_unit * self.direction / self.counts_per_m
+
+    def speed_to_units(self, speed_m_s: float, i: int) -> int:
+        """A slide speed (m/s, >= 0) -> the drive's velocity unit for actuator ``i``."""
+        return int(round(abs(speed_m_s) * self.counts_per_m[i] / self.velocity_unit))
+
+    def accel_to_units(self, accel_m_s2: float, i: int) -> int:
+        return int(round(abs(accel_m_s2) * self.counts_per_m[i] / self.accel_unit))
+
+    def length_to_counts(self, length_m: float, i: int) -> int:
+        return int(round(abs(length_m) * self.counts_per_m[i]))
+
+
+class Goal(enum.Enum):
+    """Where the master walks a drive's CiA 402 state machine."""
+
+    ENABLED = "enabled"          # OPERATION_ENABLED, following targets
+    QUICK_STOPPED = "quick_stop"  # quick stop if moving, then hold (QUICK_STOP_ACTIVE)
+    DISABLED = "disabled"        # power stage off (READY_TO_SWITCH_ON)
+
+
+@dataclasses.dataclass
+class DriveReading:
+    """What one drive last reported (TPDO1/TPDO2 and EMCY), in drive units."""
+
+    node_id: int
+    statusword: int | None = None
+    position_counts: int = 0
+    velocity_units: int = 0
+    following_error_counts: int = 0
+    tpdo_monotonic: float = 0.0   # host time TPDO1 arrived
+    tpdo_sync: int = -1           # SYNC count TPDO1 belongs to
+    fault_code: int = 0           # last active EMCY code (0: none)
+
+    @property
+    def state(self) -> State | None:
+        return None if self.statusword is None else cia402.decode_state(self.statusword)
+
+
+@dataclasses.dataclass(frozen=True)
+class MasterSettings:
+    """Drive parameters written at start-up, in SI units (converted per actuator)."""
+
+    mode: str = "csp"                       # "csp" (mode 8) or "pp" (mode 1)
+    sync_period_s: float = 0.01             # SYNC and interpolation period
+    max_speed_m_s: float = 0.02             # PP profile velocity
+    accel_m_s2: float = 0.5                 # PP profile acceleration / deceleration
+    quick_stop_decel_m_s2: float = 1.0      # 0x6085
+    following_error_warning_m: float = 0.001  # 0x6065 (statusword bit 13)
+    following_error_fault_m: float = 0.003    # 0x2120 (Copley tracking error -> fault)
+    soft_limits_m: tuple[float, float] | None = None  # 0x607D in slide metres, None: leave the drive's
+    boot_timeout_s: float = 2.0
+    tpdo_timeout_s: float = 0.004           # wait for a cycle's TPDOs
+
+
+class DriveMaster:
+    """The CANopen master of one robot's drives.
+
+    Parameters
+    ----------
+    bus_config : CanBusConfig
+    actuators : tse_fb.geometry.Actuators
+        Node ids (q order) and count conversions.
+    settings : MasterSettings
+    eds : path
+        The drives' EDS (the Copley Accelnet file by default).
+    velocity_unit_counts_s, accel_unit_counts_s2 : float
+        The drives' velocity and acceleration units.
+    """
+
+    def __init__(self, bus_config: CanBusConfig, actuators: Actuators, settings: MasterSettings,
+                 eds: str | Path | None = None, velocity_unit_counts_s: float = 0.1,
+                 accel_unit_counts_s2: float = 10.0):
+        from .sim_drive import EDS_PATH
+        self.bus_config = bus_config
+        self.settings = settings
+        self.units = Units(actuators, velocity_unit_counts_s, accel_unit_counts_s2)
+        self.node_ids = tuple(actuators.node_ids)
+        self.eds = Path(eds) if eds is not None else EDS_PATH
+        self.network = canopen.Network()
+        self.network.NOTIFIER_SHUTDOWN_TIMEOUT = 2.0
+        self.nodes: dict[int, canopen.RemoteNode] = {}
+        self.readings = {nid: DriveReading(nid) for nid in self.node_ids}
+        self.mode = cia402.MODE_CSP if settings.mode == "csp" else cia402.MODE_PROFILE_POSITION
+        self.goal = Goal.ENABLED
+        self.reset_faults = False
+        self.sync_count = 0
+        self._cw = {nid: 0 for nid in self.node_ids}
+        self._target_counts = {nid: 0 for nid in self.node_ids}
+        self._pp_sent = {nid: None for nid in self.node_ids}  # last target handed over in PP
+        self._lock = threading.Lock()
+        self._tpdo_cond = threading.Condition(self._lock)
+        self._rpdo_lock = threading.Lock()
+        self._connected = False
+        self.rpdo_sent_ns = 0  # host clock of the last RPDO burst (for latency measurement)
+
+    # --- connection --------------------------------------------------------------------
+    def connect(self) -> "DriveMaster":
+        bus = self.bus_config.open()
+        self.network.bus = bus
+        self.network.connect()
+        self._connected = True
+        for nid in self.node_ids:
+            node = canopen.RemoteNode(nid, canopen.import_od(str(self.eds), nid))
+            node.sdo.RESPONSE_TIMEOUT = 0.5
+            self.network.add_node(node)
+            node.emcy.add_callback(lambda entry, nid=nid: self._on_emcy(nid, entry))
+            self.nodes[nid] = node
+        return self
+
+    def close(self) -> None:
+        if not self._connected:
+            return
+        self._connected = False
+        try:
+            self.network.disconnect()
+        except (can.CanError, RuntimeError) as exc:
+            log.warning("closing the CAN bus: %s", exc)
+
+    def __enter__(self):
+        return self.connect()
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # --- start-up ----------------------------------------------------------------------
+    def start(self) -> None:
+        """NMT reset communication, SDO configuration and PDO mapping, NMT start (see module doc)."""
+        self._reset_communication()
+        for nid in self.node_ids:
+            self._configure(nid)
+        for nid in self.node_ids:
+            self.nodes[nid].nmt.state = "OPERATIONAL"
+        log.info("drives %s operational, mode %s, SYNC %.1f ms", list(self.node_ids),
+                 "CSP" if self.mode == cia402.MODE_CSP else "PP", self.settings.sync_period_s * 1e3)
+
+    def _reset_communication(self) -> None:
+        booted: set[int] = set()
+        cond = threading.Condition()
+
+        def on_heartbeat(nid, state):
+            if state == 0:
+                with cond:
+                    booted.add(nid)
+                    cond.notify_all()
+
+        for nid in self.node_ids:
+            self.nodes[nid].nmt.add_heartbeat_callback(lambda s, nid=nid: on_heartbeat(nid, s))
+        for nid in self.node_ids:
+            self.nodes[nid].nmt.send_command(0x82)  # reset communication
+        deadline = time.monotonic() + self.settings.boot_timeout_s
+        with cond:
+            while len(booted) < len(self.node_ids):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    missing = sorted(set(self.node_ids) - booted)
+                    raise DriveError(f"drive node(s) {missing} sent no boot-up within "
+                                     f"{self.settings.boot_timeout_s} s of NMT reset communication "
+                                     f"(bus {self.bus_config.interface}:{self.bus_config.channel})")
+                cond.wait(left)
+        for nid in self.node_ids:
+            self.nodes[nid].nmt._callbacks.clear()
+
+    def _sdo_var(self, nid: int, index: int, sub: int):
+        obj = self.nodes[nid].sdo[index]
+        return obj[sub] if isinstance(obj, (SdoRecord, SdoArray)) else obj
+
+    def _write(self, nid: int, index: int, sub: int, value) -> None:
+        try:
+            self._sdo_var(nid, index, sub).raw = value
+        except SdoAbortedError as exc:
+            raise DriveError(f"drive node {nid} refused SDO write 0x{index:04X}:{sub:02X} = {value!r}: {exc}") from None
+        except SdoCommunicationError as exc:
+            raise DriveError(f"drive node {nid} did not answer SDO write 0x{index:04X}:{sub:02X}: {exc}") from None
+
+    def _read(self, nid: int, index: int, sub: int = 0):
+        try:
+            return self._sdo_var(nid, index, sub).raw
+        except SdoAbortedError as exc:
+            raise DriveError(f"drive node {nid} refused SDO read 0x{index:04X}:{sub:02X}: {exc}") from None
+        except SdoCommunicationError as exc:
+            raise DriveError(f"drive node {nid} did not answer SDO read 0x{index:04X}:{sub:02X}: {exc}") from None
+
+    def _configure(self, nid: int) -> None:
+        s = self.settings
+        i = self.node_ids.index(nid)
+        u = self.units
+        device_type = self._read(nid, 0x1000)
+        if device_type & 0xFFFF != CIA402_DEVICE_TYPE:
+            raise DriveError(f"drive node {nid}: device type 0x{device_type:08X} is not a CiA 402 drive")
+        supported = self._read(nid, cia402.SUPPORTED_DRIVE_MODES)
+        mode = self.mode
+        if mode == cia402.MODE_CSP and not supported & cia402.SUPPORTED_MODE_BIT[cia402.MODE_CSP]:
+            log.warning("drive node %d lacks cyclic synchronous position; using profile position", nid)
+            mode = self.mode = cia402.MODE_PROFILE_POSITION
+        if not supported & cia402.SUPPORTED_MODE_BIT[mode]:
+            raise DriveError(f"drive node {nid} supports neither CSP nor profile position (0x6502 = 0x{supported:X})")
+        period_ms = s.sync_period_s * 1e3
+        self._write(nid, cia402.CONTROLWORD, 0, 0)
+        self._write(nid, cia402.MODES_OF_OPERATION, 0, mode)
+        self._write(nid, 0x1006, 0, int(round(s.sync_period_s * 1e6)))  # communication cycle period (us)
+        exponent = self._read(nid, cia402.INTERPOLATION_PERIOD, 2)
+        value = period_ms * 10.0 ** (-3 - exponent)
+        if abs(value - round(value)) > 1e-9 or not 1 <= round(value) <= 255:
+            raise DriveError(f"drive node {nid}: SYNC period {s.sync_period_s} s is not a whole number of "
+                             f"10^{exponent} s units in 1..255 (0x60C2)")
+        self._write(nid, cia402.INTERPOLATION_PERIOD, 1, int(round(value)))
+        self._write(nid, cia402.QUICK_STOP_OPTION, 0, 6)  # quick-stop ramp, then stay in QUICK_STOP_ACTIVE
+        self._write(nid, cia402.QUICK_STOP_DECELERATION, 0, u.accel_to_units(s.quick_stop_decel_m_s2, i))
+        self._write(nid, cia402.FOLLOWING_ERROR_WINDOW, 0, u.length_to_counts(s.following_error_warning_m, i))
+        from .sim_drive import TRACKING_ERROR_DISTANCE
+        self._write(nid, TRACKING_ERROR_DISTANCE, 0, u.length_to_counts(s.following_error_fault_m, i))
+        self._write(nid, cia402.PROFILE_VELOCITY, 0, u.speed_to_units(s.max_speed_m_s, i))
+        self._write(nid, cia402.PROFILE_ACCELERATION, 0, u.accel_to_units(s.accel_m_s2, i))
+        self._write(nid, cia402.PROFILE_DECELERATION, 0, u.accel_to_units(s.accel_m_s2, i))
+        if s.soft_limits_m is not None:
+            ends = sorted(int(c) for c in (u.q_to_counts(np.full(6, s.soft_limits_m[0]))[i],
+                                           u.q_to_counts(np.full(6, s.soft_limits_m[1]))[i]))
+            self._write(nid, cia402.SOFTWARE_POSITION_LIMIT, 1, ends[0])
+            self._write(nid, cia402.SOFTWARE_POSITION_LIMIT, 2, ends[1])
+        self._map_pdos(nid)
+
+    def _map_pdos(self, nid: int) -> None:
+        node = self.nodes[nid]
+        try:
+            for maps in (node.rpdo.map, node.tpdo.map):
+                for number, pdo in maps.items():
+                    if number > 2 or maps is node.rpdo.map and number > 1:
+                        cob = self._read(nid, pdo.com_record.od.index, 1)
+                        if not cob & (1 << 31):
+                            self._write(nid, pdo.com_record.od.index, 1, cob | (1 << 31))
+            rpdo = node.rpdo[1]
+            rpdo.clear()
+            rpdo.add_variable(cia402.CONTROLWORD)
+            rpdo.add_variable(cia402.TARGET_POSITION)
+            rpdo.cob_id, rpdo.trans_type, rpdo.enabled = 0x200 + nid, 1, True  # applied at the next SYNC
+            rpdo.save()
+            tpdo1 = node.tpdo[1]
+            tpdo1.clear()
+            tpdo1.add_variable(cia402.STATUSWORD)
+            tpdo1.add_variable(cia402.POSITION_ACTUAL)
+            tpdo1.cob_id, tpdo1.trans_type, tpdo1.enabled = 0x180 + nid, 1, True  # every SYNC
+            tpdo1.save()
+            tpdo2 = node.tpdo[2]
+            tpdo2.clear()
+            tpdo2.add_variable(cia402.VELOCITY_ACTUAL)
+            tpdo2.add_variable(cia402.FOLLOWING_ERROR_ACTUAL)
+            tpdo2.cob_id, tpdo2.trans_type, tpdo2.enabled = 0x280 + nid, 1, True
+            tpdo2.save()
+        except SdoAbortedError as exc:
+            raise DriveError(f"drive node {nid} refused the PDO mapping: {exc}") from None
+        except SdoCommunicationError as exc:
+            raise DriveError(f"drive node {nid} did not answer during PDO mapping: {exc}") from None
+        tpdo1.add_callback(lambda m, nid=nid: self._on_tpdo1(nid, m))
+        tpdo2.add_callback(lambda m, nid=nid: self._on_tpdo2(nid, m))
+
+    # --- receive -----------------------------------------------------------------------
+    def _on_tpdo1(self, nid: int, pdo) -> None:
+        sw, pos = pdo.map[0].raw, pdo.map[1].raw
+        with self._tpdo_cond:
+            r = self.readings[nid]
+            r.statusword, r.position_counts = sw, pos
+            r.tpdo_monotonic = time.monotonic()
+            r.tpdo_sync = self.sync_count
+            self._tpdo_cond.notify_all()
+
+    def _on_tpdo2(self, nid: int, pdo) -> None:
+        vel, fe = pdo.map[0].raw, pdo.map[1].raw
+        with self._lock:
+            r = self.readings[nid]
+            r.velocity_units, r.following_error_counts = vel, fe
+
+    def _on_emcy(self, nid: int, entry) -> None:
+        with self._lock:
+            self.readings[nid].fault_code = entry.code
+        if entry.code:
+            log.warning("drive node %d EMCY 0x%04X (%s)", nid, entry.code, cia402.emcy_text(entry.code))
+
+    # --- cycle -------------------------------------------------------------------------
+    def set_targets(self, target_counts: Sequence[int]) -> None:
+        """Targets (drive counts, q order) for the next RPDOs; ignored for drives that are not enabled."""
+        with self._rpdo_lock:
+            for nid, c in zip(self.node_ids, target_counts):
+                self._target_counts[nid] = int(c)
+
+    def _controlword(self, nid: int) -> tuple[int, int]:
+        """(controlword, target counts) for a drive this cycle."""
+        r = self.readings[nid]
+        state = r.state
+        previous = self._cw[nid]
+        hold = r.position_counts  # where the drive is: the target while it is not following
+        if state is not State.OPERATION_ENABLED:
+            self._target_counts[nid] = hold
+        if state is None:
+            return 0, hold
+        if state is State.FAULT:
+            if self.reset_faults:  # fault reset is the rising edge of bit 7
+                cw = 0 if previous & cia402.CW_FAULT_RESET else Command.FAULT_RESET.controlword
+            else:
+                cw = 0
+            return cw, hold
+        if self.goal is Goal.ENABLED:
+            if state is State.OPERATION_ENABLED:
+                target = self._target_counts[nid]
+                cw = Command.ENABLE_OPERATION.controlword
+                if self.mode == cia402.MODE_PROFILE_POSITION:
+                    cw, target = self._pp_handshake(nid, r, cw, target)
+                return cw, target
+            cmd = cia402.next_command(state, State.OPERATION_ENABLED)
+            if state is State.QUICK_STOP_ACTIVE:
+                self._pp_sent[nid] = None
+            return (cmd.controlword if cmd else previous & 0x8F), hold
+        if self.goal is Goal.QUICK_STOPPED:
+            if state is State.OPERATION_ENABLED:
+                return Command.QUICK_STOP.controlword, hold
+            if state is State.QUICK_STOP_ACTIVE:
+                return Command.QUICK_STOP.controlword, hold
+            steady = {State.READY_TO_SWITCH_ON: 0x06, State.SWITCHED_ON: 0x07}
+            return steady.get(state, 0x00), hold
+        cmd = cia402.next_command(state, State.READY_TO_SWITCH_ON)
+        return (cmd.controlword if cmd else Command.SHUTDOWN.controlword), hold
+
+    def _pp_handshake(self, nid, r, cw, target):
+        """Profile position: hand a new target over with bit 4 until the drive acknowledges (bit 12)."""
+        acked = bool(r.statusword & cia402.SW_SETPOINT_ACK)
+        handed = self._pp_sent[nid]
+        if self._cw[nid] & cia402.CW_NEW_SETPOINT:  # bit 4 is up: keep it until the ack, then drop it
+            return (cw if acked else cw | cia402.CW_NEW_SETPOINT | cia402.CW_CHANGE_SET_IMMEDIATELY), handed
+        if acked or target == handed:  # wait for the drive to drop its ack; or nothing new
+            return cw, handed if handed is not None else r.position_counts
+        self._pp_sent[nid] = target
+        return cw | cia402.CW_NEW_SETPOINT | cia402.CW_CHANGE_SET_IMMEDIATELY, target
+
+    def send_rpdos(self) -> int:
+        """Send every drive's RPDO1 (controlword + target position); returns the host ns after sending."""
+        with self._rpdo_lock:
+            for nid in self.node_ids:
+                cw, target = self._controlword(nid)
+                self._cw[nid] = cw
+                pdo = self.nodes[nid].rpdo[1]
+                pdo.map[0].raw = cw
+                pdo.map[1].raw = int(target)
+                pdo.transmit()
+            self.rpdo_sent_ns = time.time_ns()
+            return self.rpdo_sent_ns
+
+    def sync(self) -> None:
+        """Send one SYNC (the drives latch their RPDOs and answer with TPDOs)."""
+        with self._lock:
+            self.sync_count += 1
+        self.network.sync.transmit()
+
+    def wait_tpdos(self, timeout: float | None = None) -> bool:
+        """Wait until every drive's TPDO1 of the last SYNC arrived; False on timeout."""
+        timeout = self.settings.tpdo_timeout_s if timeout is None else timeout
+        deadline = time.monotonic() + timeout
+        with self._tpdo_cond:
+            while any(r.tpdo_sync < self.sync_count for r in self.readings.values()):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._tpdo_cond.wait(left)
+        return True
+
+    def snapshot(self) -> list[DriveReading]:
+        """A copy of every drive's last reading, q order."""
+        with self._lock:
+            return [dataclasses.replace(self.readings[nid]) for nid in self.node_ids]
+
+    def positions_m(self, readings: Sequence[DriveReading] | None = None) -> np.ndarray:
+        readings = self.snapshot() if readings is None else readings
+        return self.units.counts_to_q([r.position_counts for r in readings])
+
+    def all_in(self, *states: State) -> bool:
+        return all(r.state in states for r in self.snapshot())
+
+    # --- shutdown ----------------------------------------------------------------------
+    def shutdown(self, cycles: int = 200) -> None:
+        """Quick stop, wait until the drives stand still, power stage off, NMT pre-operational."""
+        if not self._connected:
+            return
+        period = self.settings.sync_period_s
+        try:
+            for goal in (Goal.QUICK_STOPPED, Goal.DISABLED):
+                self.goal = goal
+                for _ in range(cycles):
+                    self.send_rpdos()
+                    self.sync()
+                    self.wait_tpdos(period)
+                    snap = self.snapshot()
+                    moving = any(abs(r.velocity_units) > 0 for r in snap)
+                    if goal is Goal.QUICK_STOPPED and not moving and all(
+                            r.state is not State.OPERATION_ENABLED for r in snap):
+                        break
+                    if goal is Goal.DISABLED and all(r.state in (State.READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED,
+                                                                 State.FAULT, None) for r in snap):
+                        break
+                    time.sleep(period)
+            for nid in self.node_ids:
+                self.nodes[nid].nmt.state = "PRE-OPERATIONAL"
+        except (can.CanError, RuntimeError) as exc:
+            log.warning("drive shutdown incomplete: %s", exc)
+
+
+__all__ = ["DriveMaster", "DriveError", "CanBusConfig", "MasterSettings", "Units", "Goal", "DriveReading"]
