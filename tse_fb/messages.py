@@ -92,6 +92,7 @@ class DriveState(Message, frozen=True):
     last_command_seq: int = -1
     refused_commands: int = 0
     clamped_commands: int = 0
+    last_refusal: str = ""  # why the last refused command (or malformed payload) was refused
 
 
 class DriveCommand(Message, frozen=True):
@@ -148,6 +149,7 @@ class Estop(Message, frozen=True):
     key: ClassVar[str] = "estop"
     sender: str = ""
     reason: str = ""
+    release: bool = False  # true: the operator's reset of a latched estop or drive fault (resets faults)
 
 
 class Target(Message, frozen=True):

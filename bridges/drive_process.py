@@ -1,0 +1,463 @@
+"""The drive process: ``tse-fb drives CONFIG [--sim] [--set-zero]``.
+
+It owns the CAN bus and the six drives (:mod:`bridges.canopen_master`), obeys
+``drives/command`` within the robot's limits (:mod:`bridges.safety`), listens
+to ``estop``, and publishes ``drives/state`` once per SYNC cycle. With
+``--sim`` (or ``backend = "sim"`` in ``[drives]``) the six drives are simulated
+Accelnets (:mod:`bridges.sim_drive`) on a python-can virtual bus in this
+process, and the simulated robot (:mod:`bridges.plant`) publishes ``sim/truth``.
+
+The cycle (period ``sync_period_s``, slept to absolute deadlines, never spun)::
+
+    SYNC -> drives latch the RPDOs sent since the last SYNC, answer with TPDOs
+         -> wait for the TPDOs, check faults / silence / watchdog / estop
+         -> publish drives/state (and sim/truth)
+         -> next setpoint towards the target, RPDOs for the next SYNC
+    a command arriving in between is checked at once and its RPDOs sent at once.
+
+Safety, and the choices made:
+
+* A refused command (stale, not finite, outside slide travel or the alpha hard
+  stops, outside the workspace, or too fast with ``speed_policy = "refuse"``)
+  is not obeyed: the drives keep going to the last obeyed target. It is counted
+  in ``refused_commands`` and described in ``last_refusal``. A too-fast command
+  with the default ``speed_policy = "clamp"`` is obeyed at the speed limit and
+  counted in ``clamped_commands``. A malformed payload is refused the same way.
+* Before the first command the drives are enabled and hold their position;
+  that is not a watchdog trip. The watchdog arms at the first obeyed command:
+  no obeyed command for longer than ``watchdog_s`` quick-stops all six drives
+  (CiA 402 quick stop, then they hold in QUICK_STOP_ACTIVE) with the reason in
+  ``stop_reason``. The next obeyed command resumes motion from where the drives
+  stand (a live controller coming back is the normal recovery).
+* ``estop`` and any drive fault (EMCY, FAULT state, a drive silent for
+  ``tpdo_timeout_cycles``) quick-stop all six and latch: commands are refused
+  until an ``Estop`` message with ``release = true`` arrives, which also resets
+  drive faults (CiA 402 transition 15). The next command after it resumes.
+
+Zero: the simulation starts its slides at the model's inverse kinematics of the
+centre pose (``CENTRE_POSE``), which is where the plant was "zeroed". For real
+drives, ``zero_counts`` of ``[robot.actuators]`` maps counts to slide metres;
+``--set-zero`` measures them: place the robot at ``zero_pose`` (a jig or known
+pose), run ``tse-fb drives CONFIG --set-zero``, and paste the printed
+``zero_counts`` into the robot file. Nothing moves and nothing is written to
+the drives.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from typing import Literal
+
+import numpy as np
+
+from tse_fb import kinematics
+from tse_fb.config import ConfigError, field, non_negative, positive
+from tse_fb.geometry import CENTRE_POSE, Geometry
+from tse_fb.messages import DriveCommand, DriveState, Estop, Truth, now_ns
+from tse_fb.sysconfig import SystemConfig
+from tse_fb.transport import Keys, Publisher, RefusalCounter, open_session, subscribe
+
+from . import cia402
+from .canopen_master import CanBusConfig, DriveError, DriveMaster, Goal, MasterSettings
+from .cia402 import State
+from .safety import SLIDES, CommandGuard, SetpointGenerator
+
+log = logging.getLogger("tse_fb.drives")
+
+Pose = tuple[float, float, float, float, float, float]
+
+
+def _positive_int(v) -> str | None:
+    return None if v >= 1 else "must be >= 1"
+
+
+def _period_ok(v) -> str | None:
+    if not 0.001 <= v <= 0.255:
+        return "must be between 0.001 and 0.255 s"
+    if abs(v * 1e3 - round(v * 1e3)) > 1e-9:
+        return "must be a whole number of milliseconds (0x60C2 interpolation period)"
+    return None
+
+
+@dataclasses.dataclass(frozen=True)
+class DrivesConfig:
+    """``[drives]``: the drive process (see ``configs/sim.toml`` for one comment per key)."""
+
+    backend: Literal["sim", "can"] = field("sim", doc="sim: simulated drives and plant here; can: real drives")
+    can_interface: str = field("virtual", doc="python-can interface: kvaser, socketcan, pcan, virtual, ...")
+    can_channel: str | int = field("tse-fb", doc="python-can channel (0 for a Kvaser Leaf, 'can0' for SocketCAN)")
+    can_bitrate: int = field(1_000_000, doc="CAN bit rate (bit/s)", check=positive)
+    eds_file: str = field("", doc="the drives' EDS; empty: the Copley Accelnet EDS shipped with tse-fb")
+    mode: Literal["csp", "pp"] = field("csp", doc="csp: cyclic synchronous position (8); pp: profile position (1)")
+    sync_period_s: float = field(0.01, doc="SYNC period = 0x60C2 interpolation period (s)", check=_period_ok)
+    watchdog_s: float = field(0.1, doc="quick stop when no command was obeyed for this long (s)", check=positive)
+    max_command_age_s: float = field(0.1, doc="refuse commands stamped longer ago than this (s); 0: off",
+                                     check=non_negative)
+    speed_policy: Literal["clamp", "refuse"] = field("clamp", doc="too-fast command: approach at the limit, or refuse")
+    speed_tolerance: float = field(0.1, doc="fraction above max_speed_m_s still taken as within it", check=non_negative)
+    max_accel_m_s2: float = field(1.0, doc="slide acceleration limit of the CSP setpoints (m/s^2)", check=positive)
+    quick_stop_decel_m_s2: float = field(1.0, doc="drive quick-stop deceleration 0x6085 (m/s^2)", check=positive)
+    following_error_warning_m: float = field(0.001, doc="following error warning window 0x6065 (m)", check=positive)
+    following_error_fault_m: float = field(0.003, doc="following error that faults a drive, 0x2120 (m)",
+                                           check=positive)
+    soft_limit_margin_m: float = field(0.0005, doc="drive software limits 0x607D this far outside slide travel (m)",
+                                       check=non_negative)
+    tpdo_timeout_cycles: int = field(10, doc="a drive silent this many cycles is a fault", check=_positive_int)
+    velocity_unit_counts_s: float = field(0.1, doc="counts/s per unit of the drive's velocity objects", check=positive)
+    accel_unit_counts_s2: float = field(10.0, doc="counts/s^2 per unit of the drive's acceleration objects",
+                                        check=positive)
+    plant_file: str = field("plant_default.toml", doc="sim: plant TOML ([plant]), relative to this config")
+    truth_every: int = field(1, doc="sim: publish sim/truth every this many cycles", check=_positive_int)
+    sim_max_speed_m_s: float = field(0.04, doc="sim: the simulated drives' own velocity limit (m/s)", check=positive)
+    sim_max_accel_m_s2: float = field(2.0, doc="sim: the simulated drives' own acceleration limit (m/s^2)",
+                                      check=positive)
+    zero_pose: Pose = field(CENTRE_POSE, doc="--set-zero: the pose the robot stands at (m, rad)")
+    sender: str = field("drives", doc="name of this process in logs")
+
+
+@dataclasses.dataclass
+class Counters:
+    """What the process counted, for the state message and the exit line."""
+
+    cycles: int = 0
+    overruns: int = 0
+    tpdo_timeouts: int = 0
+    clamped: int = 0
+    stops: int = 0
+
+
+class DriveProcess:
+    """The drive process on one system config (see the module doc).
+
+    Parameters
+    ----------
+    config : SystemConfig
+    sim : bool or None
+        Simulated drives and plant; None: ``[drives].backend``.
+    stop_event : threading.Event, optional
+        Set it to end :meth:`run`.
+    """
+
+    RESET_CYCLES = 20  # cycles a fault reset may take before a fault counts again
+
+    def __init__(self, config: SystemConfig, sim: bool | None = None, stop_event: threading.Event | None = None):
+        self.system = config
+        self.cfg: DrivesConfig = config.section("drives", DrivesConfig, required=False)
+        self.sim = self.cfg.backend == "sim" if sim is None else bool(sim)
+        self.geom: Geometry = config.robot()
+        self.zenoh_cfg = config.zenoh("drives")
+        self.keys = Keys(self.zenoh_cfg.prefix)
+        self.stop_event = stop_event or threading.Event()
+        self.refusals = RefusalCounter(log=lambda m: print(f"drives: {m}", file=sys.stderr))
+        self.counters = Counters()
+        self.guard = CommandGuard(self.geom, self.cfg.sync_period_s, self.cfg.max_command_age_s,
+                                  self.cfg.speed_policy, self.cfg.speed_tolerance)
+        self._lock = threading.RLock()
+        self._target: np.ndarray | None = None
+        self._last_seq = -1
+        self._last_obeyed = 0.0           # monotonic time of the last obeyed command
+        self._armed = False               # watchdog armed (a command was obeyed)
+        self._stopped = ""                # reason of the present stop ("" = running)
+        self._latched = False             # estop/fault stop: needs a release
+        self._release = False
+        self._resume = False
+        self._reset_until = -1            # cycle until which a fault reset is in progress
+        self.ready = threading.Event()    # set once the drives are configured and the cycle runs
+        self.master: DriveMaster | None = None
+        self.simbus = None
+        self.plant = None
+        self.generator: SetpointGenerator | None = None
+        self.q0 = kinematics.inverse(np.asarray(CENTRE_POSE), self.geom)
+        self.last_state: DriveState | None = None
+        self.quick_stop_ns = 0            # host time the last quick stop RPDOs went out
+        self.command_rpdo_latency_s: list[float] = []  # command received -> RPDO sent
+
+    # --- set-up --------------------------------------------------------------------------
+    def _bus_config(self) -> CanBusConfig:
+        if self.sim:
+            # a channel of our own: other simulations in this process cannot hear it
+            return CanBusConfig("virtual", f"tse-fb-sim-{os.getpid()}-{id(self):x}", self.cfg.can_bitrate)
+        return CanBusConfig(self.cfg.can_interface, self.cfg.can_channel, self.cfg.can_bitrate)
+
+    def _settings(self) -> MasterSettings:
+        c = self.cfg
+        m = c.soft_limit_margin_m
+        return MasterSettings(mode=c.mode, sync_period_s=c.sync_period_s,
+                              max_speed_m_s=self.geom.actuators.max_speed_m_s, accel_m_s2=c.max_accel_m_s2,
+                              quick_stop_decel_m_s2=c.quick_stop_decel_m_s2,
+                              following_error_warning_m=c.following_error_warning_m,
+                              following_error_fault_m=c.following_error_fault_m,
+                              soft_limits_m=(self.geom.slide_min - m, self.geom.slide_max + m),
+                              tpdo_timeout_s=min(0.5 * c.sync_period_s, 0.02))
+
+    def _start_sim(self, bus: CanBusConfig) -> None:
+        from .plant import DEFAULT_PLANT_FILE, Plant, PlantConfig
+        from .sim_drive import ServoParams, SimDriveBus
+        from .canopen_master import Units
+        units = Units(self.geom.actuators, self.cfg.velocity_unit_counts_s, self.cfg.accel_unit_counts_s2)
+        cpm = float(np.mean(np.abs(units.counts_per_m)))
+        params = ServoParams(max_velocity_counts_s=self.cfg.sim_max_speed_m_s * cpm,
+                             max_accel_counts_s2=self.cfg.sim_max_accel_m_s2 * cpm,
+                             quick_stop_decel_counts_s2=self.cfg.quick_stop_decel_m_s2 * cpm)
+        self.simbus = SimDriveBus(bus.channel, self.geom.actuators.node_ids, units.q_to_counts(self.q0), params)
+        path = self.system.resolve(self.cfg.plant_file) if self.cfg.plant_file else DEFAULT_PLANT_FILE
+        plant_cfg = PlantConfig.from_toml(path)
+        self.plant = Plant(self.geom, plant_cfg, self.q0)
+        self._units = units
+
+    def _open(self) -> None:
+        bus = self._bus_config()
+        if self.sim:
+            self._start_sim(bus)
+        eds = self.system.resolve(self.cfg.eds_file) if self.cfg.eds_file else None
+        self.master = DriveMaster(bus, self.geom.actuators, self._settings(), eds,
+                                  self.cfg.velocity_unit_counts_s, self.cfg.accel_unit_counts_s2).connect()
+        self.master.start()
+
+    def close(self) -> None:
+        """Quick stop and disable the drives, close the bus (and the simulation); idempotent."""
+        if self.master is not None:
+            self.master.shutdown()
+            self.master.close()
+        if self.simbus is not None:
+            self.simbus.close()
+            self.simbus = None
+
+    # --- inputs (zenoh callback threads) ---------------------------------------------------
+    def on_command(self, msg: DriveCommand) -> None:
+        t_in = time.time_ns()
+        with self._lock:
+            if self._latched:
+                self.refusals.refuse("stopped", f"command seq {msg.seq} from {msg.sender!r} refused: "
+                                                f"drives stopped ({self._stopped}); send an estop release first")
+                return
+            verdict = self.guard.check(msg.seq, msg.stamp_ns, msg.sender, msg.q_target_m, t_in)
+            if not verdict.accepted:
+                self.refusals.refuse(verdict.kind, verdict.message)
+                return
+            if verdict.clamped:
+                self.counters.clamped += 1
+                if self.counters.clamped <= 5 or self.counters.clamped % 1000 == 0:
+                    print(f"drives: clamped (#{self.counters.clamped}): {verdict.message}", file=sys.stderr)
+            self._target = np.asarray(msg.q_target_m, dtype=float)
+            self._last_seq = msg.seq
+            self._last_obeyed = time.monotonic()
+            self._armed = True
+            if self._stopped:
+                self._resume = True  # the cycle re-enables the drives
+                return
+            if self.master is not None and self.ready.is_set():
+                self._send_setpoints()
+                self.command_rpdo_latency_s.append((self.master.rpdo_sent_ns - t_in) * 1e-9)
+                if len(self.command_rpdo_latency_s) > 100000:
+                    del self.command_rpdo_latency_s[:50000]
+
+    def on_estop(self, msg: Estop) -> None:
+        with self._lock:
+            if msg.release:
+                if self._latched:
+                    log.warning("estop released by %r", msg.sender)
+                    self._release = True
+                return
+            self._stop(f"estop from {msg.sender or '?'!r}: {msg.reason or 'no reason given'}", latch=True)
+
+    # --- the cycle -------------------------------------------------------------------------
+    def _stop(self, reason: str, latch: bool) -> None:
+        with self._lock:
+            if not self._stopped or (latch and not self._latched):
+                print(f"drives: quick stop of all six: {reason}", file=sys.stderr)
+                self.counters.stops += 1
+                self._stopped = reason
+            self._latched = self._latched or latch
+            self._resume = False
+            if self.master is not None:
+                self.master.goal = Goal.QUICK_STOPPED
+                if self.ready.is_set():
+                    self.master.send_rpdos()  # quick stop now, not at the next cycle
+                    self.quick_stop_ns = self.master.rpdo_sent_ns
+
+    def _send_setpoints(self) -> None:
+        """Plan the next setpoint towards the target and send the RPDOs (lock held)."""
+        m = self.master
+        if self._target is None:
+            q_next = self.generator.plan(self.generator.q)
+        elif self.cfg.mode == "csp":
+            q_next = self.generator.plan(self._target)
+        else:
+            q_next = self._target  # profile position: the drive makes the trajectory
+        m.set_targets(self._units.q_to_counts(q_next))
+        m.send_rpdos()
+
+    def _check_drives(self, readings) -> str:
+        """A reason to stop from the drives' own reports, or ''."""
+        sync = self.master.sync_count
+        for i, r in enumerate(readings):
+            name = f"node {r.node_id} ({SLIDES[i]})"
+            if r.state in (State.FAULT, State.FAULT_REACTION_ACTIVE) or r.fault_code:
+                code = r.fault_code
+                return (f"drive fault on {name}: " + (f"EMCY 0x{code:04X} {cia402.emcy_text(code)}" if code
+                                                      else f"state {r.state.label}"))
+            if sync - r.tpdo_sync > self.cfg.tpdo_timeout_cycles:
+                return f"drive {name} silent: no TPDO for {sync - r.tpdo_sync} cycles"
+        return ""
+
+    def _cycle(self, sync_ns: int, publish_state, publish_truth) -> None:
+        m = self.master
+        with self._lock:
+            m.sync()
+            self.generator.commit()
+        if not m.wait_tpdos():
+            self.counters.tpdo_timeouts += 1
+        readings = m.snapshot()
+        q = m.units.counts_to_q([r.position_counts for r in readings])
+        qdot = m.units.velocity_to_m_s([r.velocity_units for r in readings])
+        with self._lock:
+            resetting = self.counters.cycles < self._reset_until
+            problem = "" if resetting else self._check_drives(readings)
+            if problem and not (self._latched and self._stopped.startswith("drive")):
+                self._stop(problem, latch=True)
+            if (self._armed and not self._stopped
+                    and time.monotonic() - self._last_obeyed > self.cfg.watchdog_s):
+                self._stop(f"watchdog: no command for {time.monotonic() - self._last_obeyed:.3f} s "
+                           f"(watchdog_s {self.cfg.watchdog_s:g})", latch=False)
+            if self._release:
+                self._release = False
+                self._latched = False
+                m.reset_faults = True  # CiA 402 transition 15 for every faulted drive
+                self._reset_until = self.counters.cycles + self.RESET_CYCLES
+                self._stopped = "released; waiting for a command"
+            if m.reset_faults and not resetting:
+                m.reset_faults = False
+            if self._resume and not self._latched:
+                self._resume = False
+                self._stopped = ""
+                m.goal = Goal.ENABLED
+            enabled = all(r.state is State.OPERATION_ENABLED for r in readings)
+            if not enabled or self._stopped:
+                # not following: the next motion starts where the drives stand
+                self.generator.reset(q)
+                self.guard.rebase(q)
+                if self._stopped:
+                    self._target = None
+            state = DriveState(
+                seq=self.counters.cycles, stamp_ns=sync_ns, q_m=tuple(q.tolist()), qdot_m_s=tuple(qdot.tolist()),
+                cia402_state=tuple(cia402.state_label(r.statusword) for r in readings),
+                fault_codes=tuple(int(r.fault_code) for r in readings),
+                enabled=enabled and not self._stopped, stop_reason=self._stopped,
+                last_command_seq=self._last_seq, refused_commands=self.refusals.total,
+                clamped_commands=self.counters.clamped, last_refusal=self.refusals.last)
+            self._send_setpoints()
+        self.last_state = publish_state(state)
+        if self.plant is not None and self.counters.cycles % self.cfg.truth_every == 0:
+            pose, q_true, markers = self.plant.update(self._units.counts_to_q(self.simbus.physical_counts()))
+            publish_truth(Truth(seq=self.counters.cycles, stamp_ns=sync_ns, pose=tuple(pose.tolist()),
+                                q_true_m=tuple(q_true.tolist()), markers_base_m=tuple(map(tuple, markers.tolist()))))
+        self.counters.cycles += 1
+
+    def run(self) -> int:
+        """Open everything, run the cycle until ``stop_event``, then stop the drives; returns the exit status."""
+        period = self.cfg.sync_period_s
+        try:
+            self._open()
+        except DriveError as exc:
+            print(f"drives: {exc}", file=sys.stderr)
+            self.close()
+            return 1
+        self._units = self.master.units
+        self.generator = SetpointGenerator(self.master.positions_m(), period,
+                                           self.geom.actuators.max_speed_m_s, self.cfg.max_accel_m_s2)
+        try:
+            with open_session(self.zenoh_cfg) as session:
+                pub_state = Publisher(session, self.keys, DriveState)
+                pub_truth = Publisher(session, self.keys, Truth) if self.sim else None
+                subs = [subscribe(session, self.keys, DriveCommand, self.on_command, self.refusals),
+                        subscribe(session, self.keys, Estop, self.on_estop, self.refusals)]
+                print(f"drives: {'simulated' if self.sim else self.cfg.can_interface} drives "
+                      f"{list(self.geom.actuators.node_ids)} ready, {self.cfg.mode.upper()}, "
+                      f"SYNC {period * 1e3:g} ms, watchdog {self.cfg.watchdog_s:g} s", file=sys.stderr)
+                self.ready.set()
+                next_t = time.monotonic()
+                while not self.stop_event.is_set():
+                    self._cycle(time.time_ns(), pub_state.put, pub_truth.put if pub_truth else None)
+                    next_t += period
+                    delay = next_t - time.monotonic()
+                    if delay < -period:  # fell more than a cycle behind: skip, do not burst
+                        self.counters.overruns += 1
+                        next_t = time.monotonic()
+                    elif delay > 0:
+                        time.sleep(delay)
+                self.ready.clear()
+                for s in subs:
+                    s.undeclare()
+                with self._lock:
+                    self.close()
+        finally:
+            self.ready.clear()
+            self.close()
+        c = self.counters
+        print(f"drives: stopped after {c.cycles} cycles; overruns {c.overruns}, TPDO timeouts {c.tpdo_timeouts}, "
+              f"refused {self.refusals.total} {self.refusals.counts or ''}, clamped {c.clamped}, stops {c.stops}",
+              file=sys.stderr)
+        return 0
+
+    # --- zero --------------------------------------------------------------------------------
+    def set_zero(self) -> int:
+        """Print the zero_counts that make the drives' present counts read as ``zero_pose``."""
+        try:
+            self._open()
+            master = self.master
+            master.goal = Goal.DISABLED
+            for _ in range(3):
+                master.send_rpdos()
+                master.sync()
+                master.wait_tpdos(0.1)
+                time.sleep(self.cfg.sync_period_s)
+            counts = np.array([r.position_counts for r in master.snapshot()], dtype=float)
+        except DriveError as exc:
+            print(f"drives: {exc}", file=sys.stderr)
+            return 1
+        finally:
+            self.close()
+        q_ref = kinematics.inverse(np.asarray(self.cfg.zero_pose), self.geom)
+        a = self.geom.actuators
+        zero = counts - np.asarray(a.direction) * np.asarray(a.counts_per_m) * q_ref
+        zero = [int(round(z)) for z in zero]
+        print(f"# the drives' counts {counts.astype(int).tolist()} at zero_pose {list(self.cfg.zero_pose)}")
+        print(f"# (slides {np.round(q_ref * 1e3, 6).tolist()} mm); put this into [robot.actuators]:")
+        print(f"zero_counts = {zero}")
+        return 0
+
+
+def run(config_path, sim: bool = True, stop_event: threading.Event | None = None) -> int:
+    """Run the drive process on a system config file until ``stop_event`` is set (for tests and tools)."""
+    return DriveProcess(SystemConfig(config_path), sim=sim, stop_event=stop_event).run()
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("config", help="system config TOML (uses [drives], [zenoh] and the robot)")
+    p.add_argument("--sim", action="store_true", default=None,
+                   help="simulated drives and plant on a virtual CAN bus in this process")
+    p.add_argument("--set-zero", action="store_true",
+                   help="print the zero_counts that make the present position read as [drives].zero_pose")
+    p.add_argument("-v", "--verbose", action="store_true", help="log CANopen details")
+
+
+def main(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(name)s: %(message)s", stream=sys.stderr)
+    stop = threading.Event()
+    process = DriveProcess(SystemConfig(args.config), sim=args.sim, stop_event=stop)
+    if args.set_zero:
+        return process.set_zero()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    return process.run()
+
+
+__all__ = ["DriveProcess", "DrivesConfig", "run", "add_arguments", "main"]
