@@ -180,6 +180,7 @@ class DriveMaster:
         self.eds = Path(eds) if eds is not None else EDS_PATH
         self.network = canopen.Network()
         self.network.NOTIFIER_SHUTDOWN_TIMEOUT = 2.0
+        self.network.NOTIFIER_CYCLE = 0.1  # idle wake-up of the receive thread; bounds close() time
         self.nodes: dict[int, canopen.RemoteNode] = {}
         self.readings = {nid: DriveReading(nid) for nid in self.node_ids}
         self.mode = cia402.MODE_CSP if settings.mode == "csp" else cia402.MODE_PROFILE_POSITION

@@ -162,6 +162,7 @@ class DriveProcess:
         self._target: np.ndarray | None = None
         self._last_seq = -1
         self._last_obeyed = 0.0           # monotonic time of the last obeyed command
+        self.last_obeyed_ns = 0           # the same, host wall clock (ns)
         self._armed = False               # watchdog armed (a command was obeyed)
         self._stopped = ""                # reason of the present stop ("" = running)
         self._latched = False             # estop/fault stop: needs a release
@@ -248,6 +249,7 @@ class DriveProcess:
             self._target = np.asarray(msg.q_target_m, dtype=float)
             self._last_seq = msg.seq
             self._last_obeyed = time.monotonic()
+            self.last_obeyed_ns = t_in
             self._armed = True
             if self._stopped:
                 self._resume = True  # the cycle re-enables the drives
@@ -318,7 +320,15 @@ class DriveProcess:
         q = m.units.counts_to_q([r.position_counts for r in readings])
         qdot = m.units.velocity_to_m_s([r.velocity_units for r in readings])
         with self._lock:
+            if self._release:
+                self._release = False
+                self._latched = False
+                m.reset_faults = True  # CiA 402 transition 15 for every faulted drive
+                self._reset_until = self.counters.cycles + self.RESET_CYCLES
+                self._stopped = "released; waiting for a command"
             resetting = self.counters.cycles < self._reset_until
+            if m.reset_faults and not resetting:
+                m.reset_faults = False
             problem = "" if resetting else self._check_drives(readings)
             if problem and not (self._latched and self._stopped.startswith("drive")):
                 self._stop(problem, latch=True)
@@ -326,14 +336,6 @@ class DriveProcess:
                     and time.monotonic() - self._last_obeyed > self.cfg.watchdog_s):
                 self._stop(f"watchdog: no command for {time.monotonic() - self._last_obeyed:.3f} s "
                            f"(watchdog_s {self.cfg.watchdog_s:g})", latch=False)
-            if self._release:
-                self._release = False
-                self._latched = False
-                m.reset_faults = True  # CiA 402 transition 15 for every faulted drive
-                self._reset_until = self.counters.cycles + self.RESET_CYCLES
-                self._stopped = "released; waiting for a command"
-            if m.reset_faults and not resetting:
-                m.reset_faults = False
             if self._resume and not self._latched:
                 self._resume = False
                 self._stopped = ""

@@ -94,6 +94,11 @@ class PlantConfig:
 
     def true_geometry(self, model: Geometry) -> Geometry:
         """The plant's real geometry: the model's with the link and joint errors added."""
+        for name in ("L", "l0", "lt", "d"):
+            error = getattr(self, f"{name}_error_m")
+            if getattr(model, name) + error <= 0:
+                raise ConfigError(f"plant.{name}_error_m = {error!r} makes the perturbed geometry's {name} "
+                                  f"= {getattr(model, name) + error:.6g} m, not > 0")
         try:
             return dataclasses.replace(model, L=model.L + self.L_error_m, l0=model.l0 + self.l0_error_m,
                                        lt=model.lt + self.lt_error_m, d=model.d + self.d_error_m)

@@ -93,7 +93,7 @@ class CommandGuard:
         bad = np.flatnonzero(~np.isfinite(q))
         if bad.size:
             i = int(bad[0])
-            return Verdict(False, "not finite", f"{what}: q_target_m[{i}] ({SLIDES[i]}) = {q[i]!r} is not finite")
+            return Verdict(False, "not finite", f"{what}: q_target_m[{i}] ({SLIDES[i]}) = {float(q[i])!r} is not finite")
         try:
             kinematics.check_q(q, self.geom)
         except kinematics.WorkspaceError as exc:

@@ -425,12 +425,16 @@ class SimDrive:
                         self._apply_rpdo(pdo, bytes(data))
 
     def _apply_rpdo(self, pdo: _Pdo, data: bytes) -> None:
-        offset = 0
+        """Write the mapped objects, the controlword last: it acts on the values beside it (a new set-point)."""
+        offset, writes = 0, []
         for index, sub, nbits, obj in pdo.entries:
             raw = data[offset // 8: (offset + nbits) // 8]
             offset += nbits
             if len(raw) * 8 != nbits:
-                return  # short frame: ignore the rest
+                return  # a short frame is ignored
+            writes.append((index, sub, raw))
+        writes.sort(key=lambda w: w[0] == cia402.CONTROLWORD)
+        for index, sub, raw in writes:
             self.node.set_data(index, sub, raw)  # runs _on_sdo_write, as a real drive would
 
     def _send_tpdos(self, sync: bool) -> None:
@@ -617,6 +621,7 @@ class SimDriveBus:
         self.channel = channel
         self.network = canopen.Network()
         self.network.NOTIFIER_SHUTDOWN_TIMEOUT = 2.0
+        self.network.NOTIFIER_CYCLE = 0.1  # idle wake-up of the receive thread; bounds close() time
         self.network.connect(interface="virtual", channel=channel, receive_own_messages=False)
         self.drives: dict[int, SimDrive] = {}
         for nid, counts in zip(node_ids, position_counts):

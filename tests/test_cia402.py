@@ -1,0 +1,251 @@
+"""CiA 402: the transition table, statusword/controlword coding, and the simulated
+Accelnet driven frame by frame from a bare python-can bus (scripted CAN bytes)."""
+import itertools
+import struct
+import time
+import uuid
+
+import can
+import pytest
+
+from bridges import cia402
+from bridges.cia402 import Command, State
+from bridges.sim_drive import EDS_PATH, SimDriveBus
+
+NODE = 3
+
+
+# --- the table ---------------------------------------------------------------------------
+def test_table_has_the_standard_transitions():
+    numbers = {t.number for t in cia402.TRANSITIONS}
+    assert numbers == set(range(1, 17)) - {cia402.FAULT_TRANSITION}
+    # each (state, command) leads to one place only
+    keys = [(t.source, t.command) for t in cia402.TRANSITIONS if t.command is not None]
+    assert len(keys) == len(set(keys))
+    t = cia402.transition_for(State.OPERATION_ENABLED, Command.QUICK_STOP)
+    assert (t.number, t.target) == (11, State.QUICK_STOP_ACTIVE)
+    assert cia402.transition_for(State.SWITCH_ON_DISABLED, Command.ENABLE_OPERATION) is None
+
+
+@pytest.mark.parametrize("source, numbers", [
+    (State.SWITCH_ON_DISABLED, [2, 3, 4]),
+    (State.READY_TO_SWITCH_ON, [3, 4]),
+    (State.QUICK_STOP_ACTIVE, [16]),
+    (State.FAULT, [15, 2, 3, 4]),
+    (State.OPERATION_ENABLED, []),
+])
+def test_path_to_operation_enabled(source, numbers):
+    assert [t.number for t in cia402.path(source, State.OPERATION_ENABLED)] == numbers
+
+
+def test_walk_controlwords_are_0x06_0x07_0x0f():
+    state, words = State.SWITCH_ON_DISABLED, []
+    while (cmd := cia402.next_command(state, State.OPERATION_ENABLED)) is not None:
+        words.append(cmd.controlword)
+        state = cia402.transition_for(state, cmd).target
+    assert words == [0x06, 0x07, 0x0F] and state is State.OPERATION_ENABLED
+
+
+def test_next_command_waits_where_only_the_drive_can_move():
+    assert cia402.next_command(State.NOT_READY_TO_SWITCH_ON, State.OPERATION_ENABLED) is None
+    assert cia402.next_command(State.FAULT_REACTION_ACTIVE, State.OPERATION_ENABLED) is None
+    assert cia402.next_command(None, State.OPERATION_ENABLED) is None
+
+
+@pytest.mark.parametrize("state", list(State))
+def test_statusword_round_trip_with_extra_bits(state):
+    for flags in itertools.product([False, True], repeat=3):
+        word = cia402.encode_statusword(state, target_reached=flags[0], warning=flags[1], mode_bit12=flags[2])
+        assert cia402.decode_state(word) is state
+        assert bool(word & cia402.SW_TARGET_REACHED) == flags[0]
+
+
+@pytest.mark.parametrize("word, expected", [
+    (0x0006, Command.SHUTDOWN), (0x0007, Command.SWITCH_ON), (0x000F, Command.ENABLE_OPERATION),
+    (0x0000, Command.DISABLE_VOLTAGE), (0x0002, Command.QUICK_STOP), (0x000B, Command.QUICK_STOP),
+    (0x001F, Command.ENABLE_OPERATION), (0x0005, Command.DISABLE_VOLTAGE),
+])
+def test_decode_command(word, expected):
+    assert cia402.decode_command(word) is expected
+
+
+def test_fault_reset_is_a_rising_edge():
+    assert cia402.decode_command(0x80, previous=0x00) is Command.FAULT_RESET
+    assert cia402.decode_command(0x80, previous=0x80) is None
+
+
+def test_automatic_quick_stop_end_depends_on_option_code():
+    qsa = State.QUICK_STOP_ACTIVE
+    assert cia402.automatic_transition(qsa, quick_stop_done=True, quick_stop_option=2).number == 12
+    assert cia402.automatic_transition(qsa, quick_stop_done=True, quick_stop_option=6) is None
+    assert cia402.automatic_transition(qsa, quick_stop_done=False, quick_stop_option=2) is None
+
+
+# --- frame level against the simulated drive ------------------------------------------------
+class Wire:
+    """A bare CAN node on the simulated drive's virtual channel: send bytes, collect frames."""
+
+    def __init__(self, channel):
+        self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+
+    def send(self, cob_id, data):
+        self.bus.send(can.Message(arbitration_id=cob_id, data=bytes(data), is_extended_id=False))
+
+    def frames(self, wait=0.05):
+        out, end = [], time.monotonic() + wait
+        while (m := self.bus.recv(max(0.0, end - time.monotonic()))) is not None:
+            out.append((m.arbitration_id, bytes(m.data)))
+        return out
+
+    def expect(self, cob_id, wait=0.2):
+        end = time.monotonic() + wait
+        while time.monotonic() < end:
+            m = self.bus.recv(max(0.0, end - time.monotonic()))
+            if m is not None and m.arbitration_id == cob_id:
+                return bytes(m.data)
+        raise AssertionError(f"no frame 0x{cob_id:X} within {wait} s")
+
+    def sdo_write(self, index, sub, value, size):
+        ccs = {1: 0x2F, 2: 0x2B, 4: 0x23}[size]
+        self.send(0x600 + NODE, struct.pack("<BHB", ccs, index, sub) + value.to_bytes(4, "little", signed=value < 0))
+        return self.expect(0x580 + NODE)
+
+    def sdo_read(self, index, sub=0):
+        self.send(0x600 + NODE, struct.pack("<BHB", 0x40, index, sub) + bytes(4))
+        reply = self.expect(0x580 + NODE)
+        assert reply[0] & 0xE0 == 0x40, f"SDO read 0x{index:04X} aborted: {reply.hex()}"
+        return struct.unpack_from("<i", reply, 4)[0]
+
+    def close(self):
+        self.bus.shutdown()
+
+
+@pytest.fixture
+def wire():
+    channel = f"test-cia402-{uuid.uuid4().hex}"
+    wire = Wire(channel)  # listening before the drive boots, so the boot-up frame is seen
+    sim = SimDriveBus(channel, [NODE], [1000])
+    try:
+        yield wire, sim[NODE]
+    finally:
+        sim.close()
+        wire.close()
+
+
+def statusword_frames(frames):
+    return [struct.unpack_from("<H", d)[0] for cob, d in frames if cob == 0x180 + NODE]
+
+
+def test_boot_up_and_nmt_start(wire):
+    w, drive = wire
+    assert w.expect(0x700 + NODE) == b"\x00"  # boot-up
+    assert drive.nmt_state == "PRE-OPERATIONAL"
+    w.send(0x000, [0x01, NODE])
+    time.sleep(0.02)
+    assert drive.nmt_state == "OPERATIONAL"
+
+
+def test_controlwords_walk_the_statusword_to_operation_enabled(wire):
+    w, drive = wire
+    w.frames()
+    w.send(0x000, [0x01, NODE])  # NMT start: the EDS's default PDOs (RPDO1 = controlword, TPDO1 = statusword)
+    time.sleep(0.02)
+    seen = []
+    for cw in (0x06, 0x07, 0x0F):
+        w.send(0x200 + NODE, struct.pack("<H", cw))
+        seen.append(statusword_frames(w.frames())[-1])
+    # Ready to switch on, Switched on, Operation enabled; voltage enabled (bit 4) and remote (bit 9) set
+    assert seen == [0x0231, 0x0233, 0x0237]
+    assert [cia402.decode_state(s) for s in seen] == [State.READY_TO_SWITCH_ON, State.SWITCHED_ON,
+                                                      State.OPERATION_ENABLED]
+    w.send(0x200 + NODE, struct.pack("<H", 0x02))  # quick stop: transition 11, bit 5 low
+    assert statusword_frames(w.frames())[-1] == 0x0217
+    w.send(0x080, b"")  # a SYNC: the axis is at rest, so with option code 2 the drive goes on to 12
+    assert cia402.decode_state(statusword_frames(w.frames())[-1]) is State.SWITCH_ON_DISABLED
+
+
+def test_sdo_configuration_and_refusals(wire):
+    w, drive = wire
+    reply = w.sdo_write(cia402.MODES_OF_OPERATION, 0, 8, 1)
+    assert reply[0] == 0x60  # download acknowledged
+    assert w.sdo_read(cia402.MODES_OF_OPERATION_DISPLAY) & 0xFF == 8
+    assert w.sdo_read(cia402.SUPPORTED_DRIVE_MODES) == 1005  # PP, PV, PT, HM, IP, CSP, CSV, CST
+    reply = w.sdo_write(cia402.MODES_OF_OPERATION, 0, 5, 1)  # no mode 5 on an Accelnet
+    assert reply[0] == 0x80 and struct.unpack_from("<I", reply, 4)[0] == 0x06090030
+    reply = w.sdo_write(0x1A00, 1, (0x1000 << 16) | 32, 4)  # device type is not PDO-mappable
+    assert reply[0] == 0x80 and struct.unpack_from("<I", reply, 4)[0] == 0x06040041
+    assert w.sdo_read(cia402.POSITION_ACTUAL) == 1000
+
+
+def test_remapped_synchronous_pdos_and_csp_motion(wire):
+    w, drive = wire
+    # RPDO1 = controlword + target position, TPDO1 = statusword + position actual, both on SYNC
+    for index, sub, value, size in [
+        (0x1400, 1, 0x80000200 + NODE, 4), (0x1600, 0, 0, 1), (0x1600, 1, 0x60400010, 4),
+        (0x1600, 2, 0x607A0020, 4), (0x1600, 0, 2, 1), (0x1400, 2, 1, 1), (0x1400, 1, 0x200 + NODE, 4),
+        (0x1800, 1, 0x80000180 + NODE, 4), (0x1A00, 0, 0, 1), (0x1A00, 1, 0x60410010, 4),
+        (0x1A00, 2, 0x60640020, 4), (0x1A00, 0, 2, 1), (0x1800, 2, 1, 1), (0x1800, 1, 0x180 + NODE, 4),
+        (cia402.MODES_OF_OPERATION, 0, 8, 1), (cia402.INTERPOLATION_PERIOD, 1, 10, 1),
+    ]:
+        assert w.sdo_write(index, sub, value, size)[0] == 0x60, hex(index)
+    w.send(0x000, [0x01, NODE])
+    time.sleep(0.02)
+    w.frames()
+    states = []
+    for cw in (0x06, 0x07, 0x0F):  # synchronous RPDO: takes effect at the SYNC after it
+        w.send(0x200 + NODE, struct.pack("<Hi", cw, 1000))
+        w.send(0x080, b"")
+        sw, pos = struct.unpack("<Hi", w.expect(0x180 + NODE))
+        states.append(cia402.decode_state(sw))
+    assert states == [State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPERATION_ENABLED]
+    assert sw & cia402.SW_SETPOINT_ACK  # CSP: drive follows the command value
+    target = 1000
+    for _ in range(40):  # 100 counts per 10 ms = 10 mm/s at 1.6e6 counts/m
+        target += 100
+        w.send(0x200 + NODE, struct.pack("<Hi", 0x0F, target))
+        w.send(0x080, b"")
+        sw, pos = struct.unpack("<Hi", w.expect(0x180 + NODE))
+        time.sleep(0.01)
+    assert abs(pos - target) < 250  # within about one period of motion behind the setpoint
+    assert cia402.decode_state(sw) is State.OPERATION_ENABLED
+
+
+def test_fault_sends_emcy_and_fault_reset_clears_it(wire):
+    w, drive = wire
+    w.send(0x000, [0x01, NODE])
+    time.sleep(0.02)
+    for cw in (0x06, 0x07, 0x0F):
+        w.send(0x200 + NODE, struct.pack("<H", cw))
+    w.frames()
+    drive.inject_fault("following_error")
+    emcy = w.expect(0x080 + NODE)
+    assert struct.unpack_from("<HB", emcy) == (0x8611, 0x21)
+    w.send(0x080, b"")  # the fault reaction ends at the next servo update
+    assert cia402.decode_state(statusword_frames(w.frames())[-1]) is State.FAULT
+    assert w.sdo_read(0x1003, 1) == 0x8611  # error history
+    w.send(0x200 + NODE, struct.pack("<H", 0x80))  # fault reset: transition 15
+    frames = w.frames()
+    assert (0x080 + NODE, bytes(8)) in frames  # EMCY "error reset"
+    assert cia402.decode_state(statusword_frames(frames)[-1]) is State.SWITCH_ON_DISABLED
+    with pytest.raises(ValueError, match="unknown fault kind"):
+        drive.inject_fault("overheat")
+
+
+def test_homing_on_current_position(wire):
+    w, drive = wire
+    for index, sub, value, size in [(cia402.HOMING_METHOD, 0, 35, 1), (cia402.HOME_OFFSET, 0, 123456, 4),
+                                    (cia402.MODES_OF_OPERATION, 0, 6, 1)]:
+        assert w.sdo_write(index, sub, value, size)[0] == 0x60
+    w.send(0x000, [0x01, NODE])
+    time.sleep(0.02)
+    for cw in (0x06, 0x07, 0x0F, 0x1F):  # bit 4 rising edge starts homing
+        w.send(0x200 + NODE, struct.pack("<H", cw))
+    sw = statusword_frames(w.frames())[-1]
+    assert sw & cia402.SW_HOMING_ATTAINED and sw & cia402.SW_TARGET_REACHED
+    assert w.sdo_read(cia402.POSITION_ACTUAL) == 123456
+    assert drive.physical_counts == pytest.approx(1000)  # homing moves nothing
+
+
+def test_packaged_eds_is_the_corrected_copley_file():
+    text = EDS_PATH.read_text()
+    assert "Lines=0" in text and "VendorNumber=0x000000AB" in text
