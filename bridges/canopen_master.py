@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import logging
+import struct
 import threading
 import time
 from pathlib import Path
@@ -45,6 +46,11 @@ from .cia402 import Command, State
 log = logging.getLogger(__name__)
 
 CIA402_DEVICE_TYPE = 0x0192  # low 16 bits of 0x1000 for a CiA 402 drive
+
+# The PDO layouts _map_pdos writes into the drives (little-endian, CiA 301).
+_RPDO1 = struct.Struct("<Hi")  # controlword 0x6040, target position 0x607A
+_TPDO1 = struct.Struct("<Hi")  # statusword 0x6041, position actual 0x6064
+_TPDO2 = struct.Struct("<ii")  # velocity actual 0x606C, following error actual 0x60F4
 
 
 class DriveError(RuntimeError):
@@ -187,6 +193,7 @@ class DriveMaster:
         self.goal = Goal.ENABLED
         self.reset_faults = False
         self.sync_count = 0
+        self._tpdo_fresh = 0  # drives whose TPDO1 of the present SYNC arrived
         self._cw = {nid: 0 for nid in self.node_ids}
         self._target_counts = {nid: 0 for nid in self.node_ids}
         self._pp_sent = {nid: None for nid in self.node_ids}  # last target handed over in PP
@@ -358,16 +365,19 @@ class DriveMaster:
 
     # --- receive -----------------------------------------------------------------------
     def _on_tpdo1(self, nid: int, pdo) -> None:
-        sw, pos = pdo.map[0].raw, pdo.map[1].raw
+        sw, pos = _TPDO1.unpack_from(pdo.data)
         with self._tpdo_cond:
             r = self.readings[nid]
             r.statusword, r.position_counts = sw, pos
             r.tpdo_monotonic = time.monotonic()
-            r.tpdo_sync = self.sync_count
-            self._tpdo_cond.notify_all()
+            if r.tpdo_sync != self.sync_count:
+                r.tpdo_sync = self.sync_count
+                self._tpdo_fresh += 1
+                if self._tpdo_fresh >= len(self.readings):
+                    self._tpdo_cond.notify_all()  # wake the cycle once, when the last drive answered
 
     def _on_tpdo2(self, nid: int, pdo) -> None:
-        vel, fe = pdo.map[0].raw, pdo.map[1].raw
+        vel, fe = _TPDO2.unpack_from(pdo.data)
         with self._lock:
             r = self.readings[nid]
             r.velocity_units, r.following_error_counts = vel, fe
@@ -439,10 +449,7 @@ class DriveMaster:
             for nid in self.node_ids:
                 cw, target = self._controlword(nid)
                 self._cw[nid] = cw
-                pdo = self.nodes[nid].rpdo[1]
-                pdo.map[0].raw = cw
-                pdo.map[1].raw = int(target)
-                pdo.transmit()
+                self.network.send_message(0x200 + nid, _RPDO1.pack(cw, int(target)))
             self.rpdo_sent_ns = time.time_ns()
             return self.rpdo_sent_ns
 
@@ -450,6 +457,7 @@ class DriveMaster:
         """Send one SYNC (the drives latch their RPDOs and answer with TPDOs)."""
         with self._lock:
             self.sync_count += 1
+            self._tpdo_fresh = 0
         self.network.sync.transmit()
 
     def wait_tpdos(self, timeout: float | None = None) -> bool:

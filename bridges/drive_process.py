@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import logging
 import os
 import signal
@@ -117,6 +118,10 @@ class DrivesConfig:
     sim_max_speed_m_s: float = field(0.04, doc="sim: the simulated drives' own velocity limit (m/s)", check=positive)
     sim_max_accel_m_s2: float = field(2.0, doc="sim: the simulated drives' own acceleration limit (m/s^2)",
                                       check=positive)
+    realtime_priority: int = field(0, doc="SCHED_FIFO priority (1-99) of the SYNC loop if the OS allows; 0: off",
+                                   check=lambda v: None if 0 <= v <= 99 else "must be 0 (off) or 1..99")
+    gil_switch_interval_s: float = field(0.0005, doc="Python's thread switch interval in the drive process (s): "
+                                         "bounds how long the SYNC loop waits for the GIL", check=positive)
     zero_pose: Pose = field(CENTRE_POSE, doc="--set-zero: the pose the robot stands at (m, rad)")
     sender: str = field("drives", doc="name of this process in logs")
 
@@ -142,12 +147,17 @@ class DriveProcess:
         Simulated drives and plant; None: ``[drives].backend``.
     stop_event : threading.Event, optional
         Set it to end :meth:`run`.
+    allow_realtime : bool
+        Apply ``realtime_priority`` (to every thread of this process). Only the
+        ``tse-fb drives`` command does; in a thread of another program it is ignored.
     """
 
     RESET_CYCLES = 20  # cycles a fault reset may take before a fault counts again
 
-    def __init__(self, config: SystemConfig, sim: bool | None = None, stop_event: threading.Event | None = None):
+    def __init__(self, config: SystemConfig, sim: bool | None = None, stop_event: threading.Event | None = None,
+                 allow_realtime: bool = False):
         self.system = config
+        self.allow_realtime = allow_realtime  # only a process of its own takes realtime_priority
         self.cfg: DrivesConfig = config.section("drives", DrivesConfig, required=False)
         self.sim = self.cfg.backend == "sim" if sim is None else bool(sim)
         self.geom: Geometry = config.robot()
@@ -177,7 +187,11 @@ class DriveProcess:
         self.q0 = kinematics.inverse(np.asarray(CENTRE_POSE), self.geom)
         self.last_state: DriveState | None = None
         self.quick_stop_ns = 0            # host time the last quick stop RPDOs went out
-        self.command_rpdo_latency_s: list[float] = []  # command received -> RPDO sent
+        # measurements (benchmarks/bench_drives.py reads them through --stats)
+        self.command_rpdo_latency_s: list[float] = []  # command received -> its RPDOs sent
+        self.watchdog_delay_s: list[float] = []        # last obeyed command -> quick-stop RPDOs sent
+        self.sync_ns: list[int] = []                   # host time of every SYNC
+        self.realtime = False                          # SCHED_FIFO granted
 
     # --- set-up --------------------------------------------------------------------------
     def _bus_config(self) -> CanBusConfig:
@@ -256,9 +270,7 @@ class DriveProcess:
                 return
             if self.master is not None and self.ready.is_set():
                 self._send_setpoints()
-                self.command_rpdo_latency_s.append((self.master.rpdo_sent_ns - t_in) * 1e-9)
-                if len(self.command_rpdo_latency_s) > 100000:
-                    del self.command_rpdo_latency_s[:50000]
+                _bounded_append(self.command_rpdo_latency_s, (self.master.rpdo_sent_ns - t_in) * 1e-9)
 
     def on_estop(self, msg: Estop) -> None:
         with self._lock:
@@ -336,6 +348,7 @@ class DriveProcess:
                     and time.monotonic() - self._last_obeyed > self.cfg.watchdog_s):
                 self._stop(f"watchdog: no command for {time.monotonic() - self._last_obeyed:.3f} s "
                            f"(watchdog_s {self.cfg.watchdog_s:g})", latch=False)
+                _bounded_append(self.watchdog_delay_s, (self.quick_stop_ns - self.last_obeyed_ns) * 1e-9)
             if self._resume and not self._latched:
                 self._resume = False
                 self._stopped = ""
@@ -365,6 +378,7 @@ class DriveProcess:
     def run(self) -> int:
         """Open everything, run the cycle until ``stop_event``, then stop the drives; returns the exit status."""
         period = self.cfg.sync_period_s
+        self._tune_timing()
         try:
             self._open()
         except DriveError as exc:
@@ -383,10 +397,16 @@ class DriveProcess:
                 print(f"drives: {'simulated' if self.sim else self.cfg.can_interface} drives "
                       f"{list(self.geom.actuators.node_ids)} ready, {self.cfg.mode.upper()}, "
                       f"SYNC {period * 1e3:g} ms, watchdog {self.cfg.watchdog_s:g} s", file=sys.stderr)
+                # everything allocated so far lives for the whole run: keep it out of the garbage
+                # collector's way, so that a full collection (25-50 ms measured) never stalls a cycle
+                gc.collect()
+                gc.freeze()
                 self.ready.set()
                 next_t = time.monotonic()
                 while not self.stop_event.is_set():
-                    self._cycle(time.time_ns(), pub_state.put, pub_truth.put if pub_truth else None)
+                    sync_ns = time.time_ns()
+                    _bounded_append(self.sync_ns, sync_ns)
+                    self._cycle(sync_ns, pub_state.put, pub_truth.put if pub_truth else None)
                     next_t += period
                     delay = next_t - time.monotonic()
                     if delay < -period:  # fell more than a cycle behind: skip, do not burst
@@ -407,6 +427,45 @@ class DriveProcess:
               f"refused {self.refusals.total} {self.refusals.counts or ''}, clamped {c.clamped}, stops {c.stops}",
               file=sys.stderr)
         return 0
+
+    def _tune_timing(self) -> None:
+        """Shorter GIL hand-overs; with ``realtime_priority``, SCHED_FIFO for every thread of the
+        process (the SYNC loop, the CAN receive threads, zenoh's): a thread holding the GIL must
+        not be pre-empted by ordinary processes while the SYNC loop waits for it."""
+        prio = self.cfg.realtime_priority
+        if not self.allow_realtime:
+            return
+        sys.setswitchinterval(self.cfg.gil_switch_interval_s)
+        if not prio:
+            return
+        try:
+            tasks = [int(t) for t in os.listdir("/proc/self/task")]
+        except OSError:
+            tasks = [0]
+        try:
+            policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)  # child processes stay normal
+            for tid in tasks:  # threads started later inherit the policy of their creator
+                os.sched_setscheduler(tid, policy, os.sched_param(prio))
+        except (PermissionError, OSError, AttributeError) as exc:
+            print(f"drives: realtime_priority {prio} not granted ({exc}); running at normal priority "
+                  f"(allow it with rtprio in /etc/security/limits.conf)", file=sys.stderr)
+            self.realtime = False
+        else:
+            self.realtime = True
+
+    def stats(self) -> dict:
+        """Timing and counts of this run (seconds), for ``--stats`` and the benchmark."""
+        def pct(values):
+            a = np.asarray(values, dtype=float)
+            return {"n": int(a.size), **({k: float(np.percentile(a, p)) for k, p in
+                                          (("p50", 50), ("p99", 99), ("max", 100))} if a.size else {})}
+        periods = np.diff(np.asarray(self.sync_ns, dtype=np.int64)) * 1e-9
+        return {"mode": self.cfg.mode, "sync_period_s": self.cfg.sync_period_s, "realtime": self.realtime,
+                "sync_period_error_s": pct(np.abs(periods - self.cfg.sync_period_s)),
+                "command_to_rpdo_s": pct(self.command_rpdo_latency_s),
+                "watchdog_stop_after_last_command_s": pct(self.watchdog_delay_s),
+                "watchdog_s": self.cfg.watchdog_s, **dataclasses.asdict(self.counters),
+                "refused": self.refusals.total}
 
     # --- zero --------------------------------------------------------------------------------
     def set_zero(self) -> int:
@@ -436,6 +495,12 @@ class DriveProcess:
         return 0
 
 
+def _bounded_append(values: list, x, limit: int = 200_000) -> None:
+    values.append(x)
+    if len(values) > limit:
+        del values[: limit // 2]
+
+
 def run(config_path, sim: bool = True, stop_event: threading.Event | None = None) -> int:
     """Run the drive process on a system config file until ``stop_event`` is set (for tests and tools)."""
     return DriveProcess(SystemConfig(config_path), sim=sim, stop_event=stop_event).run()
@@ -447,6 +512,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="simulated drives and plant on a virtual CAN bus in this process")
     p.add_argument("--set-zero", action="store_true",
                    help="print the zero_counts that make the present position read as [drives].zero_pose")
+    p.add_argument("--stats", metavar="JSON", help="write timing statistics (SYNC jitter, latencies) here at exit")
     p.add_argument("-v", "--verbose", action="store_true", help="log CANopen details")
 
 
@@ -454,12 +520,17 @@ def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(name)s: %(message)s", stream=sys.stderr)
     stop = threading.Event()
-    process = DriveProcess(SystemConfig(args.config), sim=args.sim, stop_event=stop)
+    process = DriveProcess(SystemConfig(args.config), sim=args.sim, stop_event=stop, allow_realtime=True)
     if args.set_zero:
         return process.set_zero()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    return process.run()
+    status = process.run()
+    if args.stats:
+        import json
+        with open(args.stats, "w") as f:
+            json.dump(process.stats(), f, indent=2)
+    return status
 
 
 __all__ = ["DriveProcess", "DrivesConfig", "run", "add_arguments", "main"]

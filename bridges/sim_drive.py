@@ -163,6 +163,7 @@ class SimDrive:
         self._homing_attained = False
         self._homing_error = False
         self.frames_sent = 0
+        self._od_cache: dict = {}
 
         for (index, sub), value in _starting_values(node_id, self._start_counts, self.params).items():
             self._put(index, sub, value)
@@ -175,16 +176,28 @@ class SimDrive:
 
     # --- object dictionary helpers ---------------------------------------------------
     def _od(self, index: int, sub: int = 0):
-        obj = self.node.object_dictionary[index]
-        return obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[sub]
+        key = (index, sub)
+        obj = self._od_cache.get(key)
+        if obj is None:
+            obj = self.node.object_dictionary[index]
+            obj = obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[sub]
+            self._od_cache[key] = obj
+        return obj
 
     def _put(self, index: int, sub: int, value) -> None:
         """Store a value without running the write callbacks (the drive's own updates)."""
         self.node.data_store.setdefault(index, {})[sub] = self._od(index, sub).encode_raw(value)
 
+    def _raw(self, index: int, sub: int) -> bytes:
+        raw = self.node.data_store.get(index, {}).get(sub)
+        return self.node.get_data(index, sub) if raw is None else raw
+
     def _get(self, index: int, sub: int = 0):
-        obj = self._od(index, sub)
-        return obj.decode_raw(self.node.get_data(index, sub))
+        """An object's present value (the stored one, else the EDS default)."""
+        raw = self.node.data_store.get(index, {}).get(sub)
+        if raw is None:
+            raw = self.node.get_data(index, sub)
+        return self._od(index, sub).decode_raw(raw)
 
     # --- public state ------------------------------------------------------------------
     @property
@@ -308,6 +321,8 @@ class SimDrive:
 
     def _on_controlword(self, cw: int) -> None:
         previous, self._controlword = self._controlword, cw
+        if cw == previous:
+            return  # the same word every cycle: no command, no edge
         command = cia402.decode_command(cw, previous)
         transition = cia402.transition_for(self._state, command)
         if transition is not None:
@@ -445,7 +460,7 @@ class SimDrive:
             cyclic = 1 <= pdo.trans_type <= 240
             if cyclic and not sync or pdo.trans_type == 0 and not sync:
                 continue
-            payload = b"".join(self.node.get_data(i, s) for i, s, _, _ in pdo.entries)
+            payload = b"".join(self._raw(i, s) for i, s, _, _ in pdo.entries)
             if cyclic:
                 due = self._sync_count % pdo.trans_type == 0
             else:
@@ -455,8 +470,8 @@ class SimDrive:
                 self.network.send_message(pdo.cob_id, payload)
                 self.frames_sent += 1
 
-    def on_sync(self, now: float | None = None) -> None:
-        """SYNC: apply synchronous RPDOs, advance the axis to ``now``, send the TPDOs."""
+    def on_sync(self, now: float | None = None, send: bool = True) -> None:
+        """SYNC: advance the axis to ``now``, apply synchronous RPDOs, sample and (``send``) send the TPDOs."""
         now = time.monotonic() if now is None else now
         with self._lock:
             if self.node.nmt.state != "OPERATIONAL":
@@ -477,6 +492,12 @@ class SimDrive:
                 target = float(self._get(cia402.TARGET_POSITION) - self._home_shift)
                 self._ramp = (self._ramp[1], target)
             self._publish_status()
+            if send:
+                self._send_tpdos(sync=True)
+
+    def send_sync_tpdos(self) -> None:
+        """Send the TPDOs sampled at the last SYNC (after :meth:`on_sync` with ``send=False``)."""
+        with self._lock:
             self._send_tpdos(sync=True)
 
     def _interpolation_period(self) -> float:
@@ -489,17 +510,21 @@ class SimDrive:
         p = self.params
         steps = max(1, int(math.ceil(dt / p.substep_s)))
         h = dt / steps
+        # the drive's parameters, read once per SYNC (they change only by SDO)
         qs_decel = max(self._get(cia402.QUICK_STOP_DECELERATION) * ACCEL_UNIT, 1.0)
         vmax = min(p.max_velocity_counts_s, self._get(VELOCITY_LIMIT) * VELOCITY_UNIT or p.max_velocity_counts_s)
         amax = min(p.max_accel_counts_s2, self._get(ACCEL_LIMIT) * ACCEL_UNIT or p.max_accel_counts_s2)
+        limits = (self._get(TRACKING_ERROR_DISTANCE), self._get(cia402.SOFTWARE_POSITION_LIMIT, 1),
+                  self._get(cia402.SOFTWARE_POSITION_LIMIT, 2))
         mode = self._mode()
+        profile = (self._profile_limits(vmax, amax) if mode == cia402.MODE_PROFILE_POSITION else None)
         for k in range(steps):
             powered = self._state in cia402.POWERED
             if not powered:
                 self._v = 0.0
                 self._demand, self._demand_v = self._x, 0.0
                 self._ramp = (self._x, self._x)
-                continue
+                break
             if self._state in (State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE):
                 self._stop_demand(h, qs_decel)
             elif mode == cia402.MODE_CSP:
@@ -511,7 +536,7 @@ class SimDrive:
                     new, rate = b, 0.0
                 self._demand, self._demand_v = new, rate
             elif mode == cia402.MODE_PROFILE_POSITION:
-                self._profile_demand(h, vmax, amax)
+                self._profile_demand(h, *profile)
             else:
                 self._demand_v = 0.0
             # position loop with velocity feed-forward, limited in velocity and acceleration
@@ -520,7 +545,7 @@ class SimDrive:
             dv = max(-amax * h, min(amax * h, v_cmd - self._v))
             self._v = 0.0 if self._jammed else self._v + dv
             self._x += self._v * h
-            self._check_limits()
+            self._check_limits(*limits)
             if self._state is State.FAULT:
                 break
         if self._state is State.QUICK_STOP_ACTIVE and self._demand_v == 0.0 and abs(self._v) < 1.0:
@@ -531,6 +556,13 @@ class SimDrive:
             self._take_transition(cia402.automatic_transition(self._state))  # 14
             self._v = 0.0
 
+    def _profile_limits(self, vmax: float, amax: float) -> tuple[float, float, float]:
+        """Profile velocity, acceleration, deceleration (counts/s, counts/s^2) from 0x6081/0x6083/0x6084."""
+        pv = self._get(cia402.PROFILE_VELOCITY) * VELOCITY_UNIT or vmax
+        acc = self._get(cia402.PROFILE_ACCELERATION) * ACCEL_UNIT or amax
+        dec = self._get(cia402.PROFILE_DECELERATION) * ACCEL_UNIT or acc
+        return min(pv, vmax), acc, dec
+
     def _stop_demand(self, h: float, decel: float) -> None:
         v = self._demand_v
         step = decel * h
@@ -538,15 +570,11 @@ class SimDrive:
         self._demand_v = v
         self._demand += v * h
 
-    def _profile_demand(self, h: float, vmax: float, amax: float) -> None:
+    def _profile_demand(self, h: float, pv: float, acc: float, dec: float) -> None:
         target = self._pp_target
         if target is None:
             self._demand_v = 0.0
             return
-        pv = self._get(cia402.PROFILE_VELOCITY) * VELOCITY_UNIT or vmax
-        acc = self._get(cia402.PROFILE_ACCELERATION) * ACCEL_UNIT or amax
-        dec = self._get(cia402.PROFILE_DECELERATION) * ACCEL_UNIT or acc
-        pv = min(pv, vmax)
         dist = target - self._demand
         v = self._demand_v
         v_des = math.copysign(min(pv, math.sqrt(2.0 * dec * abs(dist))), dist) if dist else 0.0
@@ -559,13 +587,11 @@ class SimDrive:
                 self._pp_target, self._pp_next = self._pp_next, None
         self._demand, self._demand_v = new, v
 
-    def _check_limits(self) -> None:
+    def _check_limits(self, tracking: int, lo: int, hi: int) -> None:
         error = self._demand - self._x
-        if abs(error) > self._get(TRACKING_ERROR_DISTANCE) > 0:
+        if abs(error) > tracking > 0:
             self._fault(cia402.EMCY_FOLLOWING_ERROR, "following_error")
             return
-        lo = self._get(cia402.SOFTWARE_POSITION_LIMIT, 1)
-        hi = self._get(cia402.SOFTWARE_POSITION_LIMIT, 2)
         if lo < hi:
             pos = self._x + self._home_shift
             if (pos > hi and self._v > 0) or (pos < lo and self._v < 0):
@@ -633,8 +659,10 @@ class SimDriveBus:
 
     def _on_sync(self, can_id, data, timestamp):
         now = time.monotonic()
-        for drive in self.drives.values():
-            drive.on_sync(now)
+        for drive in self.drives.values():  # every drive samples at the same SYNC ...
+            drive.on_sync(now, send=False)
+        for drive in self.drives.values():  # ... and their TPDOs follow as one burst, as on a real bus
+            drive.send_sync_tpdos()
         for hook in self.sync_hooks:
             hook(now)
 
