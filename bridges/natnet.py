@@ -507,7 +507,8 @@ class _Reader:
             raise self.fail(f"{what}: the section's byte count says {size}, its contents took {got}", what)
 
 
-def _split_header(data, allow_request_nul: bool = False) -> tuple[int, memoryview]:
+def split_header(data, allow_request_nul: bool = False) -> tuple[int, bytes]:
+    """The message id and the payload of a datagram, refusing a size that disagrees with it."""
     n = len(data)
     if n > MAX_DATAGRAM:
         raise NatNetError(f"datagram of {n} bytes is larger than any UDP payload ({MAX_DATAGRAM})",
@@ -794,7 +795,7 @@ def parse_packet(data, version=None, *, requests: bool = False) -> Packet:
     definitions. ``requests=True`` (server side) accepts client requests,
     including OptiTrack's habit of a NUL after a zero-length request.
     """
-    message_id, payload = _split_header(data, allow_request_nul=requests)
+    message_id, payload = split_header(data, allow_request_nul=requests)
     if message_id == NAT_FRAMEOFDATA:
         if version is None:
             raise NatNetError("a frame of data arrived before the server info said which NatNet version",

@@ -1,0 +1,397 @@
+"""The mocap bridge: the plate's three apex markers from Motive (or a replay) onto zenoh.
+
+``tse-fb mocap CONFIG [--print] [--replay FILE]`` reads ``[mocap]`` of the system
+config and runs one source (``source = "natnet" | "csv" | "mcap"``, see
+:mod:`bridges.mocap_source`). Per frame it:
+
+1. counts missing frames (gaps in the frame numbers) and drops stale ones
+   (a number that went back a little; far back means Motive restarted);
+2. maps the markers to the base frame, ``p_base = R p_mocap + t``
+   (``[mocap.mocap2base]``, Motive Y up -> base z up by default);
+3. publishes ``<prefix>/mocap/markers`` (:class:`tse_fb.messages.MarkerFrame`):
+   ``markers_base_m``, ``valid``, ``frame_number``, ``stamp_ns`` (capture time on
+   this host's clock), ``received_ns`` (UDP arrival), ``publish_ns``,
+   ``latency_s`` (capture -> publish), ``missing_frames`` (cumulative since start),
+   ``source``.
+
+This is done on the receiving thread itself, no queue in between, so a frame's
+UDP arrival to its zenoh publication stays well under a millisecond.
+
+Like natnet_zenoh it also offers, under the robot prefix: ``mocap/server_info``,
+``mocap/model`` and ``mocap/stats`` answerable by zenoh ``get`` (JSON), a
+liveliness token ``mocap/alive``, and the statistics (rate, latencies, counts)
+published on ``mocap/stats`` every ``stats_period_s``. ``--print`` shows a live
+one-line status (rate, latency, markers valid), rewritten in place.
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import json
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from tse_fb.config import ConfigError, field, positive
+from tse_fb.messages import MarkerFrame, encode, now_ns
+
+from .frames import MOTIVE2BASE_Y_UP, RigidTransform
+from .mocap_replay import CsvReplayConfig, CsvReplaySource, McapReplayConfig, McapReplaySource
+from .mocap_source import SOURCES, MocapSource, SourceFrame
+from .natnet_client import RESTART_GAP, ApexSelection, NatNetClientConfig, NatNetSource
+
+
+MALFORMED_KINDS = ("truncated", "oversized", "garbage", "malformed", "unsupported", "bad csv rows",
+                   "bad messages", "bad log", "before server info")
+
+
+def _source_ok(v: str) -> str | None:
+    return None if v in SOURCES else f"must be one of {sorted(SOURCES)}"
+
+
+def _marker_ids(v) -> str | None:
+    if len(v) not in (0, 3):
+        return "must be empty or list three labeled-marker ids (apex 1, 2, 3)"
+    if any(i <= 0 for i in v) or len(set(v)) != len(v):
+        return "must be three different positive ids"
+    return None
+
+
+def _members(v) -> str | None:
+    return None if all(1 <= m <= 0xFFFF for m in v) and len(set(v)) == 3 else "must be three different member ids >= 1"
+
+
+@dataclasses.dataclass(frozen=True)
+class MocapConfig:
+    """``[mocap]``: the mocap bridge."""
+
+    source: str = field("natnet", doc="where frames come from: 'natnet' (Motive), 'csv' (a Motive CSV export), "
+                                      "'mcap' (a recorded log)", check=_source_ok)
+    marker_ids: tuple[int, ...] = field((), doc="labeled-marker ids of apex 1, 2, 3 (model << 16 | member); "
+                                                "empty: use the rigid body below", check=_marker_ids)
+    rigid_body_name: str = field("plate", doc="Motive rigid body holding the three apex markers (looked up in "
+                                              "the model definitions when rigid_body_id = 0)")
+    rigid_body_id: int = field(0, doc="its streaming id (0: look it up by rigid_body_name)",
+                               check=lambda v: None if 0 <= v <= 0x7FFF else "must be within 0 .. 32767")
+    apex_members: tuple[int, int, int] = field((1, 2, 3), doc="the rigid body's member (marker) number of apex "
+                                                              "1, 2, 3, as Motive numbers them from 1",
+                                               check=_members)
+    accept_occluded: bool = field(False, doc="report occluded (model-filled) markers as valid")
+    mocap2base: RigidTransform = field(
+        default_factory=lambda: RigidTransform(MOTIVE2BASE_Y_UP, (0.0, 0.0, 0.0)),
+        doc="the calibrated Motive -> base transform: p_base = R p_motive + t (Motive Y up, base z up)")
+    stats_period_s: float = field(1.0, doc="period of the statistics on mocap/stats (s)", check=positive)
+    latency_window: int = field(2000, doc="frames over which latency percentiles are taken", check=positive)
+    natnet: NatNetClientConfig = field(default_factory=NatNetClientConfig, doc="the live NatNet source")
+    csv: CsvReplayConfig = field(default_factory=CsvReplayConfig, doc="the Motive CSV replay source")
+    mcap: McapReplayConfig = field(default_factory=McapReplayConfig, doc="the MCAP log replay source")
+
+    def selection(self) -> ApexSelection:
+        return ApexSelection(tuple(self.marker_ids), self.rigid_body_name, self.rigid_body_id,
+                             tuple(self.apex_members), self.accept_occluded)
+
+
+# Each source type builds itself from the [mocap] config (the registry holds the classes).
+def _natnet_from(cfg: MocapConfig, base_dir: Path, log) -> MocapSource:
+    return NatNetSource(cfg.natnet, cfg.selection(), log)
+
+
+def _csv_from(cfg: MocapConfig, base_dir: Path, log) -> MocapSource:
+    return CsvReplaySource(cfg.csv, base_dir, log)
+
+
+def _mcap_from(cfg: MocapConfig, base_dir: Path, log) -> MocapSource:
+    return McapReplaySource(cfg.mcap, base_dir, log)
+
+
+NatNetSource.from_config = staticmethod(_natnet_from)
+CsvReplaySource.from_config = staticmethod(_csv_from)
+McapReplaySource.from_config = staticmethod(_mcap_from)
+
+
+def make_source(cfg: MocapConfig, base_dir: Path, log) -> MocapSource:
+    """The source named by ``cfg.source``, through the registry."""
+    cls = SOURCES.get(cfg.source)
+    if cls is None:
+        raise ConfigError(f"mocap.source = {cfg.source!r} must be one of {sorted(SOURCES)}")
+    return cls.from_config(cfg, Path(base_dir), log)
+
+
+def _percentiles(samples) -> dict:
+    if not samples:
+        return {"p50": None, "p99": None, "max": None}
+    a = np.fromiter(samples, dtype=float)
+    p50, p99 = np.percentile(a, [50, 99])
+    return {"p50": float(p50), "p99": float(p99), "max": float(a.max())}
+
+
+class MocapBridge:
+    """Runs a source and publishes its frames on zenoh; see the module doc.
+
+    Parameters
+    ----------
+    cfg : MocapConfig
+    session : zenoh.Session
+    prefix : str
+        The robot's key prefix, e.g. ``"tse/tse1"``.
+    base_dir : path
+        Folder that relative replay paths are taken from (the config file's).
+    status : bool
+        Show the live one-line status on stdout.
+    """
+
+    def __init__(self, cfg: MocapConfig, session: zenoh.Session, prefix: str = "tse/tse1",
+                 base_dir: str | Path = ".", status: bool = False, log=None):
+        self.cfg = cfg
+        self.session = session
+        self.prefix = prefix
+        self.log = log or (lambda m: print(f"mocap: {m}", file=sys.stderr, flush=True))
+        self.source = make_source(cfg, Path(base_dir), self.log)
+        self.status = status
+        self._m2b = cfg.mocap2base.fast()
+        self._stop = threading.Event()
+        self._done = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._decls = []
+        self.seq = 0
+        self.frames = 0
+        self.missing = 0
+        self.stale = 0
+        self.restarts = 0
+        self.publish_errors = 0
+        self.last_frame_number: int | None = None
+        self.last: MarkerFrame | None = None
+        self.valid_counts = [0, 0, 0]
+        n = cfg.latency_window
+        self._lat_capture = collections.deque(maxlen=n)   # capture -> publish (s)
+        self._lat_bridge = collections.deque(maxlen=n)    # UDP arrival -> publish (s)
+        self._rate_mark = (time.monotonic(), 0)
+        self.rate_hz = 0.0
+        self._status_len = 0
+
+    # --- lifecycle -------------------------------------------------------------------
+    def start(self) -> "MocapBridge":
+        k = f"{self.prefix}/mocap"
+        s = self.session
+        self._pub = s.declare_publisher(f"{self.prefix}/{MarkerFrame.key}", congestion_control=zenoh.CongestionControl.DROP,
+                                        priority=zenoh.Priority.REAL_TIME, express=True)
+        self._stats_pub = s.declare_publisher(f"{k}/stats")
+        self._decls = [
+            self._pub, self._stats_pub,
+            s.declare_queryable(f"{k}/server_info", self._reply(f"{k}/server_info", self.source.server_info)),
+            s.declare_queryable(f"{k}/model", self._reply(f"{k}/model", self.source.model)),
+            s.declare_queryable(f"{k}/stats", self._reply(f"{k}/stats", self.stats)),
+            s.liveliness().declare_token(f"{k}/alive"),
+        ]
+        self.source.open()
+        t = threading.Thread(target=self._run_source, name="mocap-source", daemon=True)
+        t.start()
+        self._threads.append(t)
+        t = threading.Thread(target=self._stats_loop, name="mocap-stats", daemon=True)
+        t.start()
+        self._threads.append(t)
+        self.log(f"source {self.source.describe()} -> {self.prefix}/{MarkerFrame.key}")
+        return self
+
+    def _run_source(self):
+        try:
+            self.source.run(self._emit, self._stop)
+        finally:
+            self._done.set()
+
+    def stop(self):
+        self._stop.set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until the source ends (a replay finished) or ``stop()``; True if it ended."""
+        end = None if timeout is None else time.monotonic() + timeout
+        while not self._done.wait(0.2):
+            if self._stop.is_set() or (end is not None and time.monotonic() > end):
+                return self._done.is_set()
+        return True
+
+    def close(self):
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=3.0)
+        self._threads = []
+        self.source.close()
+        if self.status and self._status_len:
+            sys.stdout.write("\n")
+            sys.stdout.flush()
+        try:
+            self._publish_stats()
+        except Exception:  # noqa: BLE001 - the session may be closing
+            pass
+        for d in self._decls:
+            try:
+                d.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        self._decls = []
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # --- the per-frame path ----------------------------------------------------------
+    def _emit(self, sf: SourceFrame):
+        fn = sf.frame_number
+        last = self.last_frame_number
+        if last is not None:
+            if fn > last + 1:
+                self.missing += fn - last - 1
+            elif fn <= last:
+                if last - fn < RESTART_GAP:
+                    self.stale += 1
+                    return
+                self.restarts += 1
+                self.log(f"frame numbers restarted ({last} -> {fn})")
+        self.last_frame_number = fn
+        if sf.frame == "mocap":
+            m2b = self._m2b
+            markers = (m2b(sf.markers[0]), m2b(sf.markers[1]), m2b(sf.markers[2]))
+        else:
+            markers = sf.markers
+        self.seq += 1
+        pub_ns = now_ns()
+        msg = MarkerFrame(seq=self.seq, stamp_ns=sf.stamp_ns, publish_ns=pub_ns, frame_number=fn,
+                          markers_base_m=markers, valid=sf.valid, latency_s=(pub_ns - sf.stamp_ns) * 1e-9,
+                          missing_frames=self.missing, source=self.source.kind, received_ns=sf.received_ns)
+        try:
+            self._pub.put(encode(msg))
+        except Exception as exc:  # noqa: BLE001 - a closing session must not kill the receive loop
+            self.publish_errors += 1
+            if self.publish_errors <= 5:
+                self.log(f"cannot publish frame {fn}: {exc}")
+            return
+        self.frames += 1
+        self.last = msg
+        v = sf.valid
+        self.valid_counts[0] += v[0]
+        self.valid_counts[1] += v[1]
+        self.valid_counts[2] += v[2]
+        self._lat_capture.append(msg.latency_s)
+        self._lat_bridge.append((pub_ns - sf.received_ns) * 1e-9)
+
+    # --- statistics ------------------------------------------------------------------------
+    def stats(self) -> dict:
+        last = self.last
+        return {
+            "source": self.source.describe(),
+            "rate_hz": self.rate_hz,
+            "frames_published": self.frames,
+            "missing_frames": self.missing,
+            "stale_frames": self.stale,
+            "frame_restarts": self.restarts,
+            "publish_errors": self.publish_errors,
+            "malformed_packets": self.malformed(),
+            "counts": dict(self.source.counts),
+            "last_frame_number": self.last_frame_number,
+            "valid": list(last.valid) if last else None,
+            "valid_fraction": [c / self.frames if self.frames else 0.0 for c in self.valid_counts],
+            "latency_capture_to_publish_s": _percentiles(list(self._lat_capture)),
+            "latency_arrival_to_publish_s": _percentiles(list(self._lat_bridge)),
+        }
+
+    def malformed(self) -> int:
+        """Datagrams or records refused as malformed (truncated, oversized, garbage, ...)."""
+        return sum(n for k, n in self.source.counts.items() if k in MALFORMED_KINDS)
+
+    def _publish_stats(self):
+        self._stats_pub.put(json.dumps(self.stats()).encode())
+
+    def _reply(self, key: str, what):
+        def on_query(query):
+            try:
+                query.reply(key, json.dumps(what()).encode())
+            except Exception as exc:  # noqa: BLE001 - a failed reply must not reach zenoh's thread
+                self.log(f"cannot answer {key}: {exc}")
+        return on_query
+
+    def _stats_loop(self):
+        period = self.cfg.stats_period_s
+        next_stats = time.monotonic() + period
+        while not self._stop.wait(0.25 if self.status else min(period, 0.5)):
+            now = time.monotonic()
+            t0, n0 = self._rate_mark
+            if now - t0 >= 0.5:
+                self.rate_hz = (self.frames - n0) / (now - t0)
+                self._rate_mark = (now, self.frames)
+            if self.status:
+                self._print_status()
+            if now >= next_stats:
+                next_stats = now + period
+                self._publish_stats()
+
+    def status_line(self) -> str:
+        last = self.last
+        cap = _percentiles(list(self._lat_capture)[-200:])
+        br = _percentiles(list(self._lat_bridge)[-200:])
+        if last is None:
+            valid = "no frames yet"
+        else:
+            valid = f"valid {sum(last.valid)}/3 " + "".join("+" if v else "-" for v in last.valid)
+        lat = (f"latency {cap['p50'] * 1e3:.2f} ms (p99 {cap['p99'] * 1e3:.2f}) | bridge {br['p99'] * 1e3:.3f} ms"
+               if cap["p50"] is not None else "latency -")
+        refused = self.malformed()
+        return (f"{self.source.describe()} | {self.rate_hz:6.1f} Hz | {lat} | {valid} | "
+                f"frame {self.last_frame_number} missing {self.missing} malformed {refused}")
+
+    def _print_status(self):
+        line = self.status_line()
+        sys.stdout.write("\r\x1b[2K" + line)
+        sys.stdout.flush()
+        self._status_len = len(line)
+
+
+# --- command line -----------------------------------------------------------------------------
+def add_arguments(parser):
+    parser.add_argument("config", help="system config TOML (its [mocap] table)")
+    parser.add_argument("--print", action="store_true", help="show a live one-line status (rate, latency, markers)")
+    parser.add_argument("--replay", metavar="FILE", help="replay a Motive CSV export (.csv) or a recorded log "
+                                                         "(.mcap) instead of the configured source")
+
+
+def main(args) -> int:
+    from tse_fb.sysconfig import SystemConfig
+    from tse_fb.transport import open_session
+
+    cfg = SystemConfig(args.config)
+    mcfg = cfg.section("mocap", MocapConfig, required=False)
+    base_dir = cfg.dir
+    if args.replay:
+        path = Path(args.replay).resolve()
+        if path.suffix.lower() == ".csv":
+            mcfg = dataclasses.replace(mcfg, source="csv", csv=dataclasses.replace(mcfg.csv, path=str(path)))
+        elif path.suffix.lower() == ".mcap":
+            mcfg = dataclasses.replace(mcfg, source="mcap", mcap=dataclasses.replace(mcfg.mcap, path=str(path)))
+        else:
+            raise ConfigError(f"--replay {args.replay!r}: give a .csv (Motive export) or .mcap (recorded log)")
+    zcfg = cfg.zenoh("mocap")
+    stop = threading.Event()
+    session = open_session(zcfg)
+    try:
+        bridge = MocapBridge(mcfg, session, zcfg.prefix, base_dir=base_dir, status=args.print)
+        signal.signal(signal.SIGTERM, lambda *_: bridge.stop())
+        bridge.start()
+        try:
+            bridge.wait()
+        except KeyboardInterrupt:
+            pass
+        finally:
+            bridge.close()
+            stop.set()
+    finally:
+        session.close()
+    return 0
+
+
+__all__ = ["MocapConfig", "MocapBridge", "make_source", "SOURCES"]

@@ -1,0 +1,409 @@
+"""The live source: a NatNet client for Motive 3.x (NatNet 4.x) and Motive 2.x (NatNet 3.x).
+
+Handshake (unicast): ``NAT_CONNECT`` (with the wanted NatNet version, as SDK 4
+clients send it) -> ``NAT_SERVERINFO`` (stream version, clock frequency, data
+port, multicast), then ``NAT_REQUEST_MODELDEF`` -> ``NAT_MODELDEF``, and a few
+``NAT_ECHOREQUEST`` round trips whose shortest half-RTT is the transit latency.
+In unicast Motive streams to the address the client connected from, so one
+socket carries commands and frames; the client sends ``NAT_KEEPALIVE`` every
+``keepalive_s``. In multicast (only if configured) frames arrive on a second
+socket joined to the group on ``data_port``. With no frame for ``reconnect_s``
+the client connects again (Motive restarted, or was started late).
+
+Apex markers: the three labeled markers with ids ``marker_ids``, or, by rigid
+body membership, ``rigid_body_id << 16 | member`` for the members
+``apex_members`` of the rigid body (``rigid_body_id``, or the one named
+``rigid_body_name`` in the model definitions). A marker is valid if it is in the
+frame, finite, and not occluded (an occluded marker's position is Motive's model
+fill, not a measurement; ``accept_occluded`` takes it anyway).
+
+Capture time on this host's clock: with camera stamps (Ethernet cameras),
+``arrival - (transmit - mid_exposure) / clock_frequency - transit``; without
+them (USB cameras such as the Flex 3 send zeros), ``arrival - fixed_delay_s``.
+Arrival is the kernel's receive timestamp (SO_TIMESTAMPNS) where available.
+Every refused datagram is counted by kind, never raised.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import select
+import socket
+import struct
+import sys
+import time
+from typing import Literal
+
+from tse_fb.config import ConfigError, field, non_negative, positive
+
+from . import natnet as nn
+from .mocap_source import MocapSource, SourceFrame, register
+
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
+_TIMESPEC = struct.Struct("qq")
+RESTART_GAP = 1000            # a frame number this far back means Motive restarted, not reordering
+
+
+def _ipv4(v: str) -> str | None:
+    try:
+        socket.inet_aton(v)
+    except OSError:
+        return "must be an IPv4 address"
+    return None
+
+
+def _version_or_empty(v: str) -> str | None:
+    if v == "":
+        return None
+    try:
+        nn.check_version(nn.Version.parse(v))
+    except (ValueError, nn.NatNetError) as exc:
+        return f"is not a supported NatNet version ({exc})"
+    return None
+
+
+@dataclasses.dataclass(frozen=True)
+class NatNetClientConfig:
+    """``[mocap.natnet]``: how to reach Motive."""
+
+    server: str = field("127.0.0.1", doc="Motive's IPv4 address", check=_ipv4)
+    local: str = field("127.0.0.1", doc="this host's address on the mocap network (bind and multicast interface)",
+                       check=_ipv4)
+    command_port: int = field(1510, doc="Motive's command port (Motive's default 1510)")
+    data_port: int = field(1511, doc="Motive's data port, used in multicast mode (Motive's default 1511)")
+    multicast: bool = field(False, doc="receive frames from multicast_group:data_port (only if Motive streams "
+                                       "multicast; never in tests)")
+    multicast_group: str = field("239.255.42.99", doc="Motive's multicast group", check=_ipv4)
+    natnet_version: str = field("", doc="NatNet version to ask for, e.g. '3.1' or '4.1' ('' takes what the "
+                                        "server streams)", check=_version_or_empty)
+    capture_time: Literal["auto", "fixed"] = field(
+        "auto", doc="'auto': from the camera stamps when present, else fixed_delay_s; 'fixed': always fixed_delay_s")
+    fixed_delay_s: float = field(0.0, doc="exposure -> arrival here (s) when cameras give no stamps (USB cameras "
+                                          "such as the Flex 3); measure it in the lab", check=non_negative)
+    transit_s: float = field(0.0, doc="network transit Motive -> here (s) when the echo measurement is off or "
+                                      "unanswered", check=non_negative)
+    echo_count: int = field(16, doc="echo round trips at connect to measure the transit (0: use transit_s)",
+                            check=non_negative)
+    connect_timeout_s: float = field(1.0, doc="resend NAT_CONNECT after this long without a server info",
+                                     check=positive)
+    keepalive_s: float = field(1.0, doc="unicast keep-alive period (s)", check=positive)
+    reconnect_s: float = field(3.0, doc="no frame for this long: connect again", check=positive)
+    recv_buffer_bytes: int = field(4 << 20, doc="UDP receive buffer (absorbs bursts at 360 Hz)", check=positive)
+
+    def __post_init__(self):
+        for name in ("command_port", "data_port"):
+            p = getattr(self, name)
+            if not 0 < p <= 65535:
+                raise ValueError(f"{name} = {p} is not a UDP port")
+
+
+@dataclasses.dataclass(frozen=True)
+class ApexSelection:
+    """Which labeled markers are apex 1, 2, 3 (see the module doc)."""
+
+    marker_ids: tuple[int, ...] = ()
+    rigid_body_name: str = "plate"
+    rigid_body_id: int = 0
+    apex_members: tuple[int, int, int] = (1, 2, 3)
+    accept_occluded: bool = False
+
+
+@register
+class NatNetSource(MocapSource):
+    """Frames from a live Motive (or the simulated one) over NatNet/UDP."""
+
+    kind = "natnet"
+
+    def __init__(self, cfg: NatNetClientConfig, select_: ApexSelection, log):
+        super().__init__(log)
+        self.cfg = cfg
+        self.sel = select_
+        self.wanted = nn.Version.parse(cfg.natnet_version) if cfg.natnet_version else None
+        self.info: nn.ServerInfo | None = None
+        self.version: nn.Version | None = None
+        self.defs: nn.ModelDefinitions | None = None
+        self.apex_ids: tuple[int, int, int] | None = None
+        self._apex_index: dict[int, int] = {}
+        self.transit_s = cfg.transit_s
+        self.transit_measured = False
+        self._rtts: list[int] = []
+        self._echo_sent = 0
+        self.cmd_sock: socket.socket | None = None
+        self.data_sock: socket.socket | None = None
+        self._server = (cfg.server, cfg.command_port)
+        self._models_changed = False
+        self._bitstream_asked = False
+        if select_.marker_ids:
+            self._set_apex_ids(tuple(select_.marker_ids))
+        elif select_.rigid_body_id > 0:
+            self._set_apex_ids(tuple((select_.rigid_body_id << 16) | m for m in select_.apex_members))
+
+    # --- sockets ----------------------------------------------------------------------
+    def _socket(self, bind) -> socket.socket:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.cfg.recv_buffer_bytes)
+        if SO_TIMESTAMPNS is not None:
+            try:
+                s.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            except OSError:
+                pass
+        if self.cfg.multicast and bind[1]:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(bind)
+        except OSError as exc:
+            s.close()
+            raise ConfigError(f"mocap.natnet: cannot bind UDP {bind[0]}:{bind[1]}: {exc}") from None
+        return s
+
+    def open(self):
+        c = self.cfg
+        self.cmd_sock = self._socket((c.local, 0))
+        if c.multicast:
+            self.data_sock = self._socket(("", c.data_port))
+            mreq = socket.inet_aton(c.multicast_group) + socket.inet_aton(c.local)
+            self.data_sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+        self._connect()
+
+    def close(self):
+        if self.cmd_sock is not None:
+            try:
+                if self.info is not None:
+                    self.cmd_sock.sendto(nn.pack_empty(nn.NAT_DISCONNECT), self._server)
+            except OSError:
+                pass
+            self.cmd_sock.close()
+        if self.data_sock is not None:
+            self.data_sock.close()
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        return self.cmd_sock.getsockname()
+
+    def _send(self, data: bytes):
+        try:
+            self.cmd_sock.sendto(data, self._server)
+        except OSError as exc:
+            self.refuse("send errors", f"cannot send to {self._server}: {exc}")
+
+    def _connect(self):
+        self._last_connect_s = time.monotonic()
+        self._send(nn.pack_connect(self.wanted or (4, 1, 0, 0)))
+
+    # --- apex ids -------------------------------------------------------------------------
+    def _set_apex_ids(self, ids):
+        self.apex_ids = tuple(ids)
+        self._apex_index = {i: k for k, i in enumerate(ids)}
+
+    def _resolve(self):
+        if self.sel.marker_ids or self.sel.rigid_body_id > 0 or self.defs is None:
+            return
+        rb = self.defs.rigid_body(self.sel.rigid_body_name)
+        if rb is None:
+            names = [r.name for r in self.defs.rigid_bodies]
+            self.refuse("no such rigid body", f"Motive has no rigid body {self.sel.rigid_body_name!r} "
+                                              f"(it has {names}); apex markers unknown")
+            return
+        if len(rb.markers) and max(self.sel.apex_members) > len(rb.markers):
+            self.refuse("apex members", f"rigid body {rb.name!r} has {len(rb.markers)} markers, "
+                                        f"apex_members = {list(self.sel.apex_members)}")
+        ids = tuple((rb.id << 16) | m for m in self.sel.apex_members)
+        if ids != self.apex_ids:
+            self.log(f"apex markers: rigid body {rb.name!r} (id {rb.id}) members {list(self.sel.apex_members)} "
+                     f"-> labeled marker ids {list(ids)}")
+            self._set_apex_ids(ids)
+
+    # --- the loop ---------------------------------------------------------------------------
+    def run(self, emit, stop):
+        c = self.cfg
+        socks = [s for s in (self.cmd_sock, self.data_sock) if s is not None]
+        anc = socket.CMSG_SPACE(_TIMESPEC.size)
+        for s in socks:
+            s.settimeout(0.05)
+        now = time.monotonic()
+        last_keepalive = last_defs_req = last_echo = now
+        self._last_frame_s = now
+        while not stop.is_set():
+            if len(socks) == 1:
+                sock = socks[0]
+            else:
+                ready, _, _ = select.select(socks, [], [], 0.05)
+                sock = ready[0] if ready else None
+            data = None
+            if sock is not None:
+                try:
+                    data, ancdata, flags, addr = sock.recvmsg(65536, anc)
+                except (socket.timeout, BlockingIOError):
+                    data = None
+                except OSError as exc:
+                    if stop.is_set():
+                        return
+                    self.refuse("socket errors", str(exc))
+                    time.sleep(0.05)
+            if data is not None:
+                received_ns = None
+                for level, kind, cdata in ancdata:
+                    if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(cdata) >= _TIMESPEC.size:
+                        sec, nsec = _TIMESPEC.unpack_from(cdata)
+                        received_ns = sec * 1_000_000_000 + nsec
+                if received_ns is None:
+                    received_ns = time.time_ns()
+                if flags & socket.MSG_TRUNC:
+                    self.refuse("oversized", f"datagram from {addr} larger than 64 KiB, truncated by the kernel")
+                else:
+                    self._handle(data, addr, received_ns, emit)
+            # housekeeping, cheap enough to check every wake-up
+            now = time.monotonic()
+            if self.info is None:
+                if now - self._last_connect_s > c.connect_timeout_s:
+                    self.counts["connect retries"] += 1
+                    if self.counts["connect retries"] in (1, 10) or self.counts["connect retries"] % 100 == 0:
+                        self.log(f"no answer from Motive at {c.server}:{c.command_port}, connecting again")
+                    self._connect()
+                continue
+            if not c.multicast and now - last_keepalive >= c.keepalive_s:
+                self._send(nn.pack_empty(nn.NAT_KEEPALIVE))
+                last_keepalive = now
+            if self._echo_sent < c.echo_count and now - last_echo >= 0.01:
+                self._send(nn.pack_echo_request(time.time_ns()))
+                self._echo_sent += 1
+                last_echo = now
+            need_defs = self.defs is None or self._models_changed
+            if need_defs and now - last_defs_req >= 1.0:
+                self._send(nn.pack_empty(nn.NAT_REQUEST_MODELDEF))
+                last_defs_req = now
+                self._models_changed = False
+            if now - self._last_frame_s > c.reconnect_s and now - self._last_connect_s > c.reconnect_s:
+                self.counts["reconnects"] += 1
+                self.log(f"no frame for {now - self._last_frame_s:.1f} s, connecting again")
+                self._connect()
+
+    def _handle(self, data: bytes, addr, received_ns: int, emit):
+        try:
+            if len(data) >= 4 and data[0] == nn.NAT_FRAMEOFDATA and data[1] == 0:
+                if self.version is None:
+                    self.refuse("before server info", "a frame arrived before the server info")
+                    return
+                message_id, payload = nn.split_header(data)
+                self._on_frame(nn.parse_frame(payload, self.version), received_ns, emit)
+                return
+            pkt = nn.parse_packet(data, self.version)
+        except nn.NatNetError as exc:
+            self.refuse(exc.kind, f"from {addr[0]}:{addr[1]}: {exc}")
+            return
+        mid, body = pkt.message_id, pkt.body
+        if mid == nn.NAT_SERVERINFO:
+            self._on_server_info(body)
+        elif mid == nn.NAT_MODELDEF:
+            self.defs = body
+            self.counts["model definitions"] += 1
+            self._resolve()
+        elif mid == nn.NAT_ECHORESPONSE:
+            rtt = received_ns - body.client_stamp
+            if 0 <= rtt < 1_000_000_000:
+                self._rtts.append(rtt)
+                self.transit_s = min(self._rtts) / 2e9
+                self.transit_measured = True
+        elif mid == nn.NAT_RESPONSE:
+            if self._bitstream_asked and body.code is not None:
+                self._bitstream_asked = False
+                if body.code == 0 and self.wanted is not None:
+                    self.version = nn.Version(self.wanted.major, self.wanted.minor)
+                    self.log(f"Motive now streams NatNet {self.version.major}.{self.version.minor}")
+                else:
+                    self.log(f"Motive refused NatNet {self.wanted}; staying on {self.version}")
+        elif mid == nn.NAT_MESSAGESTRING:
+            self.log(f"Motive says: {body.text}")
+        elif mid in (nn.NAT_UNRECOGNIZED_REQUEST, nn.NAT_UNRECOGNIZED_REQUEST_ALT):
+            self.counts["unrecognized requests"] += 1
+        else:
+            self.refuse("unexpected", f"{nn.MESSAGE_NAMES.get(mid, mid)} from {addr[0]}:{addr[1]}")
+
+    def _on_server_info(self, info: nn.ServerInfo):
+        try:
+            v = nn.check_version(info.natnet_version)
+        except nn.NatNetError as exc:
+            self.refuse("unsupported", f"server {info.app_name!r}: {exc}")
+            return
+        first = self.info is None
+        self.info = info
+        self.version = nn.Version(v.major, v.minor)
+        self._last_frame_s = time.monotonic()
+        if first:
+            self.log(f"connected to {info.app_name} {info.app_version} at {self.cfg.server}:{self.cfg.command_port}, "
+                     f"NatNet {v.major}.{v.minor}, clock {info.clock_frequency_hz} Hz, "
+                     f"{'multicast ' + str(info.multicast_group) if info.multicast else 'unicast'}")
+        if (self.wanted is not None and (self.wanted.major, self.wanted.minor) != (v.major, v.minor)
+                and v.major >= 4 and not self.cfg.multicast):
+            self._send(nn.pack_request(f"Bitstream,{self.wanted.major}.{self.wanted.minor}"))
+            self._bitstream_asked = True
+        self._send(nn.pack_empty(nn.NAT_REQUEST_MODELDEF))
+
+    def _on_frame(self, f: nn.FrameOfData, received_ns: int, emit):
+        self._last_frame_s = time.monotonic()
+        if f.params & nn.FRAME_MODELS_CHANGED and not self._models_changed_seen:
+            self._models_changed = True      # ask again for the definitions (rate limited in run)
+        self._models_changed_seen = bool(f.params & nn.FRAME_MODELS_CHANGED)
+        index = self._apex_index
+        if not index:
+            self.counts["frames without apex ids"] += 1
+            return
+        found = [None, None, None]
+        for m in f.labeled_markers:
+            k = index.get(m.id)
+            if k is not None:
+                if found[k] is None:
+                    found[k] = m
+                else:
+                    self.counts["duplicate labels"] += 1
+        accept_occluded = self.sel.accept_occluded
+        pos, valid = [], []
+        for m in found:
+            if m is None:
+                pos.append((0.0, 0.0, 0.0))
+                valid.append(False)
+            elif (m.params & nn.MARKER_OCCLUDED and not accept_occluded):
+                pos.append((0.0, 0.0, 0.0))
+                valid.append(False)
+            else:
+                x, y, z = m.pos
+                if math.isfinite(x) and math.isfinite(y) and math.isfinite(z):
+                    pos.append(m.pos)
+                    valid.append(True)
+                else:
+                    self.counts["non-finite markers"] += 1
+                    pos.append((0.0, 0.0, 0.0))
+                    valid.append(False)
+        emit(SourceFrame(f.frame_number, tuple(pos), tuple(valid), "mocap", received_ns,
+                         self.capture_ns(f, received_ns)))
+
+    _models_changed_seen = False
+
+    def capture_ns(self, f: nn.FrameOfData, received_ns: int) -> int:
+        """Capture (mid-exposure) time of frame ``f`` on this host's clock."""
+        freq = self.info.clock_frequency_hz if self.info else None
+        mid, tx = f.stamp_camera_mid_exposure, f.stamp_transmit
+        if self.cfg.capture_time == "auto" and mid and freq and tx >= mid:
+            system_latency_s = (tx - mid) / freq
+            if system_latency_s < 1.0:
+                self.counts["camera-stamped frames"] += 1
+                return received_ns - int((system_latency_s + self.transit_s) * 1e9)
+            self.counts["implausible camera stamps"] += 1
+        return received_ns - int(self.cfg.fixed_delay_s * 1e9)
+
+    # --- introspection ---------------------------------------------------------------------------
+    def describe(self) -> str:
+        v = f"{self.version.major}.{self.version.minor}" if self.version else "?"
+        return f"natnet {v} {self.cfg.server}:{self.cfg.command_port}"
+
+    def server_info(self) -> dict:
+        return {"source": self.kind, "server": self.cfg.server, "command_port": self.cfg.command_port,
+                "connected": self.info is not None,
+                "server_info": nn.to_jsonable(self.info) if self.info else None,
+                "natnet_version": f"{self.version.major}.{self.version.minor}" if self.version else None,
+                "apex_marker_ids": list(self.apex_ids) if self.apex_ids else None,
+                "transit_s": self.transit_s, "transit_measured": self.transit_measured,
+                "local_address": list(self.local_address) if self.cmd_sock else None}
+
+    def model(self) -> dict:
+        return {"source": self.kind, "model_definitions": nn.to_jsonable(self.defs.items) if self.defs else None}
