@@ -170,8 +170,7 @@ class MocapBridge:
         n = cfg.latency_window
         self._lat_capture = collections.deque(maxlen=n)   # capture -> publish (s)
         self._lat_bridge = collections.deque(maxlen=n)    # UDP arrival -> publish (s)
-        self._rate_mark = (time.monotonic(), 0)
-        self.rate_hz = 0.0
+        self._pub_times = collections.deque(maxlen=200)   # publish_ns of the latest frames, for the rate
         self._status_len = 0
 
     # --- lifecycle -------------------------------------------------------------------
@@ -280,8 +279,17 @@ class MocapBridge:
         self.valid_counts[2] += v[2]
         self._lat_capture.append(msg.latency_s)
         self._lat_bridge.append((pub_ns - sf.received_ns) * 1e-9)
+        self._pub_times.append(pub_ns)
 
     # --- statistics ------------------------------------------------------------------------
+    @property
+    def rate_hz(self) -> float:
+        """Frames published per second over the latest ones (0 when nothing came for a second)."""
+        t = list(self._pub_times)
+        if len(t) < 2 or now_ns() - t[-1] > 1_000_000_000:
+            return 0.0
+        return (len(t) - 1) / ((t[-1] - t[0]) * 1e-9)
+
     def stats(self) -> dict:
         last = self.last
         return {
@@ -321,10 +329,6 @@ class MocapBridge:
         next_stats = time.monotonic() + period
         while not self._stop.wait(0.25 if self.status else min(period, 0.5)):
             now = time.monotonic()
-            t0, n0 = self._rate_mark
-            if now - t0 >= 0.5:
-                self.rate_hz = (self.frames - n0) / (now - t0)
-                self._rate_mark = (now, self.frames)
             if self.status:
                 self._print_status()
             if now >= next_stats:

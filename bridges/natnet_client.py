@@ -279,6 +279,9 @@ class NatNetSource(MocapSource):
                 self._connect()
 
     def _handle(self, data: bytes, addr, received_ns: int, emit):
+        if addr[0] != self.cfg.server:
+            self.refuse("foreign", f"{len(data)} bytes from {addr[0]}:{addr[1]}, not Motive at {self.cfg.server}")
+            return
         try:
             if len(data) >= 4 and data[0] == nn.NAT_FRAMEOFDATA and data[1] == 0:
                 if self.version is None:

@@ -1,0 +1,309 @@
+"""The mocap bridge against the simulated Motive, end to end over real UDP and real zenoh sessions.
+
+The test plays the simulated plant: it publishes ``sim/truth`` (a plate moving
+along base x) on its own zenoh session; the simulated Motive (own session)
+turns it into NatNet frames; the bridge (own session) publishes
+``mocap/markers``, which the test subscribes to.
+"""
+import dataclasses
+import json
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from bridges import natnet as nn
+from bridges.frames import rotation_rpy
+from bridges.mocap_bridge import MocapBridge, MocapConfig
+from bridges.motive_sim import MotiveSim, MotiveSimConfig, plate_markers
+from tests.conftest import REPO, free_port, free_port_block, subprocess_env
+from tse_fb.geometry import CENTRE_POSE, Geometry
+from tse_fb.messages import MarkerFrame, Truth, decode, encode, now_ns
+from tse_fb.sysconfig import SystemConfig, loopback_mesh, write_config
+from tse_fb.transport import loopback_config, open_session
+
+GEOM = Geometry.reference()
+SIM_TOML = REPO / "configs" / "sim.toml"
+SPEED_M_S = 0.2          # the plate's speed along base x, so that a capture-time error shows as a position error
+
+
+def pose_at(t_ns: int, t0_ns: int):
+    p = list(CENTRE_POSE)
+    p[0] = SPEED_M_S * (t_ns - t0_ns) * 1e-9
+    p[5] = 0.02
+    return tuple(p)
+
+
+def markers_at(pose) -> np.ndarray:
+    return np.asarray(pose[:3]) + plate_markers(GEOM) @ rotation_rpy(*pose[3:]).T
+
+
+class Plant:
+    """Publishes sim/truth at 500 Hz, as the drive process's simulated plant does."""
+
+    def __init__(self, session, prefix="tse/tse1"):
+        self.pub = session.declare_publisher(f"{prefix}/{Truth.key}")
+        self.t0 = now_ns()
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        seq = 0
+        while not self.stop.is_set():
+            t = now_ns()
+            pose = pose_at(t, self.t0)
+            seq += 1
+            self.pub.put(encode(Truth(seq=seq, stamp_ns=t, pose=pose, q_true_m=(0.03,) * 6,
+                                      markers_base_m=tuple(map(tuple, markers_at(pose).tolist())))))
+            time.sleep(0.002)
+
+    def close(self):
+        self.stop.set()
+        self.thread.join()
+
+
+class Rig:
+    """Three zenoh peers on loopback (test, sim, bridge), the sim, the bridge and a subscriber."""
+
+    def __init__(self, sim_cfg: MotiveSimConfig, mocap_cfg: MocapConfig):
+        ports = [free_port() for _ in range(3)]
+        self.sessions = [open_session(loopback_config(ports[0])),
+                         open_session(loopback_config(ports[1], (ports[0],))),
+                         open_session(loopback_config(ports[2], (ports[0], ports[1])))]
+        test, sim_s, bridge_s = self.sessions
+        self.frames: list[tuple[int, MarkerFrame]] = []
+        self.sub = test.declare_subscriber("tse/tse1/mocap/markers", self._on)
+        self.plant = Plant(test)
+        self.sim = MotiveSim(sim_cfg, GEOM, sim_s, log=lambda m: None).start()
+        self.bridge = MocapBridge(mocap_cfg, bridge_s, log=lambda m: None).start()
+
+    def _on(self, sample):
+        self.frames.append((now_ns(), decode(sample.payload.to_bytes(), MarkerFrame)))
+
+    def wait_frames(self, n, timeout=5.0):
+        end = time.monotonic() + timeout
+        while len(self.frames) < n and time.monotonic() < end:
+            time.sleep(0.01)
+        assert len(self.frames) >= n, f"only {len(self.frames)} frames in {timeout} s"
+        return [f for _, f in self.frames]
+
+    def close(self):
+        self.bridge.close()
+        self.sim.close()
+        self.plant.close()
+        self.sub.undeclare()
+        for s in reversed(self.sessions):
+            s.close()
+
+
+def configs(**sim_kw):
+    """The sim.toml transforms (true base->Motive, calibrated Motive->base) on free UDP ports."""
+    sys_cfg = SystemConfig(SIM_TOML)
+    sim_cfg = sys_cfg.section("motive_sim", MotiveSimConfig)
+    mocap_cfg = sys_cfg.section("mocap", MocapConfig)
+    cmd, data = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
+    sim_cfg = dataclasses.replace(sim_cfg, command_port=cmd, data_port=data, **sim_kw)
+    mocap_cfg = dataclasses.replace(mocap_cfg, natnet=dataclasses.replace(mocap_cfg.natnet, command_port=cmd,
+                                                                          data_port=data))
+    return sim_cfg, mocap_cfg
+
+
+@pytest.fixture
+def rig():
+    rigs = []
+
+    def make(sim_cfg, mocap_cfg):
+        r = Rig(sim_cfg, mocap_cfg)
+        rigs.append(r)
+        return r
+    yield make
+    for r in rigs:
+        r.close()
+
+
+@pytest.mark.parametrize("wanted", ["", "3.1"])
+def test_end_to_end_markers_in_the_base_frame(rig, wanted):
+    sim_cfg, mocap_cfg = configs(rate_hz=100.0, noise_m=0.0003)
+    mocap_cfg = dataclasses.replace(mocap_cfg, natnet=dataclasses.replace(mocap_cfg.natnet, natnet_version=wanted))
+    r = rig(sim_cfg, mocap_cfg)
+    frames = r.wait_frames(80)[5:]
+    info = r.bridge.source.server_info()
+    assert info["natnet_version"] == (wanted or "4.1")
+    assert r.sim.clients()[0][1][:2] == ((3, 1) if wanted else (4, 1))
+    numbers = [f.frame_number for f in frames]
+    assert numbers == list(range(numbers[0], numbers[0] + len(numbers)))   # none missing
+    assert all(f.valid == (True, True, True) and f.missing_frames == 0 and f.source == "natnet" for f in frames)
+    t0 = r.plant.t0
+    err = np.array([np.array(f.markers_base_m) - markers_at(pose_at(f.stamp_ns, t0)) for f in frames])
+    # the Motive frame is Y up and offset; after mocap2base the markers are back in the base frame, within noise
+    assert np.abs(err).max() < 5 * 0.0003
+    assert np.allclose(err.reshape(-1, 3).std(axis=0), 0.0003, rtol=0.35)
+    assert abs(err.reshape(-1, 3).mean(axis=0)).max() < 1e-4
+    for f in frames:
+        assert f.stamp_ns < f.received_ns <= f.publish_ns
+        # the sim sends 4 ms after exposure (later if its thread is late); the stamp accounts for it
+        assert sim_cfg.latency_s - 0.3e-3 < (f.received_ns - f.stamp_ns) * 1e-9 < sim_cfg.latency_s + 10e-3
+        assert f.latency_s == pytest.approx((f.publish_ns - f.stamp_ns) * 1e-9)
+
+
+def test_capture_time_is_the_exposure_time(rig):
+    """No noise: a capture-time error would show as position error along the motion (0.2 m/s)."""
+    sim_cfg, mocap_cfg = configs(rate_hz=200.0, noise_m=0.0, latency_s=0.006)
+    r = rig(sim_cfg, mocap_cfg)
+    frames = r.wait_frames(100)[10:]
+    t0 = r.plant.t0
+    dx = np.array([np.array(f.markers_base_m)[:, 0] - markers_at(pose_at(f.stamp_ns, t0))[:, 0] for f in frames])
+    dt_s = np.median(dx) / SPEED_M_S
+    assert abs(dt_s) < 0.3e-3, f"capture time off by {dt_s * 1e3:.3f} ms"
+    assert r.bridge.source.transit_measured
+
+
+def test_usb_cameras_without_stamps_use_the_fixed_delay(rig):
+    sim_cfg, mocap_cfg = configs(rate_hz=100.0, noise_m=0.0, camera_timestamps=False, latency_s=0.004)
+    mocap_cfg = dataclasses.replace(mocap_cfg, natnet=dataclasses.replace(mocap_cfg.natnet, fixed_delay_s=0.004))
+    r = rig(sim_cfg, mocap_cfg)
+    frames = r.wait_frames(40)[5:]
+    assert all(f.received_ns - f.stamp_ns == 4_000_000 for f in frames)
+    t0 = r.plant.t0
+    dx = np.array([np.array(f.markers_base_m)[:, 0] - markers_at(pose_at(f.stamp_ns, t0))[:, 0] for f in frames])
+    assert abs(np.median(dx) / SPEED_M_S) < 0.5e-3
+    assert r.bridge.source.counts["camera-stamped frames"] == 0
+
+
+@pytest.mark.parametrize("style", ["flag", "omit"])
+def test_occluded_markers_are_flagged_invalid(rig, style):
+    sim_cfg, mocap_cfg = configs(occluded_markers=(2,), occlusion_style=style)
+    r = rig(sim_cfg, mocap_cfg)
+    frames = r.wait_frames(20)[3:]
+    assert all(f.valid == (True, False, True) for f in frames)
+    err = np.array([np.array(f.markers_base_m)[[0, 2]] - markers_at(pose_at(f.stamp_ns, r.plant.t0))[[0, 2]]
+                    for f in frames])
+    assert np.abs(err).max() < 5 * 0.0003
+
+
+def test_dropped_frames_are_counted_as_missing(rig):
+    sim_cfg, mocap_cfg = configs(rate_hz=300.0, drop_probability=0.2, seed=5)
+    r = rig(sim_cfg, mocap_cfg)
+    frames = r.wait_frames(150)
+    numbers = np.array([f.frame_number for f in frames])
+    gaps = int((np.diff(numbers) - 1).sum())
+    assert gaps > 10
+    assert frames[-1].missing_frames - frames[0].missing_frames == gaps
+    assert r.bridge.stats()["missing_frames"] >= gaps
+
+
+def test_truncated_oversized_and_garbage_packets_are_counted_not_crashing(rig):
+    sim_cfg, mocap_cfg = configs(rate_hz=100.0)
+    r = rig(sim_cfg, mocap_cfg)
+    r.wait_frames(10)
+    # a real frame of this stream, to cut and pad
+    sample = nn.pack_frame(r.sim.last_frame._replace(stamp_transmit=1), nn.Version(4, 1))
+    bad = [sample[:37],                                             # truncated
+           sample + b"\x00" * 9,                                    # header disagrees: oversized
+           nn.HEADER.pack(7, len(sample) - 4 + 16) + sample[4:] + b"\xab" * 16,   # junk after the frame
+           b"\x07\x00",                                             # no header
+           nn.HEADER.pack(7, 200) + bytes(range(200)),              # garbage behind a plausible header
+           nn.HEADER.pack(99, 0)]                                   # unknown message id
+    expected = {}
+    for b in bad:
+        with pytest.raises(nn.NatNetError) as e:
+            nn.parse_packet(b, nn.Version(4, 1))
+        expected[e.value.kind] = expected.get(e.value.kind, 0) + 5
+    target = r.bridge.source.local_address
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for _ in range(5):
+            for b in bad:
+                s.sendto(b, target)
+    finally:
+        s.close()
+    before = len(r.frames)
+    r.wait_frames(before + 30)                                       # frames keep flowing
+    stats = r.bridge.stats()
+    counts = stats["counts"]
+    assert {k: counts[k] for k in expected} == expected
+    assert expected["truncated"] >= 10 and expected["oversized"] >= 10 and expected["garbage"] >= 5
+    assert stats["malformed_packets"] == 30
+    assert stats["missing_frames"] == 0
+
+
+def test_queryables_liveliness_and_statistics(rig):
+    sim_cfg, mocap_cfg = configs(rate_hz=100.0)
+    mocap_cfg = dataclasses.replace(mocap_cfg, stats_period_s=0.3)
+    r = rig(sim_cfg, mocap_cfg)
+    r.wait_frames(30)
+    test = r.sessions[0]
+    stats_seen = []
+    sub = test.declare_subscriber("tse/tse1/mocap/stats", lambda s: stats_seen.append(json.loads(s.payload.to_bytes())))
+    try:
+        def get(key):
+            replies = list(test.get(key, timeout=2.0))
+            assert replies and replies[0].ok is not None, key
+            return json.loads(replies[0].ok.payload.to_bytes())
+        info = get("tse/tse1/mocap/server_info")
+        assert info["connected"] and info["server_info"]["app_name"] == "Motive"
+        assert info["server_info"]["clock_frequency_hz"] == 10_000_000
+        assert info["apex_marker_ids"] == [65537, 65538, 65539]
+        model = get("tse/tse1/mocap/model")
+        names = [d["name"] for d in model["model_definitions"]]
+        assert names == ["plate", "all", "plate"]
+        alive = list(test.liveliness().get("tse/tse1/mocap/alive", timeout=2.0))
+        assert [str(a.ok.key_expr) for a in alive] == ["tse/tse1/mocap/alive"]
+        end = time.monotonic() + 3.0
+        while not stats_seen and time.monotonic() < end:
+            time.sleep(0.05)
+        assert stats_seen
+        st = get("tse/tse1/mocap/stats")
+        assert 80 < st["rate_hz"] < 120
+        assert st["latency_arrival_to_publish_s"]["p99"] < 0.005
+        assert st["valid"] == [True, True, True]
+    finally:
+        sub.undeclare()
+
+
+def test_programs_as_processes_with_print(tmp_path):
+    """`tse-fb motive-sim` and `tse-fb mocap --print` as real processes, on their own ports."""
+    data = loopback_mesh(SystemConfig(SIM_TOML).data, free_port_block(5))
+    data["robot_file"] = str(REPO / "configs" / "robot_reference.toml")
+    cmd, dport = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
+    data["motive_sim"].update(command_port=cmd, data_port=dport)
+    data["mocap"]["natnet"] = dict(data["mocap"]["natnet"], command_port=cmd, data_port=dport)
+    data["mocap"]["mocap2base"] = dict(data["mocap"]["mocap2base"])
+    cfg_path = write_config(data, tmp_path / "sys.toml")
+    # the test joins as the recorder's peer
+    test = open_session(SystemConfig(cfg_path).zenoh("recorder"))
+    frames = []
+    sub = test.declare_subscriber("tse/tse1/mocap/markers",
+                                  lambda s: frames.append(decode(s.payload.to_bytes(), MarkerFrame)))
+    plant = Plant(test)
+    env = subprocess_env()
+    procs = []
+    try:
+        procs.append(subprocess.Popen([sys.executable, "-m", "tse_fb", "motive-sim", str(cfg_path)], env=env,
+                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
+        procs.append(subprocess.Popen([sys.executable, "-m", "tse_fb", "mocap", str(cfg_path), "--print"], env=env,
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE))
+        end = time.monotonic() + 15.0
+        while len(frames) < 150 and time.monotonic() < end:
+            time.sleep(0.05)
+        assert len(frames) >= 150
+        assert all(f.valid == (True, True, True) for f in frames[-50:])
+        err = np.array([np.array(f.markers_base_m) - markers_at(pose_at(f.stamp_ns, plant.t0)) for f in frames[-50:]])
+        assert np.abs(err).max() < 5 * 0.0003
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        outs = [p.communicate(timeout=10) for p in reversed(procs)]
+        plant.close()
+        sub.undeclare()
+        test.close()
+    assert all(p.returncode == 0 for p in procs), outs
+    status = outs[0][0].decode()
+    assert "\r\x1b[2K" in status                          # rewritten in place
+    line = status.split("\r\x1b[2K")[-2]
+    assert " Hz |" in line and "valid 3/3 +++" in line and "missing 0" in line, line
