@@ -24,6 +24,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
+import struct
 import time
 from pathlib import Path
 
@@ -228,59 +229,68 @@ class McapReplaySource(MocapSource):
         self.path = Path(base_dir) / cfg.path
         self.topics: list[str] = []
 
+    def _records(self):
+        """The log's records in file order; a tail cut short by a killed recorder ends them, counted."""
+        from mcap.exceptions import McapError
+        from mcap.stream_reader import StreamReader
+        with self.path.open("rb") as f:
+            try:
+                yield from StreamReader(f, skip_magic=False, record_size_limit=64 << 20).records
+            except (McapError, EOFError, ValueError, OSError, struct.error) as exc:
+                self.refuse("bad log", f"{self.path}: {type(exc).__name__}: {exc} (replay stops here)")
+
     def open(self):
-        from mcap.reader import make_reader
+        from mcap.records import Channel
         if not self.path.exists():
             raise ConfigError(f"MCAP log {str(self.path)!r} does not exist")
-        try:
-            with self.path.open("rb") as f:
-                summary = make_reader(f).get_summary()
-        except Exception as exc:  # the mcap package raises several kinds for a bad file
-            raise ConfigError(f"MCAP log {str(self.path)!r} cannot be read: {exc}") from None
-        channels = summary.channels.values() if summary is not None else []
-        self.topics = [c.topic for c in channels if self._wanted(c.topic)]
-        if summary is not None and not self.topics:
+        seen = []
+        for rec in self._records():
+            if isinstance(rec, Channel):
+                seen.append(rec.topic)
+                if self._wanted(rec.topic):
+                    self.topics.append(rec.topic)
+                    break
+        if not self.topics:
             raise ConfigError(f"MCAP log {str(self.path)!r} has no channel "
-                              f"{self.cfg.topic or '*/mocap/markers'!r} (it has {[c.topic for c in channels]})")
-        self.log(f"replaying {', '.join(self.topics) or 'mocap/markers'} from {self.path}")
+                              f"{self.cfg.topic or '*/mocap/markers'!r} (it has {sorted(set(seen))})")
+        self.counts.clear()
+        self.log(f"replaying {', '.join(self.topics)} from {self.path}")
 
     def _wanted(self, topic: str) -> bool:
         return topic == self.cfg.topic if self.cfg.topic else topic.endswith("/mocap/markers")
 
     def run(self, emit, stop):
-        from mcap.reader import make_reader
+        from mcap.records import Channel, Message
         while True:
             start, t0 = time.monotonic(), None
-            with self.path.open("rb") as f:
-                messages = make_reader(f).iter_messages()
-                while True:
-                    try:
-                        _schema, channel, message = next(messages)
-                    except StopIteration:
-                        break
-                    except Exception as exc:  # noqa: BLE001 - a log cut short by a killed recorder: counted
-                        self.refuse("bad log", f"{self.path}: {type(exc).__name__}: {exc}")
-                        return
-                    if not self._wanted(channel.topic):
-                        continue
-                    if channel.message_encoding != "json":
-                        self.refuse("not json", f"channel {channel.topic!r} encoding {channel.message_encoding!r}")
-                        continue
-                    try:
-                        m = decode(message.data, MarkerFrame)
-                    except MessageError as exc:
-                        self.refuse("bad messages", f"{channel.topic} at {message.log_time}: {exc}")
-                        continue
-                    t0 = message.log_time if t0 is None else t0
-                    if not _pace((message.log_time - t0) / 1e9, start, self.cfg.speed, stop):
-                        return
-                    if self.cfg.restamp:
-                        rx = now_ns()
-                        orig_rx = m.received_ns or m.publish_ns or m.stamp_ns
-                        stamp = rx - max(0, orig_rx - m.stamp_ns)
-                    else:
-                        rx, stamp = (m.received_ns or m.publish_ns), m.stamp_ns
-                    emit(SourceFrame(m.frame_number, m.markers_base_m, m.valid, "base", rx, stamp))
+            channels: dict[int, Channel] = {}
+            for rec in self._records():
+                if isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                    continue
+                if not isinstance(rec, Message):
+                    continue
+                channel = channels.get(rec.channel_id)
+                if channel is None or not self._wanted(channel.topic):
+                    continue
+                if channel.message_encoding != "json":
+                    self.refuse("not json", f"channel {channel.topic!r} encoding {channel.message_encoding!r}")
+                    continue
+                try:
+                    m = decode(rec.data, MarkerFrame)
+                except MessageError as exc:
+                    self.refuse("bad messages", f"{channel.topic} at {rec.log_time}: {exc}")
+                    continue
+                t0 = rec.log_time if t0 is None else t0
+                if not _pace((rec.log_time - t0) / 1e9, start, self.cfg.speed, stop):
+                    return
+                if self.cfg.restamp:
+                    rx = now_ns()
+                    orig_rx = m.received_ns or m.publish_ns or m.stamp_ns
+                    stamp = rx - max(0, orig_rx - m.stamp_ns)
+                else:
+                    rx, stamp = (m.received_ns or m.publish_ns), m.stamp_ns
+                emit(SourceFrame(m.frame_number, m.markers_base_m, m.valid, "base", rx, stamp))
             if not self.cfg.loop:
                 return
 
