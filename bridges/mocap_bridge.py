@@ -33,6 +33,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import zenoh
@@ -45,6 +46,8 @@ from .mocap_replay import CsvReplayConfig, CsvReplaySource, McapReplayConfig, Mc
 from .mocap_source import SOURCES, MocapSource, SourceFrame
 from .natnet_client import RESTART_GAP, ApexSelection, NatNetClientConfig, NatNetSource
 
+
+SWITCH_INTERVAL_S = 1e-4  # the programs' GIL switch interval (see main)
 
 MALFORMED_KINDS = ("truncated", "oversized", "garbage", "malformed", "unsupported", "bad csv rows",
                    "bad messages", "bad log", "before server info")
@@ -85,6 +88,9 @@ class MocapConfig:
     mocap2base: RigidTransform = field(
         default_factory=lambda: RigidTransform(MOTIVE2BASE_Y_UP, (0.0, 0.0, 0.0)),
         doc="the calibrated Motive -> base transform: p_base = R p_motive + t (Motive Y up, base z up)")
+    congestion: Literal["block", "drop"] = field(
+        "block", doc="when a zenoh link cannot keep up: 'block' (the receive socket's buffer holds the frames "
+                     "meanwhile; none is lost) or 'drop' (the newest frames are dropped, counted by subscribers)")
     stats_period_s: float = field(1.0, doc="period of the statistics on mocap/stats (s)", check=positive)
     latency_window: int = field(2000, doc="frames over which latency percentiles are taken", check=positive)
     natnet: NatNetClientConfig = field(default_factory=NatNetClientConfig, doc="the live NatNet source")
@@ -120,6 +126,37 @@ def make_source(cfg: MocapConfig, base_dir: Path, log) -> MocapSource:
     if cls is None:
         raise ConfigError(f"mocap.source = {cfg.source!r} must be one of {sorted(SOURCES)}")
     return cls.from_config(cfg, Path(base_dir), log)
+
+
+class LatencyHistogram:
+    """Latencies since start in fixed 10 us bins up to 50 ms (O(1) per frame, no GIL-heavy sorting)."""
+
+    BIN_NS = 10_000
+    BINS = 5_000
+
+    def __init__(self):
+        self.counts = [0] * (self.BINS + 1)   # the last bin holds everything beyond 50 ms
+        self.n = 0
+        self.max_ns = 0
+
+    def add(self, ns: int):
+        i = ns // self.BIN_NS
+        self.counts[i if 0 <= i < self.BINS else (self.BINS if i > 0 else 0)] += 1
+        self.n += 1
+        if ns > self.max_ns:
+            self.max_ns = ns
+
+    def summary(self) -> dict:
+        """n, p50, p99, p99.9 (upper edges of their bins) and max, in seconds."""
+        if not self.n:
+            return {"n": 0, "p50": None, "p99": None, "p99.9": None, "max": None}
+        cum = np.cumsum(self.counts)
+        out = {"n": self.n}
+        for name, q in (("p50", 0.5), ("p99", 0.99), ("p99.9", 0.999)):
+            i = int(np.searchsorted(cum, q * self.n))
+            out[name] = (i + 1) * self.BIN_NS * 1e-9 if i < self.BINS else self.max_ns * 1e-9
+        out["max"] = self.max_ns * 1e-9
+        return out
 
 
 def _percentiles(samples) -> dict:
@@ -171,13 +208,15 @@ class MocapBridge:
         self._lat_capture = collections.deque(maxlen=n)   # capture -> publish (s)
         self._lat_bridge = collections.deque(maxlen=n)    # UDP arrival -> publish (s)
         self._pub_times = collections.deque(maxlen=200)   # publish_ns of the latest frames, for the rate
+        self.put_done_hist = LatencyHistogram()           # UDP arrival -> zenoh put returned, since start
         self._status_len = 0
 
     # --- lifecycle -------------------------------------------------------------------
     def start(self) -> "MocapBridge":
         k = f"{self.prefix}/mocap"
         s = self.session
-        self._pub = s.declare_publisher(f"{self.prefix}/{MarkerFrame.key}", congestion_control=zenoh.CongestionControl.DROP,
+        cc = zenoh.CongestionControl.BLOCK if self.cfg.congestion == "block" else zenoh.CongestionControl.DROP
+        self._pub = s.declare_publisher(f"{self.prefix}/{MarkerFrame.key}", congestion_control=cc,
                                         priority=zenoh.Priority.REAL_TIME, express=True)
         self._stats_pub = s.declare_publisher(f"{k}/stats")
         self._decls = [
@@ -271,6 +310,7 @@ class MocapBridge:
             if self.publish_errors <= 5:
                 self.log(f"cannot publish frame {fn}: {exc}")
             return
+        self.put_done_hist.add(time.time_ns() - sf.received_ns)
         self.frames += 1
         self.last = msg
         v = sf.valid
@@ -307,6 +347,7 @@ class MocapBridge:
             "valid_fraction": [c / self.frames if self.frames else 0.0 for c in self.valid_counts],
             "latency_capture_to_publish_s": _percentiles(list(self._lat_capture)),
             "latency_arrival_to_publish_s": _percentiles(list(self._lat_bridge)),
+            "latency_arrival_to_put_done_since_start_s": self.put_done_hist.summary(),
         }
 
     def malformed(self) -> int:
@@ -381,6 +422,9 @@ def main(args) -> int:
             raise ConfigError(f"--replay {args.replay!r}: give a .csv (Motive export) or .mcap (recorded log)")
     zcfg = cfg.zenoh("mocap")
     stop = threading.Event()
+    # A thread woken by a datagram waits for the GIL up to the switch interval (5 ms by default)
+    # while another thread computes; keep that wait well under the per-frame budget.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     session = open_session(zcfg)
     try:
         bridge = MocapBridge(mcfg, session, zcfg.prefix, base_dir=base_dir, status=args.print)

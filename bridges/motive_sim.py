@@ -584,6 +584,7 @@ def main(args) -> int:
     zcfg = cfg.zenoh("motive_sim")
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    sys.setswitchinterval(1e-4)  # the frame thread must not wait 5 ms for the GIL behind the truth callbacks
     session = open_session(zcfg)
     try:
         sim = MotiveSim(sim_cfg, geom, session, zcfg.prefix).start()

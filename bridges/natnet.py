@@ -658,6 +658,72 @@ def parse_frame(payload, version, base: int = 4) -> FrameOfData:
                        mid, received, transmit, prec_s, prec_frac, params, consumed, eod)
 
 
+class LeanFrame(NamedTuple):
+    """What a marker client needs of a frame: labeled markers as raw tuples
+    ``(id, x, y, z, size, params, residual)``, the stamps and the params."""
+
+    frame_number: int
+    labeled_markers: tuple
+    stamp_camera_mid_exposure: int
+    stamp_transmit: int
+    params: int
+
+
+_SECTION = struct.Struct("<ii")
+_LEAN_SUFFIX = struct.Struct("<IIdQQQIIh")   # timecode, sub, timestamp, 3 stamps, precision time, params
+
+
+def parse_frame_lean(payload, version) -> LeanFrame:
+    """The per-frame fast path: for NatNet 4.1+ the byte counts let every section but the labeled
+    markers be checked and skipped; before 4.1 this is :func:`parse_frame`. Refuses exactly what
+    ``parse_frame`` refuses for inconsistent sizes; inside skipped sections it checks only that they fit."""
+    v = Version(*version)
+    if v < (4, 1):
+        f = parse_frame(payload, v)
+        return LeanFrame(f.frame_number, tuple((m.id, *m.pos, m.size, m.params, m.residual)
+                                               for m in f.labeled_markers),
+                         f.stamp_camera_mid_exposure, f.stamp_transmit, f.params)
+    check_version(v)
+    data = payload if isinstance(payload, bytes) else bytes(payload)
+    end = len(data)
+    if end < 4:
+        raise NatNetError(f"truncated: frame number needs 4 bytes, {end} left", "frame number", 4, "truncated")
+    (frame_number,) = _I32.unpack_from(data, 0)
+    pos = 4
+    labeled = ()
+    for what in ("marker sets", "unlabeled markers", "rigid bodies", "skeletons", "assets", "labeled markers",
+                 "force plates", "devices"):
+        if pos + 8 > end:
+            raise NatNetError(f"truncated: {what} count and byte count need 8 bytes, {end - pos} left", what,
+                              4 + pos, "truncated")
+        n, size = _SECTION.unpack_from(data, pos)
+        if n < 0 or size < 0 or n > MAX_ITEMS:
+            raise NatNetError(f"{what}: count {n} / byte count {size} out of range", what, 4 + pos,
+                              "garbage" if n < 0 or size < 0 else "oversized")
+        pos += 8
+        if pos + size > end:
+            raise NatNetError(f"truncated: {what} byte count {size} does not fit in the {end - pos} bytes left",
+                              what, 4 + pos - 8, "truncated")
+        if what == "labeled markers":
+            if size != n * _LABELED_MARKER.size:
+                raise NatNetError(f"labeled markers: the section's byte count says {size}, {n} markers take "
+                                  f"{n * _LABELED_MARKER.size}", what, 4 + pos - 8)
+            labeled = tuple(_LABELED_MARKER.iter_unpack(data[pos:pos + size])) if n else ()
+        pos += size
+    left = end - pos - _LEAN_SUFFIX.size
+    if left < 0:
+        raise NatNetError(f"truncated: the frame suffix needs {_LEAN_SUFFIX.size} bytes, {end - pos} left",
+                          "frame suffix", 4 + pos, "truncated")
+    if left not in (0, 4):
+        kind = "truncated" if left < 4 else "oversized"
+        raise NatNetError(f"{'truncated: ' if left < 4 else ''}{left} bytes after the frame params "
+                          f"(expected 0 or a 4-byte end-of-data tag)", "end of frame", 4 + end - left, kind)
+    _tc, _sub, timestamp, mid, _rx, transmit, _ps, _pf, params = _LEAN_SUFFIX.unpack_from(data, pos)
+    if not math.isfinite(timestamp):
+        raise NatNetError(f"frame timestamp {timestamp!r} is not finite", "timestamp", 4 + pos + 8, "garbage")
+    return LeanFrame(frame_number, labeled, mid, transmit, params)
+
+
 def parse_server_info(payload, base: int = 4) -> ServerInfo:
     """Decode a ``NAT_SERVERINFO`` payload. The connection fields exist from NatNet 3.0 on."""
     r = _Reader(payload, base)

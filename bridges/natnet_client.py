@@ -41,6 +41,7 @@ from .mocap_source import MocapSource, SourceFrame, register
 
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 _TIMESPEC = struct.Struct("qq")
+_ZERO = (0.0, 0.0, 0.0)
 RESTART_GAP = 1000            # a frame number this far back means Motive restarted, not reordering
 
 
@@ -288,7 +289,7 @@ class NatNetSource(MocapSource):
                     self.refuse("before server info", "a frame arrived before the server info")
                     return
                 message_id, payload = nn.split_header(data)
-                self._on_frame(nn.parse_frame(payload, self.version), received_ns, emit)
+                self._on_frame(nn.parse_frame_lean(payload, self.version), received_ns, emit)
                 return
             pkt = nn.parse_packet(data, self.version)
         except nn.NatNetError as exc:
@@ -342,18 +343,19 @@ class NatNetSource(MocapSource):
             self._bitstream_asked = True
         self._send(nn.pack_empty(nn.NAT_REQUEST_MODELDEF))
 
-    def _on_frame(self, f: nn.FrameOfData, received_ns: int, emit):
+    def _on_frame(self, f: nn.LeanFrame, received_ns: int, emit):
         self._last_frame_s = time.monotonic()
-        if f.params & nn.FRAME_MODELS_CHANGED and not self._models_changed_seen:
+        changed = bool(f.params & nn.FRAME_MODELS_CHANGED)
+        if changed and not self._models_changed_seen:
             self._models_changed = True      # ask again for the definitions (rate limited in run)
-        self._models_changed_seen = bool(f.params & nn.FRAME_MODELS_CHANGED)
+        self._models_changed_seen = changed
         index = self._apex_index
         if not index:
             self.counts["frames without apex ids"] += 1
             return
         found = [None, None, None]
-        for m in f.labeled_markers:
-            k = index.get(m.id)
+        for m in f.labeled_markers:          # (id, x, y, z, size, params, residual)
+            k = index.get(m[0])
             if k is not None:
                 if found[k] is None:
                     found[k] = m
@@ -362,27 +364,24 @@ class NatNetSource(MocapSource):
         accept_occluded = self.sel.accept_occluded
         pos, valid = [], []
         for m in found:
-            if m is None:
-                pos.append((0.0, 0.0, 0.0))
+            if m is None or (m[5] & nn.MARKER_OCCLUDED and not accept_occluded):
+                pos.append(_ZERO)
                 valid.append(False)
-            elif (m.params & nn.MARKER_OCCLUDED and not accept_occluded):
-                pos.append((0.0, 0.0, 0.0))
-                valid.append(False)
+                continue
+            x, y, z = m[1], m[2], m[3]
+            if math.isfinite(x) and math.isfinite(y) and math.isfinite(z):
+                pos.append((x, y, z))
+                valid.append(True)
             else:
-                x, y, z = m.pos
-                if math.isfinite(x) and math.isfinite(y) and math.isfinite(z):
-                    pos.append(m.pos)
-                    valid.append(True)
-                else:
-                    self.counts["non-finite markers"] += 1
-                    pos.append((0.0, 0.0, 0.0))
-                    valid.append(False)
+                self.counts["non-finite markers"] += 1
+                pos.append(_ZERO)
+                valid.append(False)
         emit(SourceFrame(f.frame_number, tuple(pos), tuple(valid), "mocap", received_ns,
                          self.capture_ns(f, received_ns)))
 
     _models_changed_seen = False
 
-    def capture_ns(self, f: nn.FrameOfData, received_ns: int) -> int:
+    def capture_ns(self, f, received_ns: int) -> int:
         """Capture (mid-exposure) time of frame ``f`` on this host's clock."""
         freq = self.info.clock_frequency_hz if self.info else None
         mid, tx = f.stamp_camera_mid_exposure, f.stamp_transmit

@@ -191,3 +191,41 @@ def test_versions_outside_the_supported_set_are_refused(packets):
         nn.parse_packet(packets[1], (2, 9))
     with pytest.raises(nn.NatNetError, match="before the server info"):
         nn.parse_packet(packets[1], None)
+
+
+def test_lean_parser_agrees_with_the_full_parser(packets, version):
+    """The bridge's per-frame fast path gives the same markers, stamps and params on every real frame."""
+    for raw in packets[1:]:
+        full = nn.parse_packet(raw, version).body
+        lean = nn.parse_frame_lean(raw[4:], version)
+        assert lean.frame_number == full.frame_number and lean.params == full.params
+        assert lean.labeled_markers == tuple((m.id, *m.pos, m.size, m.params, m.residual)
+                                             for m in full.labeled_markers)
+        assert (lean.stamp_camera_mid_exposure, lean.stamp_transmit) == (full.stamp_camera_mid_exposure,
+                                                                         full.stamp_transmit)
+
+
+def test_lean_parser_refuses_truncation_and_garbage(packets, version):
+    raw = packets[1]
+    for n in range(0, len(raw) - 4):
+        if n == len(raw) - 8:
+            continue   # without the end-of-data tag: valid
+        with pytest.raises(nn.NatNetError) as e:
+            nn.parse_frame_lean(raw[4:4 + n], version)
+        assert e.value.kind == "truncated", (n, str(e.value))
+    with pytest.raises(nn.NatNetError, match="bytes after the frame params"):
+        nn.parse_frame_lean(raw[4:] + b"\x00" * 8, version)
+    rng = random.Random(99)
+    for _ in range(3000):
+        data = bytearray(raw[4:])
+        for _ in range(rng.randrange(1, 6)):
+            data[rng.randrange(len(data))] = rng.randrange(256)
+        try:
+            nn.parse_frame_lean(bytes(data), version)
+        except nn.NatNetError:
+            pass
+    # before 4.1 there are no byte counts: the lean path is the full parser
+    f = nn.parse_packet(raw, version).body
+    data31 = nn.pack_frame(f, (3, 1))
+    lean31 = nn.parse_frame_lean(data31[4:], (3, 1))
+    assert lean31.labeled_markers == nn.parse_frame_lean(raw[4:], version).labeled_markers
