@@ -84,6 +84,8 @@ def main(argv=None) -> int:
     ap.add_argument("--minutes", type=float, help="measured duration in minutes (overrides --seconds)")
     ap.add_argument("--natnet-version", default="4.1", help="NatNet version the simulated Motive streams")
     ap.add_argument("--warmup", type=float, default=3.0, help="seconds before measuring")
+    ap.add_argument("--rt-priority", type=int, default=0,
+                    help="[mocap] realtime_priority of the bridge's receive thread (SCHED_FIFO; 0: off)")
     ap.add_argument("--json", help="write the results here")
     args = ap.parse_args(argv)
     duration = args.minutes * 60.0 if args.minutes else args.seconds
@@ -98,6 +100,7 @@ def main(argv=None) -> int:
                               natnet_version=args.natnet_version)
     data["mocap"]["natnet"] = dict(data["mocap"]["natnet"], command_port=cmd, data_port=dport)
     data["mocap"]["mocap2base"] = dict(data["mocap"]["mocap2base"])
+    data["mocap"]["realtime_priority"] = args.rt_priority
     cfg_path = write_config(data, tmp / "bench.toml")
 
     session = open_session(SystemConfig(cfg_path).zenoh("recorder"))
@@ -138,7 +141,7 @@ def main(argv=None) -> int:
     pt = threading.Thread(target=plant, daemon=True)
     pt.start()
     try:
-        print(f"bench_mocap: {args.rate:g} Hz, NatNet {args.natnet_version}, warm-up {args.warmup:g} s, "
+        print(f"bench_mocap: {args.rate:g} Hz, NatNet {args.natnet_version}, rt priority {args.rt_priority}, warm-up {args.warmup:g} s, "
               f"measuring {duration:g} s (logs in {tmp})", flush=True)
         time.sleep(args.warmup)
         load0 = os.getloadavg()[0]
@@ -181,7 +184,7 @@ def main(argv=None) -> int:
     missing_bridge = int(missing[-1] - missing[0])
     expected = int(round(elapsed * args.rate))
     res = {
-        "rate_hz": args.rate, "natnet_version": args.natnet_version, "seconds": round(elapsed, 1),
+        "rate_hz": args.rate, "natnet_version": args.natnet_version, "realtime_priority": args.rt_priority, "seconds": round(elapsed, 1),
         "frames_received": int(len(a)), "frames_expected_approx": expected,
         "frames_lost_before_bridge": missing_bridge, "frames_lost_after_bridge": gaps_here - missing_bridge,
         "frames_all_markers_valid": int(valid.sum()),

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import os
 import json
 import signal
 import sys
@@ -91,6 +92,9 @@ class MocapConfig:
     congestion: Literal["block", "drop"] = field(
         "block", doc="when a zenoh link cannot keep up: 'block' (the receive socket's buffer holds the frames "
                      "meanwhile; none is lost) or 'drop' (the newest frames are dropped, counted by subscribers)")
+    realtime_priority: int = field(0, doc="SCHED_FIFO priority (1-99) of the receive thread, so other programs "
+                                          "cannot delay a frame (needs root or CAP_SYS_NICE; 0: normal "
+                                          "scheduling)", check=lambda v: None if 0 <= v <= 99 else "must be 0 .. 99")
     stats_period_s: float = field(1.0, doc="period of the statistics on mocap/stats (s)", check=positive)
     latency_window: int = field(2000, doc="frames over which latency percentiles are taken", check=positive)
     natnet: NatNetClientConfig = field(default_factory=NatNetClientConfig, doc="the live NatNet source")
@@ -237,6 +241,13 @@ class MocapBridge:
         return self
 
     def _run_source(self):
+        prio = self.cfg.realtime_priority
+        if prio:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))   # this thread only (Linux)
+                self.log(f"receive thread runs SCHED_FIFO priority {prio}")
+            except (AttributeError, PermissionError, OSError) as exc:
+                self.log(f"cannot use realtime_priority = {prio} ({exc}); normal scheduling")
         try:
             self.source.run(self._emit, self._stop)
         finally:
