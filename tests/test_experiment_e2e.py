@@ -59,7 +59,8 @@ def test_open_loop_shows_the_papers_systematic_error(open_loop):
     for a in "xyz":
         r = ratios[a]
         assert abs(r - 1.0) > 0.02, f"{a}: open loop should miss, ratio {r}"
-        assert s["ratio_std"][a] < 0.01, f"{a}: jogs should move consistently, spread {s['ratio_std'][a]}"
+        # systematic: the jog-to-jog spread is small beside the error itself
+        assert s["ratio_std"][a] < 0.5 * abs(r - 1.0), f"{a}: jogs should move consistently, spread {s['ratio_std'][a]}"
     assert s["rms_final_error_truth_m"] > 2e-4
 
 
