@@ -40,7 +40,7 @@ from .feedback import OPEN_LOOP_GAINS, FeedbackLaw, Gains, ramp_towards
 from .geometry import Geometry
 from .messages import (ControlStatus, DriveCommand, DriveState, MarkerFrame, PoseEstimate, Target, now_ns)
 from .plan import Plan, check_reachable
-from .runtime import freeze_startup_objects
+from .runtime import freeze_startup_objects, realtime
 from .sysconfig import SystemConfig
 from .transport import Keys, Publisher, RefusalCounter, open_session, subscribe
 
@@ -59,6 +59,8 @@ class ControlConfig:
     ready_frames: int = field(20, doc="closed loop: fused frames needed before the plan starts", check=lambda v: None if v >= 1 else "must be >= 1")
     ready_timeout_s: float = field(20.0, doc="give up if drives/mocap are not ready by then", check=positive)
     sender: str = field("controller", doc="name in the commands' sender field")
+    realtime_priority: int = field(0, doc="SCHED_FIFO priority (1-99) of the controller's threads; 0: normal",
+                                   check=lambda v: None if 0 <= v <= 99 else "must be 0..99")
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig, doc="Kalman filter settings ([control.estimator])")
 
 
@@ -93,6 +95,7 @@ class Controller:
         self.p_des: np.ndarray | None = None
         self.q_goal: np.ndarray | None = None
         self.last_error = np.zeros(6)
+        self.command_sink = None  # if set, called with each command the moment it exists
 
     # --- inputs ---------------------------------------------------------------
     def on_drive_state(self, msg: DriveState, now: int | None = None):
@@ -198,6 +201,8 @@ class Controller:
                                        sender=self.cfg.sender, source_stamp_ns=source_stamp_ns,
                                        source_received_ns=source_received_ns)
                 self.last_command_ns = now
+                if self.command_sink is not None:
+                    command = self.command_sink(command)  # out first: estimate and status can wait
             self.stop_reason = reason
             est = self.filter.to_message(self.seq, now)
             target = self.goal if self.goal is not None else pose
@@ -263,13 +268,14 @@ def run(config: SystemConfig, controller: Controller, stop: threading.Event) -> 
         pub_est = Publisher(session, keys, PoseEstimate)
         pub_stat = Publisher(session, keys, ControlStatus)
 
+        controller.command_sink = pub_cmd.put
+
         def publish(result):
             if result is None:
                 return
-            command, est, stat = result
-            if command is not None:
-                pub_cmd.put(command)
-            pub_est.put(est)
+            _, est, stat = result
+            if est is not None:
+                pub_est.put(est)
             pub_stat.put(stat)
 
         subs = [
@@ -301,6 +307,7 @@ def main(args: argparse.Namespace) -> int:
     config = SystemConfig(args.config)
     geom, cfg, gains, plan = load(config, args.mode, args.plan, args.gains)
     controller = Controller(geom, cfg, gains, plan)
+    realtime(cfg.realtime_priority, log=lambda m: print(f"control: {m}", file=sys.stderr))
     freeze_startup_objects()
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
