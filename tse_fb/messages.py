@@ -92,6 +92,7 @@ class DriveState(Message, frozen=True):
     last_command_seq: int = -1
     refused_commands: int = 0
     clamped_commands: int = 0
+    last_refusal: str = ""  # why the last refused command (or malformed payload) was refused
 
 
 class DriveCommand(Message, frozen=True):
@@ -122,6 +123,9 @@ class PoseEstimate(Message, frozen=True):
     frames_fused: int = 0
     frames_rejected: int = 0
     source_stamp_ns: int = 0
+    reason: str = ""  # why the status is not "ok" (empty when it is)
+    nis_dof: int = 0  # degrees of freedom of nis: 3, 6 or 9 marker coordinates (3 for an initialising pose fit)
+    markers_rejected: int = 0  # single markers left out of otherwise fused frames by the gate
 
 
 class ControlStatus(Message, frozen=True):
@@ -148,6 +152,7 @@ class Estop(Message, frozen=True):
     key: ClassVar[str] = "estop"
     sender: str = ""
     reason: str = ""
+    release: bool = False  # true: the operator's reset of a latched estop or drive fault (resets faults)
 
 
 class Target(Message, frozen=True):
