@@ -209,3 +209,47 @@ def test_bad_arguments_are_one_line_errors(closed_log, tmp_path):
         assert proc.returncode == 2 and text in proc.stderr and "Traceback" not in proc.stderr
     with pytest.raises(ConfigError, match="no log at"):
         load_run(tmp_path / "nothing")
+
+
+def _jog_through_the_law(gains, delay_cycles=3, steps=120, dt=0.01):
+    """The real FeedbackLaw on a robot whose scissors are 2 % longer than its model, seeing the pose late."""
+    import collections
+    from tse_fb.feedback import FeedbackLaw, ramp_towards
+    nominal = Geometry.reference()
+    true = dataclasses.replace(nominal, L=nominal.L * 1.02, l0=nominal.l0 * 1.02)
+    q = kinematics.inverse(np.array(CENTRE_POSE), nominal)
+    p_true = kinematics.forward(q, true)
+    law = FeedbackLaw(nominal, gains)
+    law.reset(q, p_true)
+    goal = p_true + np.r_[0.00635, 0, 0, 0, 0, 0]
+    p_ref = p_true.copy()
+    seen = collections.deque([p_true.copy()] * (delay_cycles + 1), maxlen=delay_cycles + 1)
+    x = []
+    for _ in range(steps):
+        p_ref = ramp_towards(p_ref, goal, dt, gains)
+        q, _ = law.step(p_ref, seen[0], dt)
+        p_true = kinematics.forward(q, true, guess=p_true)
+        seen.append(p_true.copy())
+        x.append(p_true[0] - goal[0])
+    return np.array(x)
+
+
+def test_reference_model_takes_the_loop_delay_out_of_the_error():
+    """With the plain error the gain integrates delay x speed during the ramp and overshoots; with the
+    reference model (the loop's own delay) the same gain overshoots only by the plant's own gain error
+    (the longer scissors move the plate ~6 % too far), and settles sooner."""
+    base = Gains(kp=(25.0,) * 6, max_slide_speed_m_s=0.05)
+    plain = _jog_through_the_law(base)
+    model = _jog_through_the_law(dataclasses.replace(base, ref_delay_s=(0.03,) * 6))
+    assert plain.max() > 0.2 * 0.00635
+    assert model.max() < 0.07 * 0.00635 and model.max() < 0.3 * plain.max()
+    for err in (plain, model):
+        assert abs(err[-1]) < 2e-6
+
+    def settle(err):
+        outside = np.flatnonzero(np.abs(err) > 1e-4)
+        return outside[-1] + 1
+
+    assert settle(model) < settle(plain)
+    # off by default: zero delay and lag are the plain law, step for step
+    assert np.array_equal(_jog_through_the_law(dataclasses.replace(base, ref_delay_s=(0.0,) * 6)), plain)

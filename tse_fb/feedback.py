@@ -2,7 +2,7 @@
 
 Every control cycle (k, of length dt seconds)::
 
-    e_k     = p_ref_k - p_hat_k                                 pose error, base frame (m, rad)
+    e_k     = M(p_ref)_k - p_hat_k                              pose error, base frame (m, rad)
     I_k     = clip(I_{k-1} + e_k dt, -integral_limit, +integral_limit)
     dp_k    = (p_ref_k - p_ref_{k-1}) + dt (K_p e_k + K_i I_k)  (the issue's law, gains in 1/s, 1/s^2)
     dq_k    = J_I(p_hat_k) dp_k                                 eq 19, J_I recomputed every cycle
@@ -51,6 +51,10 @@ class Gains:
     max_error_m: float = field(0.02, doc="a position error larger than this stops commanding (m)", check=positive)
     ref_speed_m_s: float = field(0.04, doc="speed of the reference trajectory between plan targets (m/s)", check=positive)
     ref_rot_speed_rad_s: float = field(0.1, doc="rotation speed of the reference trajectory (rad/s)", check=positive)
+    ref_delay_s: Six = field((0.0,) * 6, doc="reference model: the loop's delay, by which the reference is delayed "
+                                             "before the error is taken (s); 0: no delay", check=_all_non_negative)
+    ref_lag_s: Six = field((0.0,) * 6, doc="reference model: time constant of its first-order lag (s); 0: none",
+                           check=_all_non_negative)
     note: str = field("", doc="where these gains came from")
 
     @classmethod
@@ -84,17 +88,42 @@ class FeedbackLaw:
         self.p_ref_prev: np.ndarray | None = None
         self.q_cmd: np.ndarray | None = None
         self.rate_limited = 0
+        self._delay = np.asarray(gains.ref_delay_s, float)
+        self._lag = np.asarray(gains.ref_lag_s, float)
+        self._model = bool(self._delay.any() or self._lag.any())
+        self._t = 0.0
+        self._hist_t: list[float] = []
+        self._hist_r: list[np.ndarray] = []
+        self._m = np.zeros(6)
 
     def reset(self, q_now: np.ndarray, p_ref: np.ndarray) -> None:
         """Start from the slides' present position and the present reference."""
         self.q_cmd = np.array(q_now, float)
         self.p_ref_prev = np.array(p_ref, float)
         self.integral[:] = 0.0
+        self._t = 0.0
+        self._hist_t, self._hist_r = [0.0], [self.p_ref_prev.copy()]
+        self._m = self.p_ref_prev.copy()
+
+    def _reference_model(self, p_ref: np.ndarray, dt: float) -> np.ndarray:
+        """M(p_ref) now: the reference ``ref_delay_s`` ago (interpolated in time), through the lag."""
+        self._t += dt
+        self._hist_t.append(self._t)
+        self._hist_r.append(p_ref)
+        oldest = self._t - float(self._delay.max()) - 2.0 * dt
+        while len(self._hist_t) > 2 and self._hist_t[1] <= oldest:
+            del self._hist_t[0], self._hist_r[0]
+        ts, rs = np.asarray(self._hist_t), np.asarray(self._hist_r)
+        delayed = np.array([np.interp(self._t - d, ts, rs[:, i]) for i, d in enumerate(self._delay)])
+        a = np.exp(-dt / np.where(self._lag > 0, self._lag, 1.0)) * (self._lag > 0)
+        self._m = a * self._m + (1.0 - a) * delayed
+        return self._m
 
     def step(self, p_ref: np.ndarray, p_hat: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """One cycle: returns (q_cmd, e). Raises kinematics.WorkspaceError if p_hat has no Jacobian."""
         p_ref = np.asarray(p_ref, float)
-        e = p_ref - np.asarray(p_hat, float)
+        target = self._reference_model(p_ref, dt) if self._model else p_ref
+        e = target - np.asarray(p_hat, float)
         integral = np.clip(self.integral + e * dt, -self._ilim, self._ilim)
         dp = (p_ref - self.p_ref_prev) + dt * (self._kp * e + self._ki * integral)
         dq = kinematics.inverse_jacobian(p_hat, self.geom) @ dp  # eq 19

@@ -54,6 +54,7 @@ from pathlib import Path
 
 import numba
 import numpy as np
+import scipy.ndimage
 import scipy.signal
 
 from .config import ConfigError
@@ -67,6 +68,8 @@ MIN_SNR = 10.0
 """An axis needs a commanded motion (peak to peak) of at least this many noise standard deviations."""
 MAX_GAIN_SE = 0.02
 """... and a gain whose standard error is at most this fraction of it."""
+QUIET_S = 0.3
+"""The noise is measured where the command has not moved (beyond 5 % of its steps) for this long (s)."""
 
 
 def display_unit(axis: int) -> tuple[str, float]:
@@ -455,7 +458,8 @@ def _run_geometry(run_dir: Path) -> Geometry:
 class AxisModel:
     """``y = offset + gain (1 - pole) / (1 - pole z^-1) z^-delay c + noise`` for one axis (see the module doc).
 
-    ``noise_std``: standard deviation of the residual (m or rad), ``fit_percent``:
+    ``noise_std``: standard deviation of the residual while the command rests
+    (the measurement noise, m or rad), ``fit_percent``:
     NRMSE fit of the simulated model to the log, ``gain_se``: standard error
     of the gain, ``excitation``: peak-to-peak commanded motion (m or rad),
     ``coupling`` (6,): gains from the other commanded axes (0 at this axis).
@@ -474,6 +478,7 @@ class AxisModel:
     excitation: float
     samples: int
     coupling: tuple[float, ...] = (0.0,) * 6
+    residual_std: float = 0.0  # the fit's residual over the whole log (noise and model error)
 
     @property
     def index(self) -> int:
@@ -697,6 +702,14 @@ def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str 
         theta = np.linalg.lstsq(G, rhs, rcond=None)[0]
     rss = max(float(yc @ yc - theta @ rhs), 0.0)  # residual sum of squares of the fit
     sigma = float(math.sqrt(rss / max(nok - k - 1, 1.0)))
+    # the measurement noise: the residual where the command has been at rest for a while (the model error of
+    # the transients left out); the fit's overall residual is ``sigma``
+    resid = yc - sum(t * col for t, col in zip(theta, cols))
+    w = max(3, int(round(QUIET_S / ts)))
+    span = (scipy.ndimage.maximum_filter1d(u, w, origin=(w - 1) // 2)
+            - scipy.ndimage.minimum_filter1d(u, w, origin=(w - 1) // 2))
+    quiet = ok & (span <= 0.05 * np.percentile(span, 99.5))
+    noise = float(np.sqrt(np.mean(resid[quiet] ** 2))) if quiet.sum() > 20 else sigma
     g = float(theta[regs[axis]])
     offset = float(ymean - np.asarray(means) @ theta)
     gain_se = float(math.sqrt(max(G_inv[regs[axis], regs[axis]], 0.0)) * sigma) if G_inv is not None else math.inf
@@ -712,8 +725,8 @@ def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str 
                   f"(standard error {100 * gain_se / max(abs(g), 1e-300):.3g} %), needs <= {100 * MAX_GAIN_SE:g} %; "
                   f"commanded motion {ptp * scale:.4g} {unit} peak to peak against noise {sigma * scale:.3g} {unit}")
     return AxisModel(axis=name, path=path, ts=ts, gain=g, delay_frames=int(d), pole=float(a), offset=offset,
-                     noise_std=sigma, fit_percent=float(fit), gain_se=gain_se, excitation=ptp,
-                     samples=int(ok.sum()), coupling=tuple(coupling))
+                     noise_std=noise, fit_percent=float(fit), gain_se=gain_se, excitation=ptp,
+                     samples=int(ok.sum()), coupling=tuple(coupling), residual_std=sigma)
 
 
 @dataclasses.dataclass

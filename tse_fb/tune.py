@@ -81,15 +81,15 @@ def loop_tf(fb: AxisModel, kp: float, ki: float):
     return ct.tf(np.polymul(nc, npf), np.polymul(dc, dpf), fb.ts)
 
 
-def _closed(plant: AxisModel, fb: AxisModel, kp: float, ki: float, what: str):
+def _closed(plant: AxisModel, fb: AxisModel, kp: float, ki: float, what: str, ref: AxisModel | None = None):
     """y/r or y/n with the controller's poles at z = 1 cancelled by hand (exact, no numerical near-cancellation)."""
     import control as ct
-    return ct.tf(*_closed_poly(plant, fb, kp, ki, what), fb.ts)
+    return ct.tf(*_closed_poly(plant, fb, kp, ki, what, ref), fb.ts)
 
 
-def reference_tf(plant: AxisModel, fb: AxisModel, kp: float, ki: float):
-    """Reference (the ramped plan target) to plate pose: P (1 + C) / (1 + C P_fb)."""
-    return _closed(plant, fb, kp, ki, "reference")
+def reference_tf(plant: AxisModel, fb: AxisModel, kp: float, ki: float, ref: AxisModel | None = None):
+    """Reference (the ramped plan target) to plate pose: P (1 + C M) / (1 + C P_fb), M the reference model (or 1)."""
+    return _closed(plant, fb, kp, ki, "reference", ref)
 
 
 def noise_tf(plant: AxisModel, fb: AxisModel, kp: float, ki: float):
@@ -154,14 +154,16 @@ def bandwidth_hz(plant: AxisModel, fb: AxisModel, kp: float, ki: float) -> float
     return float(w[below[0]] / (2 * math.pi)) if len(below) else float(w[-1] / (2 * math.pi))
 
 
-def _closed_poly(plant: AxisModel, fb: AxisModel, kp: float, ki: float, what: str):
+def _closed_poly(plant: AxisModel, fb: AxisModel, kp: float, ki: float, what: str, ref: AxisModel | None = None):
     nc, dc = controller_poly(kp, ki, fb.ts)
     npo, dpo = _poly(plant)
     npf, dpf = _poly(fb)
+    nm, dm = _poly(ref) if ref is not None else (np.ones(1), np.ones(1))
     char = np.polyadd(np.polymul(dc, dpf), np.polymul(nc, npf))
     num = np.polymul(npo, dpf)
-    num = np.polymul(num, np.polyadd(dc, nc)) if what == "reference" else -np.polymul(num, nc)
-    return num, np.polymul(dpo, char)
+    if what == "reference":  # P (Dc Dm + Nc Nm) Dpf / (Dp Dm (Dc Dpf + Nc Npf))
+        return np.polymul(num, np.polyadd(np.polymul(dc, dm), np.polymul(nc, nm))), np.polymul(np.polymul(dpo, dm), char)
+    return -np.polymul(num, nc), np.polymul(dpo, char)
 
 
 def _filter(num: np.ndarray, den: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -202,14 +204,14 @@ def ramp(jog: float, speed: float, ts: float, duration: float) -> tuple[np.ndarr
 
 
 def jog_response(plant: AxisModel, fb: AxisModel, kp: float, ki: float, jog: float, speed: float,
-                 duration: float = 1.5, fast: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                 duration: float = 1.5, fast: bool = False, ref: AxisModel | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Predicted plate response (relative to the start) to a jog: python-control's forced_response
     (``fast``: the same difference equation through scipy's lfilter, for the search)."""
     t, r = ramp(jog, speed, plant.ts, duration)
     if fast:
-        return t, _filter(*_closed_poly(plant, fb, kp, ki, "reference"), r)
+        return t, _filter(*_closed_poly(plant, fb, kp, ki, "reference", ref), r)
     import control as ct
-    resp = ct.forced_response(reference_tf(plant, fb, kp, ki), t, r)
+    resp = ct.forced_response(reference_tf(plant, fb, kp, ki, ref), t, r)
     return t, np.asarray(resp.outputs, float)
 
 
@@ -252,6 +254,8 @@ class Prediction:
     jitter: float           # plate std from feedback noise (m or rad)
     step_settle_s: float | None = None   # python-control step_info of the unit step (2 %)
     step_overshoot_percent: float | None = None
+    ref_delay_s: float = 0.0             # the reference model (tse_fb.feedback): delay and lag time constant
+    ref_lag_s: float = 0.0
 
 
 def _jog_metrics(t, y, jog, tol):
@@ -259,27 +263,38 @@ def _jog_metrics(t, y, jog, tol):
     return over, settle_time(t, y, jog, tol)
 
 
+def reference_model(ts: float, delay_s: float, lag_s: float) -> AxisModel | None:
+    """The feedback law's reference model (ref_delay_s, ref_lag_s) as a unit-gain model at sample time ts."""
+    if delay_s <= 0 and lag_s <= 0:
+        return None
+    return AxisModel(axis="x", path="reference", ts=ts, gain=1.0, delay_frames=int(round(delay_s / ts)),
+                     pole=math.exp(-ts / lag_s) if lag_s > 0 else 0.0, offset=0.0, noise_std=0.0, fit_percent=100.0,
+                     gain_se=0.0, excitation=0.0, samples=0)
+
+
 def predict(plant: AxisModel, fb: AxisModel, kp: float, ki: float, jog: float, speed: float, tol: float,
-            duration: float = 1.5) -> Prediction:
-    """Margins (python-control), bandwidth, the predicted jog and unit step, and the noise jitter for one pair of gains."""
+            duration: float = 1.5, ref_delay_s: float = 0.0, ref_lag_s: float = 0.0) -> Prediction:
+    """Margins (python-control), bandwidth, the predicted jog and unit step, and the noise jitter for one law."""
     import control as ct
+    ref = reference_model(fb.ts, ref_delay_s, ref_lag_s)
+    extra = {"ref_delay_s": float(ref_delay_s), "ref_lag_s": float(ref_lag_s)}
     ok = stable(fb, kp, ki)
     if not ok:
         return Prediction(kp=float(kp), ki=float(ki), stable=False, gain_margin=0.0, phase_margin_deg=-math.inf,
                           crossover_hz=math.nan, bandwidth_hz=math.nan, overshoot_percent=math.inf, settle_s=None,
-                          jitter=math.inf)
+                          jitter=math.inf, **extra)
     mg = margins(fb, kp, ki)
-    t, y = jog_response(plant, fb, kp, ki, jog, speed, duration)
+    t, y = jog_response(plant, fb, kp, ki, jog, speed, duration, ref=ref)
     over, settle = _jog_metrics(t, y, jog, tol)
     step_s = step_o = None
     if kp > 0 or ki > 0:
-        info = ct.step_info(reference_tf(plant, fb, kp, ki), T=np.arange(int(duration / fb.ts)) * fb.ts)
+        info = ct.step_info(reference_tf(plant, fb, kp, ki, ref), T=np.arange(int(duration / fb.ts)) * fb.ts)
         step_s, step_o = float(info["SettlingTime"]), float(info["Overshoot"])
     return Prediction(
         kp=float(kp), ki=float(ki), stable=True, gain_margin=float(mg["gm"]), phase_margin_deg=float(mg["pm_deg"]),
         crossover_hz=float(mg["w_gc"]) / (2 * math.pi), bandwidth_hz=bandwidth_hz(plant, fb, kp, ki),
         overshoot_percent=over, settle_s=settle, jitter=noise_jitter(plant, fb, kp, ki),
-        step_settle_s=step_s, step_overshoot_percent=step_o)
+        step_settle_s=step_s, step_overshoot_percent=step_o, **extra)
 
 
 def doubled_error(m: AxisModel) -> AxisModel:
@@ -316,16 +331,21 @@ def _kp_for_margin(fb: AxisModel, beta: float, pm_target: float, w: np.ndarray) 
     return lo
 
 
-def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed: float = 0.03, jog: float = 6.35e-3,
-                tol: float = SETTLE_TOL_M, max_overshoot: float = 10.0, logged: tuple[float, float] | None = None,
-                min_gain_margin: float = 2.0) -> AxisDesign:
-    """Kp, Ki for one axis (see the module doc): the fastest predicted jog at the stated phase margin.
+def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed: float = 0.04, jog: float = 6.35e-3,
+                tol: float = SETTLE_TOL_M, max_overshoot: float = 10.0, logged: tuple[float, ...] | None = None,
+                min_gain_margin: float = 2.0, use_reference_model: bool = True) -> AxisDesign:
+    """Kp, Ki (and the reference model) for one axis: the fastest predicted jog at the stated phase margin.
 
-    Each candidate is also held to: plate jitter from noise <= JITTER_FRACTION of
-    ``tol``, jog overshoot <= 0.8 ``max_overshoot`` (room for model error) and
-    gain margin >= ``min_gain_margin``; ``limited_by`` says which bound set Kp.
+    The reference model is the identified feedback path's own delay and lag
+    (``use_reference_model``; else none). Each candidate is also held to:
+    plate jitter from noise <= JITTER_FRACTION of ``tol``, jog overshoot <= 0.8
+    ``max_overshoot`` (room for model error) and gain margin >=
+    ``min_gain_margin``; ``limited_by`` says which bound set Kp. ``logged``:
+    (kp, ki[, ref_delay_s, ref_lag_s]) of the run, predicted for comparison.
     """
     duration = max(1.5, 3 * abs(jog) / speed)
+    ref_delay, ref_lag = (fb.delay_frames * fb.ts, fb.lag_s) if use_reference_model else (0.0, 0.0)
+    ref = reference_model(fb.ts, ref_delay, ref_lag)
     w = frequency_grid(fb.ts, 1500)
     best = None
     why = f"no gain reaches a {pm_target:g} deg phase margin"
@@ -338,7 +358,7 @@ def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed:
         while kp > 1e-3:  # back off for noise, overshoot and gain margin
             ki = beta * kp * kp
             if stable(fb, kp, ki):
-                t, y = jog_response(plant, fb, kp, ki, jog, speed, duration, fast=True)
+                t, y = jog_response(plant, fb, kp, ki, jog, speed, duration, fast=True, ref=ref)
                 over, settle = _jog_metrics(t, y, jog, tol)
                 jitter = noise_jitter(plant, fb, kp, ki)
                 if jitter > JITTER_FRACTION * tol:
@@ -363,9 +383,9 @@ def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed:
         raise ConfigError(f"axis {plant.axis}: no gains for the identified loop (gain {fb.gain:.3g}, delay "
                           f"{fb.delay_frames} frames): {why}")
     _, kp, ki, limit = best
-    tuned = predict(plant, fb, kp, ki, jog, speed, tol, duration)
-    logged_p = predict(plant, fb, logged[0], logged[1], jog, speed, tol, duration) if logged else None
-    doubled = predict(doubled_error(plant), doubled_error(fb), kp, ki, jog, speed, tol, duration)
+    tuned = predict(plant, fb, kp, ki, jog, speed, tol, duration, ref_delay, ref_lag)
+    logged_p = predict(plant, fb, *logged[:2], jog, speed, tol, duration, *logged[2:]) if logged else None
+    doubled = predict(doubled_error(plant), doubled_error(fb), kp, ki, jog, speed, tol, duration, ref_delay, ref_lag)
     return AxisDesign(axis=plant.axis, tuned=tuned, logged=logged_p, doubled=doubled, limited_by=limit, jog=jog, tol=tol,
                       speed=speed)
 
@@ -415,8 +435,15 @@ def _input_gains(path: Path, gains_file: str | None) -> Gains:
 
 def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 60.0, gains_out: str | Path | None = None,
          gains_in: str | None = None, axes: tuple[str, ...] = AXES, jog_m: float = 6.35e-3,
-         jog_rad: float = math.radians(1.0), plot: bool = True, data: LoopData | None = None) -> dict:
-    """Identify, design, and write gains TOML, text report and PNG. Returns the result as a dict."""
+         jog_rad: float = math.radians(1.0), plot: bool = True, data: LoopData | None = None,
+         reference_model: bool = True) -> dict:
+    """Identify, design, and write gains TOML, text report and PNG. Returns the result as a dict.
+
+    ``gains_in``: the gains whose non-gain fields (limits, speeds) the output
+    keeps, and whose untuned axes it keeps (default: the run's gains file, else
+    the built-in defaults). ``reference_model``: design the law with the
+    identified delay as its reference model (tse_fb.feedback), else without.
+    """
     import time
     clock = [time.perf_counter()]
     timings = {}
@@ -440,18 +467,22 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
         i = AXES.index(name)
         rot = ROTATION[i]
         speed = base.ref_rot_speed_rad_s if rot else base.ref_speed_m_s
+        run_gains = (float(logged[0][i]), float(logged[1][i])) if logged is not None else (base.kp[i], base.ki[i])
         designs[name] = design_axis(
             ident.plant[name], ident.feedback[name], phase_margin, speed, jog_rad if rot else jog_m,
-            SETTLE_TOL_RAD if rot else SETTLE_TOL_M,
-            logged=(float(logged[0][i]), float(logged[1][i])) if logged is not None else (base.kp[i], base.ki[i]))
+            SETTLE_TOL_RAD if rot else SETTLE_TOL_M, logged=run_gains + (base.ref_delay_s[i], base.ref_lag_s[i]),
+            use_reference_model=reference_model)
     lap("design")
     kp, ki = list(base.kp), list(base.ki)
+    ref_delay, ref_lag = list(base.ref_delay_s), list(base.ref_lag_s)
     for name, d in designs.items():
         i = AXES.index(name)
         kp[i], ki[i] = round(d.tuned.kp, 3), round(d.tuned.ki, 3)
+        ref_delay[i], ref_lag[i] = round(d.tuned.ref_delay_s, 6), round(d.tuned.ref_lag_s, 6)
     note = (f"tse-fb tune {data.source}: {', '.join(axes)} for {phase_margin:g} deg phase margin at "
             f"{data.rate_hz:.0f} Hz" + (f"; others kept from the input gains" if len(axes) < 6 else ""))
-    gains = dataclasses.replace(base, kp=tuple(kp), ki=tuple(ki), note=note)
+    gains = dataclasses.replace(base, kp=tuple(kp), ki=tuple(ki), ref_delay_s=tuple(ref_delay),
+                                ref_lag_s=tuple(ref_lag), note=note)
     table = report_table(ident, designs, data)
     out.mkdir(parents=True, exist_ok=True)
     gains_path = Path(gains_out) if gains_out else out / "gains.toml"
@@ -516,7 +547,8 @@ def report_table(ident: Identification, designs: dict[str, AxisDesign], data: Lo
              f"{data.n} frames at {data.rate_hz:.1f} Hz ({data.n * data.ts:.1f} s), mode {data.mode or '?'}, "
              f"feedback signal: {ident.feedback_signal}", ""]
     hdr = ["axis", "gain", "delay", "lag ms", "noise", "fit %", "fb gain", "fb delay", "fb fit %",
-           "Kp 1/s", "Ki 1/s2", "PM deg", "GM", "BW Hz", "over %", "settle s", "logged settle s", "2x err PM", "limit"]
+           "Kp 1/s", "Ki 1/s2", "ref ms", "PM deg", "GM", "BW Hz", "over %", "settle s", "logged settle s",
+           "2x err PM", "limit"]
     rows = []
     for name, d in designs.items():
         i = AXES.index(name)
@@ -525,7 +557,8 @@ def report_table(ident: Identification, designs: dict[str, AxisDesign], data: Lo
         rows.append([
             name, f"{p.gain:.4f}", f"{p.delay_frames}", f"{p.lag_s * 1e3:.1f}", f"{p.noise_std * scale:.3f} {unit}",
             f"{p.fit_percent:.1f}", f"{fb.gain:.4f}", f"{fb.delay_frames}", f"{fb.fit_percent:.1f}",
-            f"{t.kp:.2f}", f"{t.ki:.2f}", _f(t.phase_margin_deg, "{:.1f}"), _f(t.gain_margin, "{:.2f}"),
+            f"{t.kp:.2f}", f"{t.ki:.2f}", f"{t.ref_delay_s * 1e3:.0f}+{t.ref_lag_s * 1e3:.1f}",
+            _f(t.phase_margin_deg, "{:.1f}"), _f(t.gain_margin, "{:.2f}"),
             _f(t.bandwidth_hz, "{:.2f}"), _f(t.overshoot_percent, "{:.1f}"), _f(t.settle_s, "{:.3f}", "never"),
             _f(d.logged.settle_s if d.logged else None, "{:.3f}", "never"),
             _f(d.doubled.phase_margin_deg, "{:.1f}") if d.doubled.stable else "UNSTABLE", d.limited_by])
@@ -534,7 +567,8 @@ def report_table(ident: Identification, designs: dict[str, AxisDesign], data: Lo
     for r in rows:
         lines.append("  ".join(c.rjust(w[j]) for j, c in enumerate(r)))
     lines += ["", "gain/delay/lag/noise/fit: plant, commanded pose -> mocap pose; fb: commanded pose -> feedback signal.",
-              "delay in frames; settle: predicted jog (6.35 mm or 1 deg, ramped reference) into 0.1 mm (1 mrad).",
+              "delay in frames; ref: the law's reference model, delay + lag time constant (ms).",
+              "settle: predicted jog (6.35 mm or 1 deg, ramped reference) into 0.1 mm (1 mrad).",
               "logged settle: the same prediction for the gains the run used; 2x err: phase margin with the "
               "plant's gain error doubled."]
     return "\n".join(lines)
@@ -547,6 +581,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gains-out", help="gains TOML to write (default OUT/gains.toml)")
     p.add_argument("--gains", help="gains TOML whose limits and speeds to keep (default: the run's, else built-in)")
     p.add_argument("--axes", default=",".join(AXES), help="axes to tune, comma separated (default all six)")
+    p.add_argument("--no-reference-model", dest="reference_model", action="store_false",
+                   help="design the plain law (error against the undelayed reference)")
     p.add_argument("--no-plot", dest="plot", action="store_false", help="skip the PNG report")
 
 
@@ -557,7 +593,8 @@ def main(args: argparse.Namespace) -> int:
         raise ConfigError(f"--axes: unknown axis {bad[0]!r} (axes are {', '.join(AXES)})")
     if not 0 < args.phase_margin < 90:
         raise ConfigError(f"--phase-margin = {args.phase_margin} must be between 0 and 90 degrees")
-    result = tune(args.run, args.out, args.phase_margin, args.gains_out, args.gains, axes, plot=args.plot)
+    result = tune(args.run, args.out, args.phase_margin, args.gains_out, args.gains, axes, plot=args.plot,
+                  reference_model=args.reference_model)
     print(result["table"])
     print(f"gains: {result['gains_file']}")
     if "report_png" in result:
