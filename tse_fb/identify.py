@@ -415,15 +415,21 @@ def _times(topic) -> np.ndarray:
     return np.where(pub > 0, pub, topic.log_time_ns)
 
 
+@numba.njit(cache=True)
+def _assign_rows(out, slot, values):
+    for i in range(slot.shape[0]):
+        if 0 <= slot[i] < out.shape[0]:
+            out[slot[i]] = values[i]
+
+
 def _per_slot(slot: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """(n, ...) grid holding, at each slot, the last value assigned to it, held over slots without one."""
+    """(n, ...) grid holding, at each slot, the last value assigned to it (NaN where none).
+
+    ``slot`` (k,) and ``values`` (k, ...) in time order: a later value overwrites an earlier one.
+    """
     out = np.full((n,) + values.shape[1:], np.nan)
-    if len(slot) and np.all(slot[1:] >= slot[:-1]):  # sorted (the usual case): the last of each run
-        last = np.flatnonzero(np.r_[slot[1:] != slot[:-1], True])
-    else:
-        last = len(slot) - 1 - np.unique(slot[::-1], return_index=True)[1]
-    keep = slot[last] >= 0
-    out[slot[last][keep]] = values[last][keep]
+    _assign_rows(out.reshape(n, -1), np.ascontiguousarray(slot, np.int64),
+                 np.ascontiguousarray(values, float).reshape(len(values), -1))
     return out
 
 
@@ -631,9 +637,38 @@ def _search_structure(u: np.ndarray, y: np.ndarray, ok: np.ndarray, max_delay: i
     return int(d), float(a)
 
 
+class _Prepared:
+    """What every axis and path of one identification shares: the filled commands from the first one,
+    their spans at rest, and the robust noise of each output axis (computed once)."""
+
+    def __init__(self, c: np.ndarray, ts: float):
+        self.start = int(np.argmax(np.isfinite(c).all(axis=1)))
+        self.c = np.stack([_fill(c[self.start:, j]) for j in range(6)], axis=1)
+        self.ptp = np.ptp(self.c, axis=0)
+        self.ts = ts
+        self._span: dict[int, np.ndarray] = {}
+        self._noise: dict[tuple[int, int], float] = {}
+
+    def span(self, axis: int) -> np.ndarray:
+        """Range of the command over the last QUIET_S, per sample."""
+        if axis not in self._span:
+            u = self.c[:, axis]
+            w = max(3, int(round(QUIET_S / self.ts)))
+            o = (w - 1) // 2
+            self._span[axis] = (scipy.ndimage.maximum_filter1d(u, w, origin=o)
+                                - scipy.ndimage.minimum_filter1d(u, w, origin=o))
+        return self._span[axis]
+
+    def noise(self, y: np.ndarray, axis: int) -> float:
+        key = (id(y), axis)
+        if key not in self._noise:
+            self._noise[key] = robust_noise((y[:, axis] if y.ndim == 2 else y)[self.start:])
+        return self._noise[key]
+
+
 def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str = "plant",
                   max_delay: int | None = None, check: bool = True,
-                  couple_from: tuple[bool, ...] | None = None) -> AxisModel:
+                  couple_from: tuple[bool, ...] | None = None, prep: _Prepared | None = None) -> AxisModel:
     """Identify one axis' model ``c -> y`` (see the module doc).
 
     Parameters
@@ -647,19 +682,18 @@ def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str 
     couple_from : (6,) other axes whose commands enter as coupling regressors (default: none)
     """
     name = AXES[axis]
-    c = np.asarray(c, float)
-    y = np.asarray(y, float)
-    y = y[:, axis] if y.ndim == 2 else y
-    start = int(np.argmax(np.isfinite(c).all(axis=1)))
-    c, y = c[start:], y[start:]
-    u = _fill(c[:, axis])
+    prep = prep if prep is not None else _Prepared(np.asarray(c, float), ts)
+    y_all = np.asarray(y, float)
+    y = (y_all[:, axis] if y_all.ndim == 2 else y_all)[prep.start:]
+    c = prep.c
+    u = c[:, axis]
     ok = np.isfinite(y)
     unit, scale = display_unit(axis)
     if ok.sum() < 20:
         raise ExcitationError(name, f"axis {name}: only {int(ok.sum())} usable measurements of {path} output")
     max_delay = max_delay or max(3, int(round(0.25 / ts)))
-    noise0 = robust_noise(y)
-    ptp = float(np.ptp(u))
+    noise0 = prep.noise(y_all, axis)
+    ptp = float(prep.ptp[axis])
     need = MIN_SNR * noise0
     if check and not ptp >= need:
         raise ExcitationError(
@@ -679,11 +713,10 @@ def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str 
     yc = np.where(ok, y - ymean, 0.0)
     regs, cols, means = {}, [], []
     for j in range(6):
-        uj = _fill(c[:, j])
         # coupling only from axes that are themselves excited: a barely moving axis' coefficient is noise
-        if j != axis and not (couple_from is not None and couple_from[j] and np.ptp(uj) > 0):
+        if j != axis and not (couple_from is not None and couple_from[j] and prep.ptp[j] > 0):
             continue
-        v = _lag_delay(uj, a, d)
+        v = _lag_delay(c[:, j], a, d)
         mu = float(v @ okf / nok)
         regs[j] = len(cols)
         cols.append((v - mu) * okf)
@@ -704,11 +737,11 @@ def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str 
     sigma = float(math.sqrt(rss / max(nok - k - 1, 1.0)))
     # the measurement noise: the residual where the command has been at rest for a while (the model error of
     # the transients left out); the fit's overall residual is ``sigma``
-    resid = yc - sum(t * col for t, col in zip(theta, cols))
-    w = max(3, int(round(QUIET_S / ts)))
-    span = (scipy.ndimage.maximum_filter1d(u, w, origin=(w - 1) // 2)
-            - scipy.ndimage.minimum_filter1d(u, w, origin=(w - 1) // 2))
-    quiet = ok & (span <= 0.05 * np.percentile(span, 99.5))
+    resid = yc.copy()
+    for t, col in zip(theta, cols):
+        resid -= t * col
+    span = prep.span(axis)
+    quiet = ok & (span <= 0.05 * np.percentile(span[::7], 99.5))
     noise = float(np.sqrt(np.mean(resid[quiet] ** 2))) if quiet.sum() > 20 else sigma
     g = float(theta[regs[axis]])
     offset = float(ymean - np.asarray(means) @ theta)
@@ -747,17 +780,16 @@ def identify(data: LoopData, axes: tuple[str, ...] = AXES, check: bool = True) -
     """
     plant, fb = {}, {}
     use_h = data.h is not None and np.isfinite(data.h).any()
-    start = int(np.argmax(np.isfinite(data.c).all(axis=1)))
-    c = np.stack([_fill(data.c[start:, j]) for j in range(6)], axis=1)  # once, for every axis and path
-    m = data.m[start:]
-    h = data.h[start:] if use_h else None
-    excited = tuple(bool(np.ptp(c[:, j]) >= MIN_SNR * robust_noise(m[:, j])) for j in range(6))
+    prep = _Prepared(data.c, data.ts)  # once, for every axis and path
+    m, h = data.m, data.h
+    excited = tuple(bool(prep.ptp[j] >= MIN_SNR * prep.noise(m, j)) for j in range(6))
     for name in axes:
         if name not in AXES:
             raise ConfigError(f"unknown axis {name!r} (axes are {', '.join(AXES)})")
         i = AXES.index(name)
-        plant[name] = identify_axis(c, m, data.ts, i, "plant", check=check, couple_from=excited)
-        fb[name] = (identify_axis(c, h, data.ts, i, "feedback", check=check, couple_from=excited) if use_h
+        plant[name] = identify_axis(data.c, m, data.ts, i, "plant", check=check, couple_from=excited, prep=prep)
+        fb[name] = (identify_axis(data.c, h, data.ts, i, "feedback", check=check, couple_from=excited, prep=prep)
+                    if use_h
                     else dataclasses.replace(plant[name], path="feedback"))
     return Identification(plant=plant, feedback=fb, ts=data.ts, source=data.source,
                           feedback_signal="estimate" if use_h else "mocap")

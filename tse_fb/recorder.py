@@ -201,6 +201,7 @@ class _Block:
     buf: np.ndarray      # uint8, the block's bytes
     msgs: np.ndarray     # (n, 5) int64 scanned messages (columns _M_*)
     channels: dict       # channel id -> topic, as known at this block
+    end_offset: int = 0  # file offset just after the block's last whole record
 
     @property
     def topics(self) -> np.ndarray:
@@ -230,6 +231,7 @@ def _scan_blocks(path: str | Path) -> Iterator[_Block]:
             return
         buf = np.empty(_BLOCK_BYTES, np.uint8)
         have = 0  # bytes of buf holding file data
+        base = len(_MAGIC)  # file offset of buf[0]
         eof = False
         while True:
             if not eof:
@@ -247,7 +249,7 @@ def _scan_blocks(path: str | Path) -> Iterator[_Block]:
                     elif op == _OP_CHUNK:
                         raise _ChunkedLog
                 if nm:
-                    yield _Block(buf, msgs[:nm], channels)
+                    yield _Block(buf, msgs[:nm], channels, base + end)
                 pos = end
             if state == 1 or eof:
                 return
@@ -255,6 +257,7 @@ def _scan_blocks(path: str | Path) -> Iterator[_Block]:
             rest = have - pos
             buf[:rest] = buf[pos:have]
             have = rest
+            base += pos
             if rest == len(buf):
                 buf = np.concatenate([buf, np.empty(len(buf), np.uint8)])
                 msgs = np.empty((len(buf) // 31 + 1, 5), np.int64)
@@ -686,10 +689,10 @@ class _Table:
         self.t = np.empty((4096, 2), np.int64)
         self.n = 0
 
-    def reserve(self, k: int) -> int:
-        """Room for k more rows; returns the first of them."""
+    def reserve(self, k: int, expect: int = 0) -> int:
+        """Room for k more rows (and for ``expect`` in all, if more); returns the first of them."""
         if self.n + k > len(self.ok):
-            cap = max(2 * len(self.ok), self.n + k)
+            cap = max(2 * len(self.ok), self.n + k, expect)
             for name in ("f", "i", "ok", "t"):
                 old = getattr(self, name)
                 new = np.zeros((cap,) + old.shape[1:], old.dtype)
@@ -781,10 +784,14 @@ def read_columns(path: str | Path, specs: dict[str, tuple[Field, ...]], prefix: 
     tables = fresh()
     fallbacks = {s: 0 for s in specs}
 
-    def run(suffix, buf, offs, lens, log_t, pub_t):
+    file_bytes = max(Path(path).stat().st_size, 1)
+
+    def run(suffix, buf, offs, lens, log_t, pub_t, done_bytes=None):
         fields, key_buf, key_off, kinds, counts, cols, nf, ni = plan[suffix]
         tab = tables[suffix]
-        row = tab.reserve(len(offs))
+        # size the table for the whole file from the share of it read so far (no repeated doubling)
+        expect = int(1.05 * (tab.n + len(offs)) * file_bytes / done_bytes) if done_bytes else 0
+        row = tab.reserve(len(offs), expect)
         _extract(buf, offs, lens, key_buf, key_off, kinds, counts, cols, tab.f, tab.i, tab.ok, row)
         tab.t[row:row + len(offs), 0] = log_t
         tab.t[row:row + len(offs), 1] = pub_t
@@ -815,7 +822,8 @@ def read_columns(path: str | Path, specs: dict[str, tuple[Field, ...]], prefix: 
                 rows = np.flatnonzero(ids == want[0]) if len(want) == 1 else np.flatnonzero(np.isin(ids, want))
                 if len(rows):
                     sel = block.msgs[rows]
-                    run(suffix, block.buf, sel[:, _M_OFF], sel[:, _M_LEN], sel[:, _M_LOG], sel[:, _M_PUB])
+                    run(suffix, block.buf, sel[:, _M_OFF], sel[:, _M_LEN], sel[:, _M_LOG], sel[:, _M_PUB],
+                        block.end_offset)
     except _ChunkedLog:
         tables = fresh()
         fallbacks = {s: 0 for s in specs}

@@ -37,10 +37,16 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
-import numpy as np
+# The linear algebra here is many small products, for which BLAS threads only add start-up and, on a busy
+# machine, spinning; one thread is faster. (Takes effect when this module is the first to load numpy, as under
+# `tse-fb tune`.)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 
 from .config import ConfigError
 from .feedback import Gains
