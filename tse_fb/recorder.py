@@ -650,33 +650,53 @@ def _parse_text(buf, p, end, out_i, row, col):
     return p + 1
 
 
+@numba.njit(cache=True)
+def _parse_fields(buf, start, end, keys, key_off, kinds, counts, cols, out_f, out_i, j, hints, learn):
+    """The fields of one payload into row j; True if all parsed. ``hints``: where each key was found in an
+    earlier payload of the topic (relative to its start); looked at first, a few bytes before, then from
+    the previous field on. ``learn``: record this payload's key offsets into ``hints``."""
+    nf = kinds.shape[0]
+    pos = start
+    for f in range(nf):
+        key = keys[key_off[f]:key_off[f + 1]]
+        p = -1
+        if hints[f] >= 0:
+            h = max(pos, start + hints[f] - 24)
+            p = _find_key(buf, h, min(end, h + key.shape[0] + 64), key)
+        if p < 0:
+            p = _find_key(buf, pos, end, key)
+        if p < 0:
+            p = _find_key(buf, start, end, key)  # fields out of the usual order
+        if p < 0:
+            return False
+        if learn:
+            hints[f] = p - start - key.shape[0] - 3
+        if kinds[f] == 3:
+            p = _parse_text(buf, p, end, out_i, j, cols[f])
+        else:
+            p = _parse_values(buf, p, end, kinds[f], counts[f], out_f, out_i, j, cols[f])
+        if p < 0:
+            return False
+        pos = p
+    return True
+
+
 @numba.njit(parallel=True, cache=True)
 def _extract(buf, offs, lens, keys, key_off, kinds, counts, cols, out_f, out_i, ok, row0):
-    """Fields of payload buf[offs[j]:offs[j]+lens[j]] into row row0 + j of out_f/out_i; ok[row] = all parsed."""
+    """Fields of payload buf[offs[j]:offs[j]+lens[j]] into row row0 + j of out_f/out_i; ok[row] = all parsed.
+
+    The first payload is parsed alone and teaches where the keys lie; the rest, in parallel, look there first.
+    """
+    n = offs.shape[0]
     nf = kinds.shape[0]
-    for jj in numba.prange(offs.shape[0]):
-        j = row0 + jj
-        start = offs[jj]
-        end = start + lens[jj]
-        pos = start
-        good = True
-        for f in range(nf):
-            key = keys[key_off[f]:key_off[f + 1]]
-            p = _find_key(buf, pos, end, key)
-            if p < 0:
-                p = _find_key(buf, start, end, key)  # fields out of the usual order
-            if p < 0:
-                good = False
-                break
-            if kinds[f] == 3:
-                p = _parse_text(buf, p, end, out_i, j, cols[f])
-            else:
-                p = _parse_values(buf, p, end, kinds[f], counts[f], out_f, out_i, j, cols[f])
-            if p < 0:
-                good = False
-                break
-            pos = p
-        ok[j] = good
+    hints = np.full(nf, -1, np.int64)
+    if n == 0:
+        return
+    ok[row0] = _parse_fields(buf, offs[0], offs[0] + lens[0], keys, key_off, kinds, counts, cols, out_f, out_i,
+                             row0, hints, True)
+    for jj in numba.prange(1, n):
+        ok[row0 + jj] = _parse_fields(buf, offs[jj], offs[jj] + lens[jj], keys, key_off, kinds, counts, cols,
+                                      out_f, out_i, row0 + jj, hints, False)
 
 
 class _Table:
