@@ -21,7 +21,7 @@ from tse_fb.identify import (AXES, AxisModel, ExcitationError, commanded_pose, i
                              pose_from_markers)
 from tse_fb.plan import Plan
 from tse_fb.simlog import LoopPlant, write_log
-from tse_fb.tune import design_axis, loop_tf, margins, tune
+from tse_fb.tune import JITTER_FRACTION, design_axis, loop_tf, margins, tune
 
 from conftest import REPO, subprocess_env
 
@@ -87,7 +87,7 @@ def test_model_transfer_function_matches_its_simulation():
 
 def test_design_meets_its_phase_margin_on_the_identified_model(closed_data):
     ident = identify(closed_data, ("x",))
-    quiet = dataclasses.replace(ident.feedback["x"], noise_std=1e-6)  # noise no limit: the margin sets Kp
+    quiet = dataclasses.replace(ident.feedback["x"], noise_std=1e-6, residual_std=1e-6)  # the margin sets Kp
     d = design_axis(ident.plant["x"], quiet, pm_target=60.0, speed=0.04, max_overshoot=100.0)
     assert d.limited_by == "phase margin"
     # check with python-control directly, independently of the design's own search
@@ -106,11 +106,13 @@ def test_design_meets_its_phase_margin_on_the_identified_model(closed_data):
 def test_noise_limits_the_gain(closed_data):
     ident = identify(closed_data, ("y",))
     fb = ident.feedback["y"]
-    quiet = design_axis(ident.plant["y"], dataclasses.replace(fb, noise_std=1e-6), max_overshoot=100.0)
-    noisy = design_axis(ident.plant["y"], dataclasses.replace(fb, noise_std=1e-3), max_overshoot=100.0)
+    quiet = design_axis(ident.plant["y"], dataclasses.replace(fb, noise_std=1e-6, residual_std=1e-6),
+                        max_overshoot=100.0)
+    noisy = design_axis(ident.plant["y"], dataclasses.replace(fb, noise_std=1e-4, residual_std=1e-4),
+                        max_overshoot=100.0)
     assert noisy.limited_by == "noise"
     assert noisy.tuned.kp < quiet.tuned.kp
-    assert noisy.tuned.jitter <= 0.25e-4 * 1.001
+    assert noisy.tuned.jitter <= JITTER_FRACTION * 1e-4 * 1.001
 
 
 def test_margins_of_a_known_loop():

@@ -4,7 +4,7 @@ Every control cycle (k, of length dt seconds)::
 
     e_k     = M(p_ref)_k - p_hat_k                              pose error, base frame (m, rad)
     I_k     = clip(I_{k-1} + e_k dt, -integral_limit, +integral_limit)
-    dp_k    = (p_ref_k - p_ref_{k-1}) + dt (K_p e_k + K_i I_k)  (the issue's law, gains in 1/s, 1/s^2)
+    dp_k    = F (p_ref_k - p_ref_{k-1}) + dt (K_p e_k + K_i I_k)  (the issue's law, gains in 1/s, 1/s^2; F 6x6)
     dq_k    = J_I(p_hat_k) dp_k                                 eq 19, J_I recomputed every cycle
     q_cmd_k = q_cmd_{k-1} + clip(dq_k, -v_max dt, +v_max dt)    rate limit per slide
 
@@ -39,6 +39,14 @@ def _all_positive(v) -> str | None:
     return None if all(x > 0 for x in v) else "must have every entry > 0"
 
 
+def _invertible(m) -> str | None:
+    a = np.asarray(m, float)
+    if not np.all(np.isfinite(a)):
+        return "must be finite"
+    return None if np.linalg.cond(a) < 1e6 and np.all(np.diag(a) > 0) else \
+        "must be invertible with a positive diagonal (identity: no feed-forward correction)"
+
+
 @dataclasses.dataclass(frozen=True)
 class Gains:
     """``[gains]`` of a gains TOML: the feedback law's gains and limits, per pose axis (x y z roll pitch yaw)."""
@@ -55,6 +63,11 @@ class Gains:
                                              "before the error is taken (s); 0: no delay", check=_all_non_negative)
     ref_lag_s: Six = field((0.0,) * 6, doc="reference model: time constant of its first-order lag (s); 0: none",
                            check=_all_non_negative)
+    ff_matrix: tuple[Six, Six, Six, Six, Six, Six] = field(
+        tuple(tuple(1.0 if i == j else 0.0 for j in range(6)) for i in range(6)),
+        doc="feed-forward matrix on the reference increments (rows: commanded axis, columns: reference axis); "
+            "G^-1 of the plant's gain matrix cancels the systematic jog error; identity: the paper's jog",
+        check=_invertible)
     note: str = field("", doc="where these gains came from")
 
     @classmethod
@@ -88,6 +101,7 @@ class FeedbackLaw:
         self.p_ref_prev: np.ndarray | None = None
         self.q_cmd: np.ndarray | None = None
         self.rate_limited = 0
+        self._ff = np.asarray(gains.ff_matrix, float)
         self._delay = np.asarray(gains.ref_delay_s, float)
         self._lag = np.asarray(gains.ref_lag_s, float)
         self._model = bool(self._delay.any() or self._lag.any())
@@ -125,7 +139,7 @@ class FeedbackLaw:
         target = self._reference_model(p_ref, dt) if self._model else p_ref
         e = target - np.asarray(p_hat, float)
         integral = np.clip(self.integral + e * dt, -self._ilim, self._ilim)
-        dp = (p_ref - self.p_ref_prev) + dt * (self._kp * e + self._ki * integral)
+        dp = self._ff @ (p_ref - self.p_ref_prev) + dt * (self._kp * e + self._ki * integral)
         dq = kinematics.inverse_jacobian(p_hat, self.geom) @ dp  # eq 19
         step_max = self.gains.max_slide_speed_m_s * dt
         limited = np.abs(dq) > step_max

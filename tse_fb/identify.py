@@ -54,6 +54,7 @@ from pathlib import Path
 
 import numba
 import numpy as np
+import scipy.linalg
 import scipy.ndimage
 import scipy.signal
 
@@ -485,6 +486,7 @@ class AxisModel:
     samples: int
     coupling: tuple[float, ...] = (0.0,) * 6
     residual_std: float = 0.0  # the fit's residual over the whole log (noise and model error)
+    noise_ar: tuple[float, ...] = ()  # the residual's colour: AR coefficients, n_k = sum a_i n_(k-i) + e_k
 
     @property
     def index(self) -> int:
@@ -552,6 +554,38 @@ def _fill(x: np.ndarray) -> np.ndarray:
     out = x[idx]
     out[: np.argmax(ok)] = x[np.argmax(ok)]
     return out
+
+
+NOISE_AR_ORDER = 8
+
+
+def noise_model(resid: np.ndarray, use: np.ndarray, order: int = NOISE_AR_ORDER) -> tuple[float, ...]:
+    """AR coefficients of the residual over the stretches where ``use`` holds (Yule-Walker on their pooled
+    autocorrelation).
+
+    The feedback signal's noise is coloured (a Kalman filter's output is low-passed mocap noise, and it
+    wanders with the estimated model error, most after a motion); the loop passes low frequencies, so white
+    noise of the same variance would understate the plate jitter it causes. () when there is too little data.
+    """
+    edges = np.flatnonzero(np.diff(np.r_[0, use.astype(np.int8), 0]))
+    r = np.zeros(order + 1)
+    count = 0
+    for a, b in zip(edges[::2], edges[1::2]):
+        if b - a < 4 * order:
+            continue
+        x = resid[a:b] - resid[a:b].mean()
+        for k in range(order + 1):
+            r[k] += x[:len(x) - k] @ x[k:]
+        count += b - a
+    if count < 20 * order or r[0] <= 0:
+        return ()
+    try:
+        coef = scipy.linalg.solve_toeplitz(r[:order], r[1:order + 1])
+    except np.linalg.LinAlgError:
+        return ()
+    if np.any(np.abs(np.roots(np.r_[1.0, -coef])) >= 1.0):  # keep only a stable (stationary) model
+        return ()
+    return tuple(float(v) for v in coef)
 
 
 def robust_noise(y: np.ndarray) -> float:
@@ -743,6 +777,7 @@ def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str 
     span = prep.span(axis)
     quiet = ok & (span <= 0.05 * np.percentile(span[::7], 99.5))
     noise = float(np.sqrt(np.mean(resid[quiet] ** 2))) if quiet.sum() > 20 else sigma
+    noise_ar = noise_model(resid, ok)  # the colour of the whole residual: what the feedback would chase
     g = float(theta[regs[axis]])
     offset = float(ymean - np.asarray(means) @ theta)
     gain_se = float(math.sqrt(max(G_inv[regs[axis], regs[axis]], 0.0)) * sigma) if G_inv is not None else math.inf
@@ -759,7 +794,7 @@ def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str 
                   f"commanded motion {ptp * scale:.4g} {unit} peak to peak against noise {sigma * scale:.3g} {unit}")
     return AxisModel(axis=name, path=path, ts=ts, gain=g, delay_frames=int(d), pole=float(a), offset=offset,
                      noise_std=noise, fit_percent=float(fit), gain_se=gain_se, excitation=ptp,
-                     samples=int(ok.sum()), coupling=tuple(coupling), residual_std=sigma)
+                     samples=int(ok.sum()), coupling=tuple(coupling), residual_std=sigma, noise_ar=noise_ar)
 
 
 @dataclasses.dataclass

@@ -54,7 +54,7 @@ from .identify import AXES, ROTATION, AxisModel, Identification, LoopData, displ
 
 SETTLE_TOL_M = 1e-4      # the summary's "enter and stay within 0.1 mm"
 SETTLE_TOL_RAD = 1e-3    # 0.1 mm at the 0.1 m from plate centre to apex
-JITTER_FRACTION = 0.25   # plate jitter from noise: at most this fraction of the tolerance (std)
+JITTER_FRACTION = 0.2    # plate jitter from the feedback's errors: std at most this fraction of the tolerance
 BETAS = (0.0, 0.02, 0.05, 0.08, 0.12, 0.16, 0.2, 0.25)
 
 
@@ -87,15 +87,18 @@ def loop_tf(fb: AxisModel, kp: float, ki: float):
     return ct.tf(np.polymul(nc, npf), np.polymul(dc, dpf), fb.ts)
 
 
-def _closed(plant: AxisModel, fb: AxisModel, kp: float, ki: float, what: str, ref: AxisModel | None = None):
+def _closed(plant: AxisModel, fb: AxisModel, kp: float, ki: float, what: str, ref: AxisModel | None = None,
+            ff: float = 1.0):
     """y/r or y/n with the controller's poles at z = 1 cancelled by hand (exact, no numerical near-cancellation)."""
     import control as ct
-    return ct.tf(*_closed_poly(plant, fb, kp, ki, what, ref), fb.ts)
+    return ct.tf(*_closed_poly(plant, fb, kp, ki, what, ref, ff), fb.ts)
 
 
-def reference_tf(plant: AxisModel, fb: AxisModel, kp: float, ki: float, ref: AxisModel | None = None):
-    """Reference (the ramped plan target) to plate pose: P (1 + C M) / (1 + C P_fb), M the reference model (or 1)."""
-    return _closed(plant, fb, kp, ki, "reference", ref)
+def reference_tf(plant: AxisModel, fb: AxisModel, kp: float, ki: float, ref: AxisModel | None = None,
+                 ff: float = 1.0):
+    """Reference (the ramped plan target) to plate pose: P (F + C M) / (1 + C P_fb), M the reference model
+    (or 1), F the feed-forward gain."""
+    return _closed(plant, fb, kp, ki, "reference", ref, ff)
 
 
 def noise_tf(plant: AxisModel, fb: AxisModel, kp: float, ki: float):
@@ -160,15 +163,17 @@ def bandwidth_hz(plant: AxisModel, fb: AxisModel, kp: float, ki: float) -> float
     return float(w[below[0]] / (2 * math.pi)) if len(below) else float(w[-1] / (2 * math.pi))
 
 
-def _closed_poly(plant: AxisModel, fb: AxisModel, kp: float, ki: float, what: str, ref: AxisModel | None = None):
+def _closed_poly(plant: AxisModel, fb: AxisModel, kp: float, ki: float, what: str, ref: AxisModel | None = None,
+                 ff: float = 1.0):
     nc, dc = controller_poly(kp, ki, fb.ts)
     npo, dpo = _poly(plant)
     npf, dpf = _poly(fb)
     nm, dm = _poly(ref) if ref is not None else (np.ones(1), np.ones(1))
     char = np.polyadd(np.polymul(dc, dpf), np.polymul(nc, npf))
     num = np.polymul(npo, dpf)
-    if what == "reference":  # P (Dc Dm + Nc Nm) Dpf / (Dp Dm (Dc Dpf + Nc Npf))
-        return np.polymul(num, np.polyadd(np.polymul(dc, dm), np.polymul(nc, nm))), np.polymul(np.polymul(dpo, dm), char)
+    if what == "reference":  # P (F Dc Dm + Nc Nm) Dpf / (Dp Dm (Dc Dpf + Nc Npf))
+        lead = np.polyadd(ff * np.polymul(dc, dm), np.polymul(nc, nm))
+        return np.polymul(num, lead), np.polymul(np.polymul(dpo, dm), char)
     return -np.polymul(num, nc), np.polymul(dpo, char)
 
 
@@ -210,14 +215,15 @@ def ramp(jog: float, speed: float, ts: float, duration: float) -> tuple[np.ndarr
 
 
 def jog_response(plant: AxisModel, fb: AxisModel, kp: float, ki: float, jog: float, speed: float,
-                 duration: float = 1.5, fast: bool = False, ref: AxisModel | None = None) -> tuple[np.ndarray, np.ndarray]:
+                 duration: float = 1.5, fast: bool = False, ref: AxisModel | None = None,
+                 ff: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Predicted plate response (relative to the start) to a jog: python-control's forced_response
     (``fast``: the same difference equation through scipy's lfilter, for the search)."""
     t, r = ramp(jog, speed, plant.ts, duration)
     if fast:
-        return t, _filter(*_closed_poly(plant, fb, kp, ki, "reference", ref), r)
+        return t, _filter(*_closed_poly(plant, fb, kp, ki, "reference", ref, ff), r)
     import control as ct
-    resp = ct.forced_response(reference_tf(plant, fb, kp, ki, ref), t, r)
+    resp = ct.forced_response(reference_tf(plant, fb, kp, ki, ref, ff), t, r)
     return t, np.asarray(resp.outputs, float)
 
 
@@ -231,15 +237,26 @@ def settle_time(t: np.ndarray, y: np.ndarray, goal: float, tol: float) -> float 
 
 
 def noise_jitter(plant: AxisModel, fb: AxisModel, kp: float, ki: float, n: int | None = None) -> float:
-    """Standard deviation of the plate motion caused by white feedback noise of std ``fb.noise_std``
-    (the H2 norm of the noise path: root sum of squares of its impulse response)."""
+    """Standard deviation of the plate motion the feedback signal's errors cause (m or rad).
+
+    The errors are the feedback model's whole residual (``fb.residual_std``: the estimate's noise and its
+    wander after motions, which the feedback would chase; ``fb.noise_std`` if unknown) with the colour of
+    its AR model (``fb.noise_ar``; white without one): the H2 norm of the noise path -P C / (1 + C P_fb)
+    times the residual's own shaping filter.
+    """
     if kp <= 0 and ki <= 0:
         return 0.0
     n = n or int(round(4.0 / fb.ts))
     imp = np.zeros(n)
     imp[0] = 1.0
     h = _filter(*_closed_poly(plant, fb, kp, ki, "noise"), imp)
-    return float(fb.noise_std * math.sqrt(np.sum(h * h)))
+    if fb.noise_ar:
+        import scipy.signal
+        a = np.r_[1.0, -np.asarray(fb.noise_ar)]
+        shape = scipy.signal.lfilter([1.0], a, imp)
+        gain = math.sqrt(float(shape @ shape))  # so that the shaped noise has the measured std
+        h = scipy.signal.lfilter([1.0], a, h) / gain
+    return float((fb.residual_std or fb.noise_std) * math.sqrt(np.sum(h * h)))
 
 
 # --- the design ------------------------------------------------------------------
@@ -262,6 +279,7 @@ class Prediction:
     step_overshoot_percent: float | None = None
     ref_delay_s: float = 0.0             # the reference model (tse_fb.feedback): delay and lag time constant
     ref_lag_s: float = 0.0
+    ff_gain: float = 1.0                 # the feed-forward gain (tse_fb.feedback)
 
 
 def _jog_metrics(t, y, jog, tol):
@@ -279,22 +297,22 @@ def reference_model(ts: float, delay_s: float, lag_s: float) -> AxisModel | None
 
 
 def predict(plant: AxisModel, fb: AxisModel, kp: float, ki: float, jog: float, speed: float, tol: float,
-            duration: float = 1.5, ref_delay_s: float = 0.0, ref_lag_s: float = 0.0) -> Prediction:
+            duration: float = 1.5, ref_delay_s: float = 0.0, ref_lag_s: float = 0.0, ff: float = 1.0) -> Prediction:
     """Margins (python-control), bandwidth, the predicted jog and unit step, and the noise jitter for one law."""
     import control as ct
     ref = reference_model(fb.ts, ref_delay_s, ref_lag_s)
-    extra = {"ref_delay_s": float(ref_delay_s), "ref_lag_s": float(ref_lag_s)}
+    extra = {"ref_delay_s": float(ref_delay_s), "ref_lag_s": float(ref_lag_s), "ff_gain": float(ff)}
     ok = stable(fb, kp, ki)
     if not ok:
         return Prediction(kp=float(kp), ki=float(ki), stable=False, gain_margin=0.0, phase_margin_deg=-math.inf,
                           crossover_hz=math.nan, bandwidth_hz=math.nan, overshoot_percent=math.inf, settle_s=None,
                           jitter=math.inf, **extra)
     mg = margins(fb, kp, ki)
-    t, y = jog_response(plant, fb, kp, ki, jog, speed, duration, ref=ref)
+    t, y = jog_response(plant, fb, kp, ki, jog, speed, duration, ref=ref, ff=ff)
     over, settle = _jog_metrics(t, y, jog, tol)
     step_s = step_o = None
     if kp > 0 or ki > 0:
-        info = ct.step_info(reference_tf(plant, fb, kp, ki, ref), T=np.arange(int(duration / fb.ts)) * fb.ts)
+        info = ct.step_info(reference_tf(plant, fb, kp, ki, ref, ff), T=np.arange(int(duration / fb.ts)) * fb.ts)
         step_s, step_o = float(info["SettlingTime"]), float(info["Overshoot"])
     return Prediction(
         kp=float(kp), ki=float(ki), stable=True, gain_margin=float(mg["gm"]), phase_margin_deg=float(mg["pm_deg"]),
@@ -339,19 +357,22 @@ def _kp_for_margin(fb: AxisModel, beta: float, pm_target: float, w: np.ndarray) 
 
 def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed: float = 0.04, jog: float = 6.35e-3,
                 tol: float = SETTLE_TOL_M, max_overshoot: float = 10.0, logged: tuple[float, ...] | None = None,
-                min_gain_margin: float = 2.0, use_reference_model: bool = True) -> AxisDesign:
+                min_gain_margin: float = 2.0, use_reference_model: bool = True,
+                use_feedforward: bool = True) -> AxisDesign:
     """Kp, Ki (and the reference model) for one axis: the fastest predicted jog at the stated phase margin.
 
     The reference model is the identified feedback path's own delay and lag
-    (``use_reference_model``; else none). Each candidate is also held to:
+    (``use_reference_model``; else none), the feed-forward gain the inverse of
+    its identified gain (``use_feedforward``; else 1). Each candidate is also held to:
     plate jitter from noise <= JITTER_FRACTION of ``tol``, jog overshoot <= 0.8
     ``max_overshoot`` (room for model error) and gain margin >=
     ``min_gain_margin``; ``limited_by`` says which bound set Kp. ``logged``:
-    (kp, ki[, ref_delay_s, ref_lag_s]) of the run, predicted for comparison.
+    (kp, ki[, ref_delay_s, ref_lag_s[, ff_gain]]) of the run, predicted for comparison.
     """
     duration = max(1.5, 3 * abs(jog) / speed)
     ref_delay, ref_lag = (fb.delay_frames * fb.ts, fb.lag_s) if use_reference_model else (0.0, 0.0)
     ref = reference_model(fb.ts, ref_delay, ref_lag)
+    ff = 1.0 / fb.gain if use_feedforward and fb.gain > 0 else 1.0
     w = frequency_grid(fb.ts, 1500)
     best = None
     why = f"no gain reaches a {pm_target:g} deg phase margin"
@@ -364,7 +385,7 @@ def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed:
         while kp > 1e-3:  # back off for noise, overshoot and gain margin
             ki = beta * kp * kp
             if stable(fb, kp, ki):
-                t, y = jog_response(plant, fb, kp, ki, jog, speed, duration, fast=True, ref=ref)
+                t, y = jog_response(plant, fb, kp, ki, jog, speed, duration, fast=True, ref=ref, ff=ff)
                 over, settle = _jog_metrics(t, y, jog, tol)
                 jitter = noise_jitter(plant, fb, kp, ki)
                 if jitter > JITTER_FRACTION * tol:
@@ -389,9 +410,10 @@ def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed:
         raise ConfigError(f"axis {plant.axis}: no gains for the identified loop (gain {fb.gain:.3g}, delay "
                           f"{fb.delay_frames} frames): {why}")
     _, kp, ki, limit = best
-    tuned = predict(plant, fb, kp, ki, jog, speed, tol, duration, ref_delay, ref_lag)
+    tuned = predict(plant, fb, kp, ki, jog, speed, tol, duration, ref_delay, ref_lag, ff)
     logged_p = predict(plant, fb, *logged[:2], jog, speed, tol, duration, *logged[2:]) if logged else None
-    doubled = predict(doubled_error(plant), doubled_error(fb), kp, ki, jog, speed, tol, duration, ref_delay, ref_lag)
+    doubled = predict(doubled_error(plant), doubled_error(fb), kp, ki, jog, speed, tol, duration, ref_delay, ref_lag,
+                      ff)
     return AxisDesign(axis=plant.axis, tuned=tuned, logged=logged_p, doubled=doubled, limited_by=limit, jog=jog, tol=tol,
                       speed=speed)
 
@@ -442,13 +464,15 @@ def _input_gains(path: Path, gains_file: str | None) -> Gains:
 def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 60.0, gains_out: str | Path | None = None,
          gains_in: str | None = None, axes: tuple[str, ...] = AXES, jog_m: float = 6.35e-3,
          jog_rad: float = math.radians(1.0), plot: bool = True, data: LoopData | None = None,
-         reference_model: bool = True) -> dict:
+         reference_model: bool = True, feedforward: bool = True) -> dict:
     """Identify, design, and write gains TOML, text report and PNG. Returns the result as a dict.
 
     ``gains_in``: the gains whose non-gain fields (limits, speeds) the output
     keeps, and whose untuned axes it keeps (default: the run's gains file, else
     the built-in defaults). ``reference_model``: design the law with the
-    identified delay as its reference model (tse_fb.feedback), else without.
+    identified delay as its reference model (tse_fb.feedback), else without;
+    ``feedforward``: set the feed-forward gain to the inverse of the
+    identified gain, else keep the input's.
     """
     import time
     clock = [time.perf_counter()]
@@ -476,8 +500,9 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
         run_gains = (float(logged[0][i]), float(logged[1][i])) if logged is not None else (base.kp[i], base.ki[i])
         designs[name] = design_axis(
             ident.plant[name], ident.feedback[name], phase_margin, speed, jog_rad if rot else jog_m,
-            SETTLE_TOL_RAD if rot else SETTLE_TOL_M, logged=run_gains + (base.ref_delay_s[i], base.ref_lag_s[i]),
-            use_reference_model=reference_model)
+            SETTLE_TOL_RAD if rot else SETTLE_TOL_M,
+            logged=run_gains + (base.ref_delay_s[i], base.ref_lag_s[i], float(base.ff_matrix[i][i])),
+            use_reference_model=reference_model, use_feedforward=feedforward)
     lap("design")
     kp, ki = list(base.kp), list(base.ki)
     ref_delay, ref_lag = list(base.ref_delay_s), list(base.ref_lag_s)
@@ -485,10 +510,11 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
         i = AXES.index(name)
         kp[i], ki[i] = round(d.tuned.kp, 3), round(d.tuned.ki, 3)
         ref_delay[i], ref_lag[i] = round(d.tuned.ref_delay_s, 6), round(d.tuned.ref_lag_s, 6)
+    ff = feedforward_matrix(ident, base, axes) if feedforward else base.ff_matrix
     note = (f"tse-fb tune {data.source}: {', '.join(axes)} for {phase_margin:g} deg phase margin at "
             f"{data.rate_hz:.0f} Hz" + (f"; others kept from the input gains" if len(axes) < 6 else ""))
     gains = dataclasses.replace(base, kp=tuple(kp), ki=tuple(ki), ref_delay_s=tuple(ref_delay),
-                                ref_lag_s=tuple(ref_lag), note=note)
+                                ref_lag_s=tuple(ref_lag), ff_matrix=ff, note=note)
     table = report_table(ident, designs, data)
     out.mkdir(parents=True, exist_ok=True)
     gains_path = Path(gains_out) if gains_out else out / "gains.toml"
@@ -509,6 +535,21 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
     (out / "tune.json").write_text(json.dumps(result, indent=2, default=_json_default))
     result["table"] = table
     return result
+
+
+def feedforward_matrix(ident: Identification, base: Gains, axes: tuple[str, ...]) -> tuple:
+    """F = G^-1: G, the gain matrix of the feedback path (row i: how axis i moves per commanded axis j),
+    has the identified gain and couplings in the rows of the tuned axes and, in the others, the rows the
+    input gains' F implied (G = F_in^-1)."""
+    G = np.linalg.inv(np.asarray(base.ff_matrix, float))
+    for name in axes:
+        i = AXES.index(name)
+        m = ident.feedback[name]
+        G[i] = m.coupling
+        G[i, i] = m.gain
+    F = np.linalg.inv(G)
+    F[np.abs(F) < 1e-9] = 0.0
+    return tuple(tuple(round(float(v), 6) for v in row) for row in F)
 
 
 def _json_default(v):
@@ -553,7 +594,7 @@ def report_table(ident: Identification, designs: dict[str, AxisDesign], data: Lo
              f"{data.n} frames at {data.rate_hz:.1f} Hz ({data.n * data.ts:.1f} s), mode {data.mode or '?'}, "
              f"feedback signal: {ident.feedback_signal}", ""]
     hdr = ["axis", "gain", "delay", "lag ms", "noise", "fit %", "fb gain", "fb delay", "fb fit %",
-           "Kp 1/s", "Ki 1/s2", "ref ms", "PM deg", "GM", "BW Hz", "over %", "settle s", "logged settle s",
+           "Kp 1/s", "Ki 1/s2", "ref ms", "ff", "PM deg", "GM", "BW Hz", "over %", "settle s", "logged settle s",
            "2x err PM", "limit"]
     rows = []
     for name, d in designs.items():
@@ -563,7 +604,7 @@ def report_table(ident: Identification, designs: dict[str, AxisDesign], data: Lo
         rows.append([
             name, f"{p.gain:.4f}", f"{p.delay_frames}", f"{p.lag_s * 1e3:.1f}", f"{p.noise_std * scale:.3f} {unit}",
             f"{p.fit_percent:.1f}", f"{fb.gain:.4f}", f"{fb.delay_frames}", f"{fb.fit_percent:.1f}",
-            f"{t.kp:.2f}", f"{t.ki:.2f}", f"{t.ref_delay_s * 1e3:.0f}+{t.ref_lag_s * 1e3:.1f}",
+            f"{t.kp:.2f}", f"{t.ki:.2f}", f"{t.ref_delay_s * 1e3:.0f}+{t.ref_lag_s * 1e3:.1f}", f"{t.ff_gain:.4f}",
             _f(t.phase_margin_deg, "{:.1f}"), _f(t.gain_margin, "{:.2f}"),
             _f(t.bandwidth_hz, "{:.2f}"), _f(t.overshoot_percent, "{:.1f}"), _f(t.settle_s, "{:.3f}", "never"),
             _f(d.logged.settle_s if d.logged else None, "{:.3f}", "never"),
@@ -573,7 +614,8 @@ def report_table(ident: Identification, designs: dict[str, AxisDesign], data: Lo
     for r in rows:
         lines.append("  ".join(c.rjust(w[j]) for j, c in enumerate(r)))
     lines += ["", "gain/delay/lag/noise/fit: plant, commanded pose -> mocap pose; fb: commanded pose -> feedback signal.",
-              "delay in frames; ref: the law's reference model, delay + lag time constant (ms).",
+              "delay in frames; ref: the law's reference model, delay + lag time constant (ms); ff: its "
+              "feed-forward gain on the axis (the diagonal of F = G^-1, couplings in the gains file).",
               "settle: predicted jog (6.35 mm or 1 deg, ramped reference) into 0.1 mm (1 mrad).",
               "logged settle: the same prediction for the gains the run used; 2x err: phase margin with the "
               "plant's gain error doubled."]
@@ -589,6 +631,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--axes", default=",".join(AXES), help="axes to tune, comma separated (default all six)")
     p.add_argument("--no-reference-model", dest="reference_model", action="store_false",
                    help="design the plain law (error against the undelayed reference)")
+    p.add_argument("--no-feedforward", dest="feedforward", action="store_false",
+                   help="keep the input's feed-forward matrix (default: the inverse of the identified gains)")
     p.add_argument("--no-plot", dest="plot", action="store_false", help="skip the PNG report")
 
 
@@ -600,7 +644,7 @@ def main(args: argparse.Namespace) -> int:
     if not 0 < args.phase_margin < 90:
         raise ConfigError(f"--phase-margin = {args.phase_margin} must be between 0 and 90 degrees")
     result = tune(args.run, args.out, args.phase_margin, args.gains_out, args.gains, axes, plot=args.plot,
-                  reference_model=args.reference_model)
+                  reference_model=args.reference_model, feedforward=args.feedforward)
     print(result["table"])
     print(f"gains: {result['gains_file']}")
     if "report_png" in result:

@@ -112,10 +112,12 @@ def plot_tuning(data: LoopData, ident: Identification, designs: dict[str, AxisDe
         speed = d.speed
         if d.logged is not None:
             tl, yl = jog_response(plant, fb, d.logged.kp, d.logged.ki, speed_jog, speed, 1.0,
-                                  ref=reference_model(fb.ts, d.logged.ref_delay_s, d.logged.ref_lag_s))
+                                  ref=reference_model(fb.ts, d.logged.ref_delay_s, d.logged.ref_lag_s),
+                                  ff=d.logged.ff_gain)
             ax.plot(tl, yl / speed_jog, color="C1", lw=1.2, ls="--", label="predicted, logged gains")
         tt, yt = jog_response(plant, fb, d.tuned.kp, d.tuned.ki, speed_jog, speed, 1.0,
-                              ref=reference_model(fb.ts, d.tuned.ref_delay_s, d.tuned.ref_lag_s))
+                              ref=reference_model(fb.ts, d.tuned.ref_delay_s, d.tuned.ref_lag_s),
+                              ff=d.tuned.ff_gain)
         ax.plot(tt, yt / speed_jog, color="C2", lw=1.6, label="predicted, tuned gains")
         band = d.tol / abs(speed_jog)
         ax.axhspan(1 - band, 1 + band, color="C2", alpha=0.12, label=f"+-{d.tol * scale:.2g} {unit}")
