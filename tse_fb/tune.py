@@ -366,7 +366,9 @@ def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed:
     its identified gain (``use_feedforward``; else 1). Each candidate is also held to:
     plate jitter from noise <= JITTER_FRACTION of ``tol``, jog overshoot <= 0.8
     ``max_overshoot`` (room for model error) and gain margin >=
-    ``min_gain_margin``; ``limited_by`` says which bound set Kp. ``logged``:
+    ``min_gain_margin``; ``limited_by`` says which bound set Kp. Of the candidates
+    (one per Ki/Kp^2 ratio) the fastest predicted jog wins; a tie (to a frame) goes
+    to the one that settles soonest with the plant's gain error doubled. ``logged``:
     (kp, ki[, ref_delay_s, ref_lag_s[, ff_gain]]) of the run, predicted for comparison.
     """
     duration = max(1.5, 3 * abs(jog) / speed)
@@ -403,7 +405,13 @@ def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed:
             kp *= 0.95
         if not found:
             continue
-        key = (settle if settle is not None else math.inf, -kp)
+        # fastest nominal jog (to within a frame); among equals, the one that copes best with the gain
+        # error doubled (the feed-forward then mis-scales the jog and the feedback must make it up)
+        t2, y2 = jog_response(doubled_error(plant), doubled_error(fb), kp, ki, jog, speed, duration, fast=True,
+                              ref=ref, ff=ff)
+        settle2 = _jog_metrics(t2, y2, jog, tol)[1]
+        key = (round((settle if settle is not None else math.inf) / fb.ts),
+               settle2 if settle2 is not None else math.inf, -kp)
         if best is None or key < best[0]:
             best = (key, kp, ki, limit)
     if best is None:
@@ -595,7 +603,7 @@ def report_table(ident: Identification, designs: dict[str, AxisDesign], data: Lo
              f"feedback signal: {ident.feedback_signal}", ""]
     hdr = ["axis", "gain", "delay", "lag ms", "noise", "fit %", "fb gain", "fb delay", "fb fit %",
            "Kp 1/s", "Ki 1/s2", "ref ms", "ff", "PM deg", "GM", "BW Hz", "over %", "settle s", "logged settle s",
-           "2x err PM", "limit"]
+           "2x err PM/settle", "limit"]
     rows = []
     for name, d in designs.items():
         i = AXES.index(name)
@@ -608,7 +616,8 @@ def report_table(ident: Identification, designs: dict[str, AxisDesign], data: Lo
             _f(t.phase_margin_deg, "{:.1f}"), _f(t.gain_margin, "{:.2f}"),
             _f(t.bandwidth_hz, "{:.2f}"), _f(t.overshoot_percent, "{:.1f}"), _f(t.settle_s, "{:.3f}", "never"),
             _f(d.logged.settle_s if d.logged else None, "{:.3f}", "never"),
-            _f(d.doubled.phase_margin_deg, "{:.1f}") if d.doubled.stable else "UNSTABLE", d.limited_by])
+            (f"{d.doubled.phase_margin_deg:.1f}/{_f(d.doubled.settle_s, '{:.2f}', 'never')}" if d.doubled.stable
+             else "UNSTABLE"), d.limited_by])
     w = [max(len(h), *(len(r[j]) for r in rows)) for j, h in enumerate(hdr)]
     lines.append("  ".join(h.rjust(w[j]) for j, h in enumerate(hdr)))
     for r in rows:
@@ -617,8 +626,8 @@ def report_table(ident: Identification, designs: dict[str, AxisDesign], data: Lo
               "delay in frames; ref: the law's reference model, delay + lag time constant (ms); ff: its "
               "feed-forward gain on the axis (the diagonal of F = G^-1, couplings in the gains file).",
               "settle: predicted jog (6.35 mm or 1 deg, ramped reference) into 0.1 mm (1 mrad).",
-              "logged settle: the same prediction for the gains the run used; 2x err: phase margin with the "
-              "plant's gain error doubled."]
+              "logged settle: the same prediction for the gains the run used; 2x err: phase margin and settle "
+              "with the plant's gain error doubled (the feed-forward left as tuned)."]
     return "\n".join(lines)
 
 
