@@ -204,6 +204,7 @@ def _specs():
                            Field("kp", count=6, last=True), Field("ki", count=6, last=True),
                            Field("step_index", "int"), Field("plan_state", "text"), Field("publish_ns", "int")),
         "sim/truth": (Field("pose", count=6), Field("stamp_ns", "int")),
+        "drives/state": (Field("enabled", "bool"), Field("publish_ns", "int")),
     }
 
 
@@ -235,6 +236,7 @@ class LoopData:
     ki: np.ndarray | None = None
     steps: list[tuple[int, int, int]] = dataclasses.field(default_factory=list)
     source: str = ""
+    left_out: int = 0  # frames left out: drives not enabled, or a command no pose satisfies
 
     @property
     def n(self) -> int:
@@ -299,14 +301,30 @@ def commanded_pose(q_cmd: np.ndarray, geom: Geometry, anchor_every: int | None =
     for lo in range(0, n, chunk):
         q = q_cmd[lo:lo + chunk]
         idx = np.arange(0, len(q), anchor_every)
-        anchors = kinematics.forward(q[idx], geom)
+        anchors = _forward_or_nan(q[idx], geom)
         if anchor_every == 1:
             out[lo:lo + len(q)] = anchors
             continue
-        j_inv = np.linalg.inv(kinematics.inverse_jacobian(anchors, geom))  # dp = J_I^-1 dq
+        good = np.isfinite(anchors).all(axis=1)
+        j_inv = np.full((len(idx), 6, 6), np.nan)
+        if good.any():
+            j_inv[good] = np.linalg.inv(kinematics.inverse_jacobian(anchors[good], geom))  # dp = J_I^-1 dq
         k = np.arange(len(q)) // anchor_every
         out[lo:lo + len(q)] = anchors[k] + np.einsum("nij,nj->ni", j_inv[k], q - q[idx][k])
     return out
+
+
+def _forward_or_nan(q: np.ndarray, geom: Geometry) -> np.ndarray:
+    """Forward kinematics of a batch; NaN rows for slides no pose satisfies (a runaway command in a broken
+    run), found by halving the batch that raised."""
+    from . import kinematics
+    try:
+        return kinematics.forward(q, geom)
+    except kinematics.WorkspaceError:
+        if len(q) == 1:
+            return np.full((1, 6), np.nan)
+        h = len(q) // 2
+        return np.concatenate([_forward_or_nan(q[:h], geom), _forward_or_nan(q[h:], geom)])
 
 
 def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
@@ -376,6 +394,24 @@ def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
         none = ~np.isfinite(_per_slot(es, np.ones((len(es), 1)), n)[:, 0])  # slots without any estimate
         h[none] = held[none]
 
+    # where the drives were not enabled (stopped: watchdog, fault, estop) the command moves nothing: those
+    # frames, and the commands that could not be solved, are left out of the identification
+    ds = data["drives/state"]
+    if len(ds):
+        dt_ns = _times(ds)
+        o = np.argsort(dt_ns, kind="stable")
+        enabled = _hold(t_ns, dt_ns[o], ds["enabled"][o].astype(float)[:, None])[:, 0]
+        off = ~(enabled > 0.5)
+        off[: int(np.argmax(enabled > 0.5))] = False  # before the drives came up the plate rests anyway
+        m[off] = np.nan
+        if h is not None:
+            h[off] = np.nan
+    bad_c = ~np.isfinite(c).all(axis=1) & (np.arange(n) > int(np.argmax(np.isfinite(c).all(axis=1))))
+    m[bad_c] = np.nan
+    if h is not None:
+        h[bad_c] = np.nan
+    left_out = int(((off if len(ds) else np.zeros(n, bool)) | bad_c).sum())
+
     truth = None
     tr = data["sim/truth"]
     if len(tr) > 1:
@@ -395,7 +431,7 @@ def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
         running = st["plan_state"][o] == text_code("running")
         steps = _step_slots(sl, np.where(running, st["step_index"][o], -1), n)
     return LoopData(ts=ts, t_ns=t_ns, c=c, m=m, h=h, truth=truth, target=target, mode=mode, kp=kp, ki=ki,
-                    steps=steps, source=str(log_path))
+                    steps=steps, source=str(log_path), left_out=left_out)
 
 
 def _fill2(x: np.ndarray) -> np.ndarray:
@@ -727,12 +763,13 @@ def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str 
         raise ExcitationError(name, f"axis {name}: only {int(ok.sum())} usable measurements of {path} output")
     max_delay = max_delay or max(3, int(round(0.25 / ts)))
     noise0 = prep.noise(y_all, axis)
-    ptp = float(prep.ptp[axis])
+    ptp = float(np.ptp(u[ok]))  # the commanded motion where the output was measured (drives enabled)
     need = MIN_SNR * noise0
+    usable = f" (in the {ok.sum() * ts:.1f} s of usable frames)" if ok.mean() < 0.95 else ""
     if check and not ptp >= need:
         raise ExcitationError(
             name, f"axis {name} is not excited enough to identify the {path}: commanded motion "
-                  f"{ptp * scale:.4g} {unit} peak to peak, needs >= {need * scale:.4g} {unit} "
+                  f"{ptp * scale:.4g} {unit} peak to peak{usable}, needs >= {need * scale:.4g} {unit} "
                   f"({MIN_SNR:g}x its measurement noise {noise0 * scale:.3g} {unit}); "
                   f"use a log with steps on this axis (experiments/identify.toml) or leave it out (--axes)")
 
@@ -791,7 +828,8 @@ def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str 
         raise ExcitationError(
             name, f"axis {name} is not excited enough to identify the {path}: gain {g:.4g} +- {gain_se:.2g} "
                   f"(standard error {100 * gain_se / max(abs(g), 1e-300):.3g} %), needs <= {100 * MAX_GAIN_SE:g} %; "
-                  f"commanded motion {ptp * scale:.4g} {unit} peak to peak against noise {sigma * scale:.3g} {unit}")
+                  f"commanded motion {ptp * scale:.4g} {unit} peak to peak{usable} against noise "
+                  f"{sigma * scale:.3g} {unit}")
     return AxisModel(axis=name, path=path, ts=ts, gain=g, delay_frames=int(d), pole=float(a), offset=offset,
                      noise_std=noise, fit_percent=float(fit), gain_se=gain_se, excitation=ptp,
                      samples=int(ok.sum()), coupling=tuple(coupling), residual_std=sigma, noise_ar=noise_ar)

@@ -600,7 +600,11 @@ def report_table(ident: Identification, designs: dict[str, AxisDesign], data: Lo
     """The identification and design as a text table (one row per axis)."""
     lines = [f"tse-fb tune: {data.source}",
              f"{data.n} frames at {data.rate_hz:.1f} Hz ({data.n * data.ts:.1f} s), mode {data.mode or '?'}, "
-             f"feedback signal: {ident.feedback_signal}", ""]
+             f"feedback signal: {ident.feedback_signal}"]
+    if data.left_out:
+        lines.append(f"left out: {data.left_out} frames ({data.left_out * data.ts:.1f} s) where the drives were not "
+                     f"enabled or a command had no pose")
+    lines.append("")
     hdr = ["axis", "gain", "delay", "lag ms", "noise", "fit %", "fb gain", "fb delay", "fb fit %",
            "Kp 1/s", "Ki 1/s2", "ref ms", "ff", "PM deg", "GM", "BW Hz", "over %", "settle s", "logged settle s",
            "2x err PM/settle", "limit"]
