@@ -255,3 +255,19 @@ def test_reference_model_takes_the_loop_delay_out_of_the_error():
     assert settle(model) < settle(plain)
     # off by default: zero delay and lag are the plain law, step for step
     assert np.array_equal(_jog_through_the_law(dataclasses.replace(base, ref_delay_s=(0.0,) * 6)), plain)
+
+
+def test_frames_after_the_drives_stopped_are_left_out(tmp_path):
+    """A run whose drives quick-stopped half way: the plate stops, the commands run on. The frames after the
+    stop are left out, and the part before still gives the plant."""
+    path = tmp_path / "log.mcap"
+    write_log(path, Plan.from_toml(REPO / "experiments" / "short_jog.toml"), 100.0, "closed-loop", Gains(), TRUE,
+              seed=2, drives_stop_s=5.4)
+    data = load_run(path)
+    assert data.left_out == pytest.approx(data.n - 540, abs=5)
+    m = identify(data, ("x", "y")).plant
+    assert m["x"].gain == pytest.approx(TRUE.gain[0], abs=0.01)
+    assert m["y"].gain == pytest.approx(TRUE.gain[1], abs=0.01)
+    # z was jogged only after the stop: nothing to identify it from, and the refusal says so
+    with pytest.raises(ExcitationError, match=r"axis z .* usable frames"):
+        identify(data, ("z",))

@@ -136,8 +136,13 @@ def simulate(plan: Plan, rate_hz: float = 100.0, mode: str = "closed-loop", gain
 
 def write_log(path: str | Path, plan: Plan, rate_hz: float = 100.0, mode: str = "closed-loop",
               gains: Gains | None = None, plant: LoopPlant | None = None, repeat: int = 1, seed: int = 0,
-              geom: Geometry | None = None, t0_ns: int = 1_700_000_000_000_000_000, progress=None) -> dict:
-    """Simulate and write the run's MCAP log (as the recorder would); returns the simulated signals."""
+              geom: Geometry | None = None, t0_ns: int = 1_700_000_000_000_000_000, progress=None,
+              drives_stop_s: float | None = None) -> dict:
+    """Simulate and write the run's MCAP log (as the recorder would); returns the simulated signals.
+
+    ``drives_stop_s``: the drives stop (quick stop, ``enabled`` false) that long after the start: the plate
+    stays where it was while the commands run on, as in a run whose drive watchdog tripped.
+    """
     from .recorder import McapLog
 
     geom = geom or Geometry.reference()
@@ -145,6 +150,12 @@ def write_log(path: str | Path, plan: Plan, rate_hz: float = 100.0, mode: str = 
     plant = plant or LoopPlant()
     sim = simulate(plan, rate_hz, mode, gains, plant, repeat, seed)
     n = len(sim["c"])
+    stop_k = n if drives_stop_s is None else int(round(drives_stop_s * rate_hz))
+    if stop_k < n:
+        rng = np.random.default_rng(seed + 1)
+        sim["truth"][stop_k:] = sim["truth"][stop_k - 1]
+        sim["m"][stop_k:] = sim["truth"][stop_k:] + rng.normal(size=(n - stop_k, 6)) * np.asarray(plant.noise)
+        sim["h"][stop_k:] = sim["m"][stop_k:]
     ts_ns = 1e9 / rate_hz
     q_cmd = kinematics.inverse(sim["c"], geom)
     q_meas = np.concatenate([q_cmd[:1], q_cmd[:-1]])  # the drives reach last cycle's command
@@ -183,8 +194,9 @@ def write_log(path: str | Path, plan: Plan, rate_hz: float = 100.0, mode: str = 
                 error_pose=tuple((goal - sim["h"][k]).tolist()), kp=kp, ki=ki, step_index=idx, commanding=True,
                 plan_state="done" if done else "running", plan_time_s=(k % per_plan) / rate_hz)), pub)
             log.write(f"{PREFIX}/drives/state", encode(DriveState(
-                seq=k, stamp_ns=pub + 200_000, publish_ns=pub + 200_000, q_m=tuple(q_meas[k].tolist()),
-                qdot_m_s=zero6, cia402_state=states, fault_codes=(0,) * 6, enabled=True)), pub + 200_000)
+                seq=k, stamp_ns=pub + 200_000, publish_ns=pub + 200_000, q_m=tuple(q_meas[min(k, stop_k)].tolist()),
+                qdot_m_s=zero6, cia402_state=states, fault_codes=(0,) * 6, enabled=k < stop_k,
+                stop_reason="" if k < stop_k else "watchdog: no command for 0.15 s")), pub + 200_000)
             if progress is not None and k % 10000 == 0:
                 progress(k, n)
     finally:
