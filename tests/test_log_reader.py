@@ -81,3 +81,36 @@ def test_read_topics_decodes_in_bulk_and_skips_bad_messages(tmp_path):
     assert [t.pose for t in got["target"].items] == [t.pose for t in full["target"]]
     assert got["estop"].items == full["estop"]
     assert np.array_equal(got["target"].log_time_ns, 1000 + np.arange(300))
+
+
+def test_read_columns_parses_fields_as_msgspec_does(tmp_path):
+    from tse_fb.recorder import Field, read_columns, text_code
+    path = tmp_path / "c.mcap"
+    rng = np.random.default_rng(4)
+    log = McapLog(path, "tse/tse1")
+    sent = []
+    for i in range(500):
+        pose = tuple(float(v) for v in rng.normal(size=6) * 10.0 ** rng.integers(-9, 3, size=6))
+        msg = m.PoseEstimate(seq=i, stamp_ns=1_700_000_000_123_456_789 + i, pose=pose, cov_pose=(1e-9,) * 36,
+                             status=("ok", "coasting", "unhealthy")[i % 3], publish_ns=1_700_000_000_123_456_999 + i)
+        sent.append(msg)
+        log.write("tse/tse1/estimate", m.encode(msg), 1000 + i)
+    # the same fields written differently (spaces, another order, an escaped string): the slow path reads them
+    log.write("tse/tse1/estimate", b'{ "status" : "ok", "pose" : [1, 2.5e-3, -3E2, 0.0, 4, 5], "publish_ns": 7 }', 2000)
+    log.write("tse/tse1/estimate", b'{"pose": [1, 2, 3, 4, 5, 6], "status": "o\\u006b", "publish_ns": 9}', 2000)
+    log.write("tse/tse1/estimate", b'{"pose": [1, 2, 3], "status": "ok", "publish_ns": 8}', 2001)  # 3 values: skipped
+    log.write("tse/tse1/estimate", b'{"pose": [1, 2, 3, 4, 5, 6], "status": "ok"}', 2002)  # a field missing: skipped
+    log.close()
+    cols = read_columns(path, {"estimate": (Field("pose", count=6), Field("status", "text"),
+                                            Field("publish_ns", "int"), Field("stamp_ns", "int", last=True))})
+    est = cols["estimate"]
+    assert len(est) == 502 and est.fallback == 1  # spaces and order: the fast parser; the escape: msgspec
+    want = np.array([s.pose for s in sent])
+    assert np.allclose(est["pose"][:500], want, rtol=2e-16, atol=0)  # within an ulp
+    assert np.array_equal(est["publish_ns"][:500], [s.publish_ns for s in sent])
+    assert list(est["status"][:3]) == [text_code("ok"), text_code("coasting"), text_code("unhealthy")]
+    assert est["pose"][500].tolist() == [1.0, 2.5e-3, -300.0, 0.0, 4.0, 5.0] and est["publish_ns"][500] == 7
+    assert est["status"][501] == text_code("ok") and est["publish_ns"][501] == 9
+    assert np.array_equal(est.log_time_ns[:500], 1000 + np.arange(500))
+    # last-only: one row, the newest message that has the field in the fast layout ... or any layout
+    assert est["stamp_ns"].shape == (1,)

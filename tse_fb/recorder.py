@@ -485,12 +485,12 @@ def text_code(text: str) -> int:
     return int.from_bytes(text.encode()[:8].ljust(8, b"\0"), "little", signed=True)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _is_ws(c):
     return c == 32 or c == 9 or c == 10 or c == 13
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _find_key(buf, pos, end, key):
     """Index just after ``"key" :`` (and spaces) in buf[pos:end], or -1."""
     k = key.shape[0]
@@ -515,9 +515,13 @@ def _find_key(buf, pos, end, key):
     return -1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _parse_scalar(buf, p, end, kind):
-    """(float value, int value, next index, ok) of a number or true/false at p."""
+    """(float value, int value, next index, ok) of a number or true/false at p.
+
+    The mantissa is gathered as an int64 (up to 19 significant digits) and scaled once by an exact power
+    of ten: exact for up to 15-16 digits, within 1 ulp of the correctly rounded value beyond.
+    """
     if p >= end:
         return 0.0, 0, p, False
     c = buf[p]
@@ -525,36 +529,44 @@ def _parse_scalar(buf, p, end, kind):
         return 1.0, 1, p + 4, kind == 2
     if c == 102 and p + 5 <= end:  # false
         return 0.0, 0, p + 5, kind == 2
-    neg = False
-    if c == 45:
-        neg = True
+    neg = c == 45
+    if neg:
         p += 1
     mant = np.int64(0)
-    digits = 0
+    nd = 0       # significant digits kept
     exp10 = 0
-    any_digit = False
-    while p < end and 48 <= buf[p] <= 57:
-        any_digit = True
-        d = buf[p] - 48
-        if mant < 922337203685477580 or (mant == 922337203685477580 and d <= 7):  # fits int64
+    q = p
+    while p < end:
+        d = np.int64(buf[p]) - 48
+        if d < 0 or d > 9:
+            break
+        if nd < 18:
             mant = mant * 10 + d
-            if mant > 0:
-                digits += 1
+            if mant != 0:
+                nd += 1
+        elif nd == 18 and (mant < 922337203685477580 or (mant == 922337203685477580 and d <= 7)):
+            mant = mant * 10 + d  # the 19th digit, if it fits an int64
+            nd += 1
         else:
             exp10 += 1
         p += 1
+    any_digit = p > q
     is_int = True
     if p < end and buf[p] == 46:  # '.'
         is_int = False
         p += 1
-        while p < end and 48 <= buf[p] <= 57:
-            any_digit = True
-            if mant < 92233720368547758:  # room for one more digit
-                mant = mant * 10 + (buf[p] - 48)
+        q = p
+        while p < end:
+            d = np.int64(buf[p]) - 48
+            if d < 0 or d > 9:
+                break
+            if nd < 18:
+                mant = mant * 10 + d
                 exp10 -= 1
-                if mant > 0:
-                    digits += 1
+                if mant != 0:
+                    nd += 1
             p += 1
+        any_digit = any_digit or p > q
     if p < end and (buf[p] == 101 or buf[p] == 69):  # e E
         is_int = False
         p += 1
@@ -563,12 +575,14 @@ def _parse_scalar(buf, p, end, kind):
             eneg = buf[p] == 45
             p += 1
         e = 0
-        edig = False
-        while p < end and 48 <= buf[p] <= 57:
-            e = e * 10 + (buf[p] - 48)
-            edig = True
+        q = p
+        while p < end:
+            d = np.int64(buf[p]) - 48
+            if d < 0 or d > 9:
+                break
+            e = e * 10 + d
             p += 1
-        if not edig:
+        if p == q:
             return 0.0, 0, p, False
         exp10 += -e if eneg else e
     if not any_digit or kind == 2:
@@ -585,7 +599,7 @@ def _parse_scalar(buf, p, end, kind):
     return (-v if neg else v), 0, p, True
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _parse_values(buf, p, end, kind, count, out_f, out_i, row, col):
     """Read ``count`` scalars (flat, any nesting) into out_f/out_i[row, col:]; returns the next index or -1."""
     depth = 0
@@ -630,7 +644,7 @@ def _parse_values(buf, p, end, kind, count, out_f, out_i, row, col):
     return p
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _parse_text(buf, p, end, out_i, row, col):
     if p >= end or buf[p] != 34:
         return -1
@@ -651,13 +665,16 @@ def _parse_text(buf, p, end, out_i, row, col):
 
 
 @numba.njit(cache=True)
-def _parse_fields(buf, start, end, keys, key_off, kinds, counts, cols, out_f, out_i, j, hints, learn):
+def _parse_fields(buf, start, end, keys, key_off, kinds, counts, cols, out_f, out_i, j, hints, learn, skip):
     """The fields of one payload into row j; True if all parsed. ``hints``: where each key was found in an
     earlier payload of the topic (relative to its start); looked at first, a few bytes before, then from
-    the previous field on. ``learn``: record this payload's key offsets into ``hints``."""
+    the previous field on. ``learn``: record this payload's key offsets into ``hints``. Fields where
+    ``skip`` holds are not read."""
     nf = kinds.shape[0]
     pos = start
     for f in range(nf):
+        if skip[f]:
+            continue
         key = keys[key_off[f]:key_off[f + 1]]
         p = -1
         if hints[f] >= 0:
@@ -682,21 +699,24 @@ def _parse_fields(buf, start, end, keys, key_off, kinds, counts, cols, out_f, ou
 
 
 @numba.njit(parallel=True, cache=True)
-def _extract(buf, offs, lens, keys, key_off, kinds, counts, cols, out_f, out_i, ok, row0):
+def _extract(buf, offs, lens, keys, key_off, kinds, counts, cols, out_f, out_i, ok, row0, last_only):
     """Fields of payload buf[offs[j]:offs[j]+lens[j]] into row row0 + j of out_f/out_i; ok[row] = all parsed.
 
-    The first payload is parsed alone and teaches where the keys lie; the rest, in parallel, look there first.
+    The first payload is parsed alone and teaches where the keys lie; the rest, in parallel, look there
+    first. Fields where ``last_only`` holds are read from the last payload only.
     """
     n = offs.shape[0]
     nf = kinds.shape[0]
     hints = np.full(nf, -1, np.int64)
     if n == 0:
         return
+    none = np.zeros(nf, np.bool_)
     ok[row0] = _parse_fields(buf, offs[0], offs[0] + lens[0], keys, key_off, kinds, counts, cols, out_f, out_i,
-                             row0, hints, True)
+                             row0, hints, True, none)
     for jj in numba.prange(1, n):
+        skip = none if jj == n - 1 else last_only
         ok[row0 + jj] = _parse_fields(buf, offs[jj], offs[jj] + lens[jj], keys, key_off, kinds, counts, cols,
-                                      out_f, out_i, row0 + jj, hints, False)
+                                      out_f, out_i, row0 + jj, hints, False, skip)
 
 
 class _Table:
@@ -756,6 +776,9 @@ def _fallback(payload: bytes, fields: tuple[Field, ...]):
     out = []
     for f in fields:
         v = obj.get(f.name)
+        if v is None and f.last:  # a setting read from the newest message only: not needed here
+            out.append([0] * (1 if f.kind == "text" else f.count))
+            continue
         if f.kind == "text":
             if not isinstance(v, str):
                 return None
@@ -797,9 +820,11 @@ def read_columns(path: str | Path, specs: dict[str, tuple[Field, ...]], prefix: 
         cols = np.zeros(len(fields), np.int64)
         cols[is_f] = np.cumsum(np.r_[0, counts[is_f]])[:-1]
         cols[~is_f] = np.cumsum(np.r_[0, counts[~is_f]])[:-1]
-        plan[suffix] = (fields, key_buf, key_off, kinds, counts, cols, int(counts[is_f].sum()), int(counts[~is_f].sum()))
+        last_only = np.array([f.last for f in fields], np.bool_)
+        plan[suffix] = (fields, key_buf, key_off, kinds, counts, cols, int(counts[is_f].sum()), int(counts[~is_f].sum()),
+                        last_only)
     def fresh():
-        return {suffix: _Table(nf, ni) for suffix, (_, _, _, _, _, _, nf, ni) in plan.items()}
+        return {suffix: _Table(pl[6], pl[7]) for suffix, pl in plan.items()}
 
     tables = fresh()
     fallbacks = {s: 0 for s in specs}
@@ -807,12 +832,12 @@ def read_columns(path: str | Path, specs: dict[str, tuple[Field, ...]], prefix: 
     file_bytes = max(Path(path).stat().st_size, 1)
 
     def run(suffix, buf, offs, lens, log_t, pub_t, done_bytes=None):
-        fields, key_buf, key_off, kinds, counts, cols, nf, ni = plan[suffix]
+        fields, key_buf, key_off, kinds, counts, cols, nf, ni, last_only = plan[suffix]
         tab = tables[suffix]
         # size the table for the whole file from the share of it read so far (no repeated doubling)
         expect = int(1.05 * (tab.n + len(offs)) * file_bytes / done_bytes) if done_bytes else 0
         row = tab.reserve(len(offs), expect)
-        _extract(buf, offs, lens, key_buf, key_off, kinds, counts, cols, tab.f, tab.i, tab.ok, row)
+        _extract(buf, offs, lens, key_buf, key_off, kinds, counts, cols, tab.f, tab.i, tab.ok, row, last_only)
         tab.t[row:row + len(offs), 0] = log_t
         tab.t[row:row + len(offs), 1] = pub_t
         for j in np.flatnonzero(~tab.ok[row:row + len(offs)]):
@@ -859,7 +884,7 @@ def read_columns(path: str | Path, specs: dict[str, tuple[Field, ...]], prefix: 
                     np.array([rec.publish_time_ns]))
     out = {}
     for suffix in specs:
-        fields, _, _, kinds, counts, cols, nf, ni = plan[suffix]
+        fields, _, _, kinds, counts, cols, nf, ni, _ = plan[suffix]
         tab = tables.pop(suffix)
         ok = tab.ok[:tab.n]
         rows = slice(0, tab.n) if ok.all() else np.flatnonzero(ok)
