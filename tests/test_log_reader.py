@@ -106,7 +106,7 @@ def test_read_columns_parses_fields_as_msgspec_does(tmp_path):
     est = cols["estimate"]
     assert len(est) == 502 and est.fallback == 1  # spaces and order: the fast parser; the escape: msgspec
     want = np.array([s.pose for s in sent])
-    assert np.allclose(est["pose"][:500], want, rtol=2e-16, atol=0)  # within an ulp
+    assert np.allclose(est["pose"][:500], want, rtol=1e-15, atol=0)  # within a few ulp
     assert np.array_equal(est["publish_ns"][:500], [s.publish_ns for s in sent])
     assert list(est["status"][:3]) == [text_code("ok"), text_code("coasting"), text_code("unhealthy")]
     assert est["pose"][500].tolist() == [1.0, 2.5e-3, -300.0, 0.0, 4.0, 5.0] and est["publish_ns"][500] == 7

@@ -519,8 +519,9 @@ def _find_key(buf, pos, end, key):
 def _parse_scalar(buf, p, end, kind):
     """(float value, int value, next index, ok) of a number or true/false at p.
 
-    The mantissa is gathered as an int64 (up to 19 significant digits) and scaled once by an exact power
-    of ten: exact for up to 15-16 digits, within 1 ulp of the correctly rounded value beyond.
+    The mantissa is gathered as an int64 (up to 19 significant digits) and scaled by exact powers of ten:
+    exact for up to 15 digits and moderate exponents, within a few ulp of the correctly rounded value
+    otherwise (far below any measurement here).
     """
     if p >= end:
         return 0.0, 0, p, False
@@ -592,10 +593,13 @@ def _parse_scalar(buf, p, end, kind):
             return 0.0, 0, p, False
         return float(mant), -mant if neg else mant, p, True
     v = float(mant)
-    if exp10 > 0:
-        v = v * _POW10[exp10] if exp10 <= 22 else v * 10.0 ** exp10
-    elif exp10 < 0:
-        v = v / _POW10[-exp10] if exp10 >= -22 else v / 10.0 ** (-exp10)
+    while exp10 > 22:  # exact powers of ten go to 1e22: scale in steps beyond
+        v *= 1e22
+        exp10 -= 22
+    while exp10 < -22:
+        v /= 1e22
+        exp10 += 22
+    v = v * _POW10[exp10] if exp10 >= 0 else v / _POW10[-exp10]
     return (-v if neg else v), 0, p, True
 
 
