@@ -485,12 +485,12 @@ def text_code(text: str) -> int:
     return int.from_bytes(text.encode()[:8].ljust(8, b"\0"), "little", signed=True)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _is_ws(c):
     return c == 32 or c == 9 or c == 10 or c == 13
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _find_key(buf, pos, end, key):
     """Index just after ``"key" :`` (and spaces) in buf[pos:end], or -1."""
     k = key.shape[0]
@@ -515,7 +515,7 @@ def _find_key(buf, pos, end, key):
     return -1
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _parse_scalar(buf, p, end, kind):
     """(float value, int value, next index, ok) of a number or true/false at p.
 
@@ -603,7 +603,7 @@ def _parse_scalar(buf, p, end, kind):
     return (-v if neg else v), 0, p, True
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _parse_values(buf, p, end, kind, count, out_f, out_i, row, col):
     """Read ``count`` scalars (flat, any nesting) into out_f/out_i[row, col:]; returns the next index or -1."""
     depth = 0
@@ -648,7 +648,7 @@ def _parse_values(buf, p, end, kind, count, out_f, out_i, row, col):
     return p
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _parse_text(buf, p, end, out_i, row, col):
     if p >= end or buf[p] != 34:
         return -1
