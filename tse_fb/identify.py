@@ -41,6 +41,13 @@ How
 3. The fit: the model is *simulated* from the logged command (not one step
    ahead) and compared with the log, ``fit = 100 (1 - |y - y_sim| / |y - mean y|)``
    (normalised root-mean-square error, as in system identification toolboxes).
+4. The noise: ``noise_std`` is the residual where the command has rested for
+   QUIET_S (the measurement noise); ``residual_std`` and the AR colour
+   ``noise_ar`` describe the whole residual, what a feedback loop around this
+   signal would chase (for the estimate: its noise and its wander after motions).
+
+Frames where the drives were not enabled (a quick stop: the command then moves
+nothing) and commands that no pose satisfies are left out (``left_out``).
 
 An axis whose command does not move enough against the noise is refused with
 :class:`ExcitationError` (it names the axis, the motion measured and the
