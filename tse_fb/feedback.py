@@ -105,6 +105,9 @@ class FeedbackLaw:
         self._delay = np.asarray(gains.ref_delay_s, float)
         self._lag = np.asarray(gains.ref_lag_s, float)
         self._model = bool(self._delay.any() or self._lag.any())
+        self._delay_max = float(self._delay.max())
+        self._has_lag = (self._lag > 0).astype(float)
+        self._lag_safe = np.where(self._lag > 0, self._lag, 1.0)
         self._t = 0.0
         self._hist_t: list[float] = []
         self._hist_r: list[np.ndarray] = []
@@ -124,12 +127,22 @@ class FeedbackLaw:
         self._t += dt
         self._hist_t.append(self._t)
         self._hist_r.append(p_ref)
-        oldest = self._t - float(self._delay.max()) - 2.0 * dt
-        while len(self._hist_t) > 2 and self._hist_t[1] <= oldest:
-            del self._hist_t[0], self._hist_r[0]
-        ts, rs = np.asarray(self._hist_t), np.asarray(self._hist_r)
-        delayed = np.array([np.interp(self._t - d, ts, rs[:, i]) for i, d in enumerate(self._delay)])
-        a = np.exp(-dt / np.where(self._lag > 0, self._lag, 1.0)) * (self._lag > 0)
+        oldest = self._t - self._delay_max - 2.0 * dt
+        drop = 0
+        while drop + 2 < len(self._hist_t) and self._hist_t[drop + 1] <= oldest:
+            drop += 1
+        if drop:
+            del self._hist_t[:drop], self._hist_r[:drop]
+        ts = np.asarray(self._hist_t)
+        want = self._t - self._delay  # (6,) the time each axis looks back to
+        j = np.clip(np.searchsorted(ts, want, side="right") - 1, 0, len(ts) - 1)
+        j1 = np.minimum(j + 1, len(ts) - 1)
+        r0 = np.array([self._hist_r[k][i] for i, k in enumerate(j)])
+        r1 = np.array([self._hist_r[k][i] for i, k in enumerate(j1)])
+        span = ts[j1] - ts[j]
+        w = np.where(span > 0, np.clip((want - ts[j]) / np.where(span > 0, span, 1.0), 0.0, 1.0), 0.0)
+        delayed = r0 + w * (r1 - r0)
+        a = np.exp(-dt / self._lag_safe) * self._has_lag
         self._m = a * self._m + (1.0 - a) * delayed
         return self._m
 
