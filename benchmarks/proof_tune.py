@@ -45,7 +45,7 @@ def drives_stopped_early(run_dir: Path) -> str:
     return ""
 
 
-def experiment(*argv: str, out: Path, attempts: int = 3) -> None:
+def experiment(*argv: str, out: Path, attempts: int = 5) -> None:
     """An experiment run, repeated (up to ``attempts``) when the drives stopped during the plan: the runs
     share this machine's two cores with whatever else runs, and a starved process trips the watchdog."""
     for i in range(attempts):
