@@ -58,9 +58,13 @@ def main() -> int:
         make_log(log, args.minutes, args.rate)
     out = cache / "tune"
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    # warm the numba caches (first compile) outside the timing, as a user's second run would be
-    subprocess.run([sys.executable, "-c", "import tse_fb.recorder, tse_fb.kinematics, tse_fb.simlog"], env=env,
-                   check=True)
+    # numba compiles its kernels on first use and caches them on disk: warm the cache outside the timing
+    # with a tune of a one-minute log, as any run after the first would find it
+    small = cache / "warmup_1min.mcap"
+    if not small.exists():
+        make_log(small, 1.0, args.rate)
+    subprocess.run([sys.executable, "-m", "tse_fb", "tune", str(small), "--out", str(cache / "warmup_tune"),
+                    "--axes", args.axes], env=env, check=True, capture_output=True)
     load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "tse_fb", "tune", str(log), "--out", str(out), "--axes", args.axes],

@@ -392,18 +392,29 @@ def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed:
         if kp <= 0:
             continue
         limit = "phase margin"
+        noise_cap = JITTER_FRACTION * tol
+
+        def jitter_at(k):
+            return noise_jitter(plant, fb, k, beta * k * k) if stable(fb, k, beta * k * k) else math.inf
+
+        if jitter_at(kp) > noise_cap:  # the largest Kp the noise allows: bisection (jitter grows with Kp)
+            limit = "noise"
+            lo, hi = kp * 1e-4, kp
+            if jitter_at(lo) > noise_cap:
+                why = (f"the feedback's errors ({fb.residual_std or fb.noise_std:.3g}) move the plate by more than "
+                       f"{JITTER_FRACTION:g} of the tolerance {tol:.3g} even at Kp {lo:.3g}")
+                continue
+            while hi / lo > 1.01:
+                mid = math.sqrt(lo * hi)
+                lo, hi = (mid, hi) if jitter_at(mid) <= noise_cap else (lo, mid)
+            kp = lo
         found = False
-        while kp > 1e-3:  # back off for noise, overshoot and gain margin
+        while kp > 1e-3:  # back off for overshoot and gain margin
             ki = beta * kp * kp
             if stable(fb, kp, ki):
                 t, y = jog_response(plant, fb, kp, ki, jog, speed, duration, fast=True, ref=ref, ff=ff)
                 over, settle = _jog_metrics(t, y, jog, tol)
-                jitter = noise_jitter(plant, fb, kp, ki)
-                if jitter > JITTER_FRACTION * tol:
-                    limit = "noise"
-                    why = (f"the feedback noise {fb.noise_std:.3g} moves the plate by {jitter:.3g} (std) even at "
-                           f"Kp {kp:.3g}, more than {JITTER_FRACTION:g} of the tolerance {tol:.3g}")
-                elif over > 0.8 * max_overshoot:
+                if over > 0.8 * max_overshoot:
                     limit = "overshoot"
                     why = f"the jog overshoots {over:.1f} % > {0.8 * max_overshoot:g} % even at Kp {kp:.3g}"
                 elif _fast_margins(fb, kp, ki, w)[1] < min_gain_margin:
