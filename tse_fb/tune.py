@@ -30,7 +30,9 @@ only) the largest ``K_p`` with the stated phase margin (default 60 degrees) is
 found by bisection, then lowered while the plate jitter the feedback's errors
 would cause exceeds JITTER_FRACTION of the settling tolerance (the feedback
 model's residual, with its colour, through ``y / n``: the estimator's noise
-and its wander after motions, which a high gain would chase), while the jog
+and its wander after motions, which a high gain would chase), but not below
+the gain with which a jog still settles within ROBUST_SETTLE_S when the
+plant's gain error is doubled (the feed-forward then mis-scales it), while the jog
 overshoots more than 0.8 of the limit, or while the gain margin is below 2.
 Of these candidates the one whose predicted jog (the plan's ramped reference
 to a 6.35 mm, or 1 degree, target) settles first into the band wins; a tie
@@ -65,6 +67,7 @@ SETTLE_TOL_M = 1e-4      # the summary's "enter and stay within 0.1 mm"
 SETTLE_TOL_RAD = 1e-3    # 0.1 mm at the 0.1 m from plate centre to apex
 JITTER_FRACTION = 0.2    # plate jitter from the feedback's errors: std at most this fraction of the tolerance
 BETAS = (0.0, 0.02, 0.05, 0.08, 0.12, 0.16, 0.2, 0.25)
+ROBUST_SETTLE_S = 1.0    # with the plant's gain error doubled a jog must still settle within this (the paper's hold)
 
 
 # --- transfer functions ------------------------------------------------------------
@@ -407,7 +410,23 @@ def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed:
             while hi / lo > 1.01:
                 mid = math.sqrt(lo * hi)
                 lo, hi = (mid, hi) if jitter_at(mid) <= noise_cap else (lo, mid)
-            kp = lo
+            kp_pm, kp = kp, lo
+
+            def robust_at(k):  # the jog still settles within ROBUST_SETTLE_S with the gain error doubled
+                if not stable(fb, k, beta * k * k):
+                    return False
+                t2, y2 = jog_response(doubled_error(plant), doubled_error(fb), k, beta * k * k, jog, speed,
+                                      duration, fast=True, ref=ref, ff=ff)
+                s2 = _jog_metrics(t2, y2, jog, tol)[1]
+                return s2 is not None and s2 <= ROBUST_SETTLE_S
+
+            if not robust_at(kp) and robust_at(kp_pm):
+                # the noise would leave the loop too slow for a changed plant: take the smallest gain that copes
+                lo, hi = kp, kp_pm
+                while hi / lo > 1.01:
+                    mid = math.sqrt(lo * hi)
+                    lo, hi = (lo, mid) if robust_at(mid) else (mid, hi)
+                kp, limit = hi, "robustness"
         found = False
         while kp > 1e-3:  # back off for overshoot and gain margin
             ki = beta * kp * kp
