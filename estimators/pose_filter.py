@@ -2,25 +2,54 @@
 
 What it estimates
 -----------------
-The state is the model error ``delta = p_true - forward(q_encoder)`` (6: x, y,
-z in m; roll, pitch, yaw in rad; base frame), so the pose estimate is
-``forward(q_now) + delta``: the encoders and the nominal kinematics carry the
-fast motion, the markers correct what the model gets wrong (the paper's
-systematic jog error). The process model (a random walk whose noise grows with
-time and with slide travel) and the measurement model (the valid markers'
-coordinates through ``kinematics.markers``) are written out with their noises
-in :mod:`estimators.models`.
+The state (24) is the model error ``delta = p_true - forward(q_encoder)`` (6:
+x, y, z in m; roll, pitch, yaw in rad; base frame) at the capture time of the
+last frame, and the gain error ``G = d delta / d forward(q)[:3]`` (6 x 3: m/m
+and rad/m), how that error changes as the robot translates. The pose estimate
+at an encoder state q is ``forward(q) + delta + G (forward(q)[:3] - f_s)``,
+``f_s`` the model's pose at the state's time: the encoders and the nominal
+kinematics carry the fast motion, the markers correct what the model gets
+wrong (the paper's systematic jog error), and G predicts how that correction
+changes during a move. The process model (``delta += G df`` plus noises that
+grow with time and slide travel, G a slow random walk) and the measurement
+model (the valid markers' coordinates through ``kinematics.markers``) are
+written out with their noises in :mod:`estimators.models`.
+
+Why the gain states
+-------------------
+The model error of the TSE is mostly a configuration-dependent gain error:
+lead and L errors scale the jog, sag grows with height, the loaded plate falls
+short of lateral offsets, and the axes couple (z changes during an x jog). A
+6.35 mm jog changes delta by 0.4-0.6 mm (5-10 % of the move, plus cross terms).
+A random walk in delta alone must inflate its covariance during every move to
+follow that, so after each move it forgets, re-averages the 0.3 mm marker noise
+from scratch (0.17 mm / sqrt(n) per axis after n frames), and its estimate
+wanders by 0.05-0.1 mm for a while; a controller that drives the estimate to
+the target drags the plate out of a 0.1 mm band with it (settling of 0.6-0.9 s
+on some jogs at 100 Hz). With G in the state the first move along an axis
+teaches the filter that axis's column of G; later moves are predicted to
+15-25 um, the motion noise can be 17 times smaller (``motion_m_per_sqrt_m``
+6e-4 instead of 1e-2) and the estimate keeps its precision through a jog. A
+gain per axis (diagonal G) would miss the cross terms (2.4 % of an x move
+appears in z on the default simulated plant), so G is full; its rotation rows
+matter because the markers sit 12 mm above the apexes, so a tilt error of 1
+mrad moves the measured plate centre by 12 um. G is driven by the model's
+translation only: the TSE's working rotations are small, and six more columns
+would only add states that the paper's jogs never excite. With
+``initial_sigma_gain`` and the gain noises at 0 the filter is the earlier pure
+random walk of delta.
 
 Why an extended (not unscented) Kalman filter
 ---------------------------------------------
-The process model is linear (identity plus noise), so only the measurement is
-nonlinear, and only through the rotation of a 0.1 m plate: over the filter's
+The process model is linear (``F(df)`` plus noise, with ``df`` known from the
+encoders), so only the measurement is nonlinear, and only through the rotation of a 0.1 m plate: over the filter's
 uncertainty (below 1e-2 rad once running) the second-order term is
 ``lt * theta**2 / 2 < 5e-6 m``, a hundredth of the 0.3 mm marker noise. The
 kinematics provide the analytic marker Jacobian, so an EKF update costs one
 ``markers`` and one ``markers_jacobian`` evaluation, where a UKF would need 13
 sigma-point evaluations for no gain in accuracy, against a budget of ~300 us
-per frame at 360 Hz. The one time the linearisation is poor, at the start
+per frame at 360 Hz (the 24 states cost a few 24 x 24 products per frame,
+~10 us). The one time the linearisation is poor, at the start
 when the model error is unknown (centimetres, tens of mrad), is handled by
 acquisition (below), not by the filter's update. (An iterated update was tried
 for starts from partial frames under the wide prior: it did not help, because
@@ -36,7 +65,8 @@ from the first full frame that fits a plate: a least-squares pose fit of the
 three markers (Gauss-Newton, :func:`estimators.models.fit_pose`) gives
 ``delta = p_fit - forward(q(t_c))`` with covariance ``sigma_m**2 (J' J)^-1``,
 the exact posterior of a flat prior, so any model error (a 10 % lead error
-puts the model 93 mm off) is acquired in one frame. A fit whose residual
+puts the model 93 mm off) is acquired in one frame; G keeps its value (zero at
+the start) with its prior covariance. A fit whose residual
 fails the 3-dof gate (swapped labels, a stray marker, or a plate model that
 does not match the real marker triangle) is not used, and the status reason
 says which triangle was measured and which the model expects.
@@ -45,14 +75,24 @@ Late frames
 -----------
 The state is kept at the capture time ``t_c`` of the last frame considered.
 A new frame, captured at ``t_c' > t_c``, is predicted from ``t_c`` to ``t_c'``
-with the process noise of the time and slide path between them (read from the
+(``delta += G df`` with ``df`` the model's translation between them, and the
+process noise of the time and slide path between them, both read from the
 encoder history), compared with ``markers(forward(q(t_c')) + delta)`` where
 ``q(t_c')`` is interpolated in a ring buffer of drive states, and fused there.
-:meth:`PoseFilter.estimate` then carries the covariance forward to "now" with
-the noise of the time and travel since ``t_c'``, and adds ``delta`` to the
-forward kinematics of the newest encoder state. For a random walk this is the
-exact treatment of a delayed measurement, not an approximation. A frame
-captured before the last one considered is refused (out of order).
+:meth:`PoseFilter.estimate` then carries the state forward to "now" the same
+way, to the newest encoder state: the pose ``forward(q_newest) + delta + G u``
+(``u`` the model's translation since ``t_c'``) with covariance
+``M P M' + Q_delta`` (``M = [I, kron(I, u')]``). The process being linear in
+the state with known inputs, this is the exact treatment of a delayed
+measurement, not an approximation. A frame captured before the last one
+considered is refused (out of order).
+
+Between fused frames the reported covariance never shrinks: the model's
+covariance of the pose can, on the way back towards a pose where the error was
+measured (there G is known better than the error itself), but coasting must
+not look more certain than it did, so :meth:`PoseFilter.estimate` reports the
+upper envelope (in the Loewner order) of what it reported since the last fused
+frame.
 
 Outliers
 --------
@@ -65,8 +105,8 @@ left out is counted in ``markers_rejected``. If no subset passes, the frame is
 rejected (``frames_rejected``). A swapped pair of markers spoils every subset
 that still holds either of them, so such a frame is rejected as a whole. If
 frames keep arriving and all are rejected for ``reset_after_s`` (at least
-``reset_after_frames`` of them), the filter resets (covariance back to its
-prior) and reacquires from the next full frame that fits, rather than trust a
+``reset_after_frames`` of them), the filter resets (covariance of delta and G
+back to the prior) and reacquires from the next full frame that fits, rather than trust a
 stale estimate for ever (``counters.resets``).
 
 Health
@@ -109,7 +149,7 @@ from tse_fb.config import field, from_mapping, non_negative, positive
 from tse_fb.messages import DriveState, MarkerFrame, PoseEstimate
 
 from .history import EncoderHistory, HistoryError
-from .models import fit_pose, marker_rows, measure, process_variances
+from .models import DIM_X, ProcessNoise, fit_pose, marker_rows, measure, pose_map, transition
 
 _ROWS_ALL = tuple(marker_rows(v) for v in
                   [(a, b, c) for a in (False, True) for b in (False, True) for c in (False, True)])
@@ -138,15 +178,32 @@ class EstimatorConfig:
     drift_rad_per_sqrt_s: float = field(
         2e-4, doc="random-walk density of the rotation model error in time (rad/sqrt(s))", check=non_negative)
     motion_m_per_sqrt_m: float = field(
-        1e-2, doc="random-walk density of the position model error per slide travel (m/sqrt(m of sum|dq|))",
-        check=non_negative)
+        6e-4, doc="random-walk density of the position model error per slide travel, beyond what the gain "
+                  "error G predicts (m/sqrt(m of sum|dq|))", check=non_negative)
     motion_rad_per_sqrt_m: float = field(
-        5e-2, doc="random-walk density of the rotation model error per slide travel (rad/sqrt(m))",
+        1e-2, doc="random-walk density of the rotation model error per slide travel, beyond G (rad/sqrt(m))",
+        check=non_negative)
+    gain_drift_per_sqrt_s: float = field(
+        1e-3, doc="random walk of each position gain-error entry d delta_xyz / d f in time (1/sqrt(s))",
+        check=non_negative)
+    gain_drift_rad_per_m_per_sqrt_s: float = field(
+        5e-3, doc="random walk of each rotation gain-error entry d delta_rpy / d f in time (rad/m/sqrt(s))",
+        check=non_negative)
+    gain_motion_per_sqrt_m: float = field(
+        0.03, doc="random walk of each position gain-error entry per slide travel (1/sqrt(m))", check=non_negative)
+    gain_motion_rad_per_m_per_sqrt_m: float = field(
+        0.15, doc="random walk of each rotation gain-error entry per slide travel (rad/m/sqrt(m))",
         check=non_negative)
     initial_sigma_m: float = field(
         1e-2, doc="prior standard deviation of the position model error before any frame (m)", check=positive)
     initial_sigma_rad: float = field(
         5e-2, doc="prior standard deviation of the rotation model error before any frame (rad)", check=positive)
+    initial_sigma_gain: float = field(
+        0.1, doc="prior standard deviation of each position gain-error entry d delta_xyz / d f (m/m); "
+                 "0 with zero gain noises: no gain states (a pure random walk of delta)", check=non_negative)
+    initial_sigma_gain_rad_per_m: float = field(
+        0.5, doc="prior standard deviation of each rotation gain-error entry d delta_rpy / d f (rad/m)",
+        check=non_negative)
     gate_probability: float = field(
         0.999, doc="chi-square probability of the NIS gate; a frame (or subset) above it is rejected",
         check=_probability)
@@ -268,21 +325,23 @@ class PoseFilter:
         self.last_refusal = ""
         self._lock = threading.Lock()
         self._history = EncoderHistory(cfg.history_length, int(round(cfg.max_extrapolation_s * 1e9)))
-        self._P0 = np.diag([cfg.initial_sigma_m ** 2] * 3 + [cfg.initial_sigma_rad ** 2] * 3)
-        self._ekf = ExtendedKalmanFilter(dim_x=6, dim_z=9)
-        self._ekf.x = np.zeros(6)  # 1-D state, so K @ y stays 1-D
+        self._P0 = np.diag([cfg.initial_sigma_m ** 2] * 3 + [cfg.initial_sigma_rad ** 2] * 3
+                           + [cfg.initial_sigma_gain ** 2] * 9 + [cfg.initial_sigma_gain_rad_per_m ** 2] * 9)
+        self._ekf = ExtendedKalmanFilter(dim_x=DIM_X, dim_z=9)
+        self._ekf.x = np.zeros(DIM_X)  # 1-D state, so K @ y stays 1-D
         self._ekf.P = self._P0.copy()
-        self._ekf.Q = np.zeros((6, 6))
+        self._ekf.Q = np.zeros((DIM_X, DIM_X))
+        self._ekf.F = np.eye(DIM_X)
         self._var_marker = cfg.marker_sigma_m ** 2
         self._R = {m: np.eye(m) * self._var_marker for m in (3, 6, 9)}
         self._ALL = np.arange(9)
         # _LOO[k][j]: rows of a k-marker innovation without its j-th marker.
         self._LOO = {k: [np.array([r for r in range(3 * k) if r // 3 != j]) for j in range(k)] for k in (2, 3)}
         self._gate = {m: float(chi2.ppf(cfg.gate_probability, m)) for m in (3, 6, 9)}
-        self._noise = (cfg.drift_m_per_sqrt_s, cfg.drift_rad_per_sqrt_s,
-                       cfg.motion_m_per_sqrt_m, cfg.motion_rad_per_sqrt_m)
+        self._noise = ProcessNoise.from_config(cfg)
         self._t_fix_ns: int | None = None  # time the state refers to
         self._path_fix = 0.0  # cumulative slide path at that time (m)
+        self._f_fix: np.ndarray | None = None  # forward(q) at that time (m, rad); None before the first frame
         self._t_frame_ns: int | None = None  # capture time of the last frame considered (fused or rejected)
         self._last_fused_ns: int | None = None  # capture time of the last fused frame
         self._last_nis = 0.0
@@ -291,11 +350,15 @@ class PoseFilter:
         self._acquiring = True  # no frame fused yet (or reset): initialise from a full frame's pose fit
         self._acquire_problem = ""  # why the last acquisition fit failed
         self._mean_nis = 1.0  # moving average of NIS/dof (1 for a consistent filter)
+        self._envelope: np.ndarray | None = None  # largest pose covariance reported since the last fused frame
+        self._envelope_key = -1  # frames_fused when it was started
         self._p_guess: np.ndarray | None = None  # last forward solution, Newton's start
         self._model_key = -1  # history.count the cached forward pose belongs to
         self._model_pose: np.ndarray | None = None
         self._model_error = ""
         self._status = ("unhealthy", "no estimate computed yet")  # of the last estimate() call
+        self._inputs = 0  # inputs taken (drive states and frames): an estimate is cached per (now, inputs)
+        self._last_estimate: tuple[int, int, Estimate] | None = None
 
     # ------------------------------------------------------------------ inputs
     def _refuse(self, category: str, detail: str) -> None:
@@ -325,6 +388,7 @@ class PoseFilter:
                 return False
             self._history.append(q, stamp)
             self.counters.drive_states += 1
+            self._inputs += 1
             if self._t_fix_ns is None:
                 self._t_fix_ns = stamp
                 self._path_fix = 0.0
@@ -344,6 +408,7 @@ class PoseFilter:
         """
         with self._lock:
             self.counters.frames_received += 1
+            self._inputs += 1
             try:
                 return self._on_markers(markers_base_m, valid, stamp_ns)
             except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
@@ -398,14 +463,14 @@ class PoseFilter:
             return self._refused("forward kinematics", f"non-finite pose {p_model.tolist()}")
         self._p_guess = p_model
 
-        # Predict the random walk from the state's time to the capture time.
+        # Predict from the state's time to the capture time: delta moves by G times the model's translation.
         ekf = self._ekf
-        vt, vr = process_variances((stamp - self._t_fix_ns) * 1e-9, path_c - self._path_fix, *self._noise)
-        ekf.Q.flat[0:21:7] = vt  # Q is diagonal: (0,0), (1,1), (2,2) ...
-        ekf.Q.flat[21:36:7] = vr  # ... (3,3), (4,4), (5,5)
+        self._set_q((stamp - self._t_fix_ns) * 1e-9, path_c - self._path_fix, ekf.Q)
+        transition(np.zeros(3) if self._f_fix is None else p_model[:3] - self._f_fix[:3], ekf.F)
         ekf.predict()
         self._t_fix_ns = stamp
         self._path_fix = path_c
+        self._f_fix = p_model
         self._t_frame_ns = stamp
 
         if self._acquiring and rows.size == 9:
@@ -415,7 +480,7 @@ class PoseFilter:
 
         # First update with every valid marker; its innovation nu and covariance S give the gate.
         x0, P0 = ekf.x, ekf.P  # filterpy rebinds x and P to new arrays, so the prior survives
-        h, H = measure(x0, p_model, self.geom, rows)
+        h, H = measure(x0[:6], p_model, self.geom, rows)
         ekf.update(z, HJacobian=lambda _x: H, Hx=lambda _x: h, R=self._R[rows.size])
         nu, S = ekf.y, ekf.S
         nis = nis_full = float(nu @ ekf.SI @ nu)
@@ -460,7 +525,7 @@ class PoseFilter:
         flat prior, so the frame is not also fused as an update. None if the
         three markers do not fit a plate (residual above the 3-dof gate).
         """
-        p_fit, info_inv, ss = fit_pose(z, p_model + self._ekf.x, self.geom)
+        p_fit, info_inv, ss = fit_pose(z, p_model + self._ekf.x[:6], self.geom)
         nis = ss / self._var_marker
         if not (np.isfinite(p_fit).all() and nis <= self._gate[3]):
             # Say what does not fit: the measured triangle against the model's (lt, marker offsets).
@@ -474,13 +539,56 @@ class PoseFilter:
                 f"(check lt, marker_offsets_plate, marker_sigma_m, marker labels)")
             return None
         self._acquire_problem = ""
-        self._ekf.x = p_fit - p_model
-        self._ekf.P = 0.5 * (info_inv + info_inv.T) * self._var_marker
+        # delta from the fit; G keeps its value (zero at the start) and its prior, uncorrelated with delta.
+        x = self._ekf.x.copy()
+        x[:6] = p_fit - p_model
+        P = self._P0.copy()
+        P[:6, :6] = 0.5 * (info_inv + info_inv.T) * self._var_marker
+        self._ekf.x, self._ekf.P = x, P
         self._acquiring = False
         self._accept(stamp, nis, 3)
         self.counters.initialisations += 1
         return FuseResult(True, (True,) * 3, (False,) * 3, nis, 3,
                           f"state initialised from this frame's pose fit (residual NIS {nis:.1f}, 3 dof)")
+
+    def _set_q(self, dt_s: float, path_m: float, Q: np.ndarray) -> None:
+        """Write the (diagonal) process noise of ``dt_s`` seconds and ``path_m`` of slide path into Q."""
+        vt, vr, vgt, vgr = self._noise.variances(dt_s, path_m)
+        d = Q.reshape(-1)[::DIM_X + 1]  # a view of the diagonal
+        d[0:3] = vt
+        d[3:6] = vr
+        d[6:15] = vgt
+        d[15:24] = vgr
+
+    def _offset(self, p_model: np.ndarray, dt_s: float, path_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """Model error (6,) at an encoder state whose forward pose is ``p_model``, ``dt_s`` and ``path_m``
+        after the state's time, and its covariance (6, 6): ``delta + G u`` with u the model's translation
+        since the state's time, ``M P M' + Q_delta``."""
+        x = self._ekf.x
+        u = np.zeros(3) if self._f_fix is None else p_model[:3] - self._f_fix[:3]
+        M = pose_map(u)
+        cov = M @ self._ekf.P @ M.T
+        vt, vr, _, _ = self._noise.variances(dt_s, path_m)
+        cov[0, 0] += vt; cov[1, 1] += vt; cov[2, 2] += vt  # noqa: E702
+        cov[3, 3] += vr; cov[4, 4] += vr; cov[5, 5] += vr  # noqa: E702
+        return M @ x, cov
+
+    def _hold_envelope(self, cov: np.ndarray) -> np.ndarray:
+        """The covariance to report: never less (in any direction) than one reported since the last fused frame.
+
+        The model's covariance of the pose can shrink without a measurement, on the way back towards a pose
+        where the error was measured (there G is better known than the error itself). Coasting must never look
+        more certain than it did, so between fused frames the reported covariance is the upper envelope
+        ``E + max(cov - E, 0)`` (eigenvalues clipped), which is >= both in the Loewner order.
+        """
+        if self._envelope_key != self.counters.frames_fused or self._envelope is None:
+            self._envelope_key = self.counters.frames_fused
+        elif not np.array_equal(cov, self._envelope):  # (estimate and to_message at the same instant: equal)
+            w, V = np.linalg.eigh(cov - self._envelope)
+            if w[0] < 0.0:
+                cov = self._envelope + (V * np.maximum(w, 0.0)) @ V.T
+        self._envelope = cov
+        return cov
 
     def _watch_nis(self, nis: float, dof: int) -> None:
         # Exponential moving average of NIS/dof over every gated frame, each capped so one outlier counts little.
@@ -531,9 +639,12 @@ class PoseFilter:
     def estimate(self, now_ns: int) -> Estimate:
         """Pose, covariance and status at host time ``now_ns``.
 
-        The pose is ``forward(q_newest) + delta``; its covariance is the
-        state's, carried from the last frame's capture time to ``now_ns``
-        with the noise of the elapsed time and the slide travel since.
+        The pose is ``forward(q_newest) + delta + G u`` (u: the model's
+        translation since the last frame's capture time); its covariance is
+        the state's carried to ``now_ns`` (``M P M'`` plus the noise of the
+        elapsed time and slide travel), held at its envelope since the last
+        fused frame. A second call at the same ``now_ns`` with no input in
+        between returns the same (read-only) arrays.
         """
         with self._lock:
             try:
@@ -542,7 +653,16 @@ class PoseFilter:
                 self._status = ("unhealthy", f"estimate asked for at a bad time now_ns = {now_ns!r}")
                 return Estimate(np.full(6, np.nan), np.full((6, 6), np.nan), *self._status, 0,
                                 self._last_fused_ns or 0)
-            return self._estimate(now)
+            last = self._last_estimate
+            if last is not None and last[0] == now and last[1] == self._inputs:
+                est = last[2]  # e.g. to_message right after estimate at the same instant
+                self._status = (est.status, est.reason)
+                return est
+            est = self._estimate(now)
+            est.pose.setflags(write=False)
+            est.cov_pose.setflags(write=False)
+            self._last_estimate = (now, self._inputs, est)
+            return est
 
     def _estimate(self, now: int) -> Estimate:
         cfg = self.config
@@ -555,12 +675,9 @@ class PoseFilter:
         if p_model is None:
             self._status = ("unhealthy", self._model_error)
             return Estimate(np.full(6, np.nan), np.full((6, 6), np.nan), *self._status, t_new, src)
-        vt, vr = process_variances((max(now, t_new) - self._t_fix_ns) * 1e-9, path_new - self._path_fix,
-                                   *self._noise)
-        cov = self._ekf.P.copy()
-        cov[0, 0] += vt; cov[1, 1] += vt; cov[2, 2] += vt
-        cov[3, 3] += vr; cov[4, 4] += vr; cov[5, 5] += vr
-        pose = p_model + self._ekf.x
+        offset, cov = self._offset(p_model, (max(now, t_new) - self._t_fix_ns) * 1e-9, path_new - self._path_fix)
+        cov = self._hold_envelope(cov)
+        pose = p_model + offset
         sigma_pos = math.sqrt(max(cov[0, 0], cov[1, 1], cov[2, 2]))
         status, reason = "ok", ""
         if self._model_error:
@@ -607,9 +724,29 @@ class PoseFilter:
     # ------------------------------------------------------------------ introspection
     @property
     def delta(self) -> np.ndarray:
-        """The model-error state (6,) m, rad (a copy)."""
+        """The model error (6,) m, rad at the newest encoder state: the state's delta carried along by G.
+
+        ``estimate(now).pose - delta`` is ``forward(q_newest)``. NaN when that forward kinematics failed.
+        """
         with self._lock:
-            return self._ekf.x.copy()
+            if self._history.count == 0:
+                return self._ekf.x[:6].copy()
+            p_model = self._model_now()
+            if p_model is None:
+                return np.full(6, np.nan)
+            return self._offset(p_model, 0.0, 0.0)[0]
+
+    @property
+    def gain(self) -> np.ndarray:
+        """The gain-error state G (6, 3): d delta / d forward(q)[:3] (m/m rows x y z, rad/m rows r p y)."""
+        with self._lock:
+            return self._ekf.x[6:].reshape(6, 3).copy()
+
+    @property
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(x (24,), P (24, 24)) copies: delta at the last frame's capture time, then G row-major."""
+        with self._lock:
+            return self._ekf.x.copy(), self._ekf.P.copy()
 
     @property
     def frames_fused(self) -> int:

@@ -8,8 +8,9 @@ Two kinds of scenario, both on the host clock in ns:
   misses the true pose by millimetres, in a configuration-dependent way. The
   markers are the true geometry's markers at the true pose, plus noise.
 * :func:`random_walk_scenario`: the filter's own model, exactly: the true pose
-  is ``forward(q) + delta`` with ``delta`` a random walk with the filter's
-  process noise and prior. Used to check consistency (NEES, NIS).
+  is ``forward(q) + delta`` with ``delta`` moving by the gain error ``G`` times
+  the model's translation, both random walks with the filter's process noise
+  and prior (:mod:`estimators.models`). Used to check consistency (NEES, NIS).
 
 :func:`replay` feeds a scenario to a :class:`~estimators.pose_filter.PoseFilter`
 in arrival order (a frame arrives ``latency_s`` after its capture) and records
@@ -24,7 +25,7 @@ import numpy as np
 from tse_fb import kinematics
 from tse_fb.geometry import CENTRE_POSE
 
-from .models import process_variances
+from .models import ProcessNoise
 
 
 def jog_trajectory(t_s: np.ndarray, jogs: np.ndarray, centre=CENTRE_POSE, step_s: float = 0.6,
@@ -118,26 +119,35 @@ def geometry_error_scenario(nominal, true_geom, encoder_errors: EncoderErrors, t
 def random_walk_scenario(geom, config, trajectory, duration_s: float, rng: np.random.Generator,
                          enc_rate_hz: float = 500.0, mocap_every: int = 5, latency_samples: int = 10,
                          t0_ns: int = 10**18) -> Scenario:
-    """The filter's own model: true pose = forward(q) + delta, delta a random walk with ``config``'s noises.
+    """The filter's own model: true pose = forward(q) + delta, with delta and G following its process model.
 
     The commanded trajectory gives q through the nominal inverse kinematics (so
-    forward(q) is that trajectory exactly); delta starts from the prior
-    N(0, P0) and takes a step with covariance Q(dt, |dq|) per encoder sample.
-    Frames are captured on every ``mocap_every``-th encoder sample and arrive
-    ``latency_samples`` samples later.
+    forward(q) is that trajectory exactly); delta and the gain error G start
+    from the prior N(0, P0); per encoder sample delta moves by ``G df`` (df the
+    trajectory's translation) plus noise of covariance Q(dt, |dq|), and G by its
+    own noise. Frames are captured on every ``mocap_every``-th encoder sample
+    and arrive ``latency_samples`` samples later.
     """
     enc_ns = _grid(duration_s, enc_rate_hz, t0_ns)
     p_model = trajectory((enc_ns - t0_ns) * 1e-9)
     q = kinematics.inverse(p_model, geom)
     dpath = np.r_[0.0, np.linalg.norm(np.diff(q, axis=0), axis=1)]
     dt = np.r_[0.0, np.diff(enc_ns) * 1e-9]
-    noise = (config.drift_m_per_sqrt_s, config.drift_rad_per_sqrt_s,
-             config.motion_m_per_sqrt_m, config.motion_rad_per_sqrt_m)
-    var = np.array([process_variances(a, b, *noise) for a, b in zip(dt, dpath)])  # (N, 2)
-    sig = np.sqrt(np.repeat(var, 3, axis=1))  # (N, 6)
+    df = np.r_[np.zeros((1, 3)), np.diff(p_model[:, :3], axis=0)]
+    noise = ProcessNoise.from_config(config)
+    var = np.array([noise.variances(a, b) for a, b in zip(dt, dpath)])  # (N, 4)
+    sig = np.sqrt(np.repeat(var, [3, 3, 9, 9], axis=1))  # (N, 24)
     steps = rng.normal(size=sig.shape) * sig
-    steps[0] = rng.normal(size=6) * np.repeat([config.initial_sigma_m, config.initial_sigma_rad], 3)
-    pose_true = p_model + np.cumsum(steps, axis=0)
+    prior = np.repeat([config.initial_sigma_m, config.initial_sigma_rad, config.initial_sigma_gain,
+                       config.initial_sigma_gain_rad_per_m], [3, 3, 9, 9])
+    x = rng.normal(size=24) * prior
+    delta = np.empty((enc_ns.size, 6))
+    for k in range(enc_ns.size):
+        if k:
+            x[:6] += x[6:].reshape(6, 3) @ df[k]  # G of the previous sample times this sample's translation
+            x += steps[k]
+        delta[k] = x[:6]
+    pose_true = p_model + delta
     idx = np.arange(0, enc_ns.size - latency_samples, mocap_every)
     markers = np.asarray(kinematics.markers(pose_true[idx], geom))
     markers = markers + rng.normal(0.0, config.marker_sigma_m, markers.shape)

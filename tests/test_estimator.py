@@ -17,7 +17,7 @@ from scipy.stats import chi2
 
 from estimators import sim
 from estimators.history import EncoderHistory, HistoryError
-from estimators.models import process_noise
+from estimators.models import ProcessNoise, pose_map, process_noise, transition
 from estimators.pose_filter import EstimatorConfig, PoseFilter
 from tse_fb import kinematics
 from tse_fb.config import ConfigError
@@ -81,9 +81,14 @@ def test_realistic_nis_in_bounds_and_nees_not_overconfident(run1):
 
 
 def test_consistency_monte_carlo_on_the_filters_own_model():
-    """NEES and NIS averaged over 20 runs, at every frame, inside the two-sided 95 % chi-square interval."""
+    """NEES and NIS averaged over 40 runs, at every frame, inside the two-sided 95 % chi-square interval.
+
+    40 runs, not 20: with the gain states the filter remembers for seconds, so a run's errors are correlated
+    over much of the 3.3 s scenario and 20 runs give too few independent stretches for a per-frame fraction
+    (one set of 20 fails at 0.875, seven others pass); the interval per frame is the narrower for it.
+    """
     cfg = EstimatorConfig()
-    runs = 20
+    runs = 40
     nees, nis = [], []
     traj = lambda t: sim.jog_trajectory(t, JOGS, step_s=0.5, ramp_s=0.25, start_s=0.3)  # noqa: E731
     for r in range(runs):
@@ -164,7 +169,12 @@ def test_single_marker_keeps_translation_and_lets_rotation_grow():
     assert all(r.dof == 3 for r, o in zip(rep.results, only1) if o)
     sig = np.sqrt(np.diagonal(rep.cov, axis1=1, axis2=2))
     i0 = np.searchsorted(ts, 1.5)
-    assert sig[-1, 3:5].min() > 2 * sig[i0, 3:5].max()  # tilt no longer pinned by three markers
+    # Tilt no longer pinned by three markers: it grows as the plate moves away from where three markers saw it
+    # (the gain error's tilt columns of y and z were never learned), and back at the centre it is still
+    # more than twice what three markers give there.
+    assert sig[i0:, 3:5].max(axis=0).min() > 2 * sig[i0, 3:5].max()
+    sig3 = np.sqrt(np.diagonal(sim.replay(PoseFilter(GEOM), realistic(6)).cov, axis1=1, axis2=2))
+    assert sig[-1, 3:5].min() > 2 * sig3[-1, 3:5].max()
     # The estimate stays within its (grown) uncertainty, and the marker's own position stays right.
     z = np.abs(rep.error) / sig
     assert np.mean(z[i0:] < 3) > 0.97
@@ -418,12 +428,24 @@ def test_config_checked_on_load():
 
 
 def test_process_noise_adds_along_the_path():
-    cfg = EstimatorConfig()
-    args = (cfg.drift_m_per_sqrt_s, cfg.drift_rad_per_sqrt_s, cfg.motion_m_per_sqrt_m, cfg.motion_rad_per_sqrt_m)
-    q1 = process_noise(0.5, 1e-3, *args)
-    q2 = process_noise(0.25, 0.4e-3, *args) + process_noise(0.25, 0.6e-3, *args)
-    assert np.allclose(q1, q2) and np.allclose(q1, np.diag(np.diag(q1)))
-    assert np.all(process_noise(-1.0, -1.0, *args) == 0)
+    noise = ProcessNoise.from_config(EstimatorConfig())
+    q1 = process_noise(0.5, 1e-3, noise)
+    q2 = process_noise(0.25, 0.4e-3, noise) + process_noise(0.25, 0.6e-3, noise)
+    assert q1.shape == (24, 24) and np.allclose(q1, q2) and np.allclose(q1, np.diag(np.diag(q1)))
+    assert np.all(np.diag(q1) > 0)
+    assert np.all(process_noise(-1.0, -1.0, noise) == 0)
+
+
+def test_transition_moves_delta_by_gain_times_translation():
+    """x(t2) = F(df) x(t1): delta += G df, G unchanged; two steps compose to one over the sum."""
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=24)
+    df1, df2 = rng.normal(size=3) * 1e-3, rng.normal(size=3) * 1e-3
+    y = transition(df1) @ x
+    G = x[6:].reshape(6, 3)
+    assert np.allclose(y[:6], x[:6] + G @ df1) and np.all(y[6:] == x[6:])
+    assert np.allclose(transition(df2) @ transition(df1), transition(df1 + df2))
+    assert np.allclose(pose_map(df1) @ x, y[:6])
 
 
 def test_encoder_history_interpolates_extrapolates_and_wraps():
