@@ -105,6 +105,51 @@ def test_consistency_monte_carlo_on_the_filters_own_model():
     assert abs(nees.mean() - 6) < 0.6 and abs(nis.mean() - 9) < 0.6, (nees.mean(), nis.mean())
 
 
+# ---------------------------------------------------------------- the gain-error states
+RANDOM_WALK = EstimatorConfig(  # the filter without gain states, with the motion noise it then needed
+    motion_m_per_sqrt_m=1e-2, motion_rad_per_sqrt_m=5e-2, initial_sigma_gain=0.0, initial_sigma_gain_rad_per_m=0.0,
+    gain_drift_per_sqrt_s=0.0, gain_drift_rad_per_m_per_sqrt_s=0.0, gain_motion_per_sqrt_m=0.0,
+    gain_motion_rad_per_m_per_sqrt_m=0.0)
+
+
+def true_gain_error(pose):
+    """d (p_true - forward(q_enc)) / d forward(q_enc)[:3] (6, 3) of the realistic robot, by central differences."""
+    def delta_and_model(p):
+        f = kinematics.forward(ENC.read(kinematics.inverse(p, TRUE_GEOM)), GEOM)
+        return p - f, f
+    D, Fm = np.zeros((6, 3)), np.zeros((6, 3))
+    for j in range(3):
+        h = np.zeros(6)
+        h[j] = 1e-4
+        (d1, f1), (d0, f0) = delta_and_model(pose + h), delta_and_model(pose - h)
+        D[:, j], Fm[:, j] = (d1 - d0) / 2e-4, (f1 - f0) / 2e-4
+    return D @ np.linalg.inv(Fm[:3])
+
+
+def test_gain_error_learned_from_one_jog_per_axis(run1):
+    """After +-x, +-y, +-z the 18 entries of G match the robot's true gain error, within 3 sigma."""
+    _, f, _ = run1
+    G_true = true_gain_error(np.array(CENTRE_POSE))
+    assert np.abs(G_true[2]).max() > 0.01  # z moves by 1-2 % of a y or z jog more than the model says
+    x, P = f.state
+    sig = np.sqrt(np.diag(P)[6:]).reshape(6, 3)
+    assert np.all(np.abs(f.gain - G_true) < 3 * sig), (f.gain - G_true) / sig
+    assert sig[:3].max() < 0.01 and sig[3:].max() < 0.1  # from priors of 0.1 m/m and 0.5 rad/m
+
+
+def test_gain_states_track_a_repeated_jog_better_than_a_random_walk(run1):
+    """The return jogs (-x, -y, -z) follow a move along an axis already seen: G predicts them."""
+    sc, _, rep = run1
+    rep_rw = sim.replay(PoseFilter(GEOM, RANDOM_WALK), sc)
+    t = since_start(rep)
+    ret = np.zeros(t.size, bool)
+    for k in (1, 3, 5):  # jog k and its hold
+        ret |= (t >= 0.5 + k * 0.6) & (t < 0.5 + (k + 1) * 0.6)
+    rms = math.sqrt((np.linalg.norm(rep.error[ret, :3], axis=1) ** 2).mean())
+    rms_rw = math.sqrt((np.linalg.norm(rep_rw.error[ret, :3], axis=1) ** 2).mean())
+    assert rms < 60e-6 and rms < 0.6 * rms_rw, (rms, rms_rw)
+
+
 # ---------------------------------------------------------------- late frames
 def test_late_frames_fused_at_capture_time_beat_ignoring_the_delay(run1):
     sc, _, rep = run1
