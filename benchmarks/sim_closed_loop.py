@@ -53,7 +53,8 @@ CAB = dict(qdot_m_s=(0.0,) * 6, cia402_state=("operation enabled",) * 6, fault_c
 
 def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None = None, gains: Gains | None = None,
         noise_m: float = 0.3e-3, latency_s: float = 0.005, sync_s: float = 0.01, state_delay_s: float = 0.0005,
-        command_delay_s: float = 0.0003, lead_s: float = 0.5, trace: bool = False) -> dict:
+        command_delay_s: float = 0.0003, lead_s: float = 0.5, trace: bool = False,
+        plant: PlantConfig | None = None) -> dict:
     """One closed-loop run; returns the summary (and, with ``trace``, time series under ``"trace"``)."""
     geom = Geometry.reference()
     rng = np.random.default_rng(seed)
@@ -61,7 +62,7 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
         read_toml(REPO / "configs" / "sim.toml")["control"]["estimator"], "control.estimator")
     ctl = Controller(geom, ControlConfig(estimator=est_cfg), gains or Gains(), plan)
     q0 = kinematics.inverse(np.asarray(CENTRE_POSE), geom)
-    plant = Plant(geom, PlantConfig.from_toml(DEFAULT_PLANT_FILE), q0)
+    plant = Plant(geom, plant if plant is not None else PlantConfig.from_toml(DEFAULT_PLANT_FILE), q0)
     gen = SetpointGenerator(q0, sync_s, geom.actuators.max_speed_m_s, 1.0)
     cpm = np.asarray(geom.actuators.counts_per_m, float)
     T = int(round(sync_s * 1e9))

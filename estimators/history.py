@@ -5,7 +5,10 @@ the slide positions q of that past instant. :class:`EncoderHistory` keeps the
 last ``capacity`` drive states with their host-clock stamps, interpolates q
 linearly between the two samples that bracket a query time, and also keeps the
 cumulative slide path ``sum |dq|`` (m), which drives the motion part of the
-process noise (see :mod:`estimators.models`).
+process noise (see :mod:`estimators.models`). Given each ballscrew nut's
+backlash, it keeps the load side of the nut instead of the encoder reading
+(a play operator: after a reversal the encoder moves through the dead band
+before the slide follows), so that the model pose is that of the slides.
 
 Storage is a doubled array: sample k is written at ``k % N`` and ``k % N + N``,
 so the newest ``n`` samples are always one contiguous, time-sorted slice and a
@@ -23,7 +26,7 @@ class HistoryError(ValueError):
 
 
 class EncoderHistory:
-    """The last ``capacity`` encoder states (q in m, stamps in ns, host clock).
+    """The last ``capacity`` encoder states (q in m, stamps in ns, host clock), load side of the backlash.
 
     Parameters
     ----------
@@ -32,13 +35,18 @@ class EncoderHistory:
     max_extrapolation_ns : int
         How far past the newest sample :meth:`at` extrapolates (linearly from
         the last two samples) before it refuses.
+    backlash_m : (6,) array_like, optional
+        Dead band of each slide's nut (m, encoder scale); None or zeros: q kept as read.
     """
 
-    def __init__(self, capacity: int, max_extrapolation_ns: int):
+    def __init__(self, capacity: int, max_extrapolation_ns: int, backlash_m=None):
         if capacity < 2:
             raise ValueError(f"history capacity must be >= 2, got {capacity}")
         self.capacity = int(capacity)
         self.max_extrapolation_ns = int(max_extrapolation_ns)
+        self._half_band = 0.5 * np.asarray(backlash_m if backlash_m is not None else np.zeros(6), dtype=float)
+        self._play = bool(np.any(self._half_band > 0))
+        self._nut: np.ndarray | None = None  # load side of each dead band (encoder scale), None before any sample
         self._stamps = np.zeros(2 * self.capacity, np.int64)
         self._q = np.zeros((2 * self.capacity, 6))
         self._path = np.zeros(2 * self.capacity)
@@ -66,7 +74,15 @@ class EncoderHistory:
         return self._q[i], int(self._stamps[i]), float(self._path[i])
 
     def append(self, q_m: np.ndarray, stamp_ns: int) -> None:
-        """Add a sample; the caller has checked that q is finite and the stamp is newer."""
+        """Add a sample; the caller has checked that q is finite and the stamp is newer.
+
+        With a backlash, what is kept is the load side of each nut's dead band (the play operator:
+        the nut follows the encoder only when pushed at one end of the band; it starts in the middle).
+        """
+        if self._play:
+            self._nut = q_m.copy() if self._nut is None else np.clip(self._nut, q_m - self._half_band,
+                                                                     q_m + self._half_band)
+            q_m = self._nut
         if self.count:
             i = self._end - 1
             dq = q_m - self._q[i]

@@ -220,6 +220,11 @@ class EstimatorConfig:
         check=positive)
     drive_timeout_s: float = field(
         0.5, doc="status 'unhealthy' when the newest encoder state is older than this (s)", check=positive)
+    backlash_m: tuple[float, float, float, float, float, float] = field(
+        (0.0,) * 6, doc="dead band of each slide's ballscrew nut (m, q order; measure it by a reversal test): the "
+                        "model pose is computed from the load side (a play operator on the encoders); zeros: encoders "
+                        "as read. Overstating it does more harm than leaving it at 0",
+        check=lambda v: None if len(v) == 6 and all(0 <= x < 1e-3 for x in v) else "must be 6 values in [0, 1 mm)")
     history_length: int = field(
         4096, doc="encoder states kept to look up a frame's capture time (samples)", check=_at_least_2)
     max_extrapolation_s: float = field(
@@ -324,7 +329,8 @@ class PoseFilter:
         self.counters = Counters()
         self.last_refusal = ""
         self._lock = threading.Lock()
-        self._history = EncoderHistory(cfg.history_length, int(round(cfg.max_extrapolation_s * 1e9)))
+        self._history = EncoderHistory(cfg.history_length, int(round(cfg.max_extrapolation_s * 1e9)),
+                                      cfg.backlash_m)
         self._P0 = np.diag([cfg.initial_sigma_m ** 2] * 3 + [cfg.initial_sigma_rad ** 2] * 3
                            + [cfg.initial_sigma_gain ** 2] * 9 + [cfg.initial_sigma_gain_rad_per_m ** 2] * 9)
         self._ekf = ExtendedKalmanFilter(dim_x=DIM_X, dim_z=9)

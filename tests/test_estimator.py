@@ -511,6 +511,17 @@ def test_encoder_history_interpolates_extrapolates_and_wraps():
         h.at(10**9 + 19 * 10**6 + 6_000_000)
 
 
+def test_encoder_history_keeps_the_load_side_of_the_backlash():
+    """Play operator: after a reversal the encoder crosses the dead band before the slide follows."""
+    h = EncoderHistory(capacity=16, max_extrapolation_ns=0, backlash_m=[4e-6] * 6)
+    qs = [0.0, 10e-6, 8e-6, 5e-6, 2e-6, 6e-6]  # out 10 um, back 8 um, out again
+    for k, x in enumerate(qs):
+        h.append(np.full(6, x), 10**9 + k * 10**6)
+    load = [h.at(10**9 + k * 10**6)[0][0] for k in range(len(qs))]
+    assert np.allclose(load, [0.0, 8e-6, 8e-6, 7e-6, 4e-6, 4e-6])  # starts mid-band; lags 2 um each way
+    assert math.isclose(h.newest()[2], (8e-6 + 4e-6) * math.sqrt(6))  # the path is the slides' own
+
+
 @pytest.mark.parametrize("name", ["sim.toml", "lab.toml"])
 def test_system_configs_carry_the_estimator_table(name):
     from pathlib import Path
@@ -518,4 +529,9 @@ def test_system_configs_carry_the_estimator_table(name):
     from tse_fb.config import read_toml
 
     table = read_toml(Path(__file__).resolve().parents[1] / "configs" / name)["control"]["estimator"]
-    assert EstimatorConfig.from_mapping(table, "control.estimator") == EstimatorConfig()
+    expected = EstimatorConfig()
+    if name == "sim.toml":  # the simulation knows its robot's nut dead band, as a lab would after a reversal test
+        from bridges.plant import DEFAULT_PLANT_FILE, PlantConfig
+        expected = dataclasses.replace(expected, backlash_m=PlantConfig.from_toml(DEFAULT_PLANT_FILE).backlash_m)
+        assert any(expected.backlash_m)
+    assert EstimatorConfig.from_mapping(table, "control.estimator") == expected
