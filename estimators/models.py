@@ -4,7 +4,7 @@ State
 -----
 ``x = (delta, G)`` (24,):
 
-* ``delta`` (6,): the model error ``p_true - forward(q_encoder)`` of the plate
+* ``delta`` (6,): the model error ``p_true - forward(q)`` of the plate
   pose (x, y, z in m, roll, pitch, yaw in rad, base frame) at the state's time,
   i.e. everything the nominal kinematics (paper eq 4-17, solved forward) gets
   wrong: geometry errors (L, l0, lt, d), lead and zero errors of the
@@ -20,6 +20,9 @@ State
   (z changes during x moves). Over the paper's workspace of +-12.7 mm about the
   centre pose the default simulated plant's model error is this affine
   function of ``f`` to 15-25 um (it varies by 1.2-2.5 mm).
+
+``q`` is the encoders' slide positions, or with a configured nut backlash the
+load side of each nut's dead band (:class:`estimators.history.EncoderHistory`).
 
 The pose estimate at an encoder state q, made at a state of time ``t_s`` where
 the model pose was ``f_s``, is ``forward(q) + delta + G (forward(q)[:3] - f_s)``.

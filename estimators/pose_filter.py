@@ -39,6 +39,17 @@ would only add states that the paper's jogs never excite. With
 ``initial_sigma_gain`` and the gain noises at 0 the filter is the earlier pure
 random walk of delta.
 
+One error is not a gain: the dead band of each ballscrew nut. After a
+reversal the encoder moves through it before the slide follows. At the centre
+pose the plate rises 34 um per um of all six slides, so 4 um of backlash is up
+to 0.14 mm of z, and the closed loop reverses the slides by 1-2 um at the end
+of every z jog (its small overshoot): motion the model sees and the plate does
+not, a 50-80 um step of delta. Given ``backlash_m`` the encoder history keeps the
+load side of each nut (a play operator, :class:`estimators.history.EncoderHistory`)
+and the model pose is computed from it, so the step is predicted instead of
+being learned again after each jog. Left at 0 (the default: the real value
+must be measured) the filter simply follows the step more slowly.
+
 Why an extended (not unscented) Kalman filter
 ---------------------------------------------
 The process model is linear (``F(df)`` plus noise, with ``df`` known from the
@@ -650,7 +661,7 @@ class PoseFilter:
         the state's carried to ``now_ns`` (``M P M'`` plus the noise of the
         elapsed time and slide travel), held at its envelope since the last
         fused frame. A second call at the same ``now_ns`` with no input in
-        between returns the same (read-only) arrays.
+        between returns the same values without computing them again.
         """
         with self._lock:
             try:
@@ -663,12 +674,12 @@ class PoseFilter:
             if last is not None and last[0] == now and last[1] == self._inputs:
                 est = last[2]  # e.g. to_message right after estimate at the same instant
                 self._status = (est.status, est.reason)
-                return est
+                # Copies, not read-only views: a read-only array is a new type to the numba kinematics,
+                # and compiling for it takes seconds inside the control loop.
+                return dataclasses.replace(est, pose=est.pose.copy(), cov_pose=est.cov_pose.copy())
             est = self._estimate(now)
-            est.pose.setflags(write=False)
-            est.cov_pose.setflags(write=False)
             self._last_estimate = (now, self._inputs, est)
-            return est
+            return dataclasses.replace(est, pose=est.pose.copy(), cov_pose=est.cov_pose.copy())
 
     def _estimate(self, now: int) -> Estimate:
         cfg = self.config

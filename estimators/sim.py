@@ -57,14 +57,30 @@ def paper_jogs(jog_m: float = 6.35e-3) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class EncoderErrors:
-    """What the encoders get wrong: ``q_true = lead_scale * q_encoder + zero_m`` (per slide, m)."""
+    """What the encoders get wrong: ``q_true = lead_scale * q_nut + zero_m`` (per slide, m), where ``q_nut`` is
+    the encoder reading through each nut's dead band ``backlash_m`` (the slide follows the motor only when
+    pushed at one end of it)."""
 
     lead_scale: tuple[float, ...] = (1.0,) * 6
     zero_m: tuple[float, ...] = (0.0,) * 6
+    backlash_m: tuple[float, ...] = (0.0,) * 6
 
     def read(self, q_true: np.ndarray) -> np.ndarray:
-        """Encoder readings (..., 6) m for true slide positions (..., 6) m."""
-        return (np.asarray(q_true) - np.asarray(self.zero_m)) / np.asarray(self.lead_scale)
+        """Encoder readings (..., 6) m for true slide positions (..., 6) m; with a backlash, (N, 6) in time order.
+
+        With a backlash the motor leads the slide by half the band in the direction of the last motion, and
+        crosses the band in one sample where the slide reverses.
+        """
+        q_nut = (np.asarray(q_true) - np.asarray(self.zero_m)) / np.asarray(self.lead_scale)
+        half = 0.5 * np.asarray(self.backlash_m, dtype=float)
+        if not half.any():
+            return q_nut
+        side = np.zeros(q_nut.shape)  # +1: the motor pushes from below (last motion up), -1 from above
+        d = np.diff(q_nut, axis=0)
+        for k in range(1, q_nut.shape[0]):
+            side[k] = np.where(d[k - 1] > 0, 1.0, np.where(d[k - 1] < 0, -1.0, side[k - 1]))
+        side[0] = side[1] if q_nut.shape[0] > 1 else 0.0
+        return q_nut + side * half
 
 
 @dataclasses.dataclass

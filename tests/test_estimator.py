@@ -150,6 +150,18 @@ def test_gain_states_track_a_repeated_jog_better_than_a_random_walk(run1):
     assert rms < 60e-6 and rms < 0.6 * rms_rw, (rms, rms_rw)
 
 
+def test_backlash_model_removes_the_reversal_error():
+    """8 um of nut backlash (a 0.27 mm z step at each reversal): with backlash_m the filter predicts it."""
+    enc = dataclasses.replace(ENC, backlash_m=(8e-6,) * 6)
+    sc = sim.geometry_error_scenario(GEOM, TRUE_GEOM, enc, trajectory, DURATION_S, np.random.default_rng(1))
+    rms = {}
+    for b in (0.0, 8e-6):
+        rep = sim.replay(PoseFilter(GEOM, EstimatorConfig(backlash_m=(b,) * 6)), sc)
+        late = since_start(rep) > CONVERGED_S
+        rms[b] = math.sqrt((np.linalg.norm(rep.error[late, :3], axis=1) ** 2).mean())
+    assert rms[8e-6] < 70e-6 and rms[8e-6] < 0.75 * rms[0.0], rms
+
+
 # ---------------------------------------------------------------- late frames
 def test_late_frames_fused_at_capture_time_beat_ignoring_the_delay(run1):
     sc, _, rep = run1
