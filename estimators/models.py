@@ -86,6 +86,7 @@ DIM_X = 24  # delta (6) + G (6 x 3)
 _D_IDX = np.arange(6)
 _G_ROWS = np.repeat(np.arange(6), 3)  # entry (i, 6 + 3 i + j) of F and M multiplies G[i, j] by df[j]
 _G_COLS = 6 + np.arange(18)
+_G_J = np.tile(np.arange(3), 6)  # ... and j of each
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -137,7 +138,7 @@ def transition(df_m: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     ``out``, if given, is an identity-initialised (24, 24) array whose G block is overwritten.
     """
     F = np.eye(DIM_X) if out is None else out
-    F[_G_ROWS, _G_COLS] = np.tile(np.asarray(df_m, dtype=float), 6)
+    F[_G_ROWS, _G_COLS] = np.asarray(df_m, dtype=float)[_G_J]
     return F
 
 
@@ -146,7 +147,7 @@ def pose_map(u_m: np.ndarray) -> np.ndarray:
     ``delta + G u``."""
     M = np.zeros((6, DIM_X))
     M[_D_IDX, _D_IDX] = 1.0
-    M[_G_ROWS, _G_COLS] = np.tile(np.asarray(u_m, dtype=float), 6)
+    M[_G_ROWS, _G_COLS] = np.asarray(u_m, dtype=float)[_G_J]
     return M
 
 

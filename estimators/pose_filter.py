@@ -2,7 +2,7 @@
 
 What it estimates
 -----------------
-The state (24) is the model error ``delta = p_true - forward(q_encoder)`` (6:
+The state (24) is the model error ``delta = p_true - forward(q)`` (6:
 x, y, z in m; roll, pitch, yaw in rad; base frame) at the capture time of the
 last frame, and the gain error ``G = d delta / d forward(q)[:3]`` (6 x 3: m/m
 and rad/m), how that error changes as the robot translates. The pose estimate
@@ -13,7 +13,8 @@ wrong (the paper's systematic jog error), and G predicts how that correction
 changes during a move. The process model (``delta += G df`` plus noises that
 grow with time and slide travel, G a slow random walk) and the measurement
 model (the valid markers' coordinates through ``kinematics.markers``) are
-written out with their noises in :mod:`estimators.models`.
+written out with their noises in :mod:`estimators.models`. q is the encoders'
+slide positions (with ``backlash_m``, the load side of each nut, below).
 
 Why the gain states
 -------------------
@@ -44,23 +45,25 @@ reversal the encoder moves through it before the slide follows. At the centre
 pose the plate rises 34 um per um of all six slides, so 4 um of backlash is up
 to 0.14 mm of z, and the closed loop reverses the slides by 1-2 um at the end
 of every z jog (its small overshoot): motion the model sees and the plate does
-not, a 50-80 um step of delta. Given ``backlash_m`` the encoder history keeps the
-load side of each nut (a play operator, :class:`estimators.history.EncoderHistory`)
-and the model pose is computed from it, so the step is predicted instead of
+not, a 50-80 um step of delta. Given ``backlash_m`` the encoder history keeps
+the load side of each nut (a play operator,
+:class:`estimators.history.EncoderHistory`) and the model pose is computed
+from it, so the step is predicted instead of
 being learned again after each jog. Left at 0 (the default: the real value
 must be measured) the filter simply follows the step more slowly.
 
 Why an extended (not unscented) Kalman filter
 ---------------------------------------------
 The process model is linear (``F(df)`` plus noise, with ``df`` known from the
-encoders), so only the measurement is nonlinear, and only through the rotation of a 0.1 m plate: over the filter's
-uncertainty (below 1e-2 rad once running) the second-order term is
+encoders), so only the measurement is nonlinear, and only through the
+rotation of a 0.1 m plate: over the filter's uncertainty (below 1e-2 rad once running) the second-order term is
 ``lt * theta**2 / 2 < 5e-6 m``, a hundredth of the 0.3 mm marker noise. The
 kinematics provide the analytic marker Jacobian, so an EKF update costs one
 ``markers`` and one ``markers_jacobian`` evaluation, where a UKF would need 13
 sigma-point evaluations for no gain in accuracy, against a budget of ~300 us
-per frame at 360 Hz (the 24 states cost a few 24 x 24 products per frame,
-~10 us). The one time the linearisation is poor, at the start
+per frame at 360 Hz (the 24 states cost about 20 us more per frame than 6
+did: p50 150 against 130 us, p99 ~330 us, ``benchmarks/bench_estimator.py``
+on a loaded 2-core machine). The one time the linearisation is poor, at the start
 when the model error is unknown (centimetres, tens of mrad), is handled by
 acquisition (below), not by the filter's update. (An iterated update was tried
 for starts from partial frames under the wide prior: it did not help, because
@@ -676,10 +679,12 @@ class PoseFilter:
                 self._status = (est.status, est.reason)
                 # Copies, not read-only views: a read-only array is a new type to the numba kinematics,
                 # and compiling for it takes seconds inside the control loop.
-                return dataclasses.replace(est, pose=est.pose.copy(), cov_pose=est.cov_pose.copy())
+                return Estimate(est.pose.copy(), est.cov_pose.copy(), est.status, est.reason, est.stamp_ns,
+                                est.source_stamp_ns)
             est = self._estimate(now)
             self._last_estimate = (now, self._inputs, est)
-            return dataclasses.replace(est, pose=est.pose.copy(), cov_pose=est.cov_pose.copy())
+            return Estimate(est.pose.copy(), est.cov_pose.copy(), est.status, est.reason, est.stamp_ns,
+                            est.source_stamp_ns)
 
     def _estimate(self, now: int) -> Estimate:
         cfg = self.config
