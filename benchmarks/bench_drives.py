@@ -163,6 +163,8 @@ def main() -> int:
                               f"{fmt_ms(s['command_to_rpdo_s'])} ms (n={s['command_to_rpdo_s']['n']}), "
                               f"watchdog stop after last command max {fmt_ms(s['watchdog_stop_after_last_command_s'], 'max')}"
                               f" ms (limit {(s['watchdog_s'] + period) * 1e3:.0f}, n={s['watchdog_stop_after_last_command_s']['n']}), "
+                              f"SYNC->TPDOs in p99 {fmt_ms(s['tpdo_wait_s'])} ms, SYNC->state p99 "
+                              f"{fmt_ms(s['sync_to_state_publish_s'])} ms, "
                               f"overruns {s['overruns']}, TPDO timeouts {s['tpdo_timeouts']}, "
                               f"states missing {s['state_missing']}", flush=True)
             finally:

@@ -192,6 +192,8 @@ class DriveProcess:
         self.watchdog_delay_s: list[float] = []        # last obeyed command -> quick-stop RPDOs sent
         self.sync_ns: list[int] = []                   # host time of every SYNC
         self.realtime = False                          # SCHED_FIFO granted
+        self.tpdo_wait_s: list[float] = []             # SYNC sent -> every drive's TPDO in
+        self.publish_delay_s: list[float] = []         # SYNC sent -> drives/state published
 
     # --- set-up --------------------------------------------------------------------------
     def _bus_config(self) -> CanBusConfig:
@@ -326,8 +328,10 @@ class DriveProcess:
         with self._lock:
             m.sync()
             self.generator.commit()
+        t_sync = time.perf_counter()
         if not m.wait_tpdos():
             self.counters.tpdo_timeouts += 1
+        _bounded_append(self.tpdo_wait_s, time.perf_counter() - t_sync)
         readings = m.snapshot()
         q = m.units.counts_to_q([r.position_counts for r in readings])
         qdot = m.units.velocity_to_m_s([r.velocity_units for r in readings])
@@ -369,6 +373,7 @@ class DriveProcess:
                 clamped_commands=self.counters.clamped, last_refusal=self.refusals.last)
             self._send_setpoints()
         self.last_state = publish_state(state)
+        _bounded_append(self.publish_delay_s, (self.last_state.publish_ns - sync_ns) * 1e-9)
         if self.plant is not None and self.counters.cycles % self.cfg.truth_every == 0:
             pose, q_true, markers = self.plant.update(self._units.counts_to_q(self.simbus.physical_counts()))
             publish_truth(Truth(seq=self.counters.cycles, stamp_ns=sync_ns, pose=tuple(pose.tolist()),
@@ -463,6 +468,7 @@ class DriveProcess:
         return {"mode": self.cfg.mode, "sync_period_s": self.cfg.sync_period_s, "realtime": self.realtime,
                 "sync_period_error_s": pct(np.abs(periods - self.cfg.sync_period_s)),
                 "command_to_rpdo_s": pct(self.command_rpdo_latency_s),
+                "tpdo_wait_s": pct(self.tpdo_wait_s), "sync_to_state_publish_s": pct(self.publish_delay_s),
                 "watchdog_stop_after_last_command_s": pct(self.watchdog_delay_s),
                 "watchdog_s": self.cfg.watchdog_s, **dataclasses.asdict(self.counters),
                 "refused": self.refusals.total}

@@ -21,9 +21,13 @@ accelerations in 10 counts/s^2 (``VELOCITY_UNIT``, ``ACCEL_UNIT``). The Copley
 EDS has two following-error objects: 0x6065 is the *warning* window (statusword
 bit 13), 0x2120 the *fault* distance (EMCY 0x8611).
 
-The simulation only advances on SYNC: each SYNC integrates the real time
-elapsed since the previous one (so host jitter shows up as it would on a real
-drive, whose clock does not wait for the master), then samples the TPDOs.
+The simulation only advances on SYNC. A SYNC first sends the TPDOs (the state
+at this SYNC, integrated ahead at the previous one, so that the drive answers
+within a fraction of a millisecond however busy the host is), then latches the
+RPDOs and integrates the axis up to the expected next SYNC; the integrated time
+follows the real one (a late SYNC is made up), since a real drive's clock does
+not wait for the master. A controlword latched at SYNC k shows in the
+statusword sent at SYNC k+1.
 """
 from __future__ import annotations
 
@@ -144,7 +148,7 @@ class SimDrive:
         self._demand = float(position_counts)
         self._demand_v = 0.0
         self._ramp = (float(position_counts), float(position_counts))
-        self._last_sync: float | None = None
+        self._t_phys: float | None = None  # host time up to which the axis is integrated
         self._sync_count = 0
         self._state = State.NOT_READY_TO_SWITCH_ON
         self._controlword = 0
@@ -470,20 +474,34 @@ class SimDrive:
                 self.network.send_message(pdo.cob_id, payload)
                 self.frames_sent += 1
 
-    def on_sync(self, now: float | None = None, send: bool = True) -> None:
-        """SYNC: advance the axis to ``now``, apply synchronous RPDOs, sample and (``send``) send the TPDOs."""
-        now = time.monotonic() if now is None else now
+    def on_sync(self, now: float | None = None) -> None:
+        """SYNC: send the TPDOs sampled now, then latch the RPDOs and advance the axis (see sync_advance)."""
+        self.sync_sample()
+        self.sync_advance(now)
+
+    def sync_sample(self) -> None:
+        """First half of a SYNC: the synchronous TPDOs, with the state sampled at this SYNC.
+
+        The axis was integrated up to the expected time of this SYNC at the previous
+        one, so the drive answers at once, as a real drive does, whatever the host
+        is busy with; :meth:`sync_advance` makes the integrated time match the real one.
+        """
         with self._lock:
             if self.node.nmt.state != "OPERATIONAL":
-                self._last_sync = now
                 return
             if self._pdo_dirty:
                 self._rebuild_pdos()
             self._sync_count += 1
+            self._send_tpdos(sync=True)
+
+    def sync_advance(self, now: float | None = None) -> None:
+        """Second half of a SYNC: apply synchronous RPDOs, integrate the axis to the next SYNC, sample."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            if self.node.nmt.state != "OPERATIONAL":
+                self._t_phys = None
+                return
             period = self._interpolation_period()
-            dt = period if self._last_sync is None else min(max(now - self._last_sync, 0.0), self.params.max_gap_s)
-            self._last_sync = now
-            self._advance(dt, period)
             pending, self._pending_rpdo = self._pending_rpdo, {}
             for pdo in self._rpdos:
                 if pdo.cob_id in pending:
@@ -491,14 +509,13 @@ class SimDrive:
             if self._mode() == cia402.MODE_CSP and self._state is State.OPERATION_ENABLED:
                 target = float(self._get(cia402.TARGET_POSITION) - self._home_shift)
                 self._ramp = (self._ramp[1], target)
+            # integrate to the expected next SYNC; a late or early SYNC is made up here next time
+            t_next = now + period
+            dt = period if self._t_phys is None else min(max(t_next - self._t_phys, 0.0), self.params.max_gap_s)
+            self._t_phys = t_next
+            self._advance(dt, period)
             self._publish_status()
-            if send:
-                self._send_tpdos(sync=True)
-
-    def send_sync_tpdos(self) -> None:
-        """Send the TPDOs sampled at the last SYNC (after :meth:`on_sync` with ``send=False``)."""
-        with self._lock:
-            self._send_tpdos(sync=True)
+            self._send_tpdos(sync=False)  # event-driven TPDOs whose content changed
 
     def _interpolation_period(self) -> float:
         value = self._get(cia402.INTERPOLATION_PERIOD, 1)
@@ -659,10 +676,10 @@ class SimDriveBus:
 
     def _on_sync(self, can_id, data, timestamp):
         now = time.monotonic()
-        for drive in self.drives.values():  # every drive samples at the same SYNC ...
-            drive.on_sync(now, send=False)
-        for drive in self.drives.values():  # ... and their TPDOs follow as one burst, as on a real bus
-            drive.send_sync_tpdos()
+        for drive in self.drives.values():  # the TPDOs first, as one burst, as real drives answer ...
+            drive.sync_sample()
+        for drive in self.drives.values():  # ... then every drive's servo runs on to the next SYNC
+            drive.sync_advance(now)
         for hook in self.sync_hooks:
             hook(now)
 

@@ -192,8 +192,10 @@ def test_remapped_synchronous_pdos_and_csp_motion(wire):
     time.sleep(0.02)
     w.frames()
     states = []
-    for cw in (0x06, 0x07, 0x0F):  # synchronous RPDO: takes effect at the SYNC after it
+    for cw in (0x06, 0x07, 0x0F):  # synchronous RPDO: latched at the next SYNC, seen in the TPDO after it
         w.send(0x200 + NODE, struct.pack("<Hi", cw, 1000))
+        w.send(0x080, b"")
+        w.expect(0x180 + NODE)
         w.send(0x080, b"")
         sw, pos = struct.unpack("<Hi", w.expect(0x180 + NODE))
         states.append(cia402.decode_state(sw))

@@ -63,6 +63,15 @@ def run_cycles(master, n, targets=None):
     return master.snapshot()
 
 
+def cycles_until(master, state, max_cycles=30):
+    """Cycle until every drive reports ``state``; the readings then."""
+    for _ in range(max_cycles):
+        snap = run_cycles(master, 1)
+        if all(r.state is state for r in snap):
+            return snap
+    raise AssertionError(f"drives not all {state.label}: {[r.state for r in snap]}")
+
+
 @pytest.fixture
 def drives():
     """Six simulated Accelnets at the centre pose's slides and a master, not yet started."""
@@ -89,9 +98,8 @@ def test_master_enables_all_six_and_follows_csp_targets(drives):
     sim, make = drives
     master = make()
     master.start()
-    snap = run_cycles(master, 8)
+    snap = cycles_until(master, State.OPERATION_ENABLED, 12)  # 3 transitions, one SYNC each way
     assert all(sim[n].nmt_state == "OPERATIONAL" for n in GEOM.actuators.node_ids)
-    assert all(r.state is State.OPERATION_ENABLED for r in snap)
     assert np.allclose(master.positions_m(snap), Q0, atol=1e-6)  # enabling did not move anything
     u = master.units
     goal = Q0 + np.array([1, -1, 1, -1, 1, -1]) * 0.5e-3
@@ -109,12 +117,13 @@ def test_master_quick_stop_holds_and_fault_reset_recovers(drives):
     sim, make = drives
     master = make()
     master.start()
-    run_cycles(master, 6)
+    cycles_until(master, State.OPERATION_ENABLED)
     master.goal = Goal.QUICK_STOPPED
-    snap = run_cycles(master, 3)
+    cycles_until(master, State.QUICK_STOP_ACTIVE, 3)
+    snap = run_cycles(master, 5)
     assert all(r.state is State.QUICK_STOP_ACTIVE for r in snap)  # option code 6: stop and hold
     master.goal = Goal.ENABLED
-    assert all(r.state is State.OPERATION_ENABLED for r in run_cycles(master, 3))  # transition 16
+    cycles_until(master, State.OPERATION_ENABLED, 3)  # transition 16
     # a jammed axis builds a following error until the drive faults and says so by EMCY
     nid = GEOM.actuators.node_ids[2]
     sim[nid].jam()
@@ -124,15 +133,15 @@ def test_master_quick_stop_holds_and_fault_reset_recovers(drives):
     assert r.state is State.FAULT and r.fault_code == cia402.EMCY_FOLLOWING_ERROR
     sim[nid].jam(False)
     master.reset_faults = True
-    snap = run_cycles(master, 8)
-    assert all(r.state is State.OPERATION_ENABLED for r in snap) and snap[2].fault_code == 0
+    snap = cycles_until(master, State.OPERATION_ENABLED, 15)  # 15, 2, 3, 4
+    assert snap[2].fault_code == 0
 
 
 def test_master_profile_position_handshake(drives):
     sim, make = drives
     master = make(mode="pp")
     master.start()
-    run_cycles(master, 6)
+    cycles_until(master, State.OPERATION_ENABLED)
     goal = master.units.q_to_counts(Q0 + 1e-3)
     snap = run_cycles(master, 30, lambda k: goal)  # 1 mm at 20 mm/s with 0.5 m/s^2 ramps: ~0.09 s
     assert [r.position_counts for r in snap] == pytest.approx(list(goal), abs=3)
@@ -317,8 +326,8 @@ def test_process_holds_before_the_first_command_then_follows(process):
     assert np.allclose(s.q_m, Q0, atol=1e-6)
     goal = Q0 + np.array([1, 1, 1, 1, 1, 1]) * 0.4e-3  # all slides out: the plate goes down
     hold(peer, goal, 0.25)
-    s = peer.wait(lambda s: np.allclose(s.q_m, goal, atol=2e-6))
-    assert s.last_command_seq == peer.seq and s.refused_commands == 0
+    s = peer.wait(lambda s: np.allclose(s.q_m, goal, atol=2e-6) and s.last_command_seq == peer.seq)
+    assert s.refused_commands == 0
     assert s.clamped_commands >= 1  # the first 0.4 mm step asked 0.04 m/s and was approached at 0.02
     t = peer.truth[-1]
     assert t.pose[2] < 1.17316 and np.allclose(t.markers_base_m, kinematics.markers(
@@ -451,8 +460,8 @@ def test_drive_process_subprocess_over_zenoh(tmp_path):
             peer.wait(lambda s: s.enabled, timeout=30)
             goal = Q0 + np.array([1, -1, 0, 0, -1, 1]) * 0.3e-3
             hold(peer, goal, 0.4)
-            s = peer.wait(lambda s: np.allclose(s.q_m, goal, atol=2e-6))
-            assert s.refused_commands == 0 and s.last_command_seq == peer.seq
+            s = peer.wait(lambda s: np.allclose(s.q_m, goal, atol=2e-6) and s.last_command_seq == peer.seq)
+            assert s.refused_commands == 0
             assert peer.truth and abs(peer.truth[-1].pose[2] - CENTRE_POSE[2]) < 0.01
             for sub in peer.subs:
                 sub.undeclare()
