@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import gc
 import logging
 import os
 import signal
@@ -61,6 +60,7 @@ from tse_fb import kinematics
 from tse_fb.config import ConfigError, field, non_negative, positive
 from tse_fb.geometry import CENTRE_POSE, Geometry
 from tse_fb.messages import DriveCommand, DriveState, Estop, Truth, now_ns
+from tse_fb.runtime import freeze_startup_objects
 from tse_fb.sysconfig import SystemConfig
 from tse_fb.transport import Keys, Publisher, RefusalCounter, open_session, subscribe
 
@@ -404,8 +404,7 @@ class DriveProcess:
                       f"SYNC {period * 1e3:g} ms, watchdog {self.cfg.watchdog_s:g} s", file=sys.stderr)
                 # everything allocated so far lives for the whole run: keep it out of the garbage
                 # collector's way, so that a full collection (25-50 ms measured) never stalls a cycle
-                gc.collect()
-                gc.freeze()
+                freeze_startup_objects()
                 self.ready.set()
                 next_t = time.monotonic()
                 while not self.stop_event.is_set():
