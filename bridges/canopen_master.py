@@ -73,8 +73,9 @@ class CanBusConfig:
             kwargs["bitrate"] = self.bitrate
         try:
             return can.Bus(**kwargs)
-        except (can.CanError, OSError, ImportError, ValueError) as exc:
-            raise DriveError(f"cannot open CAN interface {self.interface!r} channel {self.channel!r}: {exc}") from None
+        except Exception as exc:  # adapters fail in many ways (python-can's kvaser: NameError without canlib)
+            raise DriveError(f"cannot open CAN interface {self.interface!r} channel {self.channel!r}: "
+                             f"{type(exc).__name__}: {exc}") from None
 
 
 class Units:

@@ -470,3 +470,30 @@ def test_drive_process_subprocess_over_zenoh(tmp_path):
         out, err = proc.communicate(timeout=20)
     assert proc.returncode == 0, err
     assert "drives: stopped after" in err and "Traceback" not in err
+
+
+def test_set_zero_prints_the_zero_counts_of_the_present_position(tmp_path):
+    """--set-zero: the simulated robot stands at the centre pose's slides; with zero_pose a
+    little higher, zero_counts must shift by exactly the slide difference in counts."""
+    pose = (0.0, 0.0, 1.18, 0.0, 0.0, 0.0)
+    path = process_config(tmp_path, zero_pose=list(pose))
+    out = subprocess.run([sys.executable, "-m", "tse_fb", "drives", str(path), "--sim", "--set-zero"],
+                         capture_output=True, text=True, env=subprocess_env(), timeout=60)
+    assert out.returncode == 0, out.stderr
+    line = [x for x in out.stdout.splitlines() if x.startswith("zero_counts = ")][0]
+    zero = np.array(json.loads(line.split("=", 1)[1]))
+    a = GEOM.actuators
+    counts_now = Units(a).q_to_counts(Q0)  # where the simulation starts
+    expected = counts_now - np.asarray(a.counts_per_m) * kinematics.inverse(np.asarray(pose), GEOM)
+    assert np.all(np.abs(zero - expected) <= 1)
+    # with those zero counts the present position reads as zero_pose's slides
+    units = Units(dataclasses.replace(a, zero_counts=tuple(int(z) for z in zero)))
+    assert np.allclose(units.counts_to_q(counts_now), kinematics.inverse(np.asarray(pose), GEOM), atol=1e-6)
+
+
+def test_missing_can_adapter_is_one_line_naming_it(tmp_path):
+    path = process_config(tmp_path, backend="can", can_interface="no-such-adapter", can_channel=0)
+    out = subprocess.run([sys.executable, "-m", "tse_fb", "drives", str(path)], capture_output=True, text=True,
+                         env=subprocess_env(), timeout=60)
+    assert out.returncode == 1 and "Traceback" not in out.stderr
+    assert "cannot open CAN interface 'no-such-adapter' channel 0" in out.stderr
