@@ -6,6 +6,7 @@ import time
 import uuid
 
 import can
+import numpy as np
 import pytest
 
 from bridges import cia402
@@ -177,9 +178,69 @@ def test_sdo_configuration_and_refusals(wire):
     assert w.sdo_read(cia402.POSITION_ACTUAL) == 1000
 
 
+CSP_SETUP = [  # RPDO1 = controlword + target position, TPDO1 = statusword + position actual, both on SYNC
+    (0x1400, 1, 0x80000200 + NODE, 4), (0x1600, 0, 0, 1), (0x1600, 1, 0x60400010, 4),
+    (0x1600, 2, 0x607A0020, 4), (0x1600, 0, 2, 1), (0x1400, 2, 1, 1), (0x1400, 1, 0x200 + NODE, 4),
+    (0x1800, 1, 0x80000180 + NODE, 4), (0x1A00, 0, 0, 1), (0x1A00, 1, 0x60410010, 4),
+    (0x1A00, 2, 0x60640020, 4), (0x1A00, 0, 2, 1), (0x1800, 2, 1, 1), (0x1800, 1, 0x180 + NODE, 4),
+    (cia402.MODES_OF_OPERATION, 0, 8, 1), (cia402.INTERPOLATION_PERIOD, 1, 10, 1),
+]
+
+
+def csp_enabled(w, extra=()):
+    """Configure CSP over SDO, start, enable with target = actual; returns the position."""
+    for index, sub, value, size in CSP_SETUP + list(extra):
+        assert w.sdo_write(index, sub, value, size)[0] == 0x60, hex(index)
+    w.send(0x000, [0x01, NODE])
+    time.sleep(0.02)
+    for cw in (0x06, 0x07, 0x0F):
+        w.send(0x200 + NODE, struct.pack("<Hi", cw, 1000))
+        w.send(0x080, b"")
+        time.sleep(0.01)
+    w.frames()
+    return 1000
+
+
+def run_csp(w, targets):
+    """One SYNC per target, 10 ms apart; the (statusword, position) answers and EMCY codes seen."""
+    answers, emcy = [], []
+    for target in targets:
+        w.send(0x200 + NODE, struct.pack("<Hi", 0x0F, target))
+        w.send(0x080, b"")
+        time.sleep(0.01)
+        for cob, data in w.frames(0.0):
+            if cob == 0x180 + NODE:
+                answers.append(struct.unpack("<Hi", data))
+            elif cob == 0x080 + NODE:
+                emcy.append(struct.unpack_from("<H", data)[0])
+    return answers, emcy
+
+
+def test_sim_drive_velocity_limit_builds_a_following_error_fault(wire):
+    w, drive = wire
+    start = csp_enabled(w, [(0x2120, 0, 2000, 4)])  # tracking error fault at 2000 counts
+    # 1000 counts per 10 ms = 100000 counts/s, above the axis's 64000 counts/s
+    targets = [start + 1000 * (k + 1) for k in range(25)]
+    answers, emcy = run_csp(w, targets[:4])
+    speed = w.sdo_read(cia402.VELOCITY_ACTUAL) * 0.1  # 0.1 counts/s units
+    assert 30000 < speed <= 64000
+    more, emcy = run_csp(w, targets[4:])
+    assert emcy == [cia402.EMCY_FOLLOWING_ERROR]
+    assert cia402.decode_state(more[-1][0]) is State.FAULT
+
+
+def test_sim_drive_over_travel_fault(wire):
+    w, drive = wire
+    start = csp_enabled(w, [(cia402.SOFTWARE_POSITION_LIMIT, 1, 0, 4),
+                            (cia402.SOFTWARE_POSITION_LIMIT, 2, 1500, 4)])
+    answers, emcy = run_csp(w, [start + 100 * (k + 1) for k in range(12)])  # 10 mm/s towards 1500
+    assert emcy == [cia402.EMCY_REFERENCE_LIMIT]
+    assert cia402.decode_state(answers[-1][0]) is State.FAULT
+    assert answers[-1][1] < 1500 + 200  # stopped just beyond the limit
+
+
 def test_remapped_synchronous_pdos_and_csp_motion(wire):
     w, drive = wire
-    # RPDO1 = controlword + target position, TPDO1 = statusword + position actual, both on SYNC
     for index, sub, value, size in [
         (0x1400, 1, 0x80000200 + NODE, 4), (0x1600, 0, 0, 1), (0x1600, 1, 0x60400010, 4),
         (0x1600, 2, 0x607A0020, 4), (0x1600, 0, 2, 1), (0x1400, 2, 1, 1), (0x1400, 1, 0x200 + NODE, 4),
