@@ -29,7 +29,6 @@ import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -40,7 +39,7 @@ sys.path.insert(0, str(REPO))
 
 from tse_fb import kinematics  # noqa: E402
 from tse_fb.config import read_toml  # noqa: E402
-from tse_fb.geometry import CENTRE_POSE, Geometry  # noqa: E402
+from tse_fb.geometry import CENTRE_POSE  # noqa: E402
 from tse_fb.messages import DriveCommand, DriveState, now_ns  # noqa: E402
 from tse_fb.sysconfig import SystemConfig, loopback_mesh, write_config  # noqa: E402
 from tse_fb.transport import Keys, Publisher, RefusalCounter, open_session, subscribe  # noqa: E402

@@ -41,6 +41,7 @@ from canopen.sdo import SdoAbortedError, SdoArray, SdoCommunicationError, SdoRec
 from tse_fb.geometry import Actuators
 
 from . import cia402
+from .accelnet import EDS_PATH, TRACKING_ERROR_DISTANCE
 from .cia402 import Command, State
 
 log = logging.getLogger(__name__)
@@ -179,7 +180,6 @@ class DriveMaster:
     def __init__(self, bus_config: CanBusConfig, actuators: Actuators, settings: MasterSettings,
                  eds: str | Path | None = None, velocity_unit_counts_s: float = 0.1,
                  accel_unit_counts_s2: float = 10.0):
-        from .sim_drive import EDS_PATH
         self.bus_config = bus_config
         self.settings = settings
         self.units = Units(actuators, velocity_unit_counts_s, accel_unit_counts_s2)
@@ -318,7 +318,6 @@ class DriveMaster:
         self._write(nid, cia402.QUICK_STOP_OPTION, 0, 6)  # quick-stop ramp, then stay in QUICK_STOP_ACTIVE
         self._write(nid, cia402.QUICK_STOP_DECELERATION, 0, u.accel_to_units(s.quick_stop_decel_m_s2, i))
         self._write(nid, cia402.FOLLOWING_ERROR_WINDOW, 0, u.length_to_counts(s.following_error_warning_m, i))
-        from .sim_drive import TRACKING_ERROR_DISTANCE
         self._write(nid, TRACKING_ERROR_DISTANCE, 0, u.length_to_counts(s.following_error_fault_m, i))
         self._write(nid, cia402.PROFILE_VELOCITY, 0, u.speed_to_units(s.max_speed_m_s, i))
         self._write(nid, cia402.PROFILE_ACCELERATION, 0, u.accel_to_units(s.accel_m_s2, i))
@@ -333,9 +332,9 @@ class DriveMaster:
     def _map_pdos(self, nid: int) -> None:
         node = self.nodes[nid]
         try:
-            for maps in (node.rpdo.map, node.tpdo.map):
-                for number, pdo in maps.items():
-                    if number > 2 or maps is node.rpdo.map and number > 1:
+            for maps, used in ((node.rpdo.map, {1}), (node.tpdo.map, {1, 2})):
+                for number, pdo in maps.items():  # every PDO but ours off: bit 31 of its COB-ID
+                    if number not in used:
                         cob = self._read(nid, pdo.com_record.od.index, 1)
                         if not cob & (1 << 31):
                             self._write(nid, pdo.com_record.od.index, 1, cob | (1 << 31))

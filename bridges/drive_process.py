@@ -57,9 +57,9 @@ from typing import Literal
 import numpy as np
 
 from tse_fb import kinematics
-from tse_fb.config import ConfigError, field, non_negative, positive
+from tse_fb.config import field, non_negative, positive
 from tse_fb.geometry import CENTRE_POSE, Geometry
-from tse_fb.messages import DriveCommand, DriveState, Estop, Truth, now_ns
+from tse_fb.messages import DriveCommand, DriveState, Estop, Truth
 from tse_fb.runtime import freeze_startup_objects
 from tse_fb.sysconfig import SystemConfig
 from tse_fb.transport import Keys, Publisher, RefusalCounter, open_session, subscribe

@@ -34,10 +34,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import struct
 import threading
 import time
-from importlib import resources
 from pathlib import Path
 
 import can
@@ -45,18 +43,12 @@ import canopen
 from canopen.sdo import SdoAbortedError
 
 from . import cia402
+from .accelnet import (ACCEL_LIMIT, ACCEL_UNIT, DECEL_LIMIT, EDS_PATH, TRACKING_ERROR_DISTANCE, VELOCITY_LIMIT,
+                       VELOCITY_UNIT)
 from .cia402 import Command, State
 
 log = logging.getLogger(__name__)
 
-EDS_PATH = Path(str(resources.files("bridges") / "data" / "copley-accelnet.eds"))
-"""The Copley Accelnet EDS (rev 6) with only ``[Comments] Lines=0`` corrected."""
-
-VELOCITY_UNIT = 0.1   # counts/s per unit of 0x6069/0x606C/0x6081/0x2103 (Accelnet)
-ACCEL_UNIT = 10.0     # counts/s^2 per unit of 0x6083/0x6084/0x6085/0x2100 (Accelnet)
-TRACKING_ERROR_DISTANCE = 0x2120  # Copley: following error that faults the drive (counts)
-VELOCITY_LIMIT = 0x2103           # Copley: velocity loop limit
-ACCEL_LIMIT = 0x2100              # Copley: velocity loop acceleration limit
 
 # CiA 301 SDO abort codes the drive uses.
 ABORT_VALUE_RANGE = 0x06090030
@@ -105,7 +97,7 @@ def _starting_values(node_id: int, position_counts: int, p: ServoParams) -> dict
         (TRACKING_ERROR_DISTANCE, 0): p.tracking_error_counts,
         (VELOCITY_LIMIT, 0): int(p.max_velocity_counts_s / VELOCITY_UNIT),
         (ACCEL_LIMIT, 0): int(p.max_accel_counts_s2 / ACCEL_UNIT),
-        (0x2101, 0): int(p.max_accel_counts_s2 / ACCEL_UNIT),
+        (DECEL_LIMIT, 0): int(p.max_accel_counts_s2 / ACCEL_UNIT),
     }
     for sub in range(1, 8):
         v[(0x1003, sub)] = 0
@@ -703,5 +695,4 @@ class SimDriveBus:
         self.close()
 
 
-__all__ = ["SimDrive", "SimDriveBus", "ServoParams", "EDS_PATH", "VELOCITY_UNIT", "ACCEL_UNIT",
-           "TRACKING_ERROR_DISTANCE"]
+__all__ = ["SimDrive", "SimDriveBus", "ServoParams", "EDS_PATH"]

@@ -6,7 +6,6 @@ import time
 import uuid
 
 import can
-import numpy as np
 import pytest
 
 from bridges import cia402
