@@ -27,7 +27,9 @@ Safety, and the choices made:
   that is not a watchdog trip. The watchdog arms at the first obeyed command:
   no obeyed command for longer than ``watchdog_s`` quick-stops all six drives
   (CiA 402 quick stop, then they hold in QUICK_STOP_ACTIVE) with the reason in
-  ``stop_reason``. The next obeyed command resumes motion from where the drives
+  ``stop_reason``. The loop wakes when the watchdog runs out, not only at SYNC,
+  so the quick-stop RPDOs go out at once and the drives latch them at the next
+  SYNC: within ``watchdog_s`` + one cycle of the last command. The next obeyed command resumes motion from where the drives
   stand (a live controller coming back is the normal recovery).
 * ``estop`` and any drive fault (EMCY, FAULT state, a drive silent for
   ``tpdo_timeout_cycles``) quick-stop all six and latch: commands are refused
@@ -298,6 +300,34 @@ class DriveProcess:
                     self.master.send_rpdos()  # quick stop now, not at the next cycle
                     self.quick_stop_ns = self.master.rpdo_sent_ns
 
+    def _watchdog_deadline(self) -> float | None:
+        """Monotonic time at which the watchdog trips if no command comes (None: not armed or stopped)."""
+        with self._lock:
+            if not self._armed or self._stopped:
+                return None
+            return self._last_obeyed + self.cfg.watchdog_s
+
+    def _check_watchdog(self) -> None:
+        with self._lock:
+            if (self._armed and not self._stopped
+                    and time.monotonic() - self._last_obeyed > self.cfg.watchdog_s):
+                self._stop(f"watchdog: no command for {time.monotonic() - self._last_obeyed:.3f} s "
+                           f"(watchdog_s {self.cfg.watchdog_s:g})", latch=False)
+                _bounded_append(self.watchdog_delay_s, (self.quick_stop_ns - self.last_obeyed_ns) * 1e-9)
+
+    def _sleep_until(self, t: float) -> None:
+        """Sleep to the next SYNC; if the watchdog runs out before it, wake then and stop the drives
+        (the quick-stop RPDOs go out at once and the drives latch them at the next SYNC)."""
+        deadline = self._watchdog_deadline()
+        if deadline is not None and deadline < t:
+            delay = deadline - time.monotonic() + 1e-4
+            if delay > 0:
+                time.sleep(delay)
+            self._check_watchdog()
+        delay = t - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+
     def _send_setpoints(self) -> None:
         """Plan the next setpoint towards the target and send the RPDOs (lock held)."""
         m = self.master
@@ -348,11 +378,7 @@ class DriveProcess:
             problem = "" if resetting else self._check_drives(readings)
             if problem and not (self._latched and self._stopped.startswith("drive")):
                 self._stop(problem, latch=True)
-            if (self._armed and not self._stopped
-                    and time.monotonic() - self._last_obeyed > self.cfg.watchdog_s):
-                self._stop(f"watchdog: no command for {time.monotonic() - self._last_obeyed:.3f} s "
-                           f"(watchdog_s {self.cfg.watchdog_s:g})", latch=False)
-                _bounded_append(self.watchdog_delay_s, (self.quick_stop_ns - self.last_obeyed_ns) * 1e-9)
+            self._check_watchdog()
             if self._resume and not self._latched:
                 self._resume = False
                 self._stopped = ""
@@ -417,7 +443,7 @@ class DriveProcess:
                         self.counters.overruns += 1
                         next_t = time.monotonic()
                     elif delay > 0:
-                        time.sleep(delay)
+                        self._sleep_until(next_t)
                 self.ready.clear()
                 for s in subs:
                     s.undeclare()

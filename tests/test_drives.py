@@ -367,9 +367,10 @@ def test_watchdog_quick_stops_all_six_within_watchdog_plus_a_cycle(process):
         thread.join()
         bus.shutdown()
     assert set(seen) == nodes
-    # CAN timestamps are the host wall clock, as is the process's record of the last obeyed command
+    # CAN timestamps are the host wall clock, as is the process's record of the last obeyed command;
+    # the quick stop goes out when the watchdog runs out, the drives latch it at the next SYNC
     after_last = max(seen.values()) - proc.last_obeyed_ns * 1e-9
-    assert proc.cfg.watchdog_s < after_last <= proc.cfg.watchdog_s + PERIOD + 0.002, after_last
+    assert proc.cfg.watchdog_s < after_last <= proc.cfg.watchdog_s + PERIOD, after_last
     assert "watchdog_s 0.1" in s.stop_reason and not s.enabled
     peer.wait(lambda s: set(s.cia402_state) == {"QUICK_STOP_ACTIVE"})
     hold(peer, Q0, 0.1)  # a live controller again: motion resumes
