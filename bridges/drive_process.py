@@ -277,8 +277,15 @@ class DriveProcess:
                 _bounded_append(self.command_rpdo_latency_s, (self.master.rpdo_sent_ns - t_in) * 1e-9)
 
     def on_estop(self, msg: Estop) -> None:
+        """Any estop stops, whatever its stamp; a release must be fresh (an old one replayed must not unlatch)."""
         with self._lock:
             if msg.release:
+                age = (time.time_ns() - msg.stamp_ns) * 1e-9
+                if self.cfg.max_command_age_s > 0 and abs(age) > self.cfg.max_command_age_s:
+                    self.refusals.refuse("stale", f"estop release seq {msg.seq} from {msg.sender!r} refused: "
+                                                  f"stamped {age:.3f} s ago (max_command_age_s "
+                                                  f"{self.cfg.max_command_age_s:g})")
+                    return
                 if self._latched:
                     log.warning("estop released by %r", msg.sender)
                     self._release = True

@@ -388,7 +388,10 @@ def test_estop_latches_until_released(process):
     hold(peer, Q0, 0.15)  # no watchdog business while stopped, and no motion
     s = peer.wait(lambda s: s.refused_commands > refused)
     assert "drives stopped (estop from 'operator'" in s.last_refusal and set(s.cia402_state) == {"QUICK_STOP_ACTIVE"}
-    peer.estop.put(Estop(seq=2, stamp_ns=now_ns(), sender="operator", release=True))
+    peer.estop.put(Estop(seq=2, stamp_ns=now_ns() - 5_000_000_000, sender="operator", release=True))  # replayed
+    s = peer.wait(lambda s: "estop release seq 2 from 'operator' refused: stamped 5.0" in s.last_refusal)
+    assert s.stop_reason.startswith("estop from 'operator'")
+    peer.estop.put(Estop(seq=3, stamp_ns=now_ns(), sender="operator", release=True))
     peer.wait(lambda s: s.stop_reason == "released; waiting for a command")
     hold(peer, Q0, 0.1)
     assert peer.wait(lambda s: s.enabled).stop_reason == ""
