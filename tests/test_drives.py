@@ -289,9 +289,9 @@ class Peer:
 
 
 @pytest.fixture
-def process(tmp_path):
-    """The drive process with --sim in a thread, and a peer session."""
-    path = process_config(tmp_path)
+def process(tmp_path, request):
+    """The drive process with --sim in a thread, and a peer session (``[drives]`` keys by indirect param)."""
+    path = process_config(tmp_path, **getattr(request, "param", {}))
     system = SystemConfig(path)
     stop = threading.Event()
     proc = DriveProcess(system, sim=True, stop_event=stop)
@@ -334,6 +334,16 @@ def test_process_holds_before_the_first_command_then_follows(process):
         np.asarray(t.pose), proc.plant.geometry), atol=1e-12)
     periods = np.diff([m.stamp_ns for m in peer.states[-50:]]) * 1e-9
     assert abs(np.median(periods) - PERIOD) < 0.5e-3  # one state per SYNC
+
+
+@pytest.mark.parametrize("process", [{"mode": "pp"}], indirect=True)
+def test_process_in_profile_position_mode(process):
+    proc, peer = process
+    assert proc.master.mode == cia402.MODE_PROFILE_POSITION
+    goal = Q0 + np.array([-1, 1, -1, 1, 0.5, 0.5]) * 0.5e-3
+    hold(peer, goal, 0.3)  # the drive's own profile (0x6081 = the slide speed limit) gets there
+    s = peer.wait(lambda s: np.allclose(s.q_m, goal, atol=2e-6))
+    assert s.refused_commands == 0 and all(abs(v) < 1e-9 for v in s.qdot_m_s)
 
 
 def quick_stop_frames(channel, nodes):
