@@ -485,25 +485,28 @@ class DriveMaster:
         return all(r.state in states for r in self.snapshot())
 
     # --- shutdown ----------------------------------------------------------------------
-    def shutdown(self, cycles: int = 200) -> None:
-        """Quick stop, wait until the drives stand still, power stage off, NMT pre-operational."""
+    def shutdown(self, timeout_s: float = 1.0) -> None:
+        """Quick stop, wait until the drives stand still, power stage off, NMT pre-operational.
+
+        Each phase waits at most ``timeout_s``; a drive that stopped answering is not waited for.
+        """
         if not self._connected:
             return
         period = self.settings.sync_period_s
+        off = (State.READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED, State.FAULT, None)
         try:
             for goal in (Goal.QUICK_STOPPED, Goal.DISABLED):
                 self.goal = goal
-                for _ in range(cycles):
+                deadline = time.monotonic() + timeout_s
+                while time.monotonic() < deadline:
                     self.send_rpdos()
                     self.sync()
                     self.wait_tpdos(period)
-                    snap = self.snapshot()
-                    moving = any(abs(r.velocity_units) > 0 for r in snap)
-                    if goal is Goal.QUICK_STOPPED and not moving and all(
-                            r.state is not State.OPERATION_ENABLED for r in snap):
+                    alive = [r for r in self.snapshot() if self.sync_count - r.tpdo_sync <= 3]
+                    if goal is Goal.QUICK_STOPPED and all(
+                            r.velocity_units == 0 and r.state is not State.OPERATION_ENABLED for r in alive):
                         break
-                    if goal is Goal.DISABLED and all(r.state in (State.READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED,
-                                                                 State.FAULT, None) for r in snap):
+                    if goal is Goal.DISABLED and all(r.state in off for r in alive):
                         break
                     time.sleep(period)
             for nid in self.node_ids:

@@ -151,6 +151,7 @@ class SimDrive:
         self._pdo_dirty = True
         self._rpdo_subscribed: list[int] = []
         self._jammed = False
+        self._unplugged = False
         self._fault_code = 0
         self.fault_kind = ""
         self._pp_target: float | None = None
@@ -217,6 +218,11 @@ class SimDrive:
     @property
     def fault_code(self) -> int:
         return self._fault_code
+
+    def unplug(self, unplugged: bool = True) -> None:
+        """Pull the drive's CAN cable: it stops answering SYNC and sending frames (the axis stands)."""
+        with self._lock:
+            self._unplugged = unplugged
 
     def jam(self, jammed: bool = True) -> None:
         """Block the axis mechanically: commanded motion builds a following error until the drive faults."""
@@ -479,7 +485,7 @@ class SimDrive:
         is busy with; :meth:`sync_advance` makes the integrated time match the real one.
         """
         with self._lock:
-            if self.node.nmt.state != "OPERATIONAL":
+            if self.node.nmt.state != "OPERATIONAL" or self._unplugged:
                 return
             if self._pdo_dirty:
                 self._rebuild_pdos()
@@ -490,7 +496,7 @@ class SimDrive:
         """Second half of a SYNC: apply synchronous RPDOs, integrate the axis to the next SYNC, sample."""
         now = time.monotonic() if now is None else now
         with self._lock:
-            if self.node.nmt.state != "OPERATIONAL":
+            if self.node.nmt.state != "OPERATIONAL" or self._unplugged:
                 self._t_phys = None
                 return
             period = self._interpolation_period()

@@ -423,6 +423,15 @@ def test_drive_fault_stops_all_six_and_names_the_drive(process):
     assert set(s.cia402_state) == {"OPERATION_ENABLED"} and s.stop_reason == ""
 
 
+def test_a_silent_drive_stops_all_six(process):
+    proc, peer = process
+    hold(peer, Q0, 0.05)
+    proc.simbus[4].unplug()  # node 4 no longer answers SYNC
+    s = peer.wait(lambda s: "silent" in s.stop_reason)
+    assert s.stop_reason.startswith("drive node 4 (sB2) silent: no TPDO for 11 cycles") and not s.enabled
+    s = peer.wait(lambda s: all(x == "QUICK_STOP_ACTIVE" for i, x in enumerate(s.cia402_state) if i != 3))
+
+
 def test_refused_commands_over_zenoh_name_the_value(process):
     proc, peer = process
     hold(peer, Q0, 0.05)
