@@ -195,6 +195,9 @@ class DriveMaster:
         self.reset_faults = False
         self.sync_count = 0
         self._tpdo_fresh = 0  # drives whose TPDO1 of the present SYNC arrived
+        self._polling = False
+        self._last_rpdos: list = []  # (node, controlword, target) of the last RPDO burst
+        self.sync_hooks: list = []  # called after each SYNC (the simulated drives' bus, when polled)
         self._cw = {nid: 0 for nid in self.node_ids}
         self._target_counts = {nid: 0 for nid in self.node_ids}
         self._pp_sent = {nid: None for nid in self.node_ids}  # last target handed over in PP
@@ -443,27 +446,70 @@ class DriveMaster:
         self._pp_sent[nid] = target
         return cw | cia402.CW_NEW_SETPOINT | cia402.CW_CHANGE_SET_IMMEDIATELY, target
 
-    def send_rpdos(self) -> int:
-        """Send every drive's RPDO1 (controlword + target position); returns the host ns after sending."""
+    def send_rpdos(self, only_if_changed: bool = False) -> int:
+        """Send every drive's RPDO1 (controlword + target position); returns the host ns after sending.
+
+        With ``only_if_changed`` (cyclic synchronous position only) nothing is sent, and 0 returned,
+        when every frame would repeat the last one sent: the drives already have it.
+        """
         with self._rpdo_lock:
+            frames = []
             for nid in self.node_ids:
                 cw, target = self._controlword(nid)
                 self._cw[nid] = cw
-                self.network.send_message(0x200 + nid, _RPDO1.pack(cw, int(target)))
+                frames.append((nid, cw, int(target)))
+            if only_if_changed and self.mode == cia402.MODE_CSP and frames == self._last_rpdos:
+                return 0
+            for nid, cw, target in frames:
+                self.network.send_message(0x200 + nid, _RPDO1.pack(cw, target))
+            self._last_rpdos = frames
             self.rpdo_sent_ns = time.time_ns()
             return self.rpdo_sent_ns
 
-    def sync(self) -> None:
-        """Send one SYNC (the drives latch their RPDOs and answer with TPDOs)."""
+    def sync(self, hooks: bool = True) -> None:
+        """Send one SYNC (the drives latch their RPDOs and answer with TPDOs), then run
+        ``sync_hooks`` unless ``hooks`` is false (the caller then runs :meth:`run_sync_hooks`)."""
         with self._lock:
             self.sync_count += 1
             self._tpdo_fresh = 0
         self.network.sync.transmit()
+        if hooks:
+            self.run_sync_hooks()
+
+    def run_sync_hooks(self) -> None:
+        for hook in self.sync_hooks:
+            hook()
+
+    def start_polling(self) -> None:
+        """From now on the cycle's thread reads the bus itself (in :meth:`wait_tpdos`), instead of
+        canopen's receive thread: no thread hand-over between a TPDO arriving and the cycle going
+        on. Call after :meth:`start` (start-up's SDO transfers need the receive thread)."""
+        if self.network.notifier is not None and not self._polling:
+            self.network.notifier.stop(self.network.NOTIFIER_SHUTDOWN_TIMEOUT)
+            self._polling = True
+
+    def _read_bus(self, timeout: float) -> bool:
+        """Dispatch one received frame to canopen (TPDO, EMCY, ...); False if none came in ``timeout``."""
+        msg = self.network.bus.recv(timeout)
+        if msg is None:
+            return False
+        if not (msg.is_error_frame or msg.is_remote_frame):
+            self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
+        return True
 
     def wait_tpdos(self, timeout: float | None = None) -> bool:
         """Wait until every drive's TPDO1 of the last SYNC arrived; False on timeout."""
         timeout = self.settings.tpdo_timeout_s if timeout is None else timeout
         deadline = time.monotonic() + timeout
+        if self._polling:
+            while any(r.tpdo_sync < self.sync_count for r in self.readings.values()):
+                left = deadline - time.monotonic()
+                if left <= 0 or not self._read_bus(left):
+                    return False
+            for _ in range(64):  # and whatever else is waiting (TPDO2, EMCY), without blocking
+                if not self._read_bus(0.0):
+                    break
+            return True
         with self._tpdo_cond:
             while any(r.tpdo_sync < self.sync_count for r in self.readings.values()):
                 left = deadline - time.monotonic()

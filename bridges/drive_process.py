@@ -10,10 +10,15 @@ process, and the simulated robot (:mod:`bridges.plant`) publishes ``sim/truth``.
 The cycle (period ``sync_period_s``, slept to absolute deadlines, never spun)::
 
     SYNC -> drives latch the RPDOs sent since the last SYNC, answer with TPDOs
-         -> wait for the TPDOs, check faults / silence / watchdog / estop
-         -> publish drives/state (and sim/truth)
-         -> next setpoint towards the target, RPDOs for the next SYNC
+         -> read the TPDOs, check faults / silence / watchdog / estop
+         -> publish drives/state
+         -> next setpoint towards the target, RPDOs for the next SYNC (and sim/truth)
     a command arriving in between is checked at once and its RPDOs sent at once.
+
+After start-up the cycle's thread reads the CAN bus itself (no receive thread
+between a TPDO and the cycle); with ``--sim`` the simulated drives' side of the
+virtual bus is served by the same thread right after each SYNC, so they answer
+at once, as real drives do. Measured by ``benchmarks/bench_drives.py``.
 
 Safety, and the choices made:
 
@@ -137,6 +142,7 @@ class Counters:
     tpdo_timeouts: int = 0
     clamped: int = 0
     stops: int = 0
+    rpdo_unchanged: int = 0  # obeyed commands whose setpoints the drives already had (no frames sent)
 
 
 class DriveProcess:
@@ -238,6 +244,11 @@ class DriveProcess:
         self.master = DriveMaster(bus, self.geom.actuators, self._settings(), eds,
                                   self.cfg.velocity_unit_counts_s, self.cfg.accel_unit_counts_s2).connect()
         self.master.start()
+        # from here on the cycle reads the bus itself; the simulated drives answer within the cycle
+        if self.simbus is not None:
+            self.simbus.start_polling()
+            self.master.sync_hooks.append(self.simbus.poll)
+        self.master.start_polling()
 
     def close(self) -> None:
         """Quick stop and disable the drives, close the bus (and the simulation); idempotent."""
@@ -273,8 +284,12 @@ class DriveProcess:
                 self._resume = True  # the cycle re-enables the drives
                 return
             if self.master is not None and self.ready.is_set():
-                self._send_setpoints()
-                _bounded_append(self.command_rpdo_latency_s, (self.master.rpdo_sent_ns - t_in) * 1e-9)
+                # at once, unless the drives already have these setpoints (a repeated target)
+                sent_ns = self._send_setpoints(only_if_changed=True)
+                if sent_ns:
+                    _bounded_append(self.command_rpdo_latency_s, (sent_ns - t_in) * 1e-9)
+                else:
+                    self.counters.rpdo_unchanged += 1
 
     def on_estop(self, msg: Estop) -> None:
         """Any estop stops, whatever its stamp; a release must be fresh (an old one replayed must not unlatch)."""
@@ -335,8 +350,8 @@ class DriveProcess:
         if delay > 0:
             time.sleep(delay)
 
-    def _send_setpoints(self) -> None:
-        """Plan the next setpoint towards the target and send the RPDOs (lock held)."""
+    def _send_setpoints(self, only_if_changed: bool = False) -> int:
+        """Plan the next setpoint towards the target and send the RPDOs (lock held); the send time (ns)."""
         m = self.master
         if self._target is None:
             q_next = self.generator.plan(self.generator.q)
@@ -345,7 +360,7 @@ class DriveProcess:
         else:
             q_next = self._target  # profile position: the drive makes the trajectory
         m.set_targets(self._units.q_to_counts(q_next))
-        m.send_rpdos()
+        return m.send_rpdos(only_if_changed)
 
     def _check_drives(self, readings) -> str:
         """A reason to stop from the drives' own reports, or ''."""
@@ -362,9 +377,10 @@ class DriveProcess:
 
     def _cycle(self, sync_ns: int, publish_state, publish_truth) -> None:
         m = self.master
-        with self._lock:
-            m.sync()
+        with self._lock:  # the setpoint the drives latch at this SYNC becomes the generator's state
+            m.sync(hooks=False)
             self.generator.commit()
+        m.run_sync_hooks()  # the simulated drives answer (outside the lock: commands need not wait)
         t_sync = time.perf_counter()
         if not m.wait_tpdos():
             self.counters.tpdo_timeouts += 1
@@ -404,9 +420,10 @@ class DriveProcess:
                 enabled=enabled and not self._stopped, stop_reason=self._stopped,
                 last_command_seq=self._last_seq, refused_commands=self.refusals.total,
                 clamped_commands=self.counters.clamped, last_refusal=self.refusals.last)
-            self._send_setpoints()
-        self.last_state = publish_state(state)
+        self.last_state = publish_state(state)  # first: the state is what the controller waits for
         _bounded_append(self.publish_delay_s, (self.last_state.publish_ns - sync_ns) * 1e-9)
+        with self._lock:
+            self._send_setpoints()  # the RPDOs for the next SYNC
         if self.plant is not None and self.counters.cycles % self.cfg.truth_every == 0:
             pose, q_true, markers = self.plant.update(self._units.counts_to_q(self.simbus.physical_counts()))
             publish_truth(Truth(seq=self.counters.cycles, stamp_ns=sync_ns, pose=tuple(pose.tolist()),

@@ -669,6 +669,7 @@ class SimDriveBus:
             self.drives[nid] = SimDrive(self.network, nid, int(counts), params)
         self.network.subscribe(0x80, self._on_sync)
         self.sync_hooks = []
+        self._polling = False
         for drive in self.drives.values():
             drive.boot()
 
@@ -680,6 +681,23 @@ class SimDriveBus:
             drive.sync_advance(now)
         for hook in self.sync_hooks:
             hook(now)
+
+    def start_polling(self) -> None:
+        """Answer frames only when :meth:`poll` is called (by the master's cycle, after each SYNC),
+        instead of in a receive thread: the drives then answer a SYNC at once, whatever else the
+        host is doing. Call after the master's start-up (its SDO transfers need the thread)."""
+        if self.network.notifier is not None and not self._polling:
+            self.network.notifier.stop(self.network.NOTIFIER_SHUTDOWN_TIMEOUT)
+            self._polling = True
+
+    def poll(self) -> None:
+        """Handle every frame waiting on the drives' side of the bus (RPDOs, SYNC, NMT, SDO)."""
+        for _ in range(1000):
+            msg = self.network.bus.recv(0.0)
+            if msg is None:
+                return
+            if not (msg.is_error_frame or msg.is_remote_frame):
+                self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
 
     def __getitem__(self, node_id: int) -> SimDrive:
         return self.drives[node_id]
