@@ -433,7 +433,6 @@ class DriveProcess:
     def run(self) -> int:
         """Open everything, run the cycle until ``stop_event``, then stop the drives; returns the exit status."""
         period = self.cfg.sync_period_s
-        self._tune_timing()
         try:
             self._open()
         except DriveError as exc:
@@ -455,6 +454,8 @@ class DriveProcess:
                 # everything allocated so far lives for the whole run: keep it out of the garbage
                 # collector's way, so that a full collection (25-50 ms measured) never stalls a cycle
                 freeze_startup_objects()
+                # real-time only now: start-up (imports, EDS, SDO set-up) must not hog a CPU at SCHED_FIFO
+                self._tune_timing()
                 self.ready.set()
                 next_t = time.monotonic()
                 while not self.stop_event.is_set():
@@ -498,7 +499,7 @@ class DriveProcess:
             tasks = [0]
         try:
             policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)  # child processes stay normal
-            for tid in tasks:  # threads started later inherit the policy of their creator
+            for tid in tasks:  # every thread there is (zenoh's, CAN); later ones inherit the policy
                 os.sched_setscheduler(tid, policy, os.sched_param(prio))
         except (PermissionError, OSError, AttributeError) as exc:
             print(f"drives: realtime_priority {prio} not granted ({exc}); running at normal priority "
