@@ -502,8 +502,10 @@ class DriveProcess:
             for tid in tasks:  # every thread there is (zenoh's, CAN); later ones inherit the policy
                 os.sched_setscheduler(tid, policy, os.sched_param(prio))
         except (PermissionError, OSError, AttributeError) as exc:
+            hint = ("; SYNC jitter will be ms, not tenths of ms: consider mode = \"pp\"" if self.cfg.mode == "csp"
+                    else "")
             print(f"drives: realtime_priority {prio} not granted ({exc}); running at normal priority "
-                  f"(allow it with rtprio in /etc/security/limits.conf)", file=sys.stderr)
+                  f"(allow it with rtprio in /etc/security/limits.conf){hint}", file=sys.stderr)
             self.realtime = False
         else:
             self.realtime = True
