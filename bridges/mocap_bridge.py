@@ -5,7 +5,8 @@ config and runs one source (``source = "natnet" | "csv" | "mcap"``, see
 :mod:`bridges.mocap_source`). Per frame it:
 
 1. counts missing frames (gaps in the frame numbers) and drops stale ones
-   (a number that went back a little; far back means Motive restarted);
+   (a number at most 16 back: a late or repeated datagram; further back means
+   Motive restarted, and counting starts again);
 2. maps the markers to the base frame, ``p_base = R p_mocap + t``
    (``[mocap.mocap2base]``, Motive Y up -> base z up by default);
 3. publishes ``<prefix>/mocap/markers`` (:class:`tse_fb.messages.MarkerFrame`):
@@ -45,7 +46,7 @@ from tse_fb.messages import MarkerFrame, encode, now_ns
 from .frames import MOTIVE2BASE_Y_UP, RigidTransform
 from .mocap_replay import CsvReplayConfig, CsvReplaySource, McapReplayConfig, McapReplaySource
 from .mocap_source import SOURCES, MocapSource, SourceFrame
-from .natnet_client import RESTART_GAP, ApexSelection, NatNetClientConfig, NatNetSource
+from .natnet_client import STALE_WINDOW, ApexSelection, NatNetClientConfig, NatNetSource
 
 
 SWITCH_INTERVAL_S = 1e-4  # the programs' GIL switch interval (see main)
@@ -298,7 +299,7 @@ class MocapBridge:
             if fn > last + 1:
                 self.missing += fn - last - 1
             elif fn <= last:
-                if last - fn < RESTART_GAP:
+                if last - fn < STALE_WINDOW:
                     self.stale += 1
                     return
                 self.restarts += 1

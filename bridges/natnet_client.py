@@ -42,7 +42,8 @@ from .mocap_source import MocapSource, SourceFrame, register
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 _TIMESPEC = struct.Struct("qq")
 _ZERO = (0.0, 0.0, 0.0)
-RESTART_GAP = 1000            # a frame number this far back means Motive restarted, not reordering
+STALE_WINDOW = 16             # a frame number at most this far back is a late or repeated datagram;
+                              # further back means Motive restarted (or a replay looped)
 
 
 def _ipv4(v: str) -> str | None:

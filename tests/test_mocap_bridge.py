@@ -307,3 +307,54 @@ def test_programs_as_processes_with_print(tmp_path):
     assert "\r\x1b[2K" in status                          # rewritten in place
     line = status.split("\r\x1b[2K")[-2]
     assert " Hz |" in line and "valid 3/3 +++" in line and "missing 0" in line, line
+
+
+def test_frame_number_gaps_stale_frames_and_restarts():
+    """The bridge core's bookkeeping, fed directly (no network)."""
+    class Pub:
+        def __init__(self):
+            self.sent = []
+
+        def put(self, data):
+            self.sent.append(decode(data, MarkerFrame))
+
+    bridge = MocapBridge(MocapConfig(), None, log=lambda m: None)
+    bridge._pub = Pub()
+    zero = ((0.0, 0.0, 0.0),) * 3
+    for fn in (10, 11, 12, 14, 14, 13, 3, 120, 1, 2):
+        bridge._emit(nn_frame(fn, zero))
+    sent = [m.frame_number for m in bridge._pub.sent]
+    assert sent == [10, 11, 12, 14, 120, 1, 2]           # 14 again, 13 and 3: late or repeated, dropped
+    assert bridge.stale == 3 and bridge.restarts == 1     # 120 -> 1: Motive restarted
+    assert [m.missing_frames for m in bridge._pub.sent] == [0, 0, 0, 1, 106, 106, 106]
+    # Y up -> z up: Motive's (x, y, z) = (1, 2, 3) is base (1, -3, 2) with the default mocap2base
+    bridge._emit(nn_frame(3, ((1.0, 2.0, 3.0),) * 3))
+    assert bridge._pub.sent[-1].markers_base_m[0] == (1.0, -3.0, 2.0)
+
+
+def nn_frame(fn, markers):
+    from bridges.mocap_source import SourceFrame
+    t = now_ns()
+    return SourceFrame(fn, markers, (True, True, True), "mocap", t, t - 4_000_000)
+
+
+def test_sim_outage_and_motive_restart(rig):
+    sim_cfg, mocap_cfg = configs(rate_hz=100.0)
+    mocap_cfg = dataclasses.replace(mocap_cfg, natnet=dataclasses.replace(mocap_cfg.natnet, reconnect_s=0.5))
+    r = rig(sim_cfg, mocap_cfg)
+    r.wait_frames(20)
+    from tse_fb.messages import SimControl
+    ctl = r.sessions[0].declare_publisher("tse/tse1/sim/control")
+    ctl.put(encode(SimControl(seq=1, stamp_ns=now_ns(), mocap_outage_s=0.3, sender="test")))
+    time.sleep(0.6)
+    n = len(r.frames)
+    frames = r.wait_frames(n + 20)
+    gap = frames[-1].missing_frames
+    assert 22 <= gap <= 38, gap                            # ~0.3 s of 100 Hz frames never sent
+    # Motive restarts: new server, frame numbers from 1 again; the bridge connects again by itself
+    r.sim.close()
+    r.sim = MotiveSim(sim_cfg, GEOM, r.sessions[1], log=lambda m: None).start()
+    n = len(r.frames)
+    frames = r.wait_frames(n + 20, timeout=8.0)
+    assert frames[-1].frame_number < 200 and all(f.valid == (True, True, True) for f in frames[-10:])
+    assert r.bridge.restarts == 1 and r.bridge.source.counts["reconnects"] >= 1
