@@ -69,6 +69,6 @@ def test_mocap_outage_coasts_and_recovers(tmp_path):
     assert s["failure"] is None, s["failure"]
     (outage,) = s["outages"]
     assert outage["coasted"] and outage["recovered"], outage
-    assert not outage["stopped_commanding"]
-    assert outage["max_drift_truth_m"] < 1e-4  # held position on the encoders
-    assert s["rms_final_error_truth_m"] <= 1e-4
+    assert not outage["stopped_commanding"], outage
+    assert outage["max_drift_truth_m"] < 1e-4, outage  # held position on the encoders
+    assert s["rms_final_error_truth_m"] <= 1e-4, [st["final_error_truth_m"] for st in s["steps"]]
