@@ -16,7 +16,12 @@ config and runs one source (``source = "natnet" | "csv" | "mcap"``, see
    ``source``.
 
 This is done on the receiving thread itself, no queue in between, so a frame's
-UDP arrival to its zenoh publication stays well under a millisecond.
+UDP arrival to its zenoh publication stays well under a millisecond
+(``benchmarks/bench_mocap.py``). The zenoh publisher is express, real-time
+priority, and blocks rather than drops when a link is slow (``congestion``):
+the UDP receive buffer holds the frames meanwhile. ``realtime_priority`` puts
+the receive thread under SCHED_FIFO so that other programs on the machine
+cannot delay a frame.
 
 Like natnet_zenoh it also offers, under the robot prefix: ``mocap/server_info``,
 ``mocap/model`` and ``mocap/stats`` answerable by zenoh ``get`` (JSON), a
@@ -48,8 +53,6 @@ from .mocap_replay import CsvReplayConfig, CsvReplaySource, McapReplayConfig, Mc
 from .mocap_source import SOURCES, MocapSource, SourceFrame
 from .natnet_client import STALE_WINDOW, ApexSelection, NatNetClientConfig, NatNetSource
 
-
-SWITCH_INTERVAL_S = 1e-4  # the programs' GIL switch interval (see main)
 
 MALFORMED_KINDS = ("truncated", "oversized", "garbage", "malformed", "unsupported", "bad csv rows",
                    "bad messages", "bad log", "before server info")
@@ -418,6 +421,7 @@ def add_arguments(parser):
 
 
 def main(args) -> int:
+    from tse_fb.runtime import SWITCH_INTERVAL_S, freeze_startup_objects
     from tse_fb.sysconfig import SystemConfig
     from tse_fb.transport import open_session
 
@@ -442,6 +446,7 @@ def main(args) -> int:
         bridge = MocapBridge(mcfg, session, zcfg.prefix, base_dir=base_dir, status=args.print)
         signal.signal(signal.SIGTERM, lambda *_: bridge.stop())
         bridge.start()
+        freeze_startup_objects()   # no full garbage collection through the start-up objects mid-frame
         try:
             bridge.wait()
         except KeyboardInterrupt:

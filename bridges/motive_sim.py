@@ -575,6 +575,7 @@ def add_arguments(parser):
 
 
 def main(args) -> int:
+    from tse_fb.runtime import SWITCH_INTERVAL_S, freeze_startup_objects
     from tse_fb.sysconfig import SystemConfig
     from tse_fb.transport import open_session
 
@@ -584,10 +585,11 @@ def main(args) -> int:
     zcfg = cfg.zenoh("motive_sim")
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    sys.setswitchinterval(1e-4)  # the frame thread must not wait 5 ms for the GIL behind the truth callbacks
+    sys.setswitchinterval(SWITCH_INTERVAL_S)  # the frame thread must not wait 5 ms behind the truth callbacks
     session = open_session(zcfg)
     try:
         sim = MotiveSim(sim_cfg, geom, session, zcfg.prefix).start()
+        freeze_startup_objects()
         try:
             while not stop.wait(0.5):
                 pass

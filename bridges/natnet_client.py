@@ -21,7 +21,10 @@ Capture time on this host's clock: with camera stamps (Ethernet cameras),
 ``arrival - (transmit - mid_exposure) / clock_frequency - transit``; without
 them (USB cameras such as the Flex 3 send zeros), ``arrival - fixed_delay_s``.
 Arrival is the kernel's receive timestamp (SO_TIMESTAMPNS) where available.
-Every refused datagram is counted by kind, never raised.
+Frames are read by :func:`bridges.natnet.parse_frame_lean` (NatNet 4.1+ skips
+the sections it does not need by their byte counts, ~5x faster than a full
+parse). Datagrams from any address but Motive's are refused. Every refused
+datagram is counted by kind, never raised.
 """
 from __future__ import annotations
 

@@ -327,3 +327,10 @@ def test_config_refuses_bad_values():
     with pytest.raises(ConfigError, match=r"command_port and data_port must differ"):
         from_mapping(MotiveSimConfig, {"command_port": 7000, "data_port": 7000}, "motive_sim")
     assert math.isclose(from_mapping(MotiveSimConfig, {}, "motive_sim").noise_m, 0.0003)
+
+
+def test_plate_marker_layout_matches_the_kinematics():
+    """The rigid body the sim describes is the kinematics' marker model (eq 4 plus the marker offsets)."""
+    from tse_fb import kinematics
+    for pose in (CENTRE_POSE, (0.01, -0.02, 1.1, 0.03, -0.02, 0.05)):
+        assert np.allclose(markers_at(pose), kinematics.markers(np.asarray(pose), GEOM), atol=1e-12)
