@@ -41,34 +41,8 @@ from bridges.frames import rotation_rpy  # noqa: E402
 from bridges.motive_sim import plate_markers  # noqa: E402
 from tse_fb.geometry import CENTRE_POSE, Geometry  # noqa: E402
 from tse_fb.messages import MarkerFrame, Truth, decode, encode, now_ns  # noqa: E402
-from tse_fb.sysconfig import SystemConfig, loopback_mesh, write_config  # noqa: E402
+from tse_fb.sysconfig import SystemConfig, free_port, free_port_block, loopback_mesh, write_config  # noqa: E402
 from tse_fb.transport import open_session  # noqa: E402
-
-
-def _free_port(kind=socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _free_block(n: int) -> int:
-    for _ in range(200):
-        base = _free_port()
-        if base + n >= 65000:
-            continue
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket()
-                s.bind(("127.0.0.1", base + i))
-                socks.append(s)
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free block of ports")
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -93,9 +67,9 @@ def main(argv=None) -> int:
     geom = Geometry.reference()
     plate = plate_markers(geom)
     tmp = Path(tempfile.mkdtemp(prefix="bench_mocap_"))
-    data = loopback_mesh(SystemConfig(REPO / "configs" / "sim.toml").data, _free_block(5))
+    data = loopback_mesh(SystemConfig(REPO / "configs" / "sim.toml").data, free_port_block(5))
     data["robot_file"] = str(REPO / "configs" / "robot_reference.toml")
-    cmd, dport = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_DGRAM)
+    cmd, dport = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
     data["motive_sim"].update(command_port=cmd, data_port=dport, rate_hz=args.rate,
                               natnet_version=args.natnet_version)
     data["mocap"]["natnet"] = dict(data["mocap"]["natnet"], command_port=cmd, data_port=dport)

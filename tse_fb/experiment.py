@@ -17,6 +17,7 @@ import argparse
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -26,41 +27,13 @@ from pathlib import Path
 from .config import ConfigError, read_toml
 from .messages import ControlStatus, MessageError, SimControl, decode, now_ns
 from .plan import Plan, check_reachable
-from .sysconfig import SystemConfig, loopback_mesh, write_config
+from .sysconfig import SystemConfig, free_port, free_port_block, loopback_mesh, write_config
 from .transport import Keys, Publisher, open_session
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = REPO / "configs" / "sim.toml"
 PROGRAMS_SIM = ("recorder", "drives", "motive_sim", "mocap", "control")
 MESH = PROGRAMS_SIM + ("runner",)
-
-
-def _free_port_block(n: int) -> int:
-    import socket
-    for _ in range(100):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + n > 65000:
-            continue
-        ok = True
-        for i in range(n):
-            with socket.socket() as s:
-                try:
-                    s.bind(("127.0.0.1", base + i))
-                except OSError:
-                    ok = False
-                    break
-        if ok:
-            return base
-    raise RuntimeError("no free block of loopback ports")
-
-
-def _free_udp_port() -> int:
-    import socket
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def prepare_config(base: Path, run_dir: Path, sim: bool, plant: str | None = None, rate_hz: float | None = None,
@@ -75,9 +48,9 @@ def prepare_config(base: Path, run_dir: Path, sim: bool, plant: str | None = Non
         if value:
             data[section][key] = str(cfg.resolve(value).resolve())
     if sim:
-        data = loopback_mesh(data, port_base or _free_port_block(len(MESH)), MESH)
+        data = loopback_mesh(data, port_base or free_port_block(len(MESH)), MESH)
         # the simulated Motive's NatNet ports, free ones so that runs can go side by side
-        cmd_port, data_port = _free_udp_port(), _free_udp_port()
+        cmd_port, data_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
         data.setdefault("motive_sim", {}).update(command_port=cmd_port, data_port=data_port)
         natnet = dict(data.setdefault("mocap", {}).get("natnet", {}))
         natnet.update(command_port=cmd_port, data_port=data_port)

@@ -15,6 +15,7 @@ Going from the simulation to the robot is a change of this file, not of code.
 from __future__ import annotations
 
 import dataclasses
+import socket
 from pathlib import Path
 from typing import TypeVar
 
@@ -74,6 +75,34 @@ class SystemConfig:
         return {k: v for k, v in self.data.get(program, {}).items() if k != "zenoh"}
 
 
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A port on 127.0.0.1 that nothing listens on right now (TCP, or UDP with SOCK_DGRAM)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_port_block(n: int) -> int:
+    """The first of ``n`` consecutive free TCP ports on 127.0.0.1 (for a loopback mesh)."""
+    for _ in range(200):
+        base = free_port()
+        if base + n >= 65000:
+            continue
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket()
+                s.bind(("127.0.0.1", base + i))
+                socks.append(s)
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no block of free loopback ports")
+
+
 def loopback_mesh(data: dict, port_base: int, programs=PROGRAMS) -> dict:
     """A copy of a config whose programs are zenoh peers on 127.0.0.1 ports
     ``port_base + i``, each connected to all the others, scouting off."""
@@ -102,4 +131,4 @@ def write_config(data: dict, path: str | Path) -> Path:
     return path
 
 
-__all__ = ["SystemConfig", "loopback_mesh", "write_config", "PROGRAMS", "dataclasses"]
+__all__ = ["SystemConfig", "loopback_mesh", "free_port", "free_port_block", "write_config", "PROGRAMS"]
