@@ -82,6 +82,15 @@ class Programs:
     def dead(self) -> list[str]:
         return [f"{n} (exit {p.returncode})" for n, p, _ in self.procs if p.poll() is not None]
 
+    def dead_names(self) -> list[str]:
+        return [n for n, p, _ in self.procs if p.returncode not in (None, 0) and p.returncode > 0]
+
+    def log_tail(self, name: str, lines: int = 3) -> str:
+        """The last lines a program wrote, for an error message."""
+        path = self.run_dir / f"{name}.log"
+        text = path.read_text(errors="replace").strip().splitlines() if path.exists() else []
+        return f"\n  {name}.log: " + "\n  ".join(text[-lines:]) if text else ""
+
     def stop(self, timeout_s: float = 8.0) -> dict[str, int]:
         codes = {}
         for name, proc, out in reversed(self.procs):
@@ -111,6 +120,13 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
     system = SystemConfig(base)
     geom = system.robot()
     check_reachable(plan, geom)
+    # refuse bad files here, with their names, rather than as a child program's early death
+    if gains:
+        from .feedback import Gains
+        Gains.from_toml(gains)
+    if plant:
+        from bridges.plant import PlantConfig
+        PlantConfig.from_toml(plant)
     run_dir = Path(out or Path("runs") / f"{plan.name}-{mode}-{time.strftime('%Y%m%d-%H%M%S')}")
     run_dir.mkdir(parents=True, exist_ok=True)
     run_cfg = prepare_config(base, run_dir, sim, plant, rate_hz, port_base)
@@ -139,6 +155,11 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
         time.sleep(0.3)  # let the recorder take the last messages
         codes = programs.stop()
 
+    if failure:
+        failure += "".join(programs.log_tail(name) for name in programs.dead_names())
+    if not log_path.exists():
+        raise ConfigError(f"the run recorded nothing ({failure or 'the recorder did not start'}); "
+                          f"see the program logs in {run_dir}")
     log = read_log(log_path, system.zenoh("runner").prefix)
     summary = summarize(log, plan, geom, mode, events)
     summary["run_dir"] = str(run_dir)
