@@ -5,7 +5,8 @@ config and runs one source (``source = "natnet" | "csv" | "mcap"``, see
 :mod:`bridges.mocap_source`). Per frame it:
 
 1. counts missing frames (gaps in the frame numbers) and drops stale ones
-   (a number that went back a little; far back means Motive restarted);
+   (a number at most 16 back: a late or repeated datagram; further back means
+   Motive restarted, and counting starts again);
 2. maps the markers to the base frame, ``p_base = R p_mocap + t``
    (``[mocap.mocap2base]``, Motive Y up -> base z up by default);
 3. publishes ``<prefix>/mocap/markers`` (:class:`tse_fb.messages.MarkerFrame`):
@@ -15,7 +16,12 @@ config and runs one source (``source = "natnet" | "csv" | "mcap"``, see
    ``source``.
 
 This is done on the receiving thread itself, no queue in between, so a frame's
-UDP arrival to its zenoh publication stays well under a millisecond.
+UDP arrival to its zenoh publication stays well under a millisecond
+(``benchmarks/bench_mocap.py``). The zenoh publisher is express, real-time
+priority, and blocks rather than drops when a link is slow (``congestion``):
+the UDP receive buffer holds the frames meanwhile. ``realtime_priority`` puts
+the receive thread under SCHED_FIFO so that other programs on the machine
+cannot delay a frame.
 
 Like natnet_zenoh it also offers, under the robot prefix: ``mocap/server_info``,
 ``mocap/model`` and ``mocap/stats`` answerable by zenoh ``get`` (JSON), a
@@ -45,10 +51,8 @@ from tse_fb.messages import MarkerFrame, encode, now_ns
 from .frames import MOTIVE2BASE_Y_UP, RigidTransform
 from .mocap_replay import CsvReplayConfig, CsvReplaySource, McapReplayConfig, McapReplaySource
 from .mocap_source import SOURCES, MocapSource, SourceFrame
-from .natnet_client import RESTART_GAP, ApexSelection, NatNetClientConfig, NatNetSource
+from .natnet_client import STALE_WINDOW, ApexSelection, NatNetClientConfig, NatNetSource
 
-
-SWITCH_INTERVAL_S = 1e-4  # the programs' GIL switch interval (see main)
 
 MALFORMED_KINDS = ("truncated", "oversized", "garbage", "malformed", "unsupported", "bad csv rows",
                    "bad messages", "bad log", "before server info")
@@ -298,7 +302,7 @@ class MocapBridge:
             if fn > last + 1:
                 self.missing += fn - last - 1
             elif fn <= last:
-                if last - fn < RESTART_GAP:
+                if last - fn < STALE_WINDOW:
                     self.stale += 1
                     return
                 self.restarts += 1
@@ -417,6 +421,7 @@ def add_arguments(parser):
 
 
 def main(args) -> int:
+    from tse_fb.runtime import SWITCH_INTERVAL_S, freeze_startup_objects
     from tse_fb.sysconfig import SystemConfig
     from tse_fb.transport import open_session
 
@@ -441,6 +446,7 @@ def main(args) -> int:
         bridge = MocapBridge(mcfg, session, zcfg.prefix, base_dir=base_dir, status=args.print)
         signal.signal(signal.SIGTERM, lambda *_: bridge.stop())
         bridge.start()
+        freeze_startup_objects()   # no full garbage collection through the start-up objects mid-frame
         try:
             bridge.wait()
         except KeyboardInterrupt:

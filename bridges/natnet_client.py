@@ -21,7 +21,10 @@ Capture time on this host's clock: with camera stamps (Ethernet cameras),
 ``arrival - (transmit - mid_exposure) / clock_frequency - transit``; without
 them (USB cameras such as the Flex 3 send zeros), ``arrival - fixed_delay_s``.
 Arrival is the kernel's receive timestamp (SO_TIMESTAMPNS) where available.
-Every refused datagram is counted by kind, never raised.
+Frames are read by :func:`bridges.natnet.parse_frame_lean` (NatNet 4.1+ skips
+the sections it does not need by their byte counts, ~5x faster than a full
+parse). Datagrams from any address but Motive's are refused. Every refused
+datagram is counted by kind, never raised.
 """
 from __future__ import annotations
 
@@ -42,7 +45,8 @@ from .mocap_source import MocapSource, SourceFrame, register
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 _TIMESPEC = struct.Struct("qq")
 _ZERO = (0.0, 0.0, 0.0)
-RESTART_GAP = 1000            # a frame number this far back means Motive restarted, not reordering
+STALE_WINDOW = 16             # a frame number at most this far back is a late or repeated datagram;
+                              # further back means Motive restarted (or a replay looped)
 
 
 def _ipv4(v: str) -> str | None:
