@@ -41,7 +41,7 @@ from tse_fb import kinematics  # noqa: E402
 from tse_fb.config import read_toml  # noqa: E402
 from tse_fb.geometry import CENTRE_POSE  # noqa: E402
 from tse_fb.messages import DriveCommand, DriveState, now_ns  # noqa: E402
-from tse_fb.sysconfig import SystemConfig, loopback_mesh, write_config  # noqa: E402
+from tse_fb.sysconfig import SystemConfig, free_port_block, loopback_mesh, write_config  # noqa: E402
 from tse_fb.transport import Keys, Publisher, RefusalCounter, open_session, subscribe  # noqa: E402
 
 
@@ -55,18 +55,12 @@ def _busy(stop, duty: float, period: float = 0.01):
         time.sleep(max(0.0, period - (time.perf_counter() - t0)))
 
 
-def _free_ports(n: int) -> int:
-    sys.path.insert(0, str(REPO / "tests"))
-    from conftest import free_port_block
-    return free_port_block(n)
-
-
 def run_case(mode: str, period: float, seconds: float, workdir: Path, extra: dict | None = None) -> dict:
     data = read_toml(REPO / "configs" / "sim.toml")
     data["robot_file"] = str(REPO / "configs" / "robot_reference.toml")
     data["drives"].update(plant_file=str(REPO / "configs" / "plant_default.toml"), mode=mode, sync_period_s=period,
                           **(extra or {}))
-    data = loopback_mesh(data, _free_ports(2), ("drives", "control"))
+    data = loopback_mesh(data, free_port_block(2), ("drives", "control"))
     cfg_path = write_config(data, workdir / f"bench-{mode}-{period}.toml")
     stats_path = workdir / f"stats-{mode}-{period}.json"
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
