@@ -130,7 +130,6 @@ class DrivesConfig:
     gil_switch_interval_s: float = field(0.0005, doc="Python's thread switch interval in the drive process (s): "
                                          "bounds how long the SYNC loop waits for the GIL", check=positive)
     zero_pose: Pose = field(CENTRE_POSE, doc="--set-zero: the pose the robot stands at (m, rad)")
-    sender: str = field("drives", doc="name of this process in logs")
 
 
 @dataclasses.dataclass
