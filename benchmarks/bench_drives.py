@@ -29,7 +29,6 @@ import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -40,9 +39,9 @@ sys.path.insert(0, str(REPO))
 
 from tse_fb import kinematics  # noqa: E402
 from tse_fb.config import read_toml  # noqa: E402
-from tse_fb.geometry import CENTRE_POSE, Geometry  # noqa: E402
+from tse_fb.geometry import CENTRE_POSE  # noqa: E402
 from tse_fb.messages import DriveCommand, DriveState, now_ns  # noqa: E402
-from tse_fb.sysconfig import SystemConfig, loopback_mesh, write_config  # noqa: E402
+from tse_fb.sysconfig import SystemConfig, free_port_block, loopback_mesh, write_config  # noqa: E402
 from tse_fb.transport import Keys, Publisher, RefusalCounter, open_session, subscribe  # noqa: E402
 
 
@@ -56,18 +55,12 @@ def _busy(stop, duty: float, period: float = 0.01):
         time.sleep(max(0.0, period - (time.perf_counter() - t0)))
 
 
-def _free_ports(n: int) -> int:
-    sys.path.insert(0, str(REPO / "tests"))
-    from conftest import free_port_block
-    return free_port_block(n)
-
-
 def run_case(mode: str, period: float, seconds: float, workdir: Path, extra: dict | None = None) -> dict:
     data = read_toml(REPO / "configs" / "sim.toml")
     data["robot_file"] = str(REPO / "configs" / "robot_reference.toml")
     data["drives"].update(plant_file=str(REPO / "configs" / "plant_default.toml"), mode=mode, sync_period_s=period,
                           **(extra or {}))
-    data = loopback_mesh(data, _free_ports(2), ("drives", "control"))
+    data = loopback_mesh(data, free_port_block(2), ("drives", "control"))
     cfg_path = write_config(data, workdir / f"bench-{mode}-{period}.toml")
     stats_path = workdir / f"stats-{mode}-{period}.json"
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -163,6 +156,8 @@ def main() -> int:
                               f"{fmt_ms(s['command_to_rpdo_s'])} ms (n={s['command_to_rpdo_s']['n']}), "
                               f"watchdog stop after last command max {fmt_ms(s['watchdog_stop_after_last_command_s'], 'max')}"
                               f" ms (limit {(s['watchdog_s'] + period) * 1e3:.0f}, n={s['watchdog_stop_after_last_command_s']['n']}), "
+                              f"SYNC->TPDOs in p99 {fmt_ms(s['tpdo_wait_s'])} ms, SYNC->state p99 "
+                              f"{fmt_ms(s['sync_to_state_publish_s'])} ms, "
                               f"overruns {s['overruns']}, TPDO timeouts {s['tpdo_timeouts']}, "
                               f"states missing {s['state_missing']}", flush=True)
             finally:

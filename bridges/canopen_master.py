@@ -41,6 +41,7 @@ from canopen.sdo import SdoAbortedError, SdoArray, SdoCommunicationError, SdoRec
 from tse_fb.geometry import Actuators
 
 from . import cia402
+from .accelnet import EDS_PATH, TRACKING_ERROR_DISTANCE
 from .cia402 import Command, State
 
 log = logging.getLogger(__name__)
@@ -73,8 +74,9 @@ class CanBusConfig:
             kwargs["bitrate"] = self.bitrate
         try:
             return can.Bus(**kwargs)
-        except (can.CanError, OSError, ImportError, ValueError) as exc:
-            raise DriveError(f"cannot open CAN interface {self.interface!r} channel {self.channel!r}: {exc}") from None
+        except Exception as exc:  # adapters fail in many ways (python-can's kvaser: NameError without canlib)
+            raise DriveError(f"cannot open CAN interface {self.interface!r} channel {self.channel!r}: "
+                             f"{type(exc).__name__}: {exc}") from None
 
 
 class Units:
@@ -178,7 +180,6 @@ class DriveMaster:
     def __init__(self, bus_config: CanBusConfig, actuators: Actuators, settings: MasterSettings,
                  eds: str | Path | None = None, velocity_unit_counts_s: float = 0.1,
                  accel_unit_counts_s2: float = 10.0):
-        from .sim_drive import EDS_PATH
         self.bus_config = bus_config
         self.settings = settings
         self.units = Units(actuators, velocity_unit_counts_s, accel_unit_counts_s2)
@@ -194,6 +195,9 @@ class DriveMaster:
         self.reset_faults = False
         self.sync_count = 0
         self._tpdo_fresh = 0  # drives whose TPDO1 of the present SYNC arrived
+        self._polling = False
+        self._last_rpdos: list = []  # (node, controlword, target) of the last RPDO burst
+        self.sync_hooks: list = []  # called after each SYNC (the simulated drives' bus, when polled)
         self._cw = {nid: 0 for nid in self.node_ids}
         self._target_counts = {nid: 0 for nid in self.node_ids}
         self._pp_sent = {nid: None for nid in self.node_ids}  # last target handed over in PP
@@ -317,7 +321,6 @@ class DriveMaster:
         self._write(nid, cia402.QUICK_STOP_OPTION, 0, 6)  # quick-stop ramp, then stay in QUICK_STOP_ACTIVE
         self._write(nid, cia402.QUICK_STOP_DECELERATION, 0, u.accel_to_units(s.quick_stop_decel_m_s2, i))
         self._write(nid, cia402.FOLLOWING_ERROR_WINDOW, 0, u.length_to_counts(s.following_error_warning_m, i))
-        from .sim_drive import TRACKING_ERROR_DISTANCE
         self._write(nid, TRACKING_ERROR_DISTANCE, 0, u.length_to_counts(s.following_error_fault_m, i))
         self._write(nid, cia402.PROFILE_VELOCITY, 0, u.speed_to_units(s.max_speed_m_s, i))
         self._write(nid, cia402.PROFILE_ACCELERATION, 0, u.accel_to_units(s.accel_m_s2, i))
@@ -332,9 +335,9 @@ class DriveMaster:
     def _map_pdos(self, nid: int) -> None:
         node = self.nodes[nid]
         try:
-            for maps in (node.rpdo.map, node.tpdo.map):
-                for number, pdo in maps.items():
-                    if number > 2 or maps is node.rpdo.map and number > 1:
+            for maps, used in ((node.rpdo.map, {1}), (node.tpdo.map, {1, 2})):
+                for number, pdo in maps.items():  # every PDO but ours off: bit 31 of its COB-ID
+                    if number not in used:
                         cob = self._read(nid, pdo.com_record.od.index, 1)
                         if not cob & (1 << 31):
                             self._write(nid, pdo.com_record.od.index, 1, cob | (1 << 31))
@@ -443,27 +446,70 @@ class DriveMaster:
         self._pp_sent[nid] = target
         return cw | cia402.CW_NEW_SETPOINT | cia402.CW_CHANGE_SET_IMMEDIATELY, target
 
-    def send_rpdos(self) -> int:
-        """Send every drive's RPDO1 (controlword + target position); returns the host ns after sending."""
+    def send_rpdos(self, only_if_changed: bool = False) -> int:
+        """Send every drive's RPDO1 (controlword + target position); returns the host ns after sending.
+
+        With ``only_if_changed`` (cyclic synchronous position only) nothing is sent, and 0 returned,
+        when every frame would repeat the last one sent: the drives already have it.
+        """
         with self._rpdo_lock:
+            frames = []
             for nid in self.node_ids:
                 cw, target = self._controlword(nid)
                 self._cw[nid] = cw
-                self.network.send_message(0x200 + nid, _RPDO1.pack(cw, int(target)))
+                frames.append((nid, cw, int(target)))
+            if only_if_changed and self.mode == cia402.MODE_CSP and frames == self._last_rpdos:
+                return 0
+            for nid, cw, target in frames:
+                self.network.send_message(0x200 + nid, _RPDO1.pack(cw, target))
+            self._last_rpdos = frames
             self.rpdo_sent_ns = time.time_ns()
             return self.rpdo_sent_ns
 
-    def sync(self) -> None:
-        """Send one SYNC (the drives latch their RPDOs and answer with TPDOs)."""
+    def sync(self, hooks: bool = True) -> None:
+        """Send one SYNC (the drives latch their RPDOs and answer with TPDOs), then run
+        ``sync_hooks`` unless ``hooks`` is false (the caller then runs :meth:`run_sync_hooks`)."""
         with self._lock:
             self.sync_count += 1
             self._tpdo_fresh = 0
         self.network.sync.transmit()
+        if hooks:
+            self.run_sync_hooks()
+
+    def run_sync_hooks(self) -> None:
+        for hook in self.sync_hooks:
+            hook()
+
+    def start_polling(self) -> None:
+        """From now on the cycle's thread reads the bus itself (in :meth:`wait_tpdos`), instead of
+        canopen's receive thread: no thread hand-over between a TPDO arriving and the cycle going
+        on. Call after :meth:`start` (start-up's SDO transfers need the receive thread)."""
+        if self.network.notifier is not None and not self._polling:
+            self.network.notifier.stop(self.network.NOTIFIER_SHUTDOWN_TIMEOUT)
+            self._polling = True
+
+    def _read_bus(self, timeout: float) -> bool:
+        """Dispatch one received frame to canopen (TPDO, EMCY, ...); False if none came in ``timeout``."""
+        msg = self.network.bus.recv(timeout)
+        if msg is None:
+            return False
+        if not (msg.is_error_frame or msg.is_remote_frame):
+            self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
+        return True
 
     def wait_tpdos(self, timeout: float | None = None) -> bool:
         """Wait until every drive's TPDO1 of the last SYNC arrived; False on timeout."""
         timeout = self.settings.tpdo_timeout_s if timeout is None else timeout
         deadline = time.monotonic() + timeout
+        if self._polling:
+            while any(r.tpdo_sync < self.sync_count for r in self.readings.values()):
+                left = deadline - time.monotonic()
+                if left <= 0 or not self._read_bus(left):
+                    return False
+            for _ in range(64):  # and whatever else is waiting (TPDO2, EMCY), without blocking
+                if not self._read_bus(0.0):
+                    break
+            return True
         with self._tpdo_cond:
             while any(r.tpdo_sync < self.sync_count for r in self.readings.values()):
                 left = deadline - time.monotonic()
@@ -485,25 +531,28 @@ class DriveMaster:
         return all(r.state in states for r in self.snapshot())
 
     # --- shutdown ----------------------------------------------------------------------
-    def shutdown(self, cycles: int = 200) -> None:
-        """Quick stop, wait until the drives stand still, power stage off, NMT pre-operational."""
+    def shutdown(self, timeout_s: float = 1.0) -> None:
+        """Quick stop, wait until the drives stand still, power stage off, NMT pre-operational.
+
+        Each phase waits at most ``timeout_s``; a drive that stopped answering is not waited for.
+        """
         if not self._connected:
             return
         period = self.settings.sync_period_s
+        off = (State.READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED, State.FAULT, None)
         try:
             for goal in (Goal.QUICK_STOPPED, Goal.DISABLED):
                 self.goal = goal
-                for _ in range(cycles):
+                deadline = time.monotonic() + timeout_s
+                while time.monotonic() < deadline:
                     self.send_rpdos()
                     self.sync()
                     self.wait_tpdos(period)
-                    snap = self.snapshot()
-                    moving = any(abs(r.velocity_units) > 0 for r in snap)
-                    if goal is Goal.QUICK_STOPPED and not moving and all(
-                            r.state is not State.OPERATION_ENABLED for r in snap):
+                    alive = [r for r in self.snapshot() if self.sync_count - r.tpdo_sync <= 3]
+                    if goal is Goal.QUICK_STOPPED and all(
+                            r.velocity_units == 0 and r.state is not State.OPERATION_ENABLED for r in alive):
                         break
-                    if goal is Goal.DISABLED and all(r.state in (State.READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED,
-                                                                 State.FAULT, None) for r in snap):
+                    if goal is Goal.DISABLED and all(r.state in off for r in alive):
                         break
                     time.sleep(period)
             for nid in self.node_ids:

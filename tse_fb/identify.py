@@ -1,0 +1,767 @@
+"""System identification of the feedback loop, per pose axis, from a run's log.
+
+What is identified
+------------------
+Per axis ``i`` (x, y, z, roll, pitch, yaw) the controller's loop is, at the
+mocap frame period ``Ts``::
+
+    c_k      commanded pose: the commanded slides q_cmd through the nominal forward
+             kinematics (eq 19 integrated: c_k - c_{k-1} = J_I^-1 dq_k), base frame
+    y_k      a pose the loop measures: the mocap pose (a rigid fit of the three
+             apex markers) or the controller's estimate p_hat (what it feeds back)
+
+and the model of ``c -> y`` is a gain, a dead time and one lag::
+
+    y_k = b + g * (1 - a) / (1 - a z^-1) * z^-d * c_k + n_k           (m or rad)
+
+``g`` is the effective gain of a commanded pose change: the model error of the
+paper's open-loop jogs (eq 19 moves the plate "consistently the same amount,
+but not the desired amount") is ``g != 1``. ``d`` is the loop delay in frames
+(drive servo, mocap exposure-to-command latency, processing), counted from the
+cycle that computes a command: ``c_k`` is the command in effect between
+frames k and k+1, so a real loop has ``d >= 1``. ``a`` is the pole of a lag
+(the servo's or the estimator's), ``b`` an offset (the model error at the
+start pose) and ``n`` the measurement noise.
+
+Two paths are identified from the same command: the *plant* ``c -> mocap``
+(the robot as the cameras see it; its noise is the mocap noise) and the
+*feedback* ``c -> p_hat`` (what the controller closes its loop around: the
+estimator carries the fast motion on the encoders and corrects the gain error
+from the markers). A log without estimates feeds back the mocap pose.
+
+How
+---
+1. ``d`` and ``a`` by a search (grid, then golden section on ``a``) for the
+   smallest residual of ``y = b + g lagdelay(c)`` on the logged levels. On
+   levels the mocap noise is white and each command depends only on earlier
+   measurements, so the least-squares fit stays consistent in closed loop
+   (differenced data would correlate the noise with the command).
+2. ``b``, ``g`` and the coupling from the other five commanded axes by least
+   squares for that ``d`` and ``a``.
+3. The fit: the model is *simulated* from the logged command (not one step
+   ahead) and compared with the log, ``fit = 100 (1 - |y - y_sim| / |y - mean y|)``
+   (normalised root-mean-square error, as in system identification toolboxes).
+
+An axis whose command does not move enough against the noise is refused with
+:class:`ExcitationError` (it names the axis, the motion measured and the
+motion needed): a gain fitted to noise would be a guess.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numba
+import numpy as np
+import scipy.ndimage
+import scipy.signal
+
+from .config import ConfigError
+from .geometry import Geometry
+from .summary import marker_model_plate
+
+AXES = ("x", "y", "z", "roll", "pitch", "yaw")
+ROTATION = (False, False, False, True, True, True)
+
+MIN_SNR = 10.0
+"""An axis needs a commanded motion (peak to peak) of at least this many noise standard deviations."""
+MAX_GAIN_SE = 0.02
+"""... and a gain whose standard error is at most this fraction of it."""
+QUIET_S = 0.3
+"""The noise is measured where the command has not moved (beyond 5 % of its steps) for this long (s)."""
+
+
+def display_unit(axis: int) -> tuple[str, float]:
+    """(unit name, scale from SI) for reports: mm for translations, mrad for rotations."""
+    return ("mrad", 1e3) if ROTATION[axis] else ("mm", 1e3)
+
+
+class ExcitationError(ConfigError):
+    """The log does not excite an axis enough to identify it (a user error: give a better log)."""
+
+    def __init__(self, axis: str, message: str):
+        super().__init__(message)
+        self.axis = axis
+
+
+# --- poses from markers ------------------------------------------------------
+
+@numba.njit(cache=True)
+def _cross(a0, a1, a2, b0, b1, b2):
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+
+
+@numba.njit(parallel=True, cache=True)
+def _fit_triangles(P, A, out):
+    """Rigid fit of a model triangle A (rows 0-2 centred, plate frame; row 3 its centroid) onto each P[k]: poses.
+
+    Three points are coplanar, so the least-squares rotation (Kabsch) takes the
+    model's normal onto the measured one and then turns about it by the 2-D
+    Procrustes angle (exact when the measured triangle keeps the model's
+    orientation, as any real frame does). Written out in scalars: no
+    allocation per frame.
+    """
+    x0, y0, z0 = _cross(A[1, 0] - A[0, 0], A[1, 1] - A[0, 1], A[1, 2] - A[0, 2],
+                        A[2, 0] - A[0, 0], A[2, 1] - A[0, 1], A[2, 2] - A[0, 2])
+    nn = np.sqrt(x0 * x0 + y0 * y0 + z0 * z0)
+    na0, na1, na2 = x0 / nn, y0 / nn, z0 / nn
+    for k in numba.prange(P.shape[0]):
+        c0 = (P[k, 0, 0] + P[k, 1, 0] + P[k, 2, 0]) / 3.0
+        c1 = (P[k, 0, 1] + P[k, 1, 1] + P[k, 2, 1]) / 3.0
+        c2 = (P[k, 0, 2] + P[k, 1, 2] + P[k, 2, 2]) / 3.0
+        B = np.empty((3, 3))
+        for i in range(3):
+            B[i, 0] = P[k, i, 0] - c0
+            B[i, 1] = P[k, i, 1] - c1
+            B[i, 2] = P[k, i, 2] - c2
+        x, y, z = _cross(B[1, 0] - B[0, 0], B[1, 1] - B[0, 1], B[1, 2] - B[0, 2],
+                         B[2, 0] - B[0, 0], B[2, 1] - B[0, 1], B[2, 2] - B[0, 2])
+        nn = np.sqrt(x * x + y * y + z * z)
+        nb0, nb1, nb2 = x / nn, y / nn, z / nn
+        # R1 = I + [v]x + [v]x^2 / (1 + cos): the shortest rotation taking na to nb (Rodrigues)
+        v0, v1, v2 = _cross(na0, na1, na2, nb0, nb1, nb2)
+        f = 1.0 / (1.0 + na0 * nb0 + na1 * nb1 + na2 * nb2)
+        R1 = np.empty((3, 3))
+        R1[0, 0] = 1.0 - f * (v1 * v1 + v2 * v2)
+        R1[1, 1] = 1.0 - f * (v0 * v0 + v2 * v2)
+        R1[2, 2] = 1.0 - f * (v0 * v0 + v1 * v1)
+        R1[0, 1] = -v2 + f * v0 * v1
+        R1[1, 0] = v2 + f * v0 * v1
+        R1[0, 2] = v1 + f * v0 * v2
+        R1[2, 0] = -v1 + f * v0 * v2
+        R1[1, 2] = -v0 + f * v1 * v2
+        R1[2, 1] = v0 + f * v1 * v2
+        # the angle about nb that best aligns R1 A with B
+        sn = 0.0
+        cs = 0.0
+        for i in range(3):
+            a0 = R1[0, 0] * A[i, 0] + R1[0, 1] * A[i, 1] + R1[0, 2] * A[i, 2]
+            a1 = R1[1, 0] * A[i, 0] + R1[1, 1] * A[i, 1] + R1[1, 2] * A[i, 2]
+            a2 = R1[2, 0] * A[i, 0] + R1[2, 1] * A[i, 1] + R1[2, 2] * A[i, 2]
+            w0, w1, w2 = _cross(a0, a1, a2, B[i, 0], B[i, 1], B[i, 2])
+            sn += nb0 * w0 + nb1 * w1 + nb2 * w2
+            cs += a0 * B[i, 0] + a1 * B[i, 1] + a2 * B[i, 2]
+        th = np.arctan2(sn, cs)
+        st, ct = np.sin(th), np.cos(th)
+        # R2 = cos I + sin [n]x + (1 - cos) n n^T; R = R2 R1
+        n = (nb0, nb1, nb2)
+        R2 = np.empty((3, 3))
+        for i in range(3):
+            for j in range(3):
+                R2[i, j] = (1.0 - ct) * n[i] * n[j] + (ct if i == j else 0.0)
+        R2[0, 1] -= st * nb2
+        R2[1, 0] += st * nb2
+        R2[0, 2] += st * nb1
+        R2[2, 0] -= st * nb1
+        R2[1, 2] -= st * nb0
+        R2[2, 1] += st * nb0
+        R = R2 @ R1
+        out[k, 3] = np.arctan2(-R[1, 2], R[2, 2])                 # roll
+        out[k, 4] = np.arcsin(min(1.0, max(-1.0, R[0, 2])))       # pitch
+        out[k, 5] = np.arctan2(-R[0, 1], R[0, 0])                 # yaw (R = Rx Ry Rz, eq 1)
+        # the plate centre is the model origin: marker centroid = R (model centroid) + centre
+        out[k, 0] = c0 - (R[0, 0] * A[3, 0] + R[0, 1] * A[3, 1] + R[0, 2] * A[3, 2])
+        out[k, 1] = c1 - (R[1, 0] * A[3, 0] + R[1, 1] * A[3, 1] + R[1, 2] * A[3, 2])
+        out[k, 2] = c2 - (R[2, 0] * A[3, 0] + R[2, 1] * A[3, 1] + R[2, 2] * A[3, 2])
+
+
+def pose_from_markers(markers_base: np.ndarray, geom: Geometry) -> np.ndarray:
+    """Plate poses from the three apex markers by a least-squares rigid fit, base frame.
+
+    Parameters
+    ----------
+    markers_base : (..., 3, 3) marker positions, rows = markers C1..C3 (m), base frame
+    geom : the nominal geometry (marker model: eq 4 apexes plus marker offsets)
+
+    Returns
+    -------
+    (..., 6) pose (x, y, z, roll, pitch, yaw), m and rad, R = Rx Ry Rz (eq 1).
+    """
+    markers_base = np.asarray(markers_base, float)
+    batch = markers_base.shape[:-2]
+    P = np.ascontiguousarray(markers_base.reshape(-1, 3, 3))
+    model = marker_model_plate(geom)
+    mc = model.mean(axis=0)
+    A = np.concatenate([model - mc, mc[None]])  # rows 0-2: centred model, row 3: its centroid
+    out = np.empty((len(P), 6))
+    if len(P):
+        _fit_triangles(P, A, out)
+    return out.reshape(batch + (6,))
+
+
+# --- the loop's signals from a log --------------------------------------------
+
+def _specs():
+    from .recorder import Field
+    return {
+        "mocap/markers": (Field("markers_base_m", count=9), Field("valid", "bool", 3), Field("latency_s"),
+                          Field("received_ns", "int"), Field("stamp_ns", "int")),
+        "drives/command": (Field("q_target_m", count=6), Field("publish_ns", "int")),
+        "estimate": (Field("pose", count=6), Field("status", "text"), Field("publish_ns", "int")),
+        "control/status": (Field("mode", "text", last=True), Field("target_pose", count=6),
+                           Field("kp", count=6, last=True), Field("ki", count=6, last=True),
+                           Field("step_index", "int"), Field("plan_state", "text"), Field("publish_ns", "int")),
+        "sim/truth": (Field("pose", count=6), Field("stamp_ns", "int")),
+    }
+
+
+_MODES = ("closed-loop", "open-loop")
+
+
+@dataclasses.dataclass
+class LoopData:
+    """A run's loop signals on one uniform grid of mocap frames (index k).
+
+    ``t_ns`` (N,): capture time of frame slot k (host clock, ns). ``c`` (N, 6):
+    commanded pose in effect between slots k and k+1 (m, rad, base frame).
+    ``m`` (N, 6): mocap pose at capture k (NaN where the frame is missing or
+    partial). ``h`` (N, 6) or None: the controller's estimate of cycle k (NaN
+    where unhealthy or absent). ``truth`` (N, 6) or None: the simulated plant's
+    pose (simulation only). ``target`` (N, 6) or None: the plan target of
+    cycle k. ``steps``: plan steps as (step index, first slot, end slot).
+    """
+
+    ts: float
+    t_ns: np.ndarray
+    c: np.ndarray
+    m: np.ndarray
+    h: np.ndarray | None = None
+    truth: np.ndarray | None = None
+    target: np.ndarray | None = None
+    mode: str = ""
+    kp: np.ndarray | None = None
+    ki: np.ndarray | None = None
+    steps: list[tuple[int, int, int]] = dataclasses.field(default_factory=list)
+    source: str = ""
+
+    @property
+    def n(self) -> int:
+        return len(self.t_ns)
+
+    @property
+    def rate_hz(self) -> float:
+        return 1.0 / self.ts
+
+
+def _frame_grid(stamps_ns: np.ndarray) -> tuple[np.ndarray, float, int]:
+    """Slot index of each frame on a uniform grid, the period (s) and the stamp of slot 0 (ns)."""
+    t = (stamps_ns - stamps_ns[0]).astype(float) * 1e-9
+    dt = np.diff(t)
+    ts = float(np.median(dt[dt > 0])) if np.any(dt > 0) else 0.01
+    t0 = 0.0
+    for _ in range(2):  # refit period and origin on the slot numbers: no drift over an hour
+        k = np.round((t - t0) / ts)
+        if len(np.unique(k)) < 2:
+            break
+        ts, t0 = (float(v) for v in np.polyfit(k, t, 1))
+    slot = np.round((t - t0) / ts).astype(np.int64)
+    slot -= slot[0]
+    return slot, ts, int(stamps_ns[0])
+
+
+def _hold(t_query: np.ndarray, t: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Values of samples (t, v) held from each sample's time on; NaN before the first."""
+    i = np.searchsorted(t, t_query, side="right") - 1
+    out = v[np.clip(i, 0, len(v) - 1)].astype(float)
+    out[i < 0] = np.nan
+    return out
+
+
+ANCHOR_TRAVEL_M = 1e-4
+"""Longest slide travel between two exact forward-kinematics solutions in :func:`commanded_pose`."""
+
+
+def commanded_pose(q_cmd: np.ndarray, geom: Geometry, anchor_every: int | None = None) -> np.ndarray:
+    """Nominal forward kinematics of commanded slides (N, 6) -> (N, 6) poses, fast for long logs.
+
+    The forward kinematics is solved exactly on every ``anchor_every``-th
+    sample (default: as often as keeps the slide travel between exact
+    solutions below ANCHOR_TRAVEL_M for 99.9 % of the samples); in between,
+    one first-order step from the anchor before it,
+    ``c = f(q_a) + J_I(f(q_a))^-1 (q - q_a)`` (eq 19 inverted), whose
+    second-order error over 0.1 mm of slide is below 1 um and 10 urad, far
+    below the mocap noise. Worked in chunks: bounded memory on long logs.
+    """
+    from . import kinematics
+
+    q_cmd = np.asarray(q_cmd, float)
+    n = len(q_cmd)
+    if n == 0:
+        return np.empty((0, 6))
+    if anchor_every is None:
+        step = np.abs(np.diff(q_cmd, axis=0)).max(axis=1) if n > 1 else np.zeros(1)
+        fast = float(np.percentile(step, 99.9)) if len(step) else 0.0
+        anchor_every = int(np.clip(ANCHOR_TRAVEL_M // fast if fast > 0 else 16, 1, 16))
+    out = np.empty((n, 6))
+    chunk = anchor_every * (1 << 16)
+    for lo in range(0, n, chunk):
+        q = q_cmd[lo:lo + chunk]
+        idx = np.arange(0, len(q), anchor_every)
+        anchors = kinematics.forward(q[idx], geom)
+        if anchor_every == 1:
+            out[lo:lo + len(q)] = anchors
+            continue
+        j_inv = np.linalg.inv(kinematics.inverse_jacobian(anchors, geom))  # dp = J_I^-1 dq
+        k = np.arange(len(q)) // anchor_every
+        out[lo:lo + len(q)] = anchors[k] + np.einsum("nij,nj->ni", j_inv[k], q - q[idx][k])
+    return out
+
+
+def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
+    """The loop signals of a run folder (``log.mcap`` inside) or of an MCAP file.
+
+    Slots are mocap frames (capture time ``t_ns``). A control cycle (command,
+    estimate, status: published together) belongs to the slot of the latest
+    frame the mocap bridge had received when it was published, so ``c_k`` is
+    the command computed from frame k (closed loop) and the whole physical
+    delay, latency included, lies in the identified plant. The geometry
+    defaults to the run's ``config.toml`` robot, else the reference robot.
+    Raises ConfigError when the log lacks mocap frames or commands.
+    """
+    from .recorder import read_columns, text_code
+
+    path = Path(path)
+    log_path = path / "log.mcap" if path.is_dir() else path
+    if not log_path.exists():
+        raise ConfigError(f"no log at {str(log_path)!r}")
+    if geom is None:
+        geom = _run_geometry(log_path.parent)
+    data = read_columns(log_path, _specs())
+    fr = data["mocap/markers"]
+    if len(fr) < 50:
+        raise ConfigError(f"log {str(log_path)!r} has {len(fr)} mocap frames; identification needs a run of some "
+                          f"seconds (at least 50 frames)")
+    cmds = data["drives/command"]
+    if len(cmds) < 2:
+        raise ConfigError(f"log {str(log_path)!r} has no drive commands: nothing was commanded, nothing to identify")
+
+    order = np.argsort(fr["stamp_ns"], kind="stable")
+    stamps = fr["stamp_ns"][order]
+    slot, ts, t0 = _frame_grid(stamps)
+    n = int(slot[-1]) + 1
+    t_ns = t0 + np.round(np.arange(n) * ts * 1e9).astype(np.int64)
+
+    valid = fr["valid"].all(axis=1)[order]
+    m = np.full((n, 6), np.nan)
+    m[slot[valid]] = pose_from_markers(fr["markers_base_m"][order[valid]].reshape(-1, 3, 3), geom)
+
+    received = fr["received_ns"][order]
+    received = np.where(received > 0, received, stamps + np.round(fr["latency_s"][order] * 1e9).astype(np.int64))
+    by_recv = np.argsort(received, kind="stable")
+    recv_sorted, recv_slot = received[by_recv], np.maximum.accumulate(slot[by_recv])
+    del fr, received, valid, order, stamps
+
+    def cycle_slot(t_pub: np.ndarray) -> np.ndarray:
+        j = np.searchsorted(recv_sorted, t_pub, side="right") - 1
+        return np.where(j >= 0, recv_slot[np.clip(j, 0, None)], -1)
+
+    ct_ns = _times(cmds)
+    o = np.argsort(ct_ns, kind="stable")
+    c = _fill2(_per_slot(cycle_slot(ct_ns[o]), commanded_pose(cmds["q_target_m"][o], geom), n))
+    if not np.isfinite(c).any():
+        raise ConfigError(f"log {str(log_path)!r}: no command was published during the mocap frames")
+
+    h = None
+    est = data["estimate"]
+    if len(est) > 1:
+        et = _times(est)
+        o = np.argsort(et, kind="stable")
+        pose = est["pose"][o]
+        pose[est["status"][o] == text_code("unhealthy")] = np.nan
+        es = cycle_slot(et[o])
+        h = _per_slot(es, pose, n)
+        held = _fill2(h)
+        none = ~np.isfinite(_per_slot(es, np.ones((len(es), 1)), n)[:, 0])  # slots without any estimate
+        h[none] = held[none]
+
+    truth = None
+    tr = data["sim/truth"]
+    if len(tr) > 1:
+        o = np.argsort(tr["stamp_ns"], kind="stable")
+        truth = _hold(t_ns, tr["stamp_ns"][o], tr["pose"][o])
+
+    mode, kp, ki, steps, target = "", None, None, [], None
+    st = data["control/status"]
+    if len(st):
+        stt = _times(st)
+        o = np.argsort(stt, kind="stable")
+        code = int(st["mode"][-1]) if len(st["mode"]) else 0
+        mode = next((name for name in _MODES if text_code(name) == code), "")
+        kp, ki = st["kp"][-1].astype(float), st["ki"][-1].astype(float)
+        sl = cycle_slot(stt[o])
+        target = _fill2(_per_slot(sl, st["target_pose"][o], n))
+        running = st["plan_state"][o] == text_code("running")
+        steps = _step_slots(sl, np.where(running, st["step_index"][o], -1), n)
+    return LoopData(ts=ts, t_ns=t_ns, c=c, m=m, h=h, truth=truth, target=target, mode=mode, kp=kp, ki=ki,
+                    steps=steps, source=str(log_path))
+
+
+def _fill2(x: np.ndarray) -> np.ndarray:
+    """Forward-fill NaN rows of (N, k) (rows before the first value stay NaN)."""
+    ok = np.isfinite(x).all(axis=1)
+    if not ok.any():
+        return x
+    idx = np.where(ok, np.arange(len(x)), -1)
+    np.maximum.accumulate(idx, out=idx)
+    out = x[np.clip(idx, 0, None)]
+    out[idx < 0] = np.nan
+    return out
+
+
+def _times(topic) -> np.ndarray:
+    """When each message was published (its publish_ns, else the recorder's receive time), ns."""
+    pub = topic["publish_ns"]
+    return np.where(pub > 0, pub, topic.log_time_ns)
+
+
+def _per_slot(slot: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """(n, ...) grid holding, at each slot, the last value assigned to it, held over slots without one."""
+    out = np.full((n,) + values.shape[1:], np.nan)
+    if len(slot) and np.all(slot[1:] >= slot[:-1]):  # sorted (the usual case): the last of each run
+        last = np.flatnonzero(np.r_[slot[1:] != slot[:-1], True])
+    else:
+        last = len(slot) - 1 - np.unique(slot[::-1], return_index=True)[1]
+    keep = slot[last] >= 0
+    out[slot[last][keep]] = values[last][keep]
+    return out
+
+
+def _step_slots(slots: np.ndarray, step_index: np.ndarray, n: int) -> list[tuple[int, int, int]]:
+    """(step index, first slot, end slot) of each plan step, from the slots of control/status messages."""
+    out = []
+    change = np.flatnonzero(np.diff(step_index) != 0) + 1
+    bounds = np.concatenate([[0], change, [len(step_index)]])
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if step_index[a] < 0 or slots[a] < 0:
+            continue
+        k0, k1 = int(slots[a]), int(min(slots[b - 1] + 1, n))
+        if k1 > k0:
+            out.append((int(step_index[a]), k0, k1))
+    return out
+
+
+def _run_geometry(run_dir: Path) -> Geometry:
+    cfg = run_dir / "config.toml"
+    if cfg.exists():
+        from .sysconfig import SystemConfig
+        try:
+            return SystemConfig(cfg).robot()
+        except ConfigError:
+            pass
+    return Geometry.reference()
+
+
+# --- the model and its fit ------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class AxisModel:
+    """``y = offset + gain (1 - pole) / (1 - pole z^-1) z^-delay c + noise`` for one axis (see the module doc).
+
+    ``noise_std``: standard deviation of the residual while the command rests
+    (the measurement noise, m or rad), ``fit_percent``:
+    NRMSE fit of the simulated model to the log, ``gain_se``: standard error
+    of the gain, ``excitation``: peak-to-peak commanded motion (m or rad),
+    ``coupling`` (6,): gains from the other commanded axes (0 at this axis).
+    """
+
+    axis: str
+    path: str            # "plant" (c -> mocap) or "feedback" (c -> estimate)
+    ts: float            # sample time (s)
+    gain: float
+    delay_frames: int
+    pole: float
+    offset: float
+    noise_std: float
+    fit_percent: float
+    gain_se: float
+    excitation: float
+    samples: int
+    coupling: tuple[float, ...] = (0.0,) * 6
+    residual_std: float = 0.0  # the fit's residual over the whole log (noise and model error)
+
+    @property
+    def index(self) -> int:
+        return AXES.index(self.axis)
+
+    @property
+    def lag_s(self) -> float:
+        """Time constant of the lag (s); 0 without one."""
+        return 0.0 if self.pole <= 0 else -self.ts / math.log(self.pole)
+
+    @property
+    def delay_s(self) -> float:
+        return self.delay_frames * self.ts
+
+    def with_gain(self, gain: float) -> "AxisModel":
+        return dataclasses.replace(self, gain=float(gain))
+
+    def poly(self) -> tuple[np.ndarray, np.ndarray]:
+        """(numerator, denominator) in z of ``g (1 - a) z^-d / (1 - a z^-1) = g (1 - a) / (z^(d-1) (z - a))``."""
+        den = np.zeros(max(self.delay_frames, 1) + 1)
+        den[0], den[1] = 1.0, -self.pole
+        num = np.array([self.gain * (1.0 - self.pole)] + ([0.0] if self.delay_frames == 0 else []))
+        return num, den
+
+    def tf(self):
+        """The model as a python-control discrete transfer function (dt = ts), input c, output y."""
+        import control as ct
+        return ct.tf(*self.poly(), self.ts)
+
+    def simulate(self, c: np.ndarray) -> np.ndarray:
+        """The model's response (without offset) to a command sequence c (N,) of this axis."""
+        return self.gain * _lag_delay(np.asarray(c, float), self.pole, self.delay_frames)
+
+    def predict(self, c: np.ndarray) -> np.ndarray:
+        """The model's output for the commanded pose c (N, 6): offset, this axis and the coupling terms."""
+        c = np.asarray(c, float)
+        y = self.offset + self.simulate(_fill(c[:, self.index]))
+        for j, k in enumerate(self.coupling):
+            if k != 0.0 and j != self.index:
+                y = y + k * _lag_delay(_fill(c[:, j]), self.pole, self.delay_frames)
+        return y
+
+
+def _lag_delay(u: np.ndarray, a: float, d: int) -> np.ndarray:
+    """(1 - a) / (1 - a z^-1) z^-d u, started from rest at u[0] (u before the start held at u[0])."""
+    if a > 0:
+        v, _ = scipy.signal.lfilter([1.0 - a], [1.0, -a], u, zi=[a * u[0]])
+    else:
+        v = u.copy()
+    if d > 0:
+        v = np.concatenate([np.full(d, v[0]), v[:-d]])
+    return v
+
+
+def _fill(x: np.ndarray) -> np.ndarray:
+    """NaNs replaced by the previous finite value (the first finite before them)."""
+    x = np.asarray(x, float)
+    ok = np.isfinite(x)
+    if ok.all():
+        return x
+    if not ok.any():
+        return np.zeros_like(x)
+    idx = np.where(ok, np.arange(len(x)), 0)
+    np.maximum.accumulate(idx, out=idx)
+    out = x[idx]
+    out[: np.argmax(ok)] = x[np.argmax(ok)]
+    return out
+
+
+def robust_noise(y: np.ndarray) -> float:
+    """White-noise standard deviation of a signal from its second differences (median-based, ignores steps)."""
+    y = np.asarray(y, float)
+    d2 = y[2:] - 2 * y[1:-1] + y[:-2]
+    d2 = d2[np.isfinite(d2)]
+    if len(d2) < 3:
+        return float("nan")
+    if len(d2) > 400_000:  # the medians of a long log from a spread subset
+        d2 = d2[:: len(d2) // 200_000]
+    return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / math.sqrt(6.0))
+
+
+POLE_GRID = (0.0, 0.3, 0.5, 0.65, 0.75, 0.82, 0.87, 0.9, 0.93, 0.95, 0.97, 0.985)
+
+
+def _search_structure(u: np.ndarray, y: np.ndarray, ok: np.ndarray, max_delay: int,
+                      max_rows: int = 25_000, seed: int = 0) -> tuple[int, float]:
+    """Delay (1..max_delay) and pole of the lag that best explain y by ``b + g lagdelay(u)`` (least squares).
+
+    The residual of the two-parameter fit is evaluated for every delay at once
+    on a grid of poles, then the pole is refined by golden section at the best
+    delay. On levels (not differences) the measurement noise is white and a
+    command depends only on earlier measurements, so the fit stays consistent
+    in closed loop. Long logs are searched on a random subset of rows (the
+    regressors are filtered over the whole log first).
+    """
+    if len(u) > 4 * max_rows:
+        # a long log: search on evenly spread segments, each after a warm-up stretch for the lag filter
+        # (its memory a^warm_up is below 1e-6 for every pole searched), not over the whole log
+        seg, warm = 2000, 3000
+        starts = np.linspace(warm, len(u) - seg, max(1, 2 * max_rows // seg)).astype(np.int64)
+        pos = np.arange(-warm, seg)
+        idx = (starts[:, None] + pos[None, :]).ravel()
+        inside = np.tile(pos >= max_delay, len(starts))  # v[r - d] then lies in the warmed part
+        u, y, ok = u[idx], y[idx], ok[idx] & inside
+    rows = np.flatnonzero(ok)
+    rows = rows[rows >= max_delay]
+    if len(rows) > max_rows:
+        rows = np.sort(np.random.default_rng(seed).choice(rows, max_rows, replace=False))
+    coarse = rows[::2] if len(rows) > max_rows // 2 else rows  # every delay at once: half the rows do
+    delays = np.arange(1, max_delay + 1)
+
+    def costs(a: float, ds: np.ndarray = delays, rows: np.ndarray = rows) -> np.ndarray:
+        """Residual sum of squares for each delay in ``ds`` (pole ``a``) over ``rows``."""
+        v = _lag_delay(u, a, 0)
+        yr = y[rows] - y[rows].mean()
+        X = v[rows[:, None] - ds[None, :]]
+        X -= X.mean(axis=0)
+        xx = np.einsum("ij,ij->j", X, X)
+        xy = X.T @ yr
+        return np.where(xx > 0, yr @ yr - xy * xy / np.where(xx > 0, xx, 1.0), yr @ yr)
+
+    best = (np.inf, 1, 0.0)
+    for a in POLE_GRID:
+        c = costs(a, delays, coarse)
+        j = int(np.argmin(c))
+        if c[j] < best[0]:
+            best = (float(c[j]), int(delays[j]), a)
+    _, d, a = best
+    cost = float(costs(a, np.array([d]))[0])
+    # golden section on the pole at that delay and its neighbours (dead time and lag trade off)
+    gr = (math.sqrt(5) - 1) / 2
+    near = np.array(sorted({max(1, d - 1), d, min(max_delay, d + 1)}))
+    f = lambda aa: costs(aa, near)  # noqa: E731
+    lo, hi = max(0.0, a - 0.15), min(0.995, a + 0.15)
+    x1, x2 = hi - gr * (hi - lo), lo + gr * (hi - lo)
+    f1, f2 = f(x1), f(x2)
+    for _ in range(12):
+        if f1.min() < f2.min():
+            hi, x2, f2 = x2, x1, f1
+            x1 = hi - gr * (hi - lo)
+            f1 = f(x1)
+        else:
+            lo, x1, f1 = x1, x2, f2
+            x2 = lo + gr * (hi - lo)
+            f2 = f(x2)
+    for aa, fa in ((x1, f1), (x2, f2)):
+        j = int(np.argmin(fa))
+        if fa[j] < cost:
+            cost, d, a = float(fa[j]), int(near[j]), aa
+    return int(d), float(a)
+
+
+def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str = "plant",
+                  max_delay: int | None = None, check: bool = True,
+                  couple_from: tuple[bool, ...] | None = None) -> AxisModel:
+    """Identify one axis' model ``c -> y`` (see the module doc).
+
+    Parameters
+    ----------
+    c : (N, 6) commanded pose on the frame grid (m, rad); NaN before the first command
+    y : (N, 6) or (N,) measured pose (NaN where missing)
+    ts : frame period (s)
+    axis : 0..5
+    max_delay : longest delay searched (frames); default 0.25 s
+    check : refuse a badly excited axis (ExcitationError)
+    couple_from : (6,) other axes whose commands enter as coupling regressors (default: none)
+    """
+    name = AXES[axis]
+    c = np.asarray(c, float)
+    y = np.asarray(y, float)
+    y = y[:, axis] if y.ndim == 2 else y
+    start = int(np.argmax(np.isfinite(c).all(axis=1)))
+    c, y = c[start:], y[start:]
+    u = _fill(c[:, axis])
+    ok = np.isfinite(y)
+    unit, scale = display_unit(axis)
+    if ok.sum() < 20:
+        raise ExcitationError(name, f"axis {name}: only {int(ok.sum())} usable measurements of {path} output")
+    max_delay = max_delay or max(3, int(round(0.25 / ts)))
+    noise0 = robust_noise(y)
+    ptp = float(np.ptp(u))
+    need = MIN_SNR * noise0
+    if check and not ptp >= need:
+        raise ExcitationError(
+            name, f"axis {name} is not excited enough to identify the {path}: commanded motion "
+                  f"{ptp * scale:.4g} {unit} peak to peak, needs >= {need * scale:.4g} {unit} "
+                  f"({MIN_SNR:g}x its measurement noise {noise0 * scale:.3g} {unit}); "
+                  f"use a log with steps on this axis (experiments/identify.toml) or leave it out (--axes)")
+
+    d, a = _search_structure(u, y, ok, max_delay)
+
+    # levels: y = b + g * lagdelay(c_axis) + sum_other gamma_j * lagdelay(c_j), by the normal equations
+    # on regressors centred over the measured rows (no n x k design matrix on long logs)
+    okf = ok.astype(float)
+    nok = float(okf.sum())
+    y0 = np.where(ok, y, 0.0)
+    ymean = y0.sum() / nok
+    yc = np.where(ok, y - ymean, 0.0)
+    regs, cols, means = {}, [], []
+    for j in range(6):
+        uj = _fill(c[:, j])
+        # coupling only from axes that are themselves excited: a barely moving axis' coefficient is noise
+        if j != axis and not (couple_from is not None and couple_from[j] and np.ptp(uj) > 0):
+            continue
+        v = _lag_delay(uj, a, d)
+        mu = float(v @ okf / nok)
+        regs[j] = len(cols)
+        cols.append((v - mu) * okf)
+        means.append(mu)
+    k = len(cols)
+    G = np.empty((k, k))
+    for i in range(k):
+        for j in range(i, k):
+            G[i, j] = G[j, i] = cols[i] @ cols[j]
+    rhs = np.array([col @ yc for col in cols])
+    try:
+        G_inv = np.linalg.inv(G)
+        theta = G_inv @ rhs
+    except np.linalg.LinAlgError:
+        G_inv = None
+        theta = np.linalg.lstsq(G, rhs, rcond=None)[0]
+    rss = max(float(yc @ yc - theta @ rhs), 0.0)  # residual sum of squares of the fit
+    sigma = float(math.sqrt(rss / max(nok - k - 1, 1.0)))
+    # the measurement noise: the residual where the command has been at rest for a while (the model error of
+    # the transients left out); the fit's overall residual is ``sigma``
+    resid = yc - sum(t * col for t, col in zip(theta, cols))
+    w = max(3, int(round(QUIET_S / ts)))
+    span = (scipy.ndimage.maximum_filter1d(u, w, origin=(w - 1) // 2)
+            - scipy.ndimage.minimum_filter1d(u, w, origin=(w - 1) // 2))
+    quiet = ok & (span <= 0.05 * np.percentile(span, 99.5))
+    noise = float(np.sqrt(np.mean(resid[quiet] ** 2))) if quiet.sum() > 20 else sigma
+    g = float(theta[regs[axis]])
+    offset = float(ymean - np.asarray(means) @ theta)
+    gain_se = float(math.sqrt(max(G_inv[regs[axis], regs[axis]], 0.0)) * sigma) if G_inv is not None else math.inf
+    coupling = [0.0] * 6
+    for j, col in regs.items():
+        if j != axis:
+            coupling[j] = float(theta[col])
+    # the model is simulated from the command (not predicted one step ahead): the fit of its output
+    fit = 100.0 * (1.0 - math.sqrt(rss) / max(math.sqrt(float(yc @ yc)), 1e-300))
+    if check and not (abs(g) > 0 and gain_se <= MAX_GAIN_SE * abs(g)):
+        raise ExcitationError(
+            name, f"axis {name} is not excited enough to identify the {path}: gain {g:.4g} +- {gain_se:.2g} "
+                  f"(standard error {100 * gain_se / max(abs(g), 1e-300):.3g} %), needs <= {100 * MAX_GAIN_SE:g} %; "
+                  f"commanded motion {ptp * scale:.4g} {unit} peak to peak against noise {sigma * scale:.3g} {unit}")
+    return AxisModel(axis=name, path=path, ts=ts, gain=g, delay_frames=int(d), pole=float(a), offset=offset,
+                     noise_std=noise, fit_percent=float(fit), gain_se=gain_se, excitation=ptp,
+                     samples=int(ok.sum()), coupling=tuple(coupling), residual_std=sigma)
+
+
+@dataclasses.dataclass
+class Identification:
+    """Both paths of each identified axis, and where they came from."""
+
+    plant: dict[str, AxisModel]
+    feedback: dict[str, AxisModel]
+    ts: float
+    source: str
+    feedback_signal: str  # "estimate" or "mocap"
+
+
+def identify(data: LoopData, axes: tuple[str, ...] = AXES, check: bool = True) -> Identification:
+    """Identify plant (c -> mocap) and feedback (c -> estimate, or mocap) models for ``axes``.
+
+    Raises ExcitationError for the first axis the log does not excite enough.
+    """
+    plant, fb = {}, {}
+    use_h = data.h is not None and np.isfinite(data.h).any()
+    start = int(np.argmax(np.isfinite(data.c).all(axis=1)))
+    c = np.stack([_fill(data.c[start:, j]) for j in range(6)], axis=1)  # once, for every axis and path
+    m = data.m[start:]
+    h = data.h[start:] if use_h else None
+    excited = tuple(bool(np.ptp(c[:, j]) >= MIN_SNR * robust_noise(m[:, j])) for j in range(6))
+    for name in axes:
+        if name not in AXES:
+            raise ConfigError(f"unknown axis {name!r} (axes are {', '.join(AXES)})")
+        i = AXES.index(name)
+        plant[name] = identify_axis(c, m, data.ts, i, "plant", check=check, couple_from=excited)
+        fb[name] = (identify_axis(c, h, data.ts, i, "feedback", check=check, couple_from=excited) if use_h
+                    else dataclasses.replace(plant[name], path="feedback"))
+    return Identification(plant=plant, feedback=fb, ts=data.ts, source=data.source,
+                          feedback_signal="estimate" if use_h else "mocap")
+
+
+__all__ = ["AXES", "AxisModel", "ExcitationError", "Identification", "LoopData", "commanded_pose",
+           "identify", "identify_axis", "load_run", "pose_from_markers", "robust_noise"]
