@@ -10,10 +10,15 @@ process, and the simulated robot (:mod:`bridges.plant`) publishes ``sim/truth``.
 The cycle (period ``sync_period_s``, slept to absolute deadlines, never spun)::
 
     SYNC -> drives latch the RPDOs sent since the last SYNC, answer with TPDOs
-         -> wait for the TPDOs, check faults / silence / watchdog / estop
-         -> publish drives/state (and sim/truth)
-         -> next setpoint towards the target, RPDOs for the next SYNC
+         -> read the TPDOs, check faults / silence / watchdog / estop
+         -> publish drives/state
+         -> next setpoint towards the target, RPDOs for the next SYNC (and sim/truth)
     a command arriving in between is checked at once and its RPDOs sent at once.
+
+After start-up the cycle's thread reads the CAN bus itself (no receive thread
+between a TPDO and the cycle); with ``--sim`` the simulated drives' side of the
+virtual bus is served by the same thread right after each SYNC, so they answer
+at once, as real drives do. Measured by ``benchmarks/bench_drives.py``.
 
 Safety, and the choices made:
 
@@ -27,7 +32,9 @@ Safety, and the choices made:
   that is not a watchdog trip. The watchdog arms at the first obeyed command:
   no obeyed command for longer than ``watchdog_s`` quick-stops all six drives
   (CiA 402 quick stop, then they hold in QUICK_STOP_ACTIVE) with the reason in
-  ``stop_reason``. The next obeyed command resumes motion from where the drives
+  ``stop_reason``. The loop wakes when the watchdog runs out, not only at SYNC,
+  so the quick-stop RPDOs go out at once and the drives latch them at the next
+  SYNC: within ``watchdog_s`` + one cycle of the last command. The next obeyed command resumes motion from where the drives
   stand (a live controller coming back is the normal recovery).
 * ``estop`` and any drive fault (EMCY, FAULT state, a drive silent for
   ``tpdo_timeout_cycles``) quick-stop all six and latch: commands are refused
@@ -46,7 +53,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import gc
 import logging
 import os
 import signal
@@ -58,9 +64,10 @@ from typing import Literal
 import numpy as np
 
 from tse_fb import kinematics
-from tse_fb.config import ConfigError, field, non_negative, positive
+from tse_fb.config import field, non_negative, positive
 from tse_fb.geometry import CENTRE_POSE, Geometry
-from tse_fb.messages import DriveCommand, DriveState, Estop, Truth, now_ns
+from tse_fb.messages import DriveCommand, DriveState, Estop, Truth
+from tse_fb.runtime import freeze_startup_objects
 from tse_fb.sysconfig import SystemConfig
 from tse_fb.transport import Keys, Publisher, RefusalCounter, open_session, subscribe
 
@@ -123,7 +130,6 @@ class DrivesConfig:
     gil_switch_interval_s: float = field(0.0005, doc="Python's thread switch interval in the drive process (s): "
                                          "bounds how long the SYNC loop waits for the GIL", check=positive)
     zero_pose: Pose = field(CENTRE_POSE, doc="--set-zero: the pose the robot stands at (m, rad)")
-    sender: str = field("drives", doc="name of this process in logs")
 
 
 @dataclasses.dataclass
@@ -135,6 +141,7 @@ class Counters:
     tpdo_timeouts: int = 0
     clamped: int = 0
     stops: int = 0
+    rpdo_unchanged: int = 0  # obeyed commands whose setpoints the drives already had (no frames sent)
 
 
 class DriveProcess:
@@ -192,6 +199,8 @@ class DriveProcess:
         self.watchdog_delay_s: list[float] = []        # last obeyed command -> quick-stop RPDOs sent
         self.sync_ns: list[int] = []                   # host time of every SYNC
         self.realtime = False                          # SCHED_FIFO granted
+        self.tpdo_wait_s: list[float] = []             # SYNC sent -> every drive's TPDO in
+        self.publish_delay_s: list[float] = []         # SYNC sent -> drives/state published
 
     # --- set-up --------------------------------------------------------------------------
     def _bus_config(self) -> CanBusConfig:
@@ -234,6 +243,11 @@ class DriveProcess:
         self.master = DriveMaster(bus, self.geom.actuators, self._settings(), eds,
                                   self.cfg.velocity_unit_counts_s, self.cfg.accel_unit_counts_s2).connect()
         self.master.start()
+        # from here on the cycle reads the bus itself; the simulated drives answer within the cycle
+        if self.simbus is not None:
+            self.simbus.start_polling()
+            self.master.sync_hooks.append(self.simbus.poll)
+        self.master.start_polling()
 
     def close(self) -> None:
         """Quick stop and disable the drives, close the bus (and the simulation); idempotent."""
@@ -269,12 +283,23 @@ class DriveProcess:
                 self._resume = True  # the cycle re-enables the drives
                 return
             if self.master is not None and self.ready.is_set():
-                self._send_setpoints()
-                _bounded_append(self.command_rpdo_latency_s, (self.master.rpdo_sent_ns - t_in) * 1e-9)
+                # at once, unless the drives already have these setpoints (a repeated target)
+                sent_ns = self._send_setpoints(only_if_changed=True)
+                if sent_ns:
+                    _bounded_append(self.command_rpdo_latency_s, (sent_ns - t_in) * 1e-9)
+                else:
+                    self.counters.rpdo_unchanged += 1
 
     def on_estop(self, msg: Estop) -> None:
+        """Any estop stops, whatever its stamp; a release must be fresh (an old one replayed must not unlatch)."""
         with self._lock:
             if msg.release:
+                age = (time.time_ns() - msg.stamp_ns) * 1e-9
+                if self.cfg.max_command_age_s > 0 and abs(age) > self.cfg.max_command_age_s:
+                    self.refusals.refuse("stale", f"estop release seq {msg.seq} from {msg.sender!r} refused: "
+                                                  f"stamped {age:.3f} s ago (max_command_age_s "
+                                                  f"{self.cfg.max_command_age_s:g})")
+                    return
                 if self._latched:
                     log.warning("estop released by %r", msg.sender)
                     self._release = True
@@ -296,8 +321,36 @@ class DriveProcess:
                     self.master.send_rpdos()  # quick stop now, not at the next cycle
                     self.quick_stop_ns = self.master.rpdo_sent_ns
 
-    def _send_setpoints(self) -> None:
-        """Plan the next setpoint towards the target and send the RPDOs (lock held)."""
+    def _watchdog_deadline(self) -> float | None:
+        """Monotonic time at which the watchdog trips if no command comes (None: not armed or stopped)."""
+        with self._lock:
+            if not self._armed or self._stopped:
+                return None
+            return self._last_obeyed + self.cfg.watchdog_s
+
+    def _check_watchdog(self) -> None:
+        with self._lock:
+            if (self._armed and not self._stopped
+                    and time.monotonic() - self._last_obeyed > self.cfg.watchdog_s):
+                self._stop(f"watchdog: no command for {time.monotonic() - self._last_obeyed:.3f} s "
+                           f"(watchdog_s {self.cfg.watchdog_s:g})", latch=False)
+                _bounded_append(self.watchdog_delay_s, (self.quick_stop_ns - self.last_obeyed_ns) * 1e-9)
+
+    def _sleep_until(self, t: float) -> None:
+        """Sleep to the next SYNC; if the watchdog runs out before it, wake then and stop the drives
+        (the quick-stop RPDOs go out at once and the drives latch them at the next SYNC)."""
+        deadline = self._watchdog_deadline()
+        if deadline is not None and deadline < t:
+            delay = deadline - time.monotonic() + 1e-4
+            if delay > 0:
+                time.sleep(delay)
+            self._check_watchdog()
+        delay = t - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+
+    def _send_setpoints(self, only_if_changed: bool = False) -> int:
+        """Plan the next setpoint towards the target and send the RPDOs (lock held); the send time (ns)."""
         m = self.master
         if self._target is None:
             q_next = self.generator.plan(self.generator.q)
@@ -306,7 +359,7 @@ class DriveProcess:
         else:
             q_next = self._target  # profile position: the drive makes the trajectory
         m.set_targets(self._units.q_to_counts(q_next))
-        m.send_rpdos()
+        return m.send_rpdos(only_if_changed)
 
     def _check_drives(self, readings) -> str:
         """A reason to stop from the drives' own reports, or ''."""
@@ -323,11 +376,14 @@ class DriveProcess:
 
     def _cycle(self, sync_ns: int, publish_state, publish_truth) -> None:
         m = self.master
-        with self._lock:
-            m.sync()
+        with self._lock:  # the setpoint the drives latch at this SYNC becomes the generator's state
+            m.sync(hooks=False)
             self.generator.commit()
+        m.run_sync_hooks()  # the simulated drives answer (outside the lock: commands need not wait)
+        t_sync = time.perf_counter()
         if not m.wait_tpdos():
             self.counters.tpdo_timeouts += 1
+        _bounded_append(self.tpdo_wait_s, time.perf_counter() - t_sync)
         readings = m.snapshot()
         q = m.units.counts_to_q([r.position_counts for r in readings])
         qdot = m.units.velocity_to_m_s([r.velocity_units for r in readings])
@@ -344,11 +400,7 @@ class DriveProcess:
             problem = "" if resetting else self._check_drives(readings)
             if problem and not (self._latched and self._stopped.startswith("drive")):
                 self._stop(problem, latch=True)
-            if (self._armed and not self._stopped
-                    and time.monotonic() - self._last_obeyed > self.cfg.watchdog_s):
-                self._stop(f"watchdog: no command for {time.monotonic() - self._last_obeyed:.3f} s "
-                           f"(watchdog_s {self.cfg.watchdog_s:g})", latch=False)
-                _bounded_append(self.watchdog_delay_s, (self.quick_stop_ns - self.last_obeyed_ns) * 1e-9)
+            self._check_watchdog()
             if self._resume and not self._latched:
                 self._resume = False
                 self._stopped = ""
@@ -367,8 +419,10 @@ class DriveProcess:
                 enabled=enabled and not self._stopped, stop_reason=self._stopped,
                 last_command_seq=self._last_seq, refused_commands=self.refusals.total,
                 clamped_commands=self.counters.clamped, last_refusal=self.refusals.last)
-            self._send_setpoints()
-        self.last_state = publish_state(state)
+        self.last_state = publish_state(state)  # first: the state is what the controller waits for
+        _bounded_append(self.publish_delay_s, (self.last_state.publish_ns - sync_ns) * 1e-9)
+        with self._lock:
+            self._send_setpoints()  # the RPDOs for the next SYNC
         if self.plant is not None and self.counters.cycles % self.cfg.truth_every == 0:
             pose, q_true, markers = self.plant.update(self._units.counts_to_q(self.simbus.physical_counts()))
             publish_truth(Truth(seq=self.counters.cycles, stamp_ns=sync_ns, pose=tuple(pose.tolist()),
@@ -378,7 +432,6 @@ class DriveProcess:
     def run(self) -> int:
         """Open everything, run the cycle until ``stop_event``, then stop the drives; returns the exit status."""
         period = self.cfg.sync_period_s
-        self._tune_timing()
         try:
             self._open()
         except DriveError as exc:
@@ -399,8 +452,9 @@ class DriveProcess:
                       f"SYNC {period * 1e3:g} ms, watchdog {self.cfg.watchdog_s:g} s", file=sys.stderr)
                 # everything allocated so far lives for the whole run: keep it out of the garbage
                 # collector's way, so that a full collection (25-50 ms measured) never stalls a cycle
-                gc.collect()
-                gc.freeze()
+                freeze_startup_objects()
+                # real-time only now: start-up (imports, EDS, SDO set-up) must not hog a CPU at SCHED_FIFO
+                self._tune_timing()
                 self.ready.set()
                 next_t = time.monotonic()
                 while not self.stop_event.is_set():
@@ -413,7 +467,7 @@ class DriveProcess:
                         self.counters.overruns += 1
                         next_t = time.monotonic()
                     elif delay > 0:
-                        time.sleep(delay)
+                        self._sleep_until(next_t)
                 self.ready.clear()
                 for s in subs:
                     s.undeclare()
@@ -444,11 +498,13 @@ class DriveProcess:
             tasks = [0]
         try:
             policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)  # child processes stay normal
-            for tid in tasks:  # threads started later inherit the policy of their creator
+            for tid in tasks:  # every thread there is (zenoh's, CAN); later ones inherit the policy
                 os.sched_setscheduler(tid, policy, os.sched_param(prio))
         except (PermissionError, OSError, AttributeError) as exc:
+            hint = ("; SYNC jitter will be ms, not tenths of ms: consider mode = \"pp\"" if self.cfg.mode == "csp"
+                    else "")
             print(f"drives: realtime_priority {prio} not granted ({exc}); running at normal priority "
-                  f"(allow it with rtprio in /etc/security/limits.conf)", file=sys.stderr)
+                  f"(allow it with rtprio in /etc/security/limits.conf){hint}", file=sys.stderr)
             self.realtime = False
         else:
             self.realtime = True
@@ -463,6 +519,7 @@ class DriveProcess:
         return {"mode": self.cfg.mode, "sync_period_s": self.cfg.sync_period_s, "realtime": self.realtime,
                 "sync_period_error_s": pct(np.abs(periods - self.cfg.sync_period_s)),
                 "command_to_rpdo_s": pct(self.command_rpdo_latency_s),
+                "tpdo_wait_s": pct(self.tpdo_wait_s), "sync_to_state_publish_s": pct(self.publish_delay_s),
                 "watchdog_stop_after_last_command_s": pct(self.watchdog_delay_s),
                 "watchdog_s": self.cfg.watchdog_s, **dataclasses.asdict(self.counters),
                 "refused": self.refusals.total}

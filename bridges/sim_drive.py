@@ -21,19 +21,21 @@ accelerations in 10 counts/s^2 (``VELOCITY_UNIT``, ``ACCEL_UNIT``). The Copley
 EDS has two following-error objects: 0x6065 is the *warning* window (statusword
 bit 13), 0x2120 the *fault* distance (EMCY 0x8611).
 
-The simulation only advances on SYNC: each SYNC integrates the real time
-elapsed since the previous one (so host jitter shows up as it would on a real
-drive, whose clock does not wait for the master), then samples the TPDOs.
+The simulation only advances on SYNC. A SYNC first sends the TPDOs (the state
+at this SYNC, integrated ahead at the previous one, so that the drive answers
+within a fraction of a millisecond however busy the host is), then latches the
+RPDOs and integrates the axis up to the expected next SYNC; the integrated time
+follows the real one (a late SYNC is made up), since a real drive's clock does
+not wait for the master. A controlword latched at SYNC k shows in the
+statusword sent at SYNC k+1.
 """
 from __future__ import annotations
 
 import dataclasses
 import logging
 import math
-import struct
 import threading
 import time
-from importlib import resources
 from pathlib import Path
 
 import can
@@ -41,18 +43,12 @@ import canopen
 from canopen.sdo import SdoAbortedError
 
 from . import cia402
+from .accelnet import (ACCEL_LIMIT, ACCEL_UNIT, DECEL_LIMIT, EDS_PATH, TRACKING_ERROR_DISTANCE, VELOCITY_LIMIT,
+                       VELOCITY_UNIT)
 from .cia402 import Command, State
 
 log = logging.getLogger(__name__)
 
-EDS_PATH = Path(str(resources.files("bridges") / "data" / "copley-accelnet.eds"))
-"""The Copley Accelnet EDS (rev 6) with only ``[Comments] Lines=0`` corrected."""
-
-VELOCITY_UNIT = 0.1   # counts/s per unit of 0x6069/0x606C/0x6081/0x2103 (Accelnet)
-ACCEL_UNIT = 10.0     # counts/s^2 per unit of 0x6083/0x6084/0x6085/0x2100 (Accelnet)
-TRACKING_ERROR_DISTANCE = 0x2120  # Copley: following error that faults the drive (counts)
-VELOCITY_LIMIT = 0x2103           # Copley: velocity loop limit
-ACCEL_LIMIT = 0x2100              # Copley: velocity loop acceleration limit
 
 # CiA 301 SDO abort codes the drive uses.
 ABORT_VALUE_RANGE = 0x06090030
@@ -101,7 +97,7 @@ def _starting_values(node_id: int, position_counts: int, p: ServoParams) -> dict
         (TRACKING_ERROR_DISTANCE, 0): p.tracking_error_counts,
         (VELOCITY_LIMIT, 0): int(p.max_velocity_counts_s / VELOCITY_UNIT),
         (ACCEL_LIMIT, 0): int(p.max_accel_counts_s2 / ACCEL_UNIT),
-        (0x2101, 0): int(p.max_accel_counts_s2 / ACCEL_UNIT),
+        (DECEL_LIMIT, 0): int(p.max_accel_counts_s2 / ACCEL_UNIT),
     }
     for sub in range(1, 8):
         v[(0x1003, sub)] = 0
@@ -144,7 +140,7 @@ class SimDrive:
         self._demand = float(position_counts)
         self._demand_v = 0.0
         self._ramp = (float(position_counts), float(position_counts))
-        self._last_sync: float | None = None
+        self._t_phys: float | None = None  # host time up to which the axis is integrated
         self._sync_count = 0
         self._state = State.NOT_READY_TO_SWITCH_ON
         self._controlword = 0
@@ -155,6 +151,7 @@ class SimDrive:
         self._pdo_dirty = True
         self._rpdo_subscribed: list[int] = []
         self._jammed = False
+        self._unplugged = False
         self._fault_code = 0
         self.fault_kind = ""
         self._pp_target: float | None = None
@@ -221,6 +218,11 @@ class SimDrive:
     @property
     def fault_code(self) -> int:
         return self._fault_code
+
+    def unplug(self, unplugged: bool = True) -> None:
+        """Pull the drive's CAN cable: it stops answering SYNC and sending frames (the axis stands)."""
+        with self._lock:
+            self._unplugged = unplugged
 
     def jam(self, jammed: bool = True) -> None:
         """Block the axis mechanically: commanded motion builds a following error until the drive faults."""
@@ -470,20 +472,34 @@ class SimDrive:
                 self.network.send_message(pdo.cob_id, payload)
                 self.frames_sent += 1
 
-    def on_sync(self, now: float | None = None, send: bool = True) -> None:
-        """SYNC: advance the axis to ``now``, apply synchronous RPDOs, sample and (``send``) send the TPDOs."""
-        now = time.monotonic() if now is None else now
+    def on_sync(self, now: float | None = None) -> None:
+        """SYNC: send the TPDOs sampled now, then latch the RPDOs and advance the axis (see sync_advance)."""
+        self.sync_sample()
+        self.sync_advance(now)
+
+    def sync_sample(self) -> None:
+        """First half of a SYNC: the synchronous TPDOs, with the state sampled at this SYNC.
+
+        The axis was integrated up to the expected time of this SYNC at the previous
+        one, so the drive answers at once, as a real drive does, whatever the host
+        is busy with; :meth:`sync_advance` makes the integrated time match the real one.
+        """
         with self._lock:
-            if self.node.nmt.state != "OPERATIONAL":
-                self._last_sync = now
+            if self.node.nmt.state != "OPERATIONAL" or self._unplugged:
                 return
             if self._pdo_dirty:
                 self._rebuild_pdos()
             self._sync_count += 1
+            self._send_tpdos(sync=True)
+
+    def sync_advance(self, now: float | None = None) -> None:
+        """Second half of a SYNC: apply synchronous RPDOs, integrate the axis to the next SYNC, sample."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            if self.node.nmt.state != "OPERATIONAL" or self._unplugged:
+                self._t_phys = None
+                return
             period = self._interpolation_period()
-            dt = period if self._last_sync is None else min(max(now - self._last_sync, 0.0), self.params.max_gap_s)
-            self._last_sync = now
-            self._advance(dt, period)
             pending, self._pending_rpdo = self._pending_rpdo, {}
             for pdo in self._rpdos:
                 if pdo.cob_id in pending:
@@ -491,14 +507,13 @@ class SimDrive:
             if self._mode() == cia402.MODE_CSP and self._state is State.OPERATION_ENABLED:
                 target = float(self._get(cia402.TARGET_POSITION) - self._home_shift)
                 self._ramp = (self._ramp[1], target)
+            # integrate to the expected next SYNC; a late or early SYNC is made up here next time
+            t_next = now + period
+            dt = period if self._t_phys is None else min(max(t_next - self._t_phys, 0.0), self.params.max_gap_s)
+            self._t_phys = t_next
+            self._advance(dt, period)
             self._publish_status()
-            if send:
-                self._send_tpdos(sync=True)
-
-    def send_sync_tpdos(self) -> None:
-        """Send the TPDOs sampled at the last SYNC (after :meth:`on_sync` with ``send=False``)."""
-        with self._lock:
-            self._send_tpdos(sync=True)
+            self._send_tpdos(sync=False)  # event-driven TPDOs whose content changed
 
     def _interpolation_period(self) -> float:
         value = self._get(cia402.INTERPOLATION_PERIOD, 1)
@@ -654,17 +669,35 @@ class SimDriveBus:
             self.drives[nid] = SimDrive(self.network, nid, int(counts), params)
         self.network.subscribe(0x80, self._on_sync)
         self.sync_hooks = []
+        self._polling = False
         for drive in self.drives.values():
             drive.boot()
 
     def _on_sync(self, can_id, data, timestamp):
         now = time.monotonic()
-        for drive in self.drives.values():  # every drive samples at the same SYNC ...
-            drive.on_sync(now, send=False)
-        for drive in self.drives.values():  # ... and their TPDOs follow as one burst, as on a real bus
-            drive.send_sync_tpdos()
+        for drive in self.drives.values():  # the TPDOs first, as one burst, as real drives answer ...
+            drive.sync_sample()
+        for drive in self.drives.values():  # ... then every drive's servo runs on to the next SYNC
+            drive.sync_advance(now)
         for hook in self.sync_hooks:
             hook(now)
+
+    def start_polling(self) -> None:
+        """Answer frames only when :meth:`poll` is called (by the master's cycle, after each SYNC),
+        instead of in a receive thread: the drives then answer a SYNC at once, whatever else the
+        host is doing. Call after the master's start-up (its SDO transfers need the thread)."""
+        if self.network.notifier is not None and not self._polling:
+            self.network.notifier.stop(self.network.NOTIFIER_SHUTDOWN_TIMEOUT)
+            self._polling = True
+
+    def poll(self) -> None:
+        """Handle every frame waiting on the drives' side of the bus (RPDOs, SYNC, NMT, SDO)."""
+        for _ in range(1000):
+            msg = self.network.bus.recv(0.0)
+            if msg is None:
+                return
+            if not (msg.is_error_frame or msg.is_remote_frame):
+                self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
 
     def __getitem__(self, node_id: int) -> SimDrive:
         return self.drives[node_id]
@@ -686,5 +719,4 @@ class SimDriveBus:
         self.close()
 
 
-__all__ = ["SimDrive", "SimDriveBus", "ServoParams", "EDS_PATH", "VELOCITY_UNIT", "ACCEL_UNIT",
-           "TRACKING_ERROR_DISTANCE"]
+__all__ = ["SimDrive", "SimDriveBus", "ServoParams", "EDS_PATH"]

@@ -63,6 +63,15 @@ def run_cycles(master, n, targets=None):
     return master.snapshot()
 
 
+def cycles_until(master, state, max_cycles=30):
+    """Cycle until every drive reports ``state``; the readings then."""
+    for _ in range(max_cycles):
+        snap = run_cycles(master, 1)
+        if all(r.state is state for r in snap):
+            return snap
+    raise AssertionError(f"drives not all {state.label}: {[r.state for r in snap]}")
+
+
 @pytest.fixture
 def drives():
     """Six simulated Accelnets at the centre pose's slides and a master, not yet started."""
@@ -89,9 +98,8 @@ def test_master_enables_all_six_and_follows_csp_targets(drives):
     sim, make = drives
     master = make()
     master.start()
-    snap = run_cycles(master, 8)
+    snap = cycles_until(master, State.OPERATION_ENABLED, 12)  # 3 transitions, one SYNC each way
     assert all(sim[n].nmt_state == "OPERATIONAL" for n in GEOM.actuators.node_ids)
-    assert all(r.state is State.OPERATION_ENABLED for r in snap)
     assert np.allclose(master.positions_m(snap), Q0, atol=1e-6)  # enabling did not move anything
     u = master.units
     goal = Q0 + np.array([1, -1, 1, -1, 1, -1]) * 0.5e-3
@@ -109,12 +117,13 @@ def test_master_quick_stop_holds_and_fault_reset_recovers(drives):
     sim, make = drives
     master = make()
     master.start()
-    run_cycles(master, 6)
+    cycles_until(master, State.OPERATION_ENABLED)
     master.goal = Goal.QUICK_STOPPED
-    snap = run_cycles(master, 3)
+    cycles_until(master, State.QUICK_STOP_ACTIVE, 3)
+    snap = run_cycles(master, 5)
     assert all(r.state is State.QUICK_STOP_ACTIVE for r in snap)  # option code 6: stop and hold
     master.goal = Goal.ENABLED
-    assert all(r.state is State.OPERATION_ENABLED for r in run_cycles(master, 3))  # transition 16
+    cycles_until(master, State.OPERATION_ENABLED, 3)  # transition 16
     # a jammed axis builds a following error until the drive faults and says so by EMCY
     nid = GEOM.actuators.node_ids[2]
     sim[nid].jam()
@@ -124,15 +133,15 @@ def test_master_quick_stop_holds_and_fault_reset_recovers(drives):
     assert r.state is State.FAULT and r.fault_code == cia402.EMCY_FOLLOWING_ERROR
     sim[nid].jam(False)
     master.reset_faults = True
-    snap = run_cycles(master, 8)
-    assert all(r.state is State.OPERATION_ENABLED for r in snap) and snap[2].fault_code == 0
+    snap = cycles_until(master, State.OPERATION_ENABLED, 15)  # 15, 2, 3, 4
+    assert snap[2].fault_code == 0
 
 
 def test_master_profile_position_handshake(drives):
     sim, make = drives
     master = make(mode="pp")
     master.start()
-    run_cycles(master, 6)
+    cycles_until(master, State.OPERATION_ENABLED)
     goal = master.units.q_to_counts(Q0 + 1e-3)
     snap = run_cycles(master, 30, lambda k: goal)  # 1 mm at 20 mm/s with 0.5 m/s^2 ramps: ~0.09 s
     assert [r.position_counts for r in snap] == pytest.approx(list(goal), abs=3)
@@ -280,9 +289,9 @@ class Peer:
 
 
 @pytest.fixture
-def process(tmp_path):
-    """The drive process with --sim in a thread, and a peer session."""
-    path = process_config(tmp_path)
+def process(tmp_path, request):
+    """The drive process with --sim in a thread, and a peer session (``[drives]`` keys by indirect param)."""
+    path = process_config(tmp_path, **getattr(request, "param", {}))
     system = SystemConfig(path)
     stop = threading.Event()
     proc = DriveProcess(system, sim=True, stop_event=stop)
@@ -317,14 +326,24 @@ def test_process_holds_before_the_first_command_then_follows(process):
     assert np.allclose(s.q_m, Q0, atol=1e-6)
     goal = Q0 + np.array([1, 1, 1, 1, 1, 1]) * 0.4e-3  # all slides out: the plate goes down
     hold(peer, goal, 0.25)
-    s = peer.wait(lambda s: np.allclose(s.q_m, goal, atol=2e-6))
-    assert s.last_command_seq == peer.seq and s.refused_commands == 0
+    s = peer.wait(lambda s: np.allclose(s.q_m, goal, atol=2e-6) and s.last_command_seq == peer.seq)
+    assert s.refused_commands == 0
     assert s.clamped_commands >= 1  # the first 0.4 mm step asked 0.04 m/s and was approached at 0.02
     t = peer.truth[-1]
     assert t.pose[2] < 1.17316 and np.allclose(t.markers_base_m, kinematics.markers(
         np.asarray(t.pose), proc.plant.geometry), atol=1e-12)
     periods = np.diff([m.stamp_ns for m in peer.states[-50:]]) * 1e-9
     assert abs(np.median(periods) - PERIOD) < 0.5e-3  # one state per SYNC
+
+
+@pytest.mark.parametrize("process", [{"mode": "pp"}], indirect=True)
+def test_process_in_profile_position_mode(process):
+    proc, peer = process
+    assert proc.master.mode == cia402.MODE_PROFILE_POSITION
+    goal = Q0 + np.array([-1, 1, -1, 1, 0.5, 0.5]) * 0.5e-3
+    hold(peer, goal, 0.3)  # the drive's own profile (0x6081 = the slide speed limit) gets there
+    s = peer.wait(lambda s: np.allclose(s.q_m, goal, atol=2e-6))
+    assert s.refused_commands == 0 and all(abs(v) < 1e-9 for v in s.qdot_m_s)
 
 
 def quick_stop_frames(channel, nodes):
@@ -358,9 +377,10 @@ def test_watchdog_quick_stops_all_six_within_watchdog_plus_a_cycle(process):
         thread.join()
         bus.shutdown()
     assert set(seen) == nodes
-    # CAN timestamps are the host wall clock, as is the process's record of the last obeyed command
+    # CAN timestamps are the host wall clock, as is the process's record of the last obeyed command;
+    # the quick stop goes out when the watchdog runs out, the drives latch it at the next SYNC
     after_last = max(seen.values()) - proc.last_obeyed_ns * 1e-9
-    assert proc.cfg.watchdog_s < after_last <= proc.cfg.watchdog_s + PERIOD + 0.002, after_last
+    assert proc.cfg.watchdog_s < after_last <= proc.cfg.watchdog_s + PERIOD, after_last
     assert "watchdog_s 0.1" in s.stop_reason and not s.enabled
     peer.wait(lambda s: set(s.cia402_state) == {"QUICK_STOP_ACTIVE"})
     hold(peer, Q0, 0.1)  # a live controller again: motion resumes
@@ -378,7 +398,10 @@ def test_estop_latches_until_released(process):
     hold(peer, Q0, 0.15)  # no watchdog business while stopped, and no motion
     s = peer.wait(lambda s: s.refused_commands > refused)
     assert "drives stopped (estop from 'operator'" in s.last_refusal and set(s.cia402_state) == {"QUICK_STOP_ACTIVE"}
-    peer.estop.put(Estop(seq=2, stamp_ns=now_ns(), sender="operator", release=True))
+    peer.estop.put(Estop(seq=2, stamp_ns=now_ns() - 5_000_000_000, sender="operator", release=True))  # replayed
+    s = peer.wait(lambda s: "estop release seq 2 from 'operator' refused: stamped 5.0" in s.last_refusal)
+    assert s.stop_reason.startswith("estop from 'operator'")
+    peer.estop.put(Estop(seq=3, stamp_ns=now_ns(), sender="operator", release=True))
     peer.wait(lambda s: s.stop_reason == "released; waiting for a command")
     hold(peer, Q0, 0.1)
     assert peer.wait(lambda s: s.enabled).stop_reason == ""
@@ -398,6 +421,15 @@ def test_drive_fault_stops_all_six_and_names_the_drive(process):
     hold(peer, Q0, 0.15)
     s = peer.wait(lambda s: s.enabled)
     assert set(s.cia402_state) == {"OPERATION_ENABLED"} and s.stop_reason == ""
+
+
+def test_a_silent_drive_stops_all_six(process):
+    proc, peer = process
+    hold(peer, Q0, 0.05)
+    proc.simbus[4].unplug()  # node 4 no longer answers SYNC
+    s = peer.wait(lambda s: "silent" in s.stop_reason)
+    assert s.stop_reason.startswith("drive node 4 (sB2) silent: no TPDO for 11 cycles") and not s.enabled
+    s = peer.wait(lambda s: all(x == "QUICK_STOP_ACTIVE" for i, x in enumerate(s.cia402_state) if i != 3))
 
 
 def test_refused_commands_over_zenoh_name_the_value(process):
@@ -451,8 +483,8 @@ def test_drive_process_subprocess_over_zenoh(tmp_path):
             peer.wait(lambda s: s.enabled, timeout=30)
             goal = Q0 + np.array([1, -1, 0, 0, -1, 1]) * 0.3e-3
             hold(peer, goal, 0.4)
-            s = peer.wait(lambda s: np.allclose(s.q_m, goal, atol=2e-6))
-            assert s.refused_commands == 0 and s.last_command_seq == peer.seq
+            s = peer.wait(lambda s: np.allclose(s.q_m, goal, atol=2e-6) and s.last_command_seq == peer.seq)
+            assert s.refused_commands == 0
             assert peer.truth and abs(peer.truth[-1].pose[2] - CENTRE_POSE[2]) < 0.01
             for sub in peer.subs:
                 sub.undeclare()
@@ -461,3 +493,30 @@ def test_drive_process_subprocess_over_zenoh(tmp_path):
         out, err = proc.communicate(timeout=20)
     assert proc.returncode == 0, err
     assert "drives: stopped after" in err and "Traceback" not in err
+
+
+def test_set_zero_prints_the_zero_counts_of_the_present_position(tmp_path):
+    """--set-zero: the simulated robot stands at the centre pose's slides; with zero_pose a
+    little higher, zero_counts must shift by exactly the slide difference in counts."""
+    pose = (0.0, 0.0, 1.18, 0.0, 0.0, 0.0)
+    path = process_config(tmp_path, zero_pose=list(pose))
+    out = subprocess.run([sys.executable, "-m", "tse_fb", "drives", str(path), "--sim", "--set-zero"],
+                         capture_output=True, text=True, env=subprocess_env(), timeout=60)
+    assert out.returncode == 0, out.stderr
+    line = [x for x in out.stdout.splitlines() if x.startswith("zero_counts = ")][0]
+    zero = np.array(json.loads(line.split("=", 1)[1]))
+    a = GEOM.actuators
+    counts_now = Units(a).q_to_counts(Q0)  # where the simulation starts
+    expected = counts_now - np.asarray(a.counts_per_m) * kinematics.inverse(np.asarray(pose), GEOM)
+    assert np.all(np.abs(zero - expected) <= 1)
+    # with those zero counts the present position reads as zero_pose's slides
+    units = Units(dataclasses.replace(a, zero_counts=tuple(int(z) for z in zero)))
+    assert np.allclose(units.counts_to_q(counts_now), kinematics.inverse(np.asarray(pose), GEOM), atol=1e-6)
+
+
+def test_missing_can_adapter_is_one_line_naming_it(tmp_path):
+    path = process_config(tmp_path, backend="can", can_interface="no-such-adapter", can_channel=0)
+    out = subprocess.run([sys.executable, "-m", "tse_fb", "drives", str(path)], capture_output=True, text=True,
+                         env=subprocess_env(), timeout=60)
+    assert out.returncode == 1 and "Traceback" not in out.stderr
+    assert "cannot open CAN interface 'no-such-adapter' channel 0" in out.stderr

@@ -17,7 +17,7 @@ from scipy.stats import chi2
 
 from estimators import sim
 from estimators.history import EncoderHistory, HistoryError
-from estimators.models import process_noise
+from estimators.models import ProcessNoise, pose_map, process_noise, transition
 from estimators.pose_filter import EstimatorConfig, PoseFilter
 from tse_fb import kinematics
 from tse_fb.config import ConfigError
@@ -81,9 +81,14 @@ def test_realistic_nis_in_bounds_and_nees_not_overconfident(run1):
 
 
 def test_consistency_monte_carlo_on_the_filters_own_model():
-    """NEES and NIS averaged over 20 runs, at every frame, inside the two-sided 95 % chi-square interval."""
+    """NEES and NIS averaged over 40 runs, at every frame, inside the two-sided 95 % chi-square interval.
+
+    40 runs, not 20: with the gain states the filter remembers for seconds, so a run's errors are correlated
+    over much of the 3.3 s scenario and 20 runs give too few independent stretches for a per-frame fraction
+    (one set of 20 fails at 0.875, seven others pass); the interval per frame is the narrower for it.
+    """
     cfg = EstimatorConfig()
-    runs = 20
+    runs = 40
     nees, nis = [], []
     traj = lambda t: sim.jog_trajectory(t, JOGS, step_s=0.5, ramp_s=0.25, start_s=0.3)  # noqa: E731
     for r in range(runs):
@@ -98,6 +103,63 @@ def test_consistency_monte_carlo_on_the_filters_own_model():
     inside_nis = np.mean((nis > lo9) & (nis < hi9))
     assert inside_nees > 0.9 and inside_nis > 0.9, (inside_nees, inside_nis)
     assert abs(nees.mean() - 6) < 0.6 and abs(nis.mean() - 9) < 0.6, (nees.mean(), nis.mean())
+
+
+# ---------------------------------------------------------------- the gain-error states
+RANDOM_WALK = EstimatorConfig(  # the filter without gain states, with the motion noise it then needed
+    motion_m_per_sqrt_m=1e-2, motion_rad_per_sqrt_m=5e-2, initial_sigma_gain=0.0, initial_sigma_gain_rad_per_m=0.0,
+    gain_drift_per_sqrt_s=0.0, gain_drift_rad_per_m_per_sqrt_s=0.0, gain_motion_per_sqrt_m=0.0,
+    gain_motion_rad_per_m_per_sqrt_m=0.0)
+
+
+def true_gain_error(pose):
+    """d (p_true - forward(q_enc)) / d forward(q_enc)[:3] (6, 3) of the realistic robot, by central differences."""
+    def delta_and_model(p):
+        f = kinematics.forward(ENC.read(kinematics.inverse(p, TRUE_GEOM)), GEOM)
+        return p - f, f
+    D, Fm = np.zeros((6, 3)), np.zeros((6, 3))
+    for j in range(3):
+        h = np.zeros(6)
+        h[j] = 1e-4
+        (d1, f1), (d0, f0) = delta_and_model(pose + h), delta_and_model(pose - h)
+        D[:, j], Fm[:, j] = (d1 - d0) / 2e-4, (f1 - f0) / 2e-4
+    return D @ np.linalg.inv(Fm[:3])
+
+
+def test_gain_error_learned_from_one_jog_per_axis(run1):
+    """After +-x, +-y, +-z the 18 entries of G match the robot's true gain error, within 3 sigma."""
+    _, f, _ = run1
+    G_true = true_gain_error(np.array(CENTRE_POSE))
+    assert np.abs(G_true[2]).max() > 0.01  # z moves by 1-2 % of a y or z jog more than the model says
+    x, P = f.state
+    sig = np.sqrt(np.diag(P)[6:]).reshape(6, 3)
+    assert np.all(np.abs(f.gain - G_true) < 3 * sig), (f.gain - G_true) / sig
+    assert sig[:3].max() < 0.01 and sig[3:].max() < 0.1  # from priors of 0.1 m/m and 0.5 rad/m
+
+
+def test_gain_states_track_a_repeated_jog_better_than_a_random_walk(run1):
+    """The return jogs (-x, -y, -z) follow a move along an axis already seen: G predicts them."""
+    sc, _, rep = run1
+    rep_rw = sim.replay(PoseFilter(GEOM, RANDOM_WALK), sc)
+    t = since_start(rep)
+    ret = np.zeros(t.size, bool)
+    for k in (1, 3, 5):  # jog k and its hold
+        ret |= (t >= 0.5 + k * 0.6) & (t < 0.5 + (k + 1) * 0.6)
+    rms = math.sqrt((np.linalg.norm(rep.error[ret, :3], axis=1) ** 2).mean())
+    rms_rw = math.sqrt((np.linalg.norm(rep_rw.error[ret, :3], axis=1) ** 2).mean())
+    assert rms < 60e-6 and rms < 0.6 * rms_rw, (rms, rms_rw)
+
+
+def test_backlash_model_removes_the_reversal_error():
+    """8 um of nut backlash (a 0.27 mm z step at each reversal): with backlash_m the filter predicts it."""
+    enc = dataclasses.replace(ENC, backlash_m=(8e-6,) * 6)
+    sc = sim.geometry_error_scenario(GEOM, TRUE_GEOM, enc, trajectory, DURATION_S, np.random.default_rng(1))
+    rms = {}
+    for b in (0.0, 8e-6):
+        rep = sim.replay(PoseFilter(GEOM, EstimatorConfig(backlash_m=(b,) * 6)), sc)
+        late = since_start(rep) > CONVERGED_S
+        rms[b] = math.sqrt((np.linalg.norm(rep.error[late, :3], axis=1) ** 2).mean())
+    assert rms[8e-6] < 70e-6 and rms[8e-6] < 0.75 * rms[0.0], rms
 
 
 # ---------------------------------------------------------------- late frames
@@ -164,7 +226,12 @@ def test_single_marker_keeps_translation_and_lets_rotation_grow():
     assert all(r.dof == 3 for r, o in zip(rep.results, only1) if o)
     sig = np.sqrt(np.diagonal(rep.cov, axis1=1, axis2=2))
     i0 = np.searchsorted(ts, 1.5)
-    assert sig[-1, 3:5].min() > 2 * sig[i0, 3:5].max()  # tilt no longer pinned by three markers
+    # Tilt no longer pinned by three markers: it grows as the plate moves away from where three markers saw it
+    # (the gain error's tilt columns of y and z were never learned), and back at the centre it is still
+    # more than twice what three markers give there.
+    assert sig[i0:, 3:5].max(axis=0).min() > 2 * sig[i0, 3:5].max()
+    sig3 = np.sqrt(np.diagonal(sim.replay(PoseFilter(GEOM), realistic(6)).cov, axis1=1, axis2=2))
+    assert sig[-1, 3:5].min() > 2 * sig3[-1, 3:5].max()
     # The estimate stays within its (grown) uncertainty, and the marker's own position stays right.
     z = np.abs(rep.error) / sig
     assert np.mean(z[i0:] < 3) > 0.97
@@ -418,12 +485,24 @@ def test_config_checked_on_load():
 
 
 def test_process_noise_adds_along_the_path():
-    cfg = EstimatorConfig()
-    args = (cfg.drift_m_per_sqrt_s, cfg.drift_rad_per_sqrt_s, cfg.motion_m_per_sqrt_m, cfg.motion_rad_per_sqrt_m)
-    q1 = process_noise(0.5, 1e-3, *args)
-    q2 = process_noise(0.25, 0.4e-3, *args) + process_noise(0.25, 0.6e-3, *args)
-    assert np.allclose(q1, q2) and np.allclose(q1, np.diag(np.diag(q1)))
-    assert np.all(process_noise(-1.0, -1.0, *args) == 0)
+    noise = ProcessNoise.from_config(EstimatorConfig())
+    q1 = process_noise(0.5, 1e-3, noise)
+    q2 = process_noise(0.25, 0.4e-3, noise) + process_noise(0.25, 0.6e-3, noise)
+    assert q1.shape == (24, 24) and np.allclose(q1, q2) and np.allclose(q1, np.diag(np.diag(q1)))
+    assert np.all(np.diag(q1) > 0)
+    assert np.all(process_noise(-1.0, -1.0, noise) == 0)
+
+
+def test_transition_moves_delta_by_gain_times_translation():
+    """x(t2) = F(df) x(t1): delta += G df, G unchanged; two steps compose to one over the sum."""
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=24)
+    df1, df2 = rng.normal(size=3) * 1e-3, rng.normal(size=3) * 1e-3
+    y = transition(df1) @ x
+    G = x[6:].reshape(6, 3)
+    assert np.allclose(y[:6], x[:6] + G @ df1) and np.all(y[6:] == x[6:])
+    assert np.allclose(transition(df2) @ transition(df1), transition(df1 + df2))
+    assert np.allclose(pose_map(df1) @ x, y[:6])
 
 
 def test_encoder_history_interpolates_extrapolates_and_wraps():
@@ -444,6 +523,17 @@ def test_encoder_history_interpolates_extrapolates_and_wraps():
         h.at(10**9 + 19 * 10**6 + 6_000_000)
 
 
+def test_encoder_history_keeps_the_load_side_of_the_backlash():
+    """Play operator: after a reversal the encoder crosses the dead band before the slide follows."""
+    h = EncoderHistory(capacity=16, max_extrapolation_ns=0, backlash_m=[4e-6] * 6)
+    qs = [0.0, 10e-6, 8e-6, 5e-6, 2e-6, 6e-6]  # out 10 um, back 8 um, out again
+    for k, x in enumerate(qs):
+        h.append(np.full(6, x), 10**9 + k * 10**6)
+    load = [h.at(10**9 + k * 10**6)[0][0] for k in range(len(qs))]
+    assert np.allclose(load, [0.0, 8e-6, 8e-6, 7e-6, 4e-6, 4e-6])  # starts mid-band; lags 2 um each way
+    assert math.isclose(h.newest()[2], (8e-6 + 4e-6) * math.sqrt(6))  # the path is the slides' own
+
+
 @pytest.mark.parametrize("name", ["sim.toml", "lab.toml"])
 def test_system_configs_carry_the_estimator_table(name):
     from pathlib import Path
@@ -451,4 +541,9 @@ def test_system_configs_carry_the_estimator_table(name):
     from tse_fb.config import read_toml
 
     table = read_toml(Path(__file__).resolve().parents[1] / "configs" / name)["control"]["estimator"]
-    assert EstimatorConfig.from_mapping(table, "control.estimator") == EstimatorConfig()
+    expected = EstimatorConfig()
+    if name == "sim.toml":  # the simulation knows its robot's nut dead band, as a lab would after a reversal test
+        from bridges.plant import DEFAULT_PLANT_FILE, PlantConfig
+        expected = dataclasses.replace(expected, backlash_m=PlantConfig.from_toml(DEFAULT_PLANT_FILE).backlash_m)
+        assert any(expected.backlash_m)
+    assert EstimatorConfig.from_mapping(table, "control.estimator") == expected

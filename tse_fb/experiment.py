@@ -17,6 +17,7 @@ import argparse
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -26,41 +27,13 @@ from pathlib import Path
 from .config import ConfigError, read_toml
 from .messages import ControlStatus, MessageError, SimControl, decode, now_ns
 from .plan import Plan, check_reachable
-from .sysconfig import SystemConfig, loopback_mesh, write_config
+from .sysconfig import SystemConfig, free_port, free_port_block, loopback_mesh, write_config
 from .transport import Keys, Publisher, open_session
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = REPO / "configs" / "sim.toml"
 PROGRAMS_SIM = ("recorder", "drives", "motive_sim", "mocap", "control")
 MESH = PROGRAMS_SIM + ("runner",)
-
-
-def _free_port_block(n: int) -> int:
-    import socket
-    for _ in range(100):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + n > 65000:
-            continue
-        ok = True
-        for i in range(n):
-            with socket.socket() as s:
-                try:
-                    s.bind(("127.0.0.1", base + i))
-                except OSError:
-                    ok = False
-                    break
-        if ok:
-            return base
-    raise RuntimeError("no free block of loopback ports")
-
-
-def _free_udp_port() -> int:
-    import socket
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def prepare_config(base: Path, run_dir: Path, sim: bool, plant: str | None = None, rate_hz: float | None = None,
@@ -75,9 +48,9 @@ def prepare_config(base: Path, run_dir: Path, sim: bool, plant: str | None = Non
         if value:
             data[section][key] = str(cfg.resolve(value).resolve())
     if sim:
-        data = loopback_mesh(data, port_base or _free_port_block(len(MESH)), MESH)
+        data = loopback_mesh(data, port_base or free_port_block(len(MESH)), MESH)
         # the simulated Motive's NatNet ports, free ones so that runs can go side by side
-        cmd_port, data_port = _free_udp_port(), _free_udp_port()
+        cmd_port, data_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
         data.setdefault("motive_sim", {}).update(command_port=cmd_port, data_port=data_port)
         natnet = dict(data.setdefault("mocap", {}).get("natnet", {}))
         natnet.update(command_port=cmd_port, data_port=data_port)
@@ -109,6 +82,15 @@ class Programs:
     def dead(self) -> list[str]:
         return [f"{n} (exit {p.returncode})" for n, p, _ in self.procs if p.poll() is not None]
 
+    def dead_names(self) -> list[str]:
+        return [n for n, p, _ in self.procs if p.returncode not in (None, 0) and p.returncode > 0]
+
+    def log_tail(self, name: str, lines: int = 3) -> str:
+        """The last lines a program wrote, for an error message."""
+        path = self.run_dir / f"{name}.log"
+        text = path.read_text(errors="replace").strip().splitlines() if path.exists() else []
+        return f"\n  {name}.log: " + "\n  ".join(text[-lines:]) if text else ""
+
     def stop(self, timeout_s: float = 8.0) -> dict[str, int]:
         codes = {}
         for name, proc, out in reversed(self.procs):
@@ -138,6 +120,13 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
     system = SystemConfig(base)
     geom = system.robot()
     check_reachable(plan, geom)
+    # refuse bad files here, with their names, rather than as a child program's early death
+    if gains:
+        from .feedback import Gains
+        Gains.from_toml(gains)
+    if plant:
+        from bridges.plant import PlantConfig
+        PlantConfig.from_toml(plant)
     run_dir = Path(out or Path("runs") / f"{plan.name}-{mode}-{time.strftime('%Y%m%d-%H%M%S')}")
     run_dir.mkdir(parents=True, exist_ok=True)
     run_cfg = prepare_config(base, run_dir, sim, plant, rate_hz, port_base)
@@ -166,6 +155,11 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
         time.sleep(0.3)  # let the recorder take the last messages
         codes = programs.stop()
 
+    if failure:
+        failure += "".join(programs.log_tail(name) for name in programs.dead_names())
+    if not log_path.exists():
+        raise ConfigError(f"the run recorded nothing ({failure or 'the recorder did not start'}); "
+                          f"see the program logs in {run_dir}")
     log = read_log(log_path, system.zenoh("runner").prefix)
     summary = summarize(log, plan, geom, mode, events)
     summary["run_dir"] = str(run_dir)
