@@ -599,6 +599,32 @@ def feedforward_matrix(ident: Identification, base: Gains, axes: tuple[str, ...]
     return tuple(tuple(round(float(v), 6) for v in row) for row in F)
 
 
+def feedback_error_after_jogs(data: LoopData, axis: int, window_s: float = 0.5, smooth_s: float = 0.05) -> float | None:
+    """RMS of (estimate - mocap), smoothed over ``smooth_s`` to quiet the mocap noise, in the ``window_s`` after
+    each plan step, about its median over the log (m or rad); None without estimates or steps.
+
+    What the feedback signal gets wrong right after a motion, as the mocap sees it: the loop drives the
+    estimate, so the plate cannot settle closer than this, whatever the gains.
+    """
+    if data.h is None or not data.steps:
+        return None
+    d = data.h[:, axis] - data.m[:, axis]
+    ok = np.isfinite(d)
+    if ok.sum() < 10:
+        return None
+    k = max(1, int(round(smooth_s / data.ts)))
+    kernel = np.ones(k) / k
+    filled = np.where(ok, d, 0.0)
+    smooth = np.convolve(filled, kernel, "same") / np.maximum(np.convolve(ok.astype(float), kernel, "same"), 1e-9)
+    smooth[~ok] = np.nan
+    base = np.nanmedian(smooth)
+    n = int(round(window_s / data.ts))
+    rows = np.concatenate([np.arange(k0, min(k0 + n, data.n)) for _, k0, _ in data.steps])
+    v = smooth[rows] - base
+    v = v[np.isfinite(v)]
+    return float(np.sqrt(np.mean(v * v))) if len(v) else None
+
+
 def _json_default(v):
     if isinstance(v, float) and not math.isfinite(v):
         return None
@@ -665,6 +691,16 @@ def report_table(ident: Identification, designs: dict[str, AxisDesign], data: Lo
     lines.append("  ".join(h.rjust(w[j]) for j, h in enumerate(hdr)))
     for r in rows:
         lines.append("  ".join(c.rjust(w[j]) for j, c in enumerate(r)))
+    errs = []
+    for name in designs:
+        i = AXES.index(name)
+        e = feedback_error_after_jogs(data, i)
+        if e is not None:
+            unit, scale = display_unit(i)
+            errs.append(f"{name} {e * scale:.3f} {unit}")
+    if errs:
+        lines += ["", "feedback signal minus mocap (smoothed 50 ms) in the 0.5 s after each step, RMS: " + ", ".join(errs),
+                  "(the loop drives the estimate: the plate settles no closer than this, whatever the gains)"]
     lines += ["", "gain/delay/lag/noise/fit: plant, commanded pose -> mocap pose; fb: commanded pose -> feedback signal.",
               "delay in frames; ref: the law's reference model, delay + lag time constant (ms); ff: its "
               "feed-forward gain on the axis (the diagonal of F = G^-1, couplings in the gains file).",
