@@ -3,6 +3,7 @@ plant with a model error, refusals (unreachable target, bad frames), and stoppin
 the estimate is unhealthy."""
 import dataclasses
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -138,3 +139,21 @@ def test_load_reads_gains_and_plan_and_refuses_an_unreachable_plan(tmp_path):
     from tse_fb.config import ConfigError
     with pytest.raises(ConfigError, match=r"plan 'far' step 1 target .* is unreachable"):
         load(cfg, None, str(bad), None)
+
+
+def test_stopped_drives_are_held_not_wound_up():
+    """A watchdog stop on a busy machine: the controller holds the measured slides instead of
+    integrating the error into drives that do not follow."""
+    c = _controller("closed-loop", plan=None)
+    sim = LoopSim(c).run(0.5)
+    c.on_target(m.Target(seq=1, stamp_ns=sim.t, pose=(0.004, 0.0, 1.17316, 0.0, 0.0, 0.0)))
+    q_stuck = sim.q.copy()
+    for _ in range(50):  # drives report a stop and do not move
+        sim.t += DT_NS
+        st = msgspec.structs.replace(sim.state(), enabled=False, stop_reason="watchdog: no command for 0.1 s")
+        results = [c.on_drive_state(st, now=sim.t), c.on_markers(sim.frame(), now=sim.t + 1000)]
+        for cmd, _, stat in filter(None, results):
+            assert np.allclose(cmd.q_target_m, q_stuck)
+            assert "drives stopped (watchdog" in stat.reason
+    sim.run(1.0)  # drives resume: a smooth approach, no jump
+    assert abs(sim.p_true[0] - 0.004) < 1e-4

@@ -96,12 +96,14 @@ class Controller:
         self.q_goal: np.ndarray | None = None
         self.last_error = np.zeros(6)
         self.command_sink = None  # if set, called with each command the moment it exists
+        self.drives_stopped = ""  # the drive process's present stop reason ("" while they run)
 
     # --- inputs ---------------------------------------------------------------
     def on_drive_state(self, msg: DriveState, now: int | None = None):
         """Encoders: feed the estimator; command while mocap is silent or in open loop."""
         now = now_ns() if now is None else now
         self.q_meas = np.asarray(msg.q_m, float)
+        self.drives_stopped = msg.stop_reason or ("" if msg.enabled else "drives not enabled")
         self.filter.on_drive_state(self.q_meas, msg.stamp_ns)
         if self.mode == "open-loop" or now - self.last_command_ns > 1.5 * self.cfg.command_period_s * 1e9:
             return self._cycle(now, source_stamp_ns=msg.stamp_ns, source_received_ns=0)
@@ -232,6 +234,12 @@ class Controller:
             self.law.q_cmd = self.law.q_cmd + np.clip(self.q_goal - self.law.q_cmd, -step, step)
             self.last_error = np.asarray(self.goal) - pose
             return "", self.law.q_cmd.copy()
+        if self.drives_stopped:
+            # Stopped drives do not follow: integrating the error into them would wind up and
+            # jump when they resume. Hold where they stand and start again from there.
+            self.law.reset(self.q_meas, pose)
+            self.p_ref = pose.copy()
+            return f"drives stopped ({self.drives_stopped}): holding at the measured position", self.q_meas.copy()
         self.p_ref = ramp_towards(self.p_ref, self.goal, dt, self.gains)
         try:
             q_cmd, e = self.law.step(self.p_ref, pose, dt)
@@ -241,6 +249,9 @@ class Controller:
         if np.linalg.norm(e[:3]) > self.gains.max_error_m:
             return (f"position error {np.linalg.norm(e[:3]) * 1e3:.2f} mm exceeds max_error_m "
                     f"{self.gains.max_error_m * 1e3:.2f} mm"), None
+        if np.linalg.norm(e[3:]) > self.gains.max_error_rad:
+            return (f"rotation error {np.degrees(np.linalg.norm(e[3:])):.3f} deg exceeds max_error_rad "
+                    f"{np.degrees(self.gains.max_error_rad):.3f} deg"), None
         return "", q_cmd
 
 

@@ -57,6 +57,7 @@ class Gains:
                                 doc="anti-windup clamp on the integrated error (m s, rad s)", check=_all_positive)
     max_slide_speed_m_s: float = field(0.015, doc="rate limit on each slide's commanded motion (m/s)", check=positive)
     max_error_m: float = field(0.02, doc="a position error larger than this stops commanding (m)", check=positive)
+    max_error_rad: float = field(0.05, doc="a rotation error larger than this stops commanding (rad)", check=positive)
     ref_speed_m_s: float = field(0.04, doc="speed of the reference trajectory between plan targets (m/s)", check=positive)
     ref_rot_speed_rad_s: float = field(0.1, doc="rotation speed of the reference trajectory (rad/s)", check=positive)
     ref_delay_s: Six = field((0.0,) * 6, doc="reference model: the loop's delay, by which the reference is delayed "
