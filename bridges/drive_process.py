@@ -425,7 +425,9 @@ class DriveProcess:
             self._send_setpoints()  # the RPDOs for the next SYNC
         if self.plant is not None and self.counters.cycles % self.cfg.truth_every == 0:
             pose, q_true, markers = self.plant.update(self._units.counts_to_q(self.simbus.physical_counts()))
-            publish_truth(Truth(seq=self.counters.cycles, stamp_ns=sync_ns, pose=tuple(pose.tolist()),
+            # the simulated axes were just integrated to the next SYNC: that is the instant this truth is of
+            publish_truth(Truth(seq=self.counters.cycles, stamp_ns=sync_ns + int(round(self.cfg.sync_period_s * 1e9)),
+                                pose=tuple(pose.tolist()),
                                 q_true_m=tuple(q_true.tolist()), markers_base_m=tuple(map(tuple, markers.tolist()))))
         self.counters.cycles += 1
 
