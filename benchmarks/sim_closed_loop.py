@@ -20,6 +20,7 @@ change to the estimator can be measured on many seeds in seconds:
 * :func:`tse_fb.summary.summarize` on the messages, as the real run does.
 
     python benchmarks/sim_closed_loop.py [--rate 100] [--seeds 1 2 3] [--plan experiments/paper_jog.toml]
+                                         [--stamp-error 0.002]
 """
 from __future__ import annotations
 
@@ -54,8 +55,11 @@ CAB = dict(qdot_m_s=(0.0,) * 6, cia402_state=("operation enabled",) * 6, fault_c
 def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None = None, gains: Gains | None = None,
         noise_m: float = 0.3e-3, latency_s: float = 0.005, sync_s: float = 0.01, state_delay_s: float = 0.0005,
         command_delay_s: float = 0.0003, lead_s: float = 0.5, trace: bool = False,
-        plant: PlantConfig | None = None) -> dict:
-    """One closed-loop run; returns the summary (and, with ``trace``, time series under ``"trace"``)."""
+        plant: PlantConfig | None = None, stamp_error_s: float = 0.0) -> dict:
+    """One closed-loop run; returns the summary (and, with ``trace``, time series under ``"trace"``).
+
+    ``stamp_error_s`` is added to every frame's capture stamp (a mis-calibrated mocap latency: positive means
+    the frames are stamped later than they were exposed)."""
     geom = Geometry.reference()
     rng = np.random.default_rng(seed)
     est_cfg = estimator if estimator is not None else EstimatorConfig.from_mapping(
@@ -143,7 +147,7 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
             meas = m_true + rng.normal(0.0, noise_m, (3, 3))
             frame_no += 1
             arrive = t_exp + int(latency_s * 1e9)
-            msg = MarkerFrame(seq=frame_no, stamp_ns=t_exp, frame_number=frame_no,
+            msg = MarkerFrame(seq=frame_no, stamp_ns=t_exp + int(round(stamp_error_s * 1e9)), frame_number=frame_no,
                               markers_base_m=tuple(map(tuple, meas.tolist())), valid=(True, True, True),
                               received_ns=arrive)
             log["mocap/markers"].append(msg)
@@ -176,13 +180,14 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--json", help="write the per-seed settle times here")
     ap.add_argument("--steps", action="store_true", help="print every step's settle time")
+    ap.add_argument("--stamp-error", type=float, default=0.0, help="add this to every capture stamp (s)")
     args = ap.parse_args()
     plan = Plan.from_toml(args.plan)
     out = {}
     all_st = []
     for seed in args.seeds:
         t0 = time.perf_counter()
-        s = run(plan, args.rate, seed)
+        s = run(plan, args.rate, seed, stamp_error_s=args.stamp_error)
         st = [x["settle_s"] for x in s["steps"]]
         all_st += [np.nan if v is None else v for v in st]
         out[seed] = {"settle_s": st, "max_settle_s": s["max_settle_s"],

@@ -61,7 +61,20 @@ Measurement model
 The nine marker coordinates (base frame, m) of a frame captured at ``t_c``,
 with the state predicted to ``t_c``::
 
-    z = markers(forward(q(t_c)) + delta) + v,   v ~ N(0, sigma_m**2 * I)
+    z = markers(forward(q(t_c)) + delta) + v,   v ~ N(0, R)
+    R = sigma_m**2 I + sigma_t**2 (J v_p)(J v_p)'
+
+The second term is the capture-time uncertainty ``sigma_t``
+(``capture_time_sigma_s``): a frame stamped ``e`` seconds off, taken while
+the plate moves at ``v_p`` (the model's velocity from the last 5 ms of
+encoder history, through the inverse Jacobian, eq 19), is off by
+``J v_p e`` along the markers' motion (``J``: the marker Jacobian). Without
+it, a stamp error of a few ms makes every move look like a gain error
+(80 um at 40 mm/s and 2 ms), G learns it, and the plate settles off by as
+much after each jog; with it, moving frames count less along their motion,
+and G is learned from the frames before and after a move, which no timing
+error touches. (In the closed-loop benchmark a 10 ms error turned 0.43 s
+into 0.73 s of settling without it, 0.39 s with 5 ms.)
 
 ``markers`` is apexes (eq 4) plus the rotated marker offsets; only the rows of
 valid markers enter (3 per marker). Its Jacobian with respect to ``delta`` is

@@ -108,6 +108,18 @@ not look more certain than it did, so :meth:`PoseFilter.estimate` reports the
 upper envelope (in the Loewner order) of what it reported since the last fused
 frame.
 
+Timing
+------
+The filter leans on the encoders' account of each move far more than a pure
+random walk did, so a capture time that is off against the encoder clock
+matters more: during a move it looks like a gain error. The measurement noise
+therefore carries a capture-time uncertainty ``capture_time_sigma_s`` along
+the markers' motion (:mod:`estimators.models`). In the closed-loop benchmark
+(``benchmarks/sim_closed_loop.py --stamp-error``, 4 seeds at 100 Hz) 5 ms
+keeps every jog within 0.5 s for stamp errors from -10 to +2 ms (0.39-0.46 s;
++5 ms: 2 of 96 jogs at 0.52 s), where without it +2 ms gave 0.54 s, +5 ms
+0.63 s and -10 ms 0.73 s; with the timing right it costs nothing (0.43 s).
+
 Outliers
 --------
 A frame is fused when its normalised innovation squared
@@ -234,6 +246,10 @@ class EstimatorConfig:
         check=positive)
     drive_timeout_s: float = field(
         0.5, doc="status 'unhealthy' when the newest encoder state is older than this (s)", check=positive)
+    capture_time_sigma_s: float = field(
+        5e-3, doc="uncertainty of each frame's capture time against the encoder clock (s): a frame taken while the "
+                 "plate moves at v counts with an extra variance of (v sigma)^2 along the markers' motion",
+        check=non_negative)
     backlash_m: tuple[float, float, float, float, float, float] = field(
         (0.0,) * 6, doc="dead band of each slide's ballscrew nut (m, q order; measure it by a reversal test): the "
                         "model pose is computed from the load side (a play operator on the encoders); zeros: encoders "
@@ -501,7 +517,12 @@ class PoseFilter:
         # First update with every valid marker; its innovation nu and covariance S give the gate.
         x0, P0 = ekf.x, ekf.P  # filterpy rebinds x and P to new arrays, so the prior survives
         h, H = measure(x0[:6], p_model, self.geom, rows)
-        ekf.update(z, HJacobian=lambda _x: H, Hx=lambda _x: h, R=self._R[rows.size])
+        R = self._R[rows.size]
+        if cfg.capture_time_sigma_s > 0.0:
+            mv = self._marker_velocity(stamp, q_c, p_model, H)
+            if mv is not None:
+                R = R + (cfg.capture_time_sigma_s ** 2) * np.outer(mv, mv)
+        ekf.update(z, HJacobian=lambda _x: H, Hx=lambda _x: h, R=R)
         nu, S = ekf.y, ekf.S
         nis = nis_full = float(nu @ ekf.SI @ nu)
         use = self._ALL
@@ -519,7 +540,7 @@ class PoseFilter:
             if best is None or best[0] > self._gate[best[2].size]:
                 return self._reject(stamp, ok, nis, rows.size)
             nis, dropped, use = best
-            ekf.update(z[use], HJacobian=lambda _x: H[use], Hx=lambda _x: h[use], R=self._R[use.size])
+            ekf.update(z[use], HJacobian=lambda _x: H[use], Hx=lambda _x: h[use], R=R[np.ix_(use, use)])
         else:
             use = use[:rows.size]
         ekf.P = 0.5 * (ekf.P + ekf.P.T)
@@ -570,6 +591,20 @@ class PoseFilter:
         self.counters.initialisations += 1
         return FuseResult(True, (True,) * 3, (False,) * 3, nis, 3,
                           f"state initialised from this frame's pose fit (residual NIS {nis:.1f}, 3 dof)")
+
+    def _marker_velocity(self, stamp: int, q_c: np.ndarray, p_model: np.ndarray, H: np.ndarray):
+        """Velocity (m/s) of the selected marker coordinates at the capture time, from the encoders: the
+        slides' velocity over the last 5 ms through the inverse Jacobian (eq 19) and the marker Jacobian."""
+        h_ns = 5_000_000
+        try:
+            q_b, _ = self._history.at(stamp - h_ns)
+        except HistoryError:
+            return None
+        v_q = (q_c - q_b) * (1e9 / h_ns)
+        if not v_q.any():
+            return None
+        v_p = np.linalg.solve(np.asarray(kinematics.inverse_jacobian(p_model, self.geom)), v_q)
+        return H[:, :6] @ v_p
 
     def _set_q(self, dt_s: float, path_m: float, Q: np.ndarray) -> None:
         """Write the (diagonal) process noise of ``dt_s`` seconds and ``path_m`` of slide path into Q."""
