@@ -1,0 +1,52 @@
+"""The paper's jog plan in the closed loop simulated in one process (tse_fb.loopsim): the settling target.
+
+Each 6.35 mm jog must settle (truth within 0.1 mm) in 0.5 s with 0.3 mm marker
+noise at 100 Hz. The pure random walk of the model error (the estimator before
+its gain states) misses that on some jogs; the gain model meets it, also when
+the mocap stamps are 10 ms off.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from estimators.pose_filter import EstimatorConfig
+from tse_fb.config import read_toml
+from tse_fb.loopsim import REPO, run
+from tse_fb.plan import Plan
+
+PLAN = Plan.from_toml(REPO / "experiments" / "paper_jog.toml")
+SIM = EstimatorConfig.from_mapping(read_toml(REPO / "configs" / "sim.toml")["control"]["estimator"])
+RANDOM_WALK = dataclasses.replace(  # no gain states, and the motion noise that then had to follow each jog
+    SIM, motion_m_per_sqrt_m=1e-2, motion_rad_per_sqrt_m=5e-2, initial_sigma_gain=0.0,
+    initial_sigma_gain_rad_per_m=0.0, gain_drift_per_sqrt_s=0.0, gain_drift_rad_per_m_per_sqrt_s=0.0,
+    gain_motion_per_sqrt_m=0.0, gain_motion_rad_per_m_per_sqrt_m=0.0, capture_time_sigma_s=0.0,
+    backlash_m=(0.0,) * 6)
+
+
+def settles(summary):
+    return [s["settle_s"] for s in summary["steps"]]
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_every_jog_settles_within_half_a_second_at_100_hz(seed):
+    s = run(PLAN, 100.0, seed, estimator=SIM)
+    st = settles(s)
+    assert len(st) == 24 and None not in st and max(st) <= 0.5, st
+    assert s["rms_final_error_truth_m"] <= 0.05e-3
+    assert s["mocap_frames"]["rejected"] == 0
+
+
+def test_the_random_walk_model_does_not():
+    st = settles(run(PLAN, 100.0, 2, estimator=RANDOM_WALK))
+    assert None in st or max(st) > 0.6, st
+
+
+def test_a_10_ms_stamp_error_is_not_learned_as_a_gain_error():
+    """Frames stamped 10 ms early: each move looks like a gain error unless moving frames count less."""
+    st = settles(run(PLAN, 100.0, 1, estimator=SIM, stamp_error_s=-0.01))
+    assert None not in st and max(st) <= 0.5, st
+    st0 = settles(run(PLAN, 100.0, 1, estimator=dataclasses.replace(SIM, capture_time_sigma_s=0.0),
+                      stamp_error_s=-0.01))
+    assert None in st0 or sum(x > 0.5 for x in st0) >= 3, st0

@@ -1,0 +1,163 @@
+"""The closed loop in one process on a simulated clock: the controller, the drives, the plant and mocap.
+
+The real run (``tse-fb experiment run``) puts five OS processes on a shared
+machine; its settle times mix the estimator's and the feedback law's behaviour
+with scheduling. :func:`run` puts the same pieces in one process, on a
+simulated clock, so that a change can be measured on many seeds in seconds
+and tested deterministically:
+
+* the :class:`~tse_fb.controller.Controller` itself (filter, feedback law,
+  plan), fed messages with explicit ``now`` stamps;
+* the drives as the drive process runs them in CSP: a SYNC every ``sync_s``; a
+  command reaching the drives plans the next setpoint with the real
+  :class:`~bridges.safety.SetpointGenerator`, the SYNC latches it, and the
+  motor moves linearly to it over the next period (ideal servo); encoders
+  quantised to the robot's counts per metre, published at the SYNC;
+* the simulated robot :class:`~bridges.plant.Plant` (default plant TOML:
+  lead, L, d, sag, lateral compliance, backlash), updated at each SYNC;
+* mocap frames at ``rate_hz`` with a random phase: the true markers
+  interpolated between SYNCs, Gaussian noise, arriving ``latency_s`` after the
+  exposure, stamped with the exposure time (plus ``stamp_error_s``);
+* :func:`tse_fb.summary.summarize` on the messages, as the real run does.
+"""
+from __future__ import annotations
+
+import heapq
+from pathlib import Path
+
+import numpy as np
+
+from bridges.plant import DEFAULT_PLANT_FILE, Plant, PlantConfig
+from bridges.safety import SetpointGenerator
+from estimators.pose_filter import EstimatorConfig
+
+from . import kinematics
+from .config import read_toml
+from .controller import ControlConfig, Controller
+from .feedback import Gains
+from .geometry import CENTRE_POSE, Geometry
+from .messages import DriveState, MarkerFrame, Truth
+from .plan import Plan
+from .summary import step_windows, summarize
+
+REPO = Path(__file__).resolve().parents[1]
+
+T0_NS = 10**18
+CAB = dict(qdot_m_s=(0.0,) * 6, cia402_state=("operation enabled",) * 6, fault_codes=(0,) * 6, enabled=True)
+
+
+def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None = None, gains: Gains | None = None,
+        noise_m: float = 0.3e-3, latency_s: float = 0.005, sync_s: float = 0.01, state_delay_s: float = 0.0005,
+        command_delay_s: float = 0.0003, lead_s: float = 0.5, trace: bool = False,
+        plant: PlantConfig | None = None, stamp_error_s: float = 0.0) -> dict:
+    """One closed-loop run; returns the summary (and, with ``trace``, time series under ``"trace"``).
+
+    ``stamp_error_s`` is added to every frame's capture stamp (a mis-calibrated mocap latency: positive means
+    the frames are stamped later than they were exposed)."""
+    geom = Geometry.reference()
+    rng = np.random.default_rng(seed)
+    est_cfg = estimator if estimator is not None else EstimatorConfig.from_mapping(
+        read_toml(REPO / "configs" / "sim.toml")["control"]["estimator"], "control.estimator")
+    ctl = Controller(geom, ControlConfig(estimator=est_cfg), gains or Gains(), plan)
+    q0 = kinematics.inverse(np.asarray(CENTRE_POSE), geom)
+    plant = Plant(geom, plant if plant is not None else PlantConfig.from_toml(DEFAULT_PLANT_FILE), q0)
+    gen = SetpointGenerator(q0, sync_s, geom.actuators.max_speed_m_s, 1.0)
+    cpm = np.asarray(geom.actuators.counts_per_m, float)
+    T = int(round(sync_s * 1e9))
+    duration_ns = int((plan.duration_s + lead_s + 1.0) * 1e9)
+
+    log = {k: [] for k in ("control/status", "sim/truth", "mocap/markers", "drives/command", "estimate")}
+    tr = {k: [] for k in ("t", "est", "truth_at_est", "status")}
+    events = []  # (time, order, kind, payload)
+    seq = [0]
+
+    def push(t, kind, payload=None):
+        seq[0] += 1
+        heapq.heappush(events, (int(t), seq[0], kind, payload))
+
+    s_prev, s_now = q0.copy(), q0.copy()  # setpoints latched at the last two SYNCs: motion s_prev -> s_now
+    target = None
+    truth_hist = []  # (t, markers (3,3)) at SYNCs
+    phase = int(rng.uniform(0, 1e9 / rate_hz))
+    period = 1e9 / rate_hz
+    k = 0
+    while True:
+        t = T0_NS + phase + int(round(k * period))
+        if t > T0_NS + duration_ns:
+            break
+        push(t, "exposure")
+        k += 1
+    for i in range(duration_ns // T + 1):
+        push(T0_NS + i * T, "sync", i)
+
+    def outputs(res, now):
+        if res is None:
+            return
+        cmd, est, stat = res
+        if cmd is not None:
+            log["drives/command"].append(cmd)
+            push(now + int(command_delay_s * 1e9), "command", np.asarray(cmd.q_target_m))
+        if est is not None:
+            log["estimate"].append(est)
+            if trace:
+                tr["t"].append(est.stamp_ns)
+                tr["est"].append(est.pose)
+                tr["status"].append(est.status)
+        log["control/status"].append(stat)
+
+    frame_no = 0
+    while events:
+        t, _, kind, payload = heapq.heappop(events)
+        if kind == "sync":
+            gen.commit()
+            s_prev, s_now = s_now, gen.q.copy()
+            q_motor = s_prev  # where the motor is at this SYNC (it now heads for s_now)
+            pose, q_true, markers = plant.update(q_motor)
+            log["sim/truth"].append(Truth(seq=payload, stamp_ns=t, pose=tuple(pose.tolist()),
+                                          q_true_m=tuple(q_true.tolist()),
+                                          markers_base_m=tuple(map(tuple, markers.tolist()))))
+            truth_hist.append((t, markers, pose))
+            q_enc = np.round(q_motor * cpm) / cpm
+            msg = DriveState(seq=payload, stamp_ns=t, q_m=tuple(q_enc.tolist()), **CAB)
+            push(t + int(state_delay_s * 1e9), "state", msg)
+            gen.plan(target if target is not None else gen.q)
+        elif kind == "state":
+            outputs(ctl.on_drive_state(payload, t), t)
+        elif kind == "command":
+            target = payload
+            gen.plan(target)
+        elif kind == "exposure":
+            t_exp = t if payload is None else payload
+            if not truth_hist or t_exp > truth_hist[-1][0]:
+                # the truth of this instant exists after the next SYNC: build the frame then
+                push((t_exp - T0_NS) // T * T + T + T0_NS + 1, "exposure", t_exp)
+                continue
+            j = len(truth_hist) - 1
+            while truth_hist[j][0] > t_exp:
+                j -= 1
+            (ta, ma, _), (tb, mb, _) = truth_hist[j], truth_hist[min(j + 1, len(truth_hist) - 1)]
+            w = 0.0 if tb == ta else (t_exp - ta) / (tb - ta)
+            m_true = ma + w * (mb - ma)
+            meas = m_true + rng.normal(0.0, noise_m, (3, 3))
+            frame_no += 1
+            arrive = t_exp + int(latency_s * 1e9)
+            msg = MarkerFrame(seq=frame_no, stamp_ns=t_exp + int(round(stamp_error_s * 1e9)), frame_number=frame_no,
+                              markers_base_m=tuple(map(tuple, meas.tolist())), valid=(True, True, True),
+                              received_ns=arrive)
+            log["mocap/markers"].append(msg)
+            push(max(arrive, t), "frame", msg)
+        elif kind == "frame":
+            outputs(ctl.on_markers(payload, t), t)
+    summary = summarize(log, plan, geom, "closed-loop")
+    if trace:
+        tt = np.array([x[0] for x in truth_hist])
+        tp = np.array([x[2] for x in truth_hist])
+        te = np.array(tr["t"])
+        summary["trace"] = {"t_s": (te - T0_NS) * 1e-9, "est": np.array(tr["est"]), "status": tr["status"],
+                            "truth_t_s": (tt - T0_NS) * 1e-9, "truth": tp,
+                            "windows": [(i, (a - T0_NS) * 1e-9, (b - T0_NS) * 1e-9)
+                                        for i, a, b in step_windows(log["control/status"])]}
+    return summary
+
+
+__all__ = ["run"]
