@@ -61,9 +61,11 @@ rotation of a 0.1 m plate: over the filter's uncertainty (below 1e-2 rad once ru
 kinematics provide the analytic marker Jacobian, so an EKF update costs one
 ``markers`` and one ``markers_jacobian`` evaluation, where a UKF would need 13
 sigma-point evaluations for no gain in accuracy, against a budget of ~300 us
-per frame at 360 Hz (the 24 states cost about 20 us more per frame than 6
-did: p50 150 against 130 us, p99 ~330 us, ``benchmarks/bench_estimator.py``
-on a loaded 2-core machine). The one time the linearisation is poor, at the start
+per frame at 360 Hz (the 24 states and the capture-time term cost about
+40 us more per frame than 6 states did: thread CPU time p50 ~190 against ~145
+us, p99 350-510 against 280-470 us, ``benchmarks/bench_estimator.py`` on a
+loaded 2-core machine; its one ~6 ms call is the first inverse Jacobian,
+which the controller's ``kinematics.warmup`` takes before the loop). The one time the linearisation is poor, at the start
 when the model error is unknown (centimetres, tens of mrad), is handled by
 acquisition (below), not by the filter's update. (An iterated update was tried
 for starts from partial frames under the wide prior: it did not help, because
