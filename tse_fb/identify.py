@@ -41,6 +41,13 @@ How
 3. The fit: the model is *simulated* from the logged command (not one step
    ahead) and compared with the log, ``fit = 100 (1 - |y - y_sim| / |y - mean y|)``
    (normalised root-mean-square error, as in system identification toolboxes).
+4. The noise: ``noise_std`` is the residual where the command has rested for
+   QUIET_S (the measurement noise); ``residual_std`` and the AR colour
+   ``noise_ar`` describe the whole residual, what a feedback loop around this
+   signal would chase (for the estimate: its noise and its wander after motions).
+
+Frames where the drives were not enabled (a quick stop: the command then moves
+nothing) and commands that no pose satisfies are left out (``left_out``).
 
 An axis whose command does not move enough against the noise is refused with
 :class:`ExcitationError` (it names the axis, the motion measured and the
@@ -54,6 +61,7 @@ from pathlib import Path
 
 import numba
 import numpy as np
+import scipy.linalg
 import scipy.ndimage
 import scipy.signal
 
@@ -203,6 +211,7 @@ def _specs():
                            Field("kp", count=6, last=True), Field("ki", count=6, last=True),
                            Field("step_index", "int"), Field("plan_state", "text"), Field("publish_ns", "int")),
         "sim/truth": (Field("pose", count=6), Field("stamp_ns", "int")),
+        "drives/state": (Field("enabled", "bool"), Field("publish_ns", "int")),
     }
 
 
@@ -234,6 +243,7 @@ class LoopData:
     ki: np.ndarray | None = None
     steps: list[tuple[int, int, int]] = dataclasses.field(default_factory=list)
     source: str = ""
+    left_out: int = 0  # frames left out: drives not enabled, or a command no pose satisfies
 
     @property
     def n(self) -> int:
@@ -298,14 +308,30 @@ def commanded_pose(q_cmd: np.ndarray, geom: Geometry, anchor_every: int | None =
     for lo in range(0, n, chunk):
         q = q_cmd[lo:lo + chunk]
         idx = np.arange(0, len(q), anchor_every)
-        anchors = kinematics.forward(q[idx], geom)
+        anchors = _forward_or_nan(q[idx], geom)
         if anchor_every == 1:
             out[lo:lo + len(q)] = anchors
             continue
-        j_inv = np.linalg.inv(kinematics.inverse_jacobian(anchors, geom))  # dp = J_I^-1 dq
+        good = np.isfinite(anchors).all(axis=1)
+        j_inv = np.full((len(idx), 6, 6), np.nan)
+        if good.any():
+            j_inv[good] = np.linalg.inv(kinematics.inverse_jacobian(anchors[good], geom))  # dp = J_I^-1 dq
         k = np.arange(len(q)) // anchor_every
         out[lo:lo + len(q)] = anchors[k] + np.einsum("nij,nj->ni", j_inv[k], q - q[idx][k])
     return out
+
+
+def _forward_or_nan(q: np.ndarray, geom: Geometry) -> np.ndarray:
+    """Forward kinematics of a batch; NaN rows for slides no pose satisfies (a runaway command in a broken
+    run), found by halving the batch that raised."""
+    from . import kinematics
+    try:
+        return kinematics.forward(q, geom)
+    except kinematics.WorkspaceError:
+        if len(q) == 1:
+            return np.full((1, 6), np.nan)
+        h = len(q) // 2
+        return np.concatenate([_forward_or_nan(q[:h], geom), _forward_or_nan(q[h:], geom)])
 
 
 def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
@@ -375,6 +401,24 @@ def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
         none = ~np.isfinite(_per_slot(es, np.ones((len(es), 1)), n)[:, 0])  # slots without any estimate
         h[none] = held[none]
 
+    # where the drives were not enabled (stopped: watchdog, fault, estop) the command moves nothing: those
+    # frames, and the commands that could not be solved, are left out of the identification
+    ds = data["drives/state"]
+    if len(ds):
+        dt_ns = _times(ds)
+        o = np.argsort(dt_ns, kind="stable")
+        enabled = _hold(t_ns, dt_ns[o], ds["enabled"][o].astype(float)[:, None])[:, 0]
+        off = ~(enabled > 0.5)
+        off[: int(np.argmax(enabled > 0.5))] = False  # before the drives came up the plate rests anyway
+        m[off] = np.nan
+        if h is not None:
+            h[off] = np.nan
+    bad_c = ~np.isfinite(c).all(axis=1) & (np.arange(n) > int(np.argmax(np.isfinite(c).all(axis=1))))
+    m[bad_c] = np.nan
+    if h is not None:
+        h[bad_c] = np.nan
+    left_out = int(((off if len(ds) else np.zeros(n, bool)) | bad_c).sum())
+
     truth = None
     tr = data["sim/truth"]
     if len(tr) > 1:
@@ -394,7 +438,7 @@ def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
         running = st["plan_state"][o] == text_code("running")
         steps = _step_slots(sl, np.where(running, st["step_index"][o], -1), n)
     return LoopData(ts=ts, t_ns=t_ns, c=c, m=m, h=h, truth=truth, target=target, mode=mode, kp=kp, ki=ki,
-                    steps=steps, source=str(log_path))
+                    steps=steps, source=str(log_path), left_out=left_out)
 
 
 def _fill2(x: np.ndarray) -> np.ndarray:
@@ -415,15 +459,21 @@ def _times(topic) -> np.ndarray:
     return np.where(pub > 0, pub, topic.log_time_ns)
 
 
+@numba.njit(cache=True)
+def _assign_rows(out, slot, values):
+    for i in range(slot.shape[0]):
+        if 0 <= slot[i] < out.shape[0]:
+            out[slot[i]] = values[i]
+
+
 def _per_slot(slot: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """(n, ...) grid holding, at each slot, the last value assigned to it, held over slots without one."""
+    """(n, ...) grid holding, at each slot, the last value assigned to it (NaN where none).
+
+    ``slot`` (k,) and ``values`` (k, ...) in time order: a later value overwrites an earlier one.
+    """
     out = np.full((n,) + values.shape[1:], np.nan)
-    if len(slot) and np.all(slot[1:] >= slot[:-1]):  # sorted (the usual case): the last of each run
-        last = np.flatnonzero(np.r_[slot[1:] != slot[:-1], True])
-    else:
-        last = len(slot) - 1 - np.unique(slot[::-1], return_index=True)[1]
-    keep = slot[last] >= 0
-    out[slot[last][keep]] = values[last][keep]
+    _assign_rows(out.reshape(n, -1), np.ascontiguousarray(slot, np.int64),
+                 np.ascontiguousarray(values, float).reshape(len(values), -1))
     return out
 
 
@@ -479,6 +529,7 @@ class AxisModel:
     samples: int
     coupling: tuple[float, ...] = (0.0,) * 6
     residual_std: float = 0.0  # the fit's residual over the whole log (noise and model error)
+    noise_ar: tuple[float, ...] = ()  # the residual's colour: AR coefficients, n_k = sum a_i n_(k-i) + e_k
 
     @property
     def index(self) -> int:
@@ -546,6 +597,38 @@ def _fill(x: np.ndarray) -> np.ndarray:
     out = x[idx]
     out[: np.argmax(ok)] = x[np.argmax(ok)]
     return out
+
+
+NOISE_AR_ORDER = 8
+
+
+def noise_model(resid: np.ndarray, use: np.ndarray, order: int = NOISE_AR_ORDER) -> tuple[float, ...]:
+    """AR coefficients of the residual over the stretches where ``use`` holds (Yule-Walker on their pooled
+    autocorrelation).
+
+    The feedback signal's noise is coloured (a Kalman filter's output is low-passed mocap noise, and it
+    wanders with the estimated model error, most after a motion); the loop passes low frequencies, so white
+    noise of the same variance would understate the plate jitter it causes. () when there is too little data.
+    """
+    edges = np.flatnonzero(np.diff(np.r_[0, use.astype(np.int8), 0]))
+    r = np.zeros(order + 1)
+    count = 0
+    for a, b in zip(edges[::2], edges[1::2]):
+        if b - a < 4 * order:
+            continue
+        x = resid[a:b] - resid[a:b].mean()
+        for k in range(order + 1):
+            r[k] += x[:len(x) - k] @ x[k:]
+        count += b - a
+    if count < 20 * order or r[0] <= 0:
+        return ()
+    try:
+        coef = scipy.linalg.solve_toeplitz(r[:order], r[1:order + 1])
+    except np.linalg.LinAlgError:
+        return ()
+    if np.any(np.abs(np.roots(np.r_[1.0, -coef])) >= 1.0):  # keep only a stable (stationary) model
+        return ()
+    return tuple(float(v) for v in coef)
 
 
 def robust_noise(y: np.ndarray) -> float:
@@ -631,9 +714,38 @@ def _search_structure(u: np.ndarray, y: np.ndarray, ok: np.ndarray, max_delay: i
     return int(d), float(a)
 
 
+class _Prepared:
+    """What every axis and path of one identification shares: the filled commands from the first one,
+    their spans at rest, and the robust noise of each output axis (computed once)."""
+
+    def __init__(self, c: np.ndarray, ts: float):
+        self.start = int(np.argmax(np.isfinite(c).all(axis=1)))
+        self.c = np.stack([_fill(c[self.start:, j]) for j in range(6)], axis=1)
+        self.ptp = np.ptp(self.c, axis=0)
+        self.ts = ts
+        self._span: dict[int, np.ndarray] = {}
+        self._noise: dict[tuple[int, int], float] = {}
+
+    def span(self, axis: int) -> np.ndarray:
+        """Range of the command over the last QUIET_S, per sample."""
+        if axis not in self._span:
+            u = self.c[:, axis]
+            w = max(3, int(round(QUIET_S / self.ts)))
+            o = (w - 1) // 2
+            self._span[axis] = (scipy.ndimage.maximum_filter1d(u, w, origin=o)
+                                - scipy.ndimage.minimum_filter1d(u, w, origin=o))
+        return self._span[axis]
+
+    def noise(self, y: np.ndarray, axis: int) -> float:
+        key = (id(y), axis)
+        if key not in self._noise:
+            self._noise[key] = robust_noise((y[:, axis] if y.ndim == 2 else y)[self.start:])
+        return self._noise[key]
+
+
 def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str = "plant",
                   max_delay: int | None = None, check: bool = True,
-                  couple_from: tuple[bool, ...] | None = None) -> AxisModel:
+                  couple_from: tuple[bool, ...] | None = None, prep: _Prepared | None = None) -> AxisModel:
     """Identify one axis' model ``c -> y`` (see the module doc).
 
     Parameters
@@ -647,24 +759,24 @@ def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str 
     couple_from : (6,) other axes whose commands enter as coupling regressors (default: none)
     """
     name = AXES[axis]
-    c = np.asarray(c, float)
-    y = np.asarray(y, float)
-    y = y[:, axis] if y.ndim == 2 else y
-    start = int(np.argmax(np.isfinite(c).all(axis=1)))
-    c, y = c[start:], y[start:]
-    u = _fill(c[:, axis])
+    prep = prep if prep is not None else _Prepared(np.asarray(c, float), ts)
+    y_all = np.asarray(y, float)
+    y = (y_all[:, axis] if y_all.ndim == 2 else y_all)[prep.start:]
+    c = prep.c
+    u = c[:, axis]
     ok = np.isfinite(y)
     unit, scale = display_unit(axis)
     if ok.sum() < 20:
         raise ExcitationError(name, f"axis {name}: only {int(ok.sum())} usable measurements of {path} output")
     max_delay = max_delay or max(3, int(round(0.25 / ts)))
-    noise0 = robust_noise(y)
-    ptp = float(np.ptp(u))
+    noise0 = prep.noise(y_all, axis)
+    ptp = float(np.ptp(u[ok]))  # the commanded motion where the output was measured (drives enabled)
     need = MIN_SNR * noise0
+    usable = f" (in the {ok.sum() * ts:.1f} s of usable frames)" if ok.mean() < 0.95 else ""
     if check and not ptp >= need:
         raise ExcitationError(
             name, f"axis {name} is not excited enough to identify the {path}: commanded motion "
-                  f"{ptp * scale:.4g} {unit} peak to peak, needs >= {need * scale:.4g} {unit} "
+                  f"{ptp * scale:.4g} {unit} peak to peak{usable}, needs >= {need * scale:.4g} {unit} "
                   f"({MIN_SNR:g}x its measurement noise {noise0 * scale:.3g} {unit}); "
                   f"use a log with steps on this axis (experiments/identify.toml) or leave it out (--axes)")
 
@@ -679,11 +791,10 @@ def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str 
     yc = np.where(ok, y - ymean, 0.0)
     regs, cols, means = {}, [], []
     for j in range(6):
-        uj = _fill(c[:, j])
         # coupling only from axes that are themselves excited: a barely moving axis' coefficient is noise
-        if j != axis and not (couple_from is not None and couple_from[j] and np.ptp(uj) > 0):
+        if j != axis and not (couple_from is not None and couple_from[j] and prep.ptp[j] > 0):
             continue
-        v = _lag_delay(uj, a, d)
+        v = _lag_delay(c[:, j], a, d)
         mu = float(v @ okf / nok)
         regs[j] = len(cols)
         cols.append((v - mu) * okf)
@@ -704,12 +815,13 @@ def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str 
     sigma = float(math.sqrt(rss / max(nok - k - 1, 1.0)))
     # the measurement noise: the residual where the command has been at rest for a while (the model error of
     # the transients left out); the fit's overall residual is ``sigma``
-    resid = yc - sum(t * col for t, col in zip(theta, cols))
-    w = max(3, int(round(QUIET_S / ts)))
-    span = (scipy.ndimage.maximum_filter1d(u, w, origin=(w - 1) // 2)
-            - scipy.ndimage.minimum_filter1d(u, w, origin=(w - 1) // 2))
-    quiet = ok & (span <= 0.05 * np.percentile(span, 99.5))
+    resid = yc.copy()
+    for t, col in zip(theta, cols):
+        resid -= t * col
+    span = prep.span(axis)
+    quiet = ok & (span <= 0.05 * np.percentile(span[::7], 99.5))
     noise = float(np.sqrt(np.mean(resid[quiet] ** 2))) if quiet.sum() > 20 else sigma
+    noise_ar = noise_model(resid, ok)  # the colour of the whole residual: what the feedback would chase
     g = float(theta[regs[axis]])
     offset = float(ymean - np.asarray(means) @ theta)
     gain_se = float(math.sqrt(max(G_inv[regs[axis], regs[axis]], 0.0)) * sigma) if G_inv is not None else math.inf
@@ -723,10 +835,11 @@ def identify_axis(c: np.ndarray, y: np.ndarray, ts: float, axis: int, path: str 
         raise ExcitationError(
             name, f"axis {name} is not excited enough to identify the {path}: gain {g:.4g} +- {gain_se:.2g} "
                   f"(standard error {100 * gain_se / max(abs(g), 1e-300):.3g} %), needs <= {100 * MAX_GAIN_SE:g} %; "
-                  f"commanded motion {ptp * scale:.4g} {unit} peak to peak against noise {sigma * scale:.3g} {unit}")
+                  f"commanded motion {ptp * scale:.4g} {unit} peak to peak{usable} against noise "
+                  f"{sigma * scale:.3g} {unit}")
     return AxisModel(axis=name, path=path, ts=ts, gain=g, delay_frames=int(d), pole=float(a), offset=offset,
                      noise_std=noise, fit_percent=float(fit), gain_se=gain_se, excitation=ptp,
-                     samples=int(ok.sum()), coupling=tuple(coupling), residual_std=sigma)
+                     samples=int(ok.sum()), coupling=tuple(coupling), residual_std=sigma, noise_ar=noise_ar)
 
 
 @dataclasses.dataclass
@@ -747,17 +860,16 @@ def identify(data: LoopData, axes: tuple[str, ...] = AXES, check: bool = True) -
     """
     plant, fb = {}, {}
     use_h = data.h is not None and np.isfinite(data.h).any()
-    start = int(np.argmax(np.isfinite(data.c).all(axis=1)))
-    c = np.stack([_fill(data.c[start:, j]) for j in range(6)], axis=1)  # once, for every axis and path
-    m = data.m[start:]
-    h = data.h[start:] if use_h else None
-    excited = tuple(bool(np.ptp(c[:, j]) >= MIN_SNR * robust_noise(m[:, j])) for j in range(6))
+    prep = _Prepared(data.c, data.ts)  # once, for every axis and path
+    m, h = data.m, data.h
+    excited = tuple(bool(prep.ptp[j] >= MIN_SNR * prep.noise(m, j)) for j in range(6))
     for name in axes:
         if name not in AXES:
             raise ConfigError(f"unknown axis {name!r} (axes are {', '.join(AXES)})")
         i = AXES.index(name)
-        plant[name] = identify_axis(c, m, data.ts, i, "plant", check=check, couple_from=excited)
-        fb[name] = (identify_axis(c, h, data.ts, i, "feedback", check=check, couple_from=excited) if use_h
+        plant[name] = identify_axis(data.c, m, data.ts, i, "plant", check=check, couple_from=excited, prep=prep)
+        fb[name] = (identify_axis(data.c, h, data.ts, i, "feedback", check=check, couple_from=excited, prep=prep)
+                    if use_h
                     else dataclasses.replace(plant[name], path="feedback"))
     return Identification(plant=plant, feedback=fb, ts=data.ts, source=data.source,
                           feedback_signal="estimate" if use_h else "mocap")

@@ -201,6 +201,7 @@ class _Block:
     buf: np.ndarray      # uint8, the block's bytes
     msgs: np.ndarray     # (n, 5) int64 scanned messages (columns _M_*)
     channels: dict       # channel id -> topic, as known at this block
+    end_offset: int = 0  # file offset just after the block's last whole record
 
     @property
     def topics(self) -> np.ndarray:
@@ -230,6 +231,7 @@ def _scan_blocks(path: str | Path) -> Iterator[_Block]:
             return
         buf = np.empty(_BLOCK_BYTES, np.uint8)
         have = 0  # bytes of buf holding file data
+        base = len(_MAGIC)  # file offset of buf[0]
         eof = False
         while True:
             if not eof:
@@ -247,7 +249,7 @@ def _scan_blocks(path: str | Path) -> Iterator[_Block]:
                     elif op == _OP_CHUNK:
                         raise _ChunkedLog
                 if nm:
-                    yield _Block(buf, msgs[:nm], channels)
+                    yield _Block(buf, msgs[:nm], channels, base + end)
                 pos = end
             if state == 1 or eof:
                 return
@@ -255,6 +257,7 @@ def _scan_blocks(path: str | Path) -> Iterator[_Block]:
             rest = have - pos
             buf[:rest] = buf[pos:have]
             have = rest
+            base += pos
             if rest == len(buf):
                 buf = np.concatenate([buf, np.empty(len(buf), np.uint8)])
                 msgs = np.empty((len(buf) // 31 + 1, 5), np.int64)
@@ -514,7 +517,12 @@ def _find_key(buf, pos, end, key):
 
 @numba.njit(cache=True)
 def _parse_scalar(buf, p, end, kind):
-    """(float value, int value, next index, ok) of a number or true/false at p."""
+    """(float value, int value, next index, ok) of a number or true/false at p.
+
+    The mantissa is gathered as an int64 (up to 19 significant digits) and scaled by exact powers of ten:
+    exact for up to 15 digits and moderate exponents, within a few ulp of the correctly rounded value
+    otherwise (far below any measurement here).
+    """
     if p >= end:
         return 0.0, 0, p, False
     c = buf[p]
@@ -522,36 +530,44 @@ def _parse_scalar(buf, p, end, kind):
         return 1.0, 1, p + 4, kind == 2
     if c == 102 and p + 5 <= end:  # false
         return 0.0, 0, p + 5, kind == 2
-    neg = False
-    if c == 45:
-        neg = True
+    neg = c == 45
+    if neg:
         p += 1
     mant = np.int64(0)
-    digits = 0
+    nd = 0       # significant digits kept
     exp10 = 0
-    any_digit = False
-    while p < end and 48 <= buf[p] <= 57:
-        any_digit = True
-        d = buf[p] - 48
-        if mant < 922337203685477580 or (mant == 922337203685477580 and d <= 7):  # fits int64
+    q = p
+    while p < end:
+        d = np.int64(buf[p]) - 48
+        if d < 0 or d > 9:
+            break
+        if nd < 18:
             mant = mant * 10 + d
-            if mant > 0:
-                digits += 1
+            if mant != 0:
+                nd += 1
+        elif nd == 18 and (mant < 922337203685477580 or (mant == 922337203685477580 and d <= 7)):
+            mant = mant * 10 + d  # the 19th digit, if it fits an int64
+            nd += 1
         else:
             exp10 += 1
         p += 1
+    any_digit = p > q
     is_int = True
     if p < end and buf[p] == 46:  # '.'
         is_int = False
         p += 1
-        while p < end and 48 <= buf[p] <= 57:
-            any_digit = True
-            if mant < 92233720368547758:  # room for one more digit
-                mant = mant * 10 + (buf[p] - 48)
+        q = p
+        while p < end:
+            d = np.int64(buf[p]) - 48
+            if d < 0 or d > 9:
+                break
+            if nd < 18:
+                mant = mant * 10 + d
                 exp10 -= 1
-                if mant > 0:
-                    digits += 1
+                if mant != 0:
+                    nd += 1
             p += 1
+        any_digit = any_digit or p > q
     if p < end and (buf[p] == 101 or buf[p] == 69):  # e E
         is_int = False
         p += 1
@@ -560,12 +576,14 @@ def _parse_scalar(buf, p, end, kind):
             eneg = buf[p] == 45
             p += 1
         e = 0
-        edig = False
-        while p < end and 48 <= buf[p] <= 57:
-            e = e * 10 + (buf[p] - 48)
-            edig = True
+        q = p
+        while p < end:
+            d = np.int64(buf[p]) - 48
+            if d < 0 or d > 9:
+                break
+            e = e * 10 + d
             p += 1
-        if not edig:
+        if p == q:
             return 0.0, 0, p, False
         exp10 += -e if eneg else e
     if not any_digit or kind == 2:
@@ -575,10 +593,13 @@ def _parse_scalar(buf, p, end, kind):
             return 0.0, 0, p, False
         return float(mant), -mant if neg else mant, p, True
     v = float(mant)
-    if exp10 > 0:
-        v = v * _POW10[exp10] if exp10 <= 22 else v * 10.0 ** exp10
-    elif exp10 < 0:
-        v = v / _POW10[-exp10] if exp10 >= -22 else v / 10.0 ** (-exp10)
+    while exp10 > 22:  # exact powers of ten go to 1e22: scale in steps beyond
+        v *= 1e22
+        exp10 -= 22
+    while exp10 < -22:
+        v /= 1e22
+        exp10 += 22
+    v = v * _POW10[exp10] if exp10 >= 0 else v / _POW10[-exp10]
     return (-v if neg else v), 0, p, True
 
 
@@ -647,33 +668,59 @@ def _parse_text(buf, p, end, out_i, row, col):
     return p + 1
 
 
-@numba.njit(parallel=True, cache=True)
-def _extract(buf, offs, lens, keys, key_off, kinds, counts, cols, out_f, out_i, ok, row0):
-    """Fields of payload buf[offs[j]:offs[j]+lens[j]] into row row0 + j of out_f/out_i; ok[row] = all parsed."""
+@numba.njit(cache=True)
+def _parse_fields(buf, start, end, keys, key_off, kinds, counts, cols, out_f, out_i, j, hints, learn, skip):
+    """The fields of one payload into row j; True if all parsed. ``hints``: where each key was found in an
+    earlier payload of the topic (relative to its start); looked at first, a few bytes before, then from
+    the previous field on. ``learn``: record this payload's key offsets into ``hints``. Fields where
+    ``skip`` holds are not read."""
     nf = kinds.shape[0]
-    for jj in numba.prange(offs.shape[0]):
-        j = row0 + jj
-        start = offs[jj]
-        end = start + lens[jj]
-        pos = start
-        good = True
-        for f in range(nf):
-            key = keys[key_off[f]:key_off[f + 1]]
+    pos = start
+    for f in range(nf):
+        if skip[f]:
+            continue
+        key = keys[key_off[f]:key_off[f + 1]]
+        p = -1
+        if hints[f] >= 0:
+            h = max(pos, start + hints[f] - 24)
+            p = _find_key(buf, h, min(end, h + key.shape[0] + 64), key)
+        if p < 0:
             p = _find_key(buf, pos, end, key)
-            if p < 0:
-                p = _find_key(buf, start, end, key)  # fields out of the usual order
-            if p < 0:
-                good = False
-                break
-            if kinds[f] == 3:
-                p = _parse_text(buf, p, end, out_i, j, cols[f])
-            else:
-                p = _parse_values(buf, p, end, kinds[f], counts[f], out_f, out_i, j, cols[f])
-            if p < 0:
-                good = False
-                break
-            pos = p
-        ok[j] = good
+        if p < 0:
+            p = _find_key(buf, start, end, key)  # fields out of the usual order
+        if p < 0:
+            return False
+        if learn:
+            hints[f] = p - start - key.shape[0] - 3
+        if kinds[f] == 3:
+            p = _parse_text(buf, p, end, out_i, j, cols[f])
+        else:
+            p = _parse_values(buf, p, end, kinds[f], counts[f], out_f, out_i, j, cols[f])
+        if p < 0:
+            return False
+        pos = p
+    return True
+
+
+@numba.njit(parallel=True, cache=True)
+def _extract(buf, offs, lens, keys, key_off, kinds, counts, cols, out_f, out_i, ok, row0, last_only):
+    """Fields of payload buf[offs[j]:offs[j]+lens[j]] into row row0 + j of out_f/out_i; ok[row] = all parsed.
+
+    The first payload is parsed alone and teaches where the keys lie; the rest, in parallel, look there
+    first. Fields where ``last_only`` holds are read from the last payload only.
+    """
+    n = offs.shape[0]
+    nf = kinds.shape[0]
+    hints = np.full(nf, -1, np.int64)
+    if n == 0:
+        return
+    none = np.zeros(nf, np.bool_)
+    ok[row0] = _parse_fields(buf, offs[0], offs[0] + lens[0], keys, key_off, kinds, counts, cols, out_f, out_i,
+                             row0, hints, True, none)
+    for jj in numba.prange(1, n):
+        skip = none if jj == n - 1 else last_only
+        ok[row0 + jj] = _parse_fields(buf, offs[jj], offs[jj] + lens[jj], keys, key_off, kinds, counts, cols,
+                                      out_f, out_i, row0 + jj, hints, False, skip)
 
 
 class _Table:
@@ -686,10 +733,10 @@ class _Table:
         self.t = np.empty((4096, 2), np.int64)
         self.n = 0
 
-    def reserve(self, k: int) -> int:
-        """Room for k more rows; returns the first of them."""
+    def reserve(self, k: int, expect: int = 0) -> int:
+        """Room for k more rows (and for ``expect`` in all, if more); returns the first of them."""
         if self.n + k > len(self.ok):
-            cap = max(2 * len(self.ok), self.n + k)
+            cap = max(2 * len(self.ok), self.n + k, expect)
             for name in ("f", "i", "ok", "t"):
                 old = getattr(self, name)
                 new = np.zeros((cap,) + old.shape[1:], old.dtype)
@@ -733,6 +780,9 @@ def _fallback(payload: bytes, fields: tuple[Field, ...]):
     out = []
     for f in fields:
         v = obj.get(f.name)
+        if v is None and f.last:  # a setting read from the newest message only: not needed here
+            out.append([0] * (1 if f.kind == "text" else f.count))
+            continue
         if f.kind == "text":
             if not isinstance(v, str):
                 return None
@@ -774,18 +824,24 @@ def read_columns(path: str | Path, specs: dict[str, tuple[Field, ...]], prefix: 
         cols = np.zeros(len(fields), np.int64)
         cols[is_f] = np.cumsum(np.r_[0, counts[is_f]])[:-1]
         cols[~is_f] = np.cumsum(np.r_[0, counts[~is_f]])[:-1]
-        plan[suffix] = (fields, key_buf, key_off, kinds, counts, cols, int(counts[is_f].sum()), int(counts[~is_f].sum()))
+        last_only = np.array([f.last for f in fields], np.bool_)
+        plan[suffix] = (fields, key_buf, key_off, kinds, counts, cols, int(counts[is_f].sum()), int(counts[~is_f].sum()),
+                        last_only)
     def fresh():
-        return {suffix: _Table(nf, ni) for suffix, (_, _, _, _, _, _, nf, ni) in plan.items()}
+        return {suffix: _Table(pl[6], pl[7]) for suffix, pl in plan.items()}
 
     tables = fresh()
     fallbacks = {s: 0 for s in specs}
 
-    def run(suffix, buf, offs, lens, log_t, pub_t):
-        fields, key_buf, key_off, kinds, counts, cols, nf, ni = plan[suffix]
+    file_bytes = max(Path(path).stat().st_size, 1)
+
+    def run(suffix, buf, offs, lens, log_t, pub_t, done_bytes=None):
+        fields, key_buf, key_off, kinds, counts, cols, nf, ni, last_only = plan[suffix]
         tab = tables[suffix]
-        row = tab.reserve(len(offs))
-        _extract(buf, offs, lens, key_buf, key_off, kinds, counts, cols, tab.f, tab.i, tab.ok, row)
+        # size the table for the whole file from the share of it read so far (no repeated doubling)
+        expect = int(1.05 * (tab.n + len(offs)) * file_bytes / done_bytes) if done_bytes else 0
+        row = tab.reserve(len(offs), expect)
+        _extract(buf, offs, lens, key_buf, key_off, kinds, counts, cols, tab.f, tab.i, tab.ok, row, last_only)
         tab.t[row:row + len(offs), 0] = log_t
         tab.t[row:row + len(offs), 1] = pub_t
         for j in np.flatnonzero(~tab.ok[row:row + len(offs)]):
@@ -815,7 +871,8 @@ def read_columns(path: str | Path, specs: dict[str, tuple[Field, ...]], prefix: 
                 rows = np.flatnonzero(ids == want[0]) if len(want) == 1 else np.flatnonzero(np.isin(ids, want))
                 if len(rows):
                     sel = block.msgs[rows]
-                    run(suffix, block.buf, sel[:, _M_OFF], sel[:, _M_LEN], sel[:, _M_LOG], sel[:, _M_PUB])
+                    run(suffix, block.buf, sel[:, _M_OFF], sel[:, _M_LEN], sel[:, _M_LOG], sel[:, _M_PUB],
+                        block.end_offset)
     except _ChunkedLog:
         tables = fresh()
         fallbacks = {s: 0 for s in specs}
@@ -831,7 +888,7 @@ def read_columns(path: str | Path, specs: dict[str, tuple[Field, ...]], prefix: 
                     np.array([rec.publish_time_ns]))
     out = {}
     for suffix in specs:
-        fields, _, _, kinds, counts, cols, nf, ni = plan[suffix]
+        fields, _, _, kinds, counts, cols, nf, ni, _ = plan[suffix]
         tab = tables.pop(suffix)
         ok = tab.ok[:tab.n]
         rows = slice(0, tab.n) if ok.all() else np.flatnonzero(ok)

@@ -3,33 +3,44 @@
 The loop per axis, at the mocap frame period ``Ts`` (python-control, ``dt = Ts``)
 ------------------------------------------------------------------------------
 The feedback law (:mod:`tse_fb.feedback`) commands, each cycle, the pose
-increment ``dp_k = (r_k - r_{k-1}) + Ts (K_p e_k + K_i I_k)`` with
-``I_k = I_{k-1} + Ts e_k`` and ``e = r - y_fb``; the slides integrate it
-(eq 19), so the commanded pose is ``c = r + C(z) e`` with::
+increment ``dp_k = F (r_k - r_{k-1}) + Ts (K_p e_k + K_i I_k)`` with
+``I_k = I_{k-1} + Ts e_k`` and ``e = M(r) - y_fb``; the slides integrate it
+(eq 19), so the commanded pose is ``c = F r + C(z) e`` with::
 
     C(z) = Ts z / (z - 1) * (K_p + K_i Ts z / (z - 1))
 
-The identified models (:mod:`tse_fb.identify`) give the feedback signal
-``y_fb = P_fb(z) c`` (the estimate the controller feeds back) and the plate
-as the cameras see it ``y = P(z) c``. Then::
+``M`` is the law's reference model (the loop's own delay and lag) and ``F``
+its feed-forward matrix. The identified models (:mod:`tse_fb.identify`) give
+the feedback signal ``y_fb = P_fb(z) c`` (the estimate the controller feeds
+back) and the plate as the cameras see it ``y = P(z) c``. Per axis::
 
-    loop            L = C P_fb                       (margins, Bode)
-    reference       y / r = P (1 + C) / (1 + C P_fb)  (the jog response, feed-forward included)
-    noise           y / n = -P C / (1 + C P_fb)       (feedback-signal noise into the plate)
+    loop            L = C P_fb                          (margins, Bode)
+    reference       y / r = P (F + C M) / (1 + C P_fb)   (the jog response)
+    noise           y / n = -P C / (1 + C P_fb)          (feedback-signal errors into the plate)
 
 The design
 ----------
-For each ratio ``beta = K_i / K_p^2`` on a grid (0: proportional only), the
-largest ``K_p`` whose phase margin is the stated one (default 60 degrees) is
-found by bisection; it is lowered further if the plate jitter the noise would
-cause (the measured noise, white, through ``y / n``) exceeds a quarter of the
-settling tolerance, or if the jog overshoots more than the limit. Of these
-candidates the one whose predicted jog (the plan's ramped reference to a
-6.35 mm, or 1 degree, target) settles first into the tolerance band wins. The
-report gives, per axis: the identified gain, delay and noise with the fit,
-the gains, gain and phase margins, bandwidth, the predicted overshoot and
-settling time, the same for the logged gains, and the margins with the
-plant's gain error doubled.
+``M`` is the identified feedback path's delay and lag, ``F = G^-1`` the
+inverse of the identified gain matrix (gains and couplings): the feed-forward
+then jogs the plate by the right amount, which removes the paper's systematic
+error before any feedback, and the error the feedback sees is only what that
+model does not explain (``--no-reference-model``, ``--no-feedforward``: the
+plain law). For each ratio ``beta = K_i / K_p^2`` on a grid (0: proportional
+only) the largest ``K_p`` with the stated phase margin (default 60 degrees) is
+found by bisection, then lowered while the plate jitter the feedback's errors
+would cause exceeds JITTER_FRACTION of the settling tolerance (the feedback
+model's residual, with its colour, through ``y / n``: the estimator's noise
+and its wander after motions, which a high gain would chase), but not below
+the gain with which a jog still settles within ROBUST_SETTLE_S when the
+plant's gain error is doubled (the feed-forward then mis-scales it), while the jog
+overshoots more than 0.8 of the limit, or while the gain margin is below 2.
+Of these candidates the one whose predicted jog (the plan's ramped reference
+to a 6.35 mm, or 1 degree, target) settles first into the band wins; a tie
+goes to the one that settles soonest with the plant's gain error doubled.
+The report gives, per axis: the identified gain, delay, lag and noise with
+the fit, the gains, the reference model and feed-forward, gain and phase
+margins, bandwidth, the predicted overshoot and settling time, the same for
+the logged gains, and the margin and settling with the gain error doubled.
 """
 from __future__ import annotations
 
@@ -37,10 +48,16 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
-import numpy as np
+# The linear algebra here is many small products, for which BLAS threads only add start-up and, on a busy
+# machine, spinning; one thread is faster. (Takes effect when this module is the first to load numpy, as under
+# `tse-fb tune`.)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 
 from .config import ConfigError
 from .feedback import Gains
@@ -48,8 +65,9 @@ from .identify import AXES, ROTATION, AxisModel, Identification, LoopData, displ
 
 SETTLE_TOL_M = 1e-4      # the summary's "enter and stay within 0.1 mm"
 SETTLE_TOL_RAD = 1e-3    # 0.1 mm at the 0.1 m from plate centre to apex
-JITTER_FRACTION = 0.25   # plate jitter from noise: at most this fraction of the tolerance (std)
+JITTER_FRACTION = 0.2    # plate jitter from the feedback's errors: std at most this fraction of the tolerance
 BETAS = (0.0, 0.02, 0.05, 0.08, 0.12, 0.16, 0.2, 0.25)
+ROBUST_SETTLE_S = 1.0    # with the plant's gain error doubled a jog must still settle within this (the paper's hold)
 
 
 # --- transfer functions ------------------------------------------------------------
@@ -81,15 +99,18 @@ def loop_tf(fb: AxisModel, kp: float, ki: float):
     return ct.tf(np.polymul(nc, npf), np.polymul(dc, dpf), fb.ts)
 
 
-def _closed(plant: AxisModel, fb: AxisModel, kp: float, ki: float, what: str, ref: AxisModel | None = None):
+def _closed(plant: AxisModel, fb: AxisModel, kp: float, ki: float, what: str, ref: AxisModel | None = None,
+            ff: float = 1.0):
     """y/r or y/n with the controller's poles at z = 1 cancelled by hand (exact, no numerical near-cancellation)."""
     import control as ct
-    return ct.tf(*_closed_poly(plant, fb, kp, ki, what, ref), fb.ts)
+    return ct.tf(*_closed_poly(plant, fb, kp, ki, what, ref, ff), fb.ts)
 
 
-def reference_tf(plant: AxisModel, fb: AxisModel, kp: float, ki: float, ref: AxisModel | None = None):
-    """Reference (the ramped plan target) to plate pose: P (1 + C M) / (1 + C P_fb), M the reference model (or 1)."""
-    return _closed(plant, fb, kp, ki, "reference", ref)
+def reference_tf(plant: AxisModel, fb: AxisModel, kp: float, ki: float, ref: AxisModel | None = None,
+                 ff: float = 1.0):
+    """Reference (the ramped plan target) to plate pose: P (F + C M) / (1 + C P_fb), M the reference model
+    (or 1), F the feed-forward gain."""
+    return _closed(plant, fb, kp, ki, "reference", ref, ff)
 
 
 def noise_tf(plant: AxisModel, fb: AxisModel, kp: float, ki: float):
@@ -154,15 +175,17 @@ def bandwidth_hz(plant: AxisModel, fb: AxisModel, kp: float, ki: float) -> float
     return float(w[below[0]] / (2 * math.pi)) if len(below) else float(w[-1] / (2 * math.pi))
 
 
-def _closed_poly(plant: AxisModel, fb: AxisModel, kp: float, ki: float, what: str, ref: AxisModel | None = None):
+def _closed_poly(plant: AxisModel, fb: AxisModel, kp: float, ki: float, what: str, ref: AxisModel | None = None,
+                 ff: float = 1.0):
     nc, dc = controller_poly(kp, ki, fb.ts)
     npo, dpo = _poly(plant)
     npf, dpf = _poly(fb)
     nm, dm = _poly(ref) if ref is not None else (np.ones(1), np.ones(1))
     char = np.polyadd(np.polymul(dc, dpf), np.polymul(nc, npf))
     num = np.polymul(npo, dpf)
-    if what == "reference":  # P (Dc Dm + Nc Nm) Dpf / (Dp Dm (Dc Dpf + Nc Npf))
-        return np.polymul(num, np.polyadd(np.polymul(dc, dm), np.polymul(nc, nm))), np.polymul(np.polymul(dpo, dm), char)
+    if what == "reference":  # P (F Dc Dm + Nc Nm) Dpf / (Dp Dm (Dc Dpf + Nc Npf))
+        lead = np.polyadd(ff * np.polymul(dc, dm), np.polymul(nc, nm))
+        return np.polymul(num, lead), np.polymul(np.polymul(dpo, dm), char)
     return -np.polymul(num, nc), np.polymul(dpo, char)
 
 
@@ -204,14 +227,15 @@ def ramp(jog: float, speed: float, ts: float, duration: float) -> tuple[np.ndarr
 
 
 def jog_response(plant: AxisModel, fb: AxisModel, kp: float, ki: float, jog: float, speed: float,
-                 duration: float = 1.5, fast: bool = False, ref: AxisModel | None = None) -> tuple[np.ndarray, np.ndarray]:
+                 duration: float = 1.5, fast: bool = False, ref: AxisModel | None = None,
+                 ff: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Predicted plate response (relative to the start) to a jog: python-control's forced_response
     (``fast``: the same difference equation through scipy's lfilter, for the search)."""
     t, r = ramp(jog, speed, plant.ts, duration)
     if fast:
-        return t, _filter(*_closed_poly(plant, fb, kp, ki, "reference", ref), r)
+        return t, _filter(*_closed_poly(plant, fb, kp, ki, "reference", ref, ff), r)
     import control as ct
-    resp = ct.forced_response(reference_tf(plant, fb, kp, ki, ref), t, r)
+    resp = ct.forced_response(reference_tf(plant, fb, kp, ki, ref, ff), t, r)
     return t, np.asarray(resp.outputs, float)
 
 
@@ -225,15 +249,26 @@ def settle_time(t: np.ndarray, y: np.ndarray, goal: float, tol: float) -> float 
 
 
 def noise_jitter(plant: AxisModel, fb: AxisModel, kp: float, ki: float, n: int | None = None) -> float:
-    """Standard deviation of the plate motion caused by white feedback noise of std ``fb.noise_std``
-    (the H2 norm of the noise path: root sum of squares of its impulse response)."""
+    """Standard deviation of the plate motion the feedback signal's errors cause (m or rad).
+
+    The errors are the feedback model's whole residual (``fb.residual_std``: the estimate's noise and its
+    wander after motions, which the feedback would chase; ``fb.noise_std`` if unknown) with the colour of
+    its AR model (``fb.noise_ar``; white without one): the H2 norm of the noise path -P C / (1 + C P_fb)
+    times the residual's own shaping filter.
+    """
     if kp <= 0 and ki <= 0:
         return 0.0
     n = n or int(round(4.0 / fb.ts))
     imp = np.zeros(n)
     imp[0] = 1.0
     h = _filter(*_closed_poly(plant, fb, kp, ki, "noise"), imp)
-    return float(fb.noise_std * math.sqrt(np.sum(h * h)))
+    if fb.noise_ar:
+        import scipy.signal
+        a = np.r_[1.0, -np.asarray(fb.noise_ar)]
+        shape = scipy.signal.lfilter([1.0], a, imp)
+        gain = math.sqrt(float(shape @ shape))  # so that the shaped noise has the measured std
+        h = scipy.signal.lfilter([1.0], a, h) / gain
+    return float((fb.residual_std or fb.noise_std) * math.sqrt(np.sum(h * h)))
 
 
 # --- the design ------------------------------------------------------------------
@@ -256,6 +291,7 @@ class Prediction:
     step_overshoot_percent: float | None = None
     ref_delay_s: float = 0.0             # the reference model (tse_fb.feedback): delay and lag time constant
     ref_lag_s: float = 0.0
+    ff_gain: float = 1.0                 # the feed-forward gain (tse_fb.feedback)
 
 
 def _jog_metrics(t, y, jog, tol):
@@ -273,22 +309,22 @@ def reference_model(ts: float, delay_s: float, lag_s: float) -> AxisModel | None
 
 
 def predict(plant: AxisModel, fb: AxisModel, kp: float, ki: float, jog: float, speed: float, tol: float,
-            duration: float = 1.5, ref_delay_s: float = 0.0, ref_lag_s: float = 0.0) -> Prediction:
+            duration: float = 1.5, ref_delay_s: float = 0.0, ref_lag_s: float = 0.0, ff: float = 1.0) -> Prediction:
     """Margins (python-control), bandwidth, the predicted jog and unit step, and the noise jitter for one law."""
     import control as ct
     ref = reference_model(fb.ts, ref_delay_s, ref_lag_s)
-    extra = {"ref_delay_s": float(ref_delay_s), "ref_lag_s": float(ref_lag_s)}
+    extra = {"ref_delay_s": float(ref_delay_s), "ref_lag_s": float(ref_lag_s), "ff_gain": float(ff)}
     ok = stable(fb, kp, ki)
     if not ok:
         return Prediction(kp=float(kp), ki=float(ki), stable=False, gain_margin=0.0, phase_margin_deg=-math.inf,
                           crossover_hz=math.nan, bandwidth_hz=math.nan, overshoot_percent=math.inf, settle_s=None,
                           jitter=math.inf, **extra)
     mg = margins(fb, kp, ki)
-    t, y = jog_response(plant, fb, kp, ki, jog, speed, duration, ref=ref)
+    t, y = jog_response(plant, fb, kp, ki, jog, speed, duration, ref=ref, ff=ff)
     over, settle = _jog_metrics(t, y, jog, tol)
     step_s = step_o = None
     if kp > 0 or ki > 0:
-        info = ct.step_info(reference_tf(plant, fb, kp, ki, ref), T=np.arange(int(duration / fb.ts)) * fb.ts)
+        info = ct.step_info(reference_tf(plant, fb, kp, ki, ref, ff), T=np.arange(int(duration / fb.ts)) * fb.ts)
         step_s, step_o = float(info["SettlingTime"]), float(info["Overshoot"])
     return Prediction(
         kp=float(kp), ki=float(ki), stable=True, gain_margin=float(mg["gm"]), phase_margin_deg=float(mg["pm_deg"]),
@@ -333,19 +369,24 @@ def _kp_for_margin(fb: AxisModel, beta: float, pm_target: float, w: np.ndarray) 
 
 def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed: float = 0.04, jog: float = 6.35e-3,
                 tol: float = SETTLE_TOL_M, max_overshoot: float = 10.0, logged: tuple[float, ...] | None = None,
-                min_gain_margin: float = 2.0, use_reference_model: bool = True) -> AxisDesign:
+                min_gain_margin: float = 2.0, use_reference_model: bool = True,
+                use_feedforward: bool = True) -> AxisDesign:
     """Kp, Ki (and the reference model) for one axis: the fastest predicted jog at the stated phase margin.
 
     The reference model is the identified feedback path's own delay and lag
-    (``use_reference_model``; else none). Each candidate is also held to:
+    (``use_reference_model``; else none), the feed-forward gain the inverse of
+    its identified gain (``use_feedforward``; else 1). Each candidate is also held to:
     plate jitter from noise <= JITTER_FRACTION of ``tol``, jog overshoot <= 0.8
     ``max_overshoot`` (room for model error) and gain margin >=
-    ``min_gain_margin``; ``limited_by`` says which bound set Kp. ``logged``:
-    (kp, ki[, ref_delay_s, ref_lag_s]) of the run, predicted for comparison.
+    ``min_gain_margin``; ``limited_by`` says which bound set Kp. Of the candidates
+    (one per Ki/Kp^2 ratio) the fastest predicted jog wins; a tie (to a frame) goes
+    to the one that settles soonest with the plant's gain error doubled. ``logged``:
+    (kp, ki[, ref_delay_s, ref_lag_s[, ff_gain]]) of the run, predicted for comparison.
     """
     duration = max(1.5, 3 * abs(jog) / speed)
     ref_delay, ref_lag = (fb.delay_frames * fb.ts, fb.lag_s) if use_reference_model else (0.0, 0.0)
     ref = reference_model(fb.ts, ref_delay, ref_lag)
+    ff = 1.0 / fb.gain if use_feedforward and fb.gain > 0 else 1.0
     w = frequency_grid(fb.ts, 1500)
     best = None
     why = f"no gain reaches a {pm_target:g} deg phase margin"
@@ -354,18 +395,45 @@ def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed:
         if kp <= 0:
             continue
         limit = "phase margin"
+        noise_cap = JITTER_FRACTION * tol
+
+        def jitter_at(k):
+            return noise_jitter(plant, fb, k, beta * k * k) if stable(fb, k, beta * k * k) else math.inf
+
+        if jitter_at(kp) > noise_cap:  # the largest Kp the noise allows: bisection (jitter grows with Kp)
+            limit = "noise"
+            lo, hi = kp * 1e-4, kp
+            if jitter_at(lo) > noise_cap:
+                why = (f"the feedback's errors ({fb.residual_std or fb.noise_std:.3g}) move the plate by more than "
+                       f"{JITTER_FRACTION:g} of the tolerance {tol:.3g} even at Kp {lo:.3g}")
+                continue
+            while hi / lo > 1.01:
+                mid = math.sqrt(lo * hi)
+                lo, hi = (mid, hi) if jitter_at(mid) <= noise_cap else (lo, mid)
+            kp_pm, kp = kp, lo
+
+            def robust_at(k):  # the jog still settles within ROBUST_SETTLE_S with the gain error doubled
+                if not stable(fb, k, beta * k * k):
+                    return False
+                t2, y2 = jog_response(doubled_error(plant), doubled_error(fb), k, beta * k * k, jog, speed,
+                                      duration, fast=True, ref=ref, ff=ff)
+                s2 = _jog_metrics(t2, y2, jog, tol)[1]
+                return s2 is not None and s2 <= ROBUST_SETTLE_S
+
+            if not robust_at(kp) and robust_at(kp_pm):
+                # the noise would leave the loop too slow for a changed plant: take the smallest gain that copes
+                lo, hi = kp, kp_pm
+                while hi / lo > 1.01:
+                    mid = math.sqrt(lo * hi)
+                    lo, hi = (lo, mid) if robust_at(mid) else (mid, hi)
+                kp, limit = hi, "robustness"
         found = False
-        while kp > 1e-3:  # back off for noise, overshoot and gain margin
+        while kp > 1e-3:  # back off for overshoot and gain margin
             ki = beta * kp * kp
             if stable(fb, kp, ki):
-                t, y = jog_response(plant, fb, kp, ki, jog, speed, duration, fast=True, ref=ref)
+                t, y = jog_response(plant, fb, kp, ki, jog, speed, duration, fast=True, ref=ref, ff=ff)
                 over, settle = _jog_metrics(t, y, jog, tol)
-                jitter = noise_jitter(plant, fb, kp, ki)
-                if jitter > JITTER_FRACTION * tol:
-                    limit = "noise"
-                    why = (f"the feedback noise {fb.noise_std:.3g} moves the plate by {jitter:.3g} (std) even at "
-                           f"Kp {kp:.3g}, more than {JITTER_FRACTION:g} of the tolerance {tol:.3g}")
-                elif over > 0.8 * max_overshoot:
+                if over > 0.8 * max_overshoot:
                     limit = "overshoot"
                     why = f"the jog overshoots {over:.1f} % > {0.8 * max_overshoot:g} % even at Kp {kp:.3g}"
                 elif _fast_margins(fb, kp, ki, w)[1] < min_gain_margin:
@@ -376,16 +444,23 @@ def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed:
             kp *= 0.95
         if not found:
             continue
-        key = (settle if settle is not None else math.inf, -kp)
+        # fastest nominal jog (to within a frame); among equals, the one that copes best with the gain
+        # error doubled (the feed-forward then mis-scales the jog and the feedback must make it up)
+        t2, y2 = jog_response(doubled_error(plant), doubled_error(fb), kp, ki, jog, speed, duration, fast=True,
+                              ref=ref, ff=ff)
+        settle2 = _jog_metrics(t2, y2, jog, tol)[1]
+        key = (round((settle if settle is not None else math.inf) / fb.ts),
+               settle2 if settle2 is not None else math.inf, -kp)
         if best is None or key < best[0]:
             best = (key, kp, ki, limit)
     if best is None:
         raise ConfigError(f"axis {plant.axis}: no gains for the identified loop (gain {fb.gain:.3g}, delay "
                           f"{fb.delay_frames} frames): {why}")
     _, kp, ki, limit = best
-    tuned = predict(plant, fb, kp, ki, jog, speed, tol, duration, ref_delay, ref_lag)
+    tuned = predict(plant, fb, kp, ki, jog, speed, tol, duration, ref_delay, ref_lag, ff)
     logged_p = predict(plant, fb, *logged[:2], jog, speed, tol, duration, *logged[2:]) if logged else None
-    doubled = predict(doubled_error(plant), doubled_error(fb), kp, ki, jog, speed, tol, duration, ref_delay, ref_lag)
+    doubled = predict(doubled_error(plant), doubled_error(fb), kp, ki, jog, speed, tol, duration, ref_delay, ref_lag,
+                      ff)
     return AxisDesign(axis=plant.axis, tuned=tuned, logged=logged_p, doubled=doubled, limited_by=limit, jog=jog, tol=tol,
                       speed=speed)
 
@@ -436,13 +511,15 @@ def _input_gains(path: Path, gains_file: str | None) -> Gains:
 def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 60.0, gains_out: str | Path | None = None,
          gains_in: str | None = None, axes: tuple[str, ...] = AXES, jog_m: float = 6.35e-3,
          jog_rad: float = math.radians(1.0), plot: bool = True, data: LoopData | None = None,
-         reference_model: bool = True) -> dict:
+         reference_model: bool = True, feedforward: bool = True) -> dict:
     """Identify, design, and write gains TOML, text report and PNG. Returns the result as a dict.
 
     ``gains_in``: the gains whose non-gain fields (limits, speeds) the output
     keeps, and whose untuned axes it keeps (default: the run's gains file, else
     the built-in defaults). ``reference_model``: design the law with the
-    identified delay as its reference model (tse_fb.feedback), else without.
+    identified delay as its reference model (tse_fb.feedback), else without;
+    ``feedforward``: set the feed-forward gain to the inverse of the
+    identified gain, else keep the input's.
     """
     import time
     clock = [time.perf_counter()]
@@ -470,8 +547,9 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
         run_gains = (float(logged[0][i]), float(logged[1][i])) if logged is not None else (base.kp[i], base.ki[i])
         designs[name] = design_axis(
             ident.plant[name], ident.feedback[name], phase_margin, speed, jog_rad if rot else jog_m,
-            SETTLE_TOL_RAD if rot else SETTLE_TOL_M, logged=run_gains + (base.ref_delay_s[i], base.ref_lag_s[i]),
-            use_reference_model=reference_model)
+            SETTLE_TOL_RAD if rot else SETTLE_TOL_M,
+            logged=run_gains + (base.ref_delay_s[i], base.ref_lag_s[i], float(base.ff_matrix[i][i])),
+            use_reference_model=reference_model, use_feedforward=feedforward)
     lap("design")
     kp, ki = list(base.kp), list(base.ki)
     ref_delay, ref_lag = list(base.ref_delay_s), list(base.ref_lag_s)
@@ -479,10 +557,11 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
         i = AXES.index(name)
         kp[i], ki[i] = round(d.tuned.kp, 3), round(d.tuned.ki, 3)
         ref_delay[i], ref_lag[i] = round(d.tuned.ref_delay_s, 6), round(d.tuned.ref_lag_s, 6)
+    ff = feedforward_matrix(ident, base, axes) if feedforward else base.ff_matrix
     note = (f"tse-fb tune {data.source}: {', '.join(axes)} for {phase_margin:g} deg phase margin at "
             f"{data.rate_hz:.0f} Hz" + (f"; others kept from the input gains" if len(axes) < 6 else ""))
     gains = dataclasses.replace(base, kp=tuple(kp), ki=tuple(ki), ref_delay_s=tuple(ref_delay),
-                                ref_lag_s=tuple(ref_lag), note=note)
+                                ref_lag_s=tuple(ref_lag), ff_matrix=ff, note=note)
     table = report_table(ident, designs, data)
     out.mkdir(parents=True, exist_ok=True)
     gains_path = Path(gains_out) if gains_out else out / "gains.toml"
@@ -503,6 +582,47 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
     (out / "tune.json").write_text(json.dumps(result, indent=2, default=_json_default))
     result["table"] = table
     return result
+
+
+def feedforward_matrix(ident: Identification, base: Gains, axes: tuple[str, ...]) -> tuple:
+    """F = G^-1: G, the gain matrix of the feedback path (row i: how axis i moves per commanded axis j),
+    has the identified gain and couplings in the rows of the tuned axes and, in the others, the rows the
+    input gains' F implied (G = F_in^-1)."""
+    G = np.linalg.inv(np.asarray(base.ff_matrix, float))
+    for name in axes:
+        i = AXES.index(name)
+        m = ident.feedback[name]
+        G[i] = m.coupling
+        G[i, i] = m.gain
+    F = np.linalg.inv(G)
+    F[np.abs(F) < 1e-9] = 0.0
+    return tuple(tuple(round(float(v), 6) for v in row) for row in F)
+
+
+def feedback_error_after_jogs(data: LoopData, axis: int, window_s: float = 0.5, smooth_s: float = 0.05) -> float | None:
+    """RMS of (estimate - mocap), smoothed over ``smooth_s`` to quiet the mocap noise, in the ``window_s`` after
+    each plan step, about its median over the log (m or rad); None without estimates or steps.
+
+    What the feedback signal gets wrong right after a motion, as the mocap sees it: the loop drives the
+    estimate, so the plate cannot settle closer than this, whatever the gains.
+    """
+    if data.h is None or not data.steps:
+        return None
+    d = data.h[:, axis] - data.m[:, axis]
+    ok = np.isfinite(d)
+    if ok.sum() < 10:
+        return None
+    k = max(1, int(round(smooth_s / data.ts)))
+    kernel = np.ones(k) / k
+    filled = np.where(ok, d, 0.0)
+    smooth = np.convolve(filled, kernel, "same") / np.maximum(np.convolve(ok.astype(float), kernel, "same"), 1e-9)
+    smooth[~ok] = np.nan
+    base = np.nanmedian(smooth)
+    n = int(round(window_s / data.ts))
+    rows = np.concatenate([np.arange(k0, min(k0 + n, data.n)) for _, k0, _ in data.steps])
+    v = smooth[rows] - base
+    v = v[np.isfinite(v)]
+    return float(np.sqrt(np.mean(v * v))) if len(v) else None
 
 
 def _json_default(v):
@@ -545,10 +665,14 @@ def report_table(ident: Identification, designs: dict[str, AxisDesign], data: Lo
     """The identification and design as a text table (one row per axis)."""
     lines = [f"tse-fb tune: {data.source}",
              f"{data.n} frames at {data.rate_hz:.1f} Hz ({data.n * data.ts:.1f} s), mode {data.mode or '?'}, "
-             f"feedback signal: {ident.feedback_signal}", ""]
+             f"feedback signal: {ident.feedback_signal}"]
+    if data.left_out:
+        lines.append(f"left out: {data.left_out} frames ({data.left_out * data.ts:.1f} s) where the drives were not "
+                     f"enabled or a command had no pose")
+    lines.append("")
     hdr = ["axis", "gain", "delay", "lag ms", "noise", "fit %", "fb gain", "fb delay", "fb fit %",
-           "Kp 1/s", "Ki 1/s2", "ref ms", "PM deg", "GM", "BW Hz", "over %", "settle s", "logged settle s",
-           "2x err PM", "limit"]
+           "Kp 1/s", "Ki 1/s2", "ref ms", "ff", "PM deg", "GM", "BW Hz", "over %", "settle s", "logged settle s",
+           "2x err PM/settle", "limit"]
     rows = []
     for name, d in designs.items():
         i = AXES.index(name)
@@ -557,20 +681,32 @@ def report_table(ident: Identification, designs: dict[str, AxisDesign], data: Lo
         rows.append([
             name, f"{p.gain:.4f}", f"{p.delay_frames}", f"{p.lag_s * 1e3:.1f}", f"{p.noise_std * scale:.3f} {unit}",
             f"{p.fit_percent:.1f}", f"{fb.gain:.4f}", f"{fb.delay_frames}", f"{fb.fit_percent:.1f}",
-            f"{t.kp:.2f}", f"{t.ki:.2f}", f"{t.ref_delay_s * 1e3:.0f}+{t.ref_lag_s * 1e3:.1f}",
+            f"{t.kp:.2f}", f"{t.ki:.2f}", f"{t.ref_delay_s * 1e3:.0f}+{t.ref_lag_s * 1e3:.1f}", f"{t.ff_gain:.4f}",
             _f(t.phase_margin_deg, "{:.1f}"), _f(t.gain_margin, "{:.2f}"),
             _f(t.bandwidth_hz, "{:.2f}"), _f(t.overshoot_percent, "{:.1f}"), _f(t.settle_s, "{:.3f}", "never"),
             _f(d.logged.settle_s if d.logged else None, "{:.3f}", "never"),
-            _f(d.doubled.phase_margin_deg, "{:.1f}") if d.doubled.stable else "UNSTABLE", d.limited_by])
+            (f"{d.doubled.phase_margin_deg:.1f}/{_f(d.doubled.settle_s, '{:.2f}', 'never')}" if d.doubled.stable
+             else "UNSTABLE"), d.limited_by])
     w = [max(len(h), *(len(r[j]) for r in rows)) for j, h in enumerate(hdr)]
     lines.append("  ".join(h.rjust(w[j]) for j, h in enumerate(hdr)))
     for r in rows:
         lines.append("  ".join(c.rjust(w[j]) for j, c in enumerate(r)))
+    errs = []
+    for name in designs:
+        i = AXES.index(name)
+        e = feedback_error_after_jogs(data, i)
+        if e is not None:
+            unit, scale = display_unit(i)
+            errs.append(f"{name} {e * scale:.3f} {unit}")
+    if errs:
+        lines += ["", "feedback signal minus mocap (smoothed 50 ms) in the 0.5 s after each step, RMS: " + ", ".join(errs),
+                  "(the loop drives the estimate: the plate settles no closer than this, whatever the gains)"]
     lines += ["", "gain/delay/lag/noise/fit: plant, commanded pose -> mocap pose; fb: commanded pose -> feedback signal.",
-              "delay in frames; ref: the law's reference model, delay + lag time constant (ms).",
+              "delay in frames; ref: the law's reference model, delay + lag time constant (ms); ff: its "
+              "feed-forward gain on the axis (the diagonal of F = G^-1, couplings in the gains file).",
               "settle: predicted jog (6.35 mm or 1 deg, ramped reference) into 0.1 mm (1 mrad).",
-              "logged settle: the same prediction for the gains the run used; 2x err: phase margin with the "
-              "plant's gain error doubled."]
+              "logged settle: the same prediction for the gains the run used; 2x err: phase margin and settle "
+              "with the plant's gain error doubled (the feed-forward left as tuned)."]
     return "\n".join(lines)
 
 
@@ -583,6 +719,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--axes", default=",".join(AXES), help="axes to tune, comma separated (default all six)")
     p.add_argument("--no-reference-model", dest="reference_model", action="store_false",
                    help="design the plain law (error against the undelayed reference)")
+    p.add_argument("--no-feedforward", dest="feedforward", action="store_false",
+                   help="keep the input's feed-forward matrix (default: the inverse of the identified gains)")
     p.add_argument("--no-plot", dest="plot", action="store_false", help="skip the PNG report")
 
 
@@ -594,7 +732,7 @@ def main(args: argparse.Namespace) -> int:
     if not 0 < args.phase_margin < 90:
         raise ConfigError(f"--phase-margin = {args.phase_margin} must be between 0 and 90 degrees")
     result = tune(args.run, args.out, args.phase_margin, args.gains_out, args.gains, axes, plot=args.plot,
-                  reference_model=args.reference_model)
+                  reference_model=args.reference_model, feedforward=args.feedforward)
     print(result["table"])
     print(f"gains: {result['gains_file']}")
     if "report_png" in result:
