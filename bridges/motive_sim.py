@@ -41,7 +41,7 @@ from typing import Literal
 
 import numpy as np
 
-from tse_fb.config import ConfigError, field, non_negative, positive
+from tse_fb.config import ConfigError, field, ipv4, non_negative, positive
 from tse_fb.geometry import Geometry
 from tse_fb.messages import SimControl, Truth, now_ns
 
@@ -51,14 +51,6 @@ from .frames import BASE2MOTIVE_Y_UP, RigidTransform, matrix_from_quat, quat_fro
 CLOCK_HZ = 10_000_000          # Motive's high-resolution clock (ticks per second)
 CLOCK_EPOCH_S = 5000.0         # the server clock reads this long after "boot" when the sim starts
 EXTRAPOLATE_MAX_NS = 20_000_000  # beyond the newest truth, extrapolate at most this far, then hold
-
-
-def _version_ok(v: str) -> str | None:
-    try:
-        nn.check_version(nn.Version.parse(v))
-    except (ValueError, nn.NatNetError) as exc:
-        return f"is not a supported NatNet version ({exc})"
-    return None
 
 
 def _probability(v: float) -> str | None:
@@ -73,27 +65,19 @@ def _rate(v: float) -> str | None:
     return None if 1.0 <= v <= 1000.0 else "must be within 1 .. 1000 Hz"
 
 
-def _ipv4(v: str) -> str | None:
-    try:
-        socket.inet_aton(v)
-    except OSError:
-        return "must be an IPv4 address"
-    return None
-
-
 @dataclasses.dataclass(frozen=True)
 class MotiveSimConfig:
     """``[motive_sim]``: the simulated Motive."""
 
     host: str = field("127.0.0.1", doc="address the NatNet sockets bind to (loopback unless a lab wants more)",
-                      check=_ipv4)
+                      check=ipv4)
     command_port: int = field(1510, doc="NatNet command port (Motive's default 1510)")
     data_port: int = field(1511, doc="NatNet data port, frames are sent from it (Motive's default 1511)")
     multicast: bool = field(False, doc="stream to multicast_group:data_port instead of unicast to each client "
                                        "(lab only, never in tests)")
-    multicast_group: str = field("239.255.42.99", doc="multicast group for multicast streaming", check=_ipv4)
+    multicast_group: str = field("239.255.42.99", doc="multicast group for multicast streaming", check=ipv4)
     natnet_version: str = field("4.1", doc="NatNet version streamed unless a client asks for another",
-                                check=_version_ok)
+                                check=nn.version_field_check)
     app_name: str = field("Motive", doc="server application name in the server info")
     app_version: str = field("3.1.0.0", doc="server application version in the server info")
     rate_hz: float = field(100.0, doc="frame rate (Hz): 100 like the paper's Flex 3 cameras, up to 360+",

@@ -1114,3 +1114,12 @@ def to_jsonable(obj):
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     return obj
+
+
+def version_field_check(v: str) -> str | None:
+    """Config check: a NatNet version this module speaks, e.g. '4.1'."""
+    try:
+        check_version(Version.parse(v))
+    except (ValueError, NatNetError) as exc:
+        return f"is not a supported NatNet version ({exc})"
+    return None

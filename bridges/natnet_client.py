@@ -37,7 +37,7 @@ import sys
 import time
 from typing import Literal
 
-from tse_fb.config import ConfigError, field, non_negative, positive
+from tse_fb.config import ConfigError, field, ipv4, non_negative, positive
 
 from . import natnet as nn
 from .mocap_source import MocapSource, SourceFrame, register
@@ -49,21 +49,8 @@ STALE_WINDOW = 16             # a frame number at most this far back is a late o
                               # further back means Motive restarted (or a replay looped)
 
 
-def _ipv4(v: str) -> str | None:
-    try:
-        socket.inet_aton(v)
-    except OSError:
-        return "must be an IPv4 address"
-    return None
-
-
 def _version_or_empty(v: str) -> str | None:
-    if v == "":
-        return None
-    try:
-        nn.check_version(nn.Version.parse(v))
-    except (ValueError, nn.NatNetError) as exc:
-        return f"is not a supported NatNet version ({exc})"
+    return None if v == "" else nn.version_field_check(v)
     return None
 
 
@@ -71,14 +58,14 @@ def _version_or_empty(v: str) -> str | None:
 class NatNetClientConfig:
     """``[mocap.natnet]``: how to reach Motive."""
 
-    server: str = field("127.0.0.1", doc="Motive's IPv4 address", check=_ipv4)
+    server: str = field("127.0.0.1", doc="Motive's IPv4 address", check=ipv4)
     local: str = field("127.0.0.1", doc="this host's address on the mocap network (bind and multicast interface)",
-                       check=_ipv4)
+                       check=ipv4)
     command_port: int = field(1510, doc="Motive's command port (Motive's default 1510)")
     data_port: int = field(1511, doc="Motive's data port, used in multicast mode (Motive's default 1511)")
     multicast: bool = field(False, doc="receive frames from multicast_group:data_port (only if Motive streams "
                                        "multicast; never in tests)")
-    multicast_group: str = field("239.255.42.99", doc="Motive's multicast group", check=_ipv4)
+    multicast_group: str = field("239.255.42.99", doc="Motive's multicast group", check=ipv4)
     natnet_version: str = field("", doc="NatNet version to ask for, e.g. '3.1' or '4.1' ('' takes what the "
                                         "server streams)", check=_version_or_empty)
     capture_time: Literal["auto", "fixed"] = field(

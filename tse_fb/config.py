@@ -42,6 +42,16 @@ def non_negative(v) -> str | None:
     return None if v >= 0 else "must be >= 0"
 
 
+def ipv4(v: str) -> str | None:
+    """Check: a dotted IPv4 address."""
+    import socket
+    try:
+        socket.inet_aton(v)
+    except OSError:
+        return "must be an IPv4 address"
+    return None
+
+
 def read_toml(path: str | Path) -> dict:
     """Read a TOML file; a missing or unparsable file is a ConfigError naming it."""
     path = Path(path)
