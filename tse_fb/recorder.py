@@ -354,6 +354,26 @@ class TopicData:
         return len(self.log_time_ns)
 
 
+def _block_rows(path, suffixes, prefix):
+    """(prefix, suffix, block, rows) for each block of an unchunked log and each wanted key
+    ``<prefix>/<suffix>`` that has messages in it; ``prefix`` is taken from the first block
+    when None. Raises _ChunkedLog (from _scan_blocks) for a chunked file."""
+    for block in _scan_blocks(path):
+        if prefix is None:
+            prefix = _prefix_of(block)
+            if prefix is None:
+                continue
+        keys = Keys(prefix)
+        ids = block.msgs[:, _M_CH]
+        for suffix in suffixes:
+            want = [cid for cid, topic in block.channels.items() if topic == keys(suffix)]
+            if not want:
+                continue
+            rows = np.flatnonzero(ids == want[0]) if len(want) == 1 else np.flatnonzero(np.isin(ids, want))
+            if len(rows):
+                yield prefix, suffix, block, rows
+
+
 def read_topics(path: str | Path, types: dict[str, type], prefix: str | None = None,
                 convert: dict | None = None) -> dict[str, TopicData]:
     """Only the topics ``types`` names (key suffix -> msgspec Struct type), decoded in bulk.
@@ -387,38 +407,25 @@ def read_topics(path: str | Path, types: dict[str, type], prefix: str | None = N
     gc.disable()  # millions of short-lived message objects: the cyclic collector would rescan them all
     try:
         try:
-            for block in _scan_blocks(path):
-                if prefix is None:
-                    prefix = _prefix_of(block)
-                    if prefix is None:
-                        continue
-                keys = Keys(prefix)
-                ids = block.msgs[:, _M_CH]
-                for suffix in types:
-                    want = [cid for cid, topic in block.channels.items() if topic == keys(suffix)]
-                    if not want:
-                        continue
-                    rows = np.flatnonzero(ids == want[0]) if len(want) == 1 else np.flatnonzero(np.isin(ids, want))
-                    if not len(rows):
-                        continue
-                    need = int(block.msgs[rows, _M_LEN].sum()) + len(rows) + 2
-                    if need > len(scratch):
-                        scratch = np.empty(need, np.uint8)
-                    n = _gather_json_array(block.buf, block.msgs, rows, scratch)
-                    try:
-                        items = decoders[suffix].decode(memoryview(scratch)[:n])
-                        keep = rows
-                    except (msgspec.ValidationError, msgspec.DecodeError):
-                        items, kept = [], []
-                        for r in rows:
-                            off, ln = block.msgs[r, _M_OFF], block.msgs[r, _M_LEN]
-                            try:
-                                items.append(singles[suffix].decode(block.buf[off:off + ln].tobytes()))
-                                kept.append(r)
-                            except (msgspec.ValidationError, msgspec.DecodeError):
-                                continue
-                        keep = np.asarray(kept, np.int64)
-                    add(suffix, items, block.msgs[keep, _M_LOG], block.msgs[keep, _M_PUB])
+            for prefix, suffix, block, rows in _block_rows(path, types, prefix):
+                need = int(block.msgs[rows, _M_LEN].sum()) + len(rows) + 2
+                if need > len(scratch):
+                    scratch = np.empty(need, np.uint8)
+                n = _gather_json_array(block.buf, block.msgs, rows, scratch)
+                try:
+                    items = decoders[suffix].decode(memoryview(scratch)[:n])
+                    keep = rows
+                except (msgspec.ValidationError, msgspec.DecodeError):
+                    items, kept = [], []
+                    for r in rows:
+                        off, ln = block.msgs[r, _M_OFF], block.msgs[r, _M_LEN]
+                        try:
+                            items.append(singles[suffix].decode(block.buf[off:off + ln].tobytes()))
+                            kept.append(r)
+                        except (msgspec.ValidationError, msgspec.DecodeError):
+                            continue
+                    keep = np.asarray(kept, np.int64)
+                add(suffix, items, block.msgs[keep, _M_LOG], block.msgs[keep, _M_PUB])
         except _ChunkedLog:
             for s in types:
                 parts[s], cols[s], times[s] = [], [], []
@@ -857,22 +864,10 @@ def read_columns(path: str | Path, specs: dict[str, tuple[Field, ...]], prefix: 
             fallbacks[suffix] += 1
 
     try:
-        for block in _scan_blocks(path):
-            if prefix is None:
-                prefix = _prefix_of(block)
-                if prefix is None:
-                    continue
-            keys = Keys(prefix)
-            ids = block.msgs[:, _M_CH]
-            for suffix in specs:
-                want = [cid for cid, topic in block.channels.items() if topic == keys(suffix)]
-                if not want:
-                    continue
-                rows = np.flatnonzero(ids == want[0]) if len(want) == 1 else np.flatnonzero(np.isin(ids, want))
-                if len(rows):
-                    sel = block.msgs[rows]
-                    run(suffix, block.buf, sel[:, _M_OFF], sel[:, _M_LEN], sel[:, _M_LOG], sel[:, _M_PUB],
-                        block.end_offset)
+        for prefix, suffix, block, rows in _block_rows(path, specs, prefix):
+            sel = block.msgs[rows]
+            run(suffix, block.buf, sel[:, _M_OFF], sel[:, _M_LEN], sel[:, _M_LOG], sel[:, _M_PUB],
+                block.end_offset)
     except _ChunkedLog:
         tables = fresh()
         fallbacks = {s: 0 for s in specs}
