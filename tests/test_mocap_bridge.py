@@ -48,6 +48,7 @@ class Plant:
     def __init__(self, session, prefix="tse/tse1"):
         self.pub = session.declare_publisher(f"{prefix}/{Truth.key}")
         self.t0 = now_ns()
+        self.stamps: list[int] = []     # every truth stamp published, to tell a starved test thread from a bridge error
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
@@ -58,9 +59,26 @@ class Plant:
             t = now_ns()
             pose = pose_at(t, self.t0)
             seq += 1
+            self.stamps.append(t)
             self.pub.put(encode(Truth(seq=seq, stamp_ns=t, pose=pose, q_true_m=(0.03,) * 6,
                                       markers_base_m=tuple(map(tuple, markers_at(pose).tolist())))))
             time.sleep(0.002)
+
+    def fed(self, frames, max_gap_ns=10_000_000):
+        """The frames whose exposure had a truth sample at most ``max_gap_ns`` before it.
+
+        On a loaded machine this thread can stall for tens of ms; the simulated Motive then
+        holds the last truth (by design) and the frame is wrong through no fault of the bridge.
+        Those frames are left out of position checks, and most frames must remain.
+        """
+        stamps = np.array(self.stamps)
+        t = np.array([f.stamp_ns for f in frames])
+        i = np.searchsorted(stamps, t, side="right") - 1
+        ok = (i >= 0) & (t - stamps[np.maximum(i, 0)] <= max_gap_ns)
+        kept = [f for f, k in zip(frames, ok) if k]
+        assert len(kept) >= 0.7 * len(frames), f"the test's truth thread starved for {len(frames) - len(kept)} " \
+                                               f"of {len(frames)} frames"
+        return kept
 
     def close(self):
         self.stop.set()
@@ -139,7 +157,7 @@ def test_end_to_end_markers_in_the_base_frame(rig, wanted):
     assert numbers == list(range(numbers[0], numbers[0] + len(numbers)))   # none missing
     assert all(f.valid == (True, True, True) and f.missing_frames == 0 and f.source == "natnet" for f in frames)
     t0 = r.plant.t0
-    err = np.array([np.array(f.markers_base_m) - markers_at(pose_at(f.stamp_ns, t0)) for f in frames])
+    err = np.array([np.array(f.markers_base_m) - markers_at(pose_at(f.stamp_ns, t0)) for f in r.plant.fed(frames)])
     # the Motive frame is Y up and offset; after mocap2base the markers are back in the base frame, within noise
     assert np.abs(err).max() < 5 * 0.0003
     assert np.allclose(err.reshape(-1, 3).std(axis=0), 0.0003, rtol=0.35)
@@ -157,7 +175,8 @@ def test_capture_time_is_the_exposure_time(rig):
     r = rig(sim_cfg, mocap_cfg)
     frames = r.wait_frames(100)[10:]
     t0 = r.plant.t0
-    dx = np.array([np.array(f.markers_base_m)[:, 0] - markers_at(pose_at(f.stamp_ns, t0))[:, 0] for f in frames])
+    dx = np.array([np.array(f.markers_base_m)[:, 0] - markers_at(pose_at(f.stamp_ns, t0))[:, 0]
+                   for f in r.plant.fed(frames)])
     dt_s = np.median(dx) / SPEED_M_S
     assert abs(dt_s) < 0.3e-3, f"capture time off by {dt_s * 1e3:.3f} ms"
     assert r.bridge.source.transit_measured
@@ -170,7 +189,8 @@ def test_usb_cameras_without_stamps_use_the_fixed_delay(rig):
     frames = r.wait_frames(40)[5:]
     assert all(f.received_ns - f.stamp_ns == 4_000_000 for f in frames)
     t0 = r.plant.t0
-    dx = np.array([np.array(f.markers_base_m)[:, 0] - markers_at(pose_at(f.stamp_ns, t0))[:, 0] for f in frames])
+    dx = np.array([np.array(f.markers_base_m)[:, 0] - markers_at(pose_at(f.stamp_ns, t0))[:, 0]
+                   for f in r.plant.fed(frames)])
     assert abs(np.median(dx) / SPEED_M_S) < 0.5e-3
     assert r.bridge.source.counts["camera-stamped frames"] == 0
 
@@ -182,7 +202,7 @@ def test_occluded_markers_are_flagged_invalid(rig, style):
     frames = r.wait_frames(20)[3:]
     assert all(f.valid == (True, False, True) for f in frames)
     err = np.array([np.array(f.markers_base_m)[[0, 2]] - markers_at(pose_at(f.stamp_ns, r.plant.t0))[[0, 2]]
-                    for f in frames])
+                    for f in r.plant.fed(frames)])
     assert np.abs(err).max() < 5 * 0.0003
 
 
@@ -293,7 +313,8 @@ def test_programs_as_processes_with_print(tmp_path):
             time.sleep(0.05)
         assert len(frames) >= 150
         assert all(f.valid == (True, True, True) for f in frames[-50:])
-        err = np.array([np.array(f.markers_base_m) - markers_at(pose_at(f.stamp_ns, plant.t0)) for f in frames[-50:]])
+        err = np.array([np.array(f.markers_base_m) - markers_at(pose_at(f.stamp_ns, plant.t0))
+                        for f in plant.fed(frames[-50:])])
         assert np.abs(err).max() < 5 * 0.0003
     finally:
         for p in reversed(procs):
