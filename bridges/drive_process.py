@@ -67,7 +67,7 @@ from tse_fb import kinematics
 from tse_fb.config import field, non_negative, positive
 from tse_fb.geometry import CENTRE_POSE, Geometry
 from tse_fb.messages import DriveCommand, DriveState, Estop, Truth
-from tse_fb.runtime import freeze_startup_objects
+from tse_fb.runtime import freeze_startup_objects, realtime_priority, short_gil_handover
 from tse_fb.sysconfig import SystemConfig
 from tse_fb.transport import Keys, Publisher, RefusalCounter, open_session, subscribe
 
@@ -488,28 +488,12 @@ class DriveProcess:
         """Shorter GIL hand-overs; with ``realtime_priority``, SCHED_FIFO for every thread of the
         process (the SYNC loop, the CAN receive threads, zenoh's): a thread holding the GIL must
         not be pre-empted by ordinary processes while the SYNC loop waits for it."""
-        prio = self.cfg.realtime_priority
         if not self.allow_realtime:
             return
-        sys.setswitchinterval(self.cfg.gil_switch_interval_s)
-        if not prio:
-            return
-        try:
-            tasks = [int(t) for t in os.listdir("/proc/self/task")]
-        except OSError:
-            tasks = [0]
-        try:
-            policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)  # child processes stay normal
-            for tid in tasks:  # every thread there is (zenoh's, CAN); later ones inherit the policy
-                os.sched_setscheduler(tid, policy, os.sched_param(prio))
-        except (PermissionError, OSError, AttributeError) as exc:
-            hint = ("; SYNC jitter will be ms, not tenths of ms: consider mode = \"pp\"" if self.cfg.mode == "csp"
-                    else "")
-            print(f"drives: realtime_priority {prio} not granted ({exc}); running at normal priority "
-                  f"(allow it with rtprio in /etc/security/limits.conf){hint}", file=sys.stderr)
-            self.realtime = False
-        else:
-            self.realtime = True
+        short_gil_handover(self.cfg.gil_switch_interval_s)
+        hint = "; SYNC jitter will be ms, not tenths of ms: consider mode = \"pp\"" if self.cfg.mode == "csp" else ""
+        self.realtime = realtime_priority(self.cfg.realtime_priority, whole_process=True, hint=hint,
+                                          log=lambda m: print(f"drives: {m}", file=sys.stderr))
 
     def stats(self) -> dict:
         """Timing and counts of this run (seconds), for ``--stats`` and the benchmark."""

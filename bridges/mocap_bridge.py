@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import os
 import json
 import signal
 import sys
@@ -47,6 +46,7 @@ import zenoh
 
 from tse_fb.config import ConfigError, field, positive
 from tse_fb.messages import MarkerFrame, encode, now_ns
+from tse_fb.runtime import realtime_priority
 
 from .frames import MOTIVE2BASE_Y_UP, RigidTransform
 from .mocap_replay import CsvReplayConfig, CsvReplaySource, McapReplayConfig, McapReplaySource
@@ -246,12 +246,8 @@ class MocapBridge:
 
     def _run_source(self):
         prio = self.cfg.realtime_priority
-        if prio:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))   # this thread only (Linux)
-                self.log(f"receive thread runs SCHED_FIFO priority {prio}")
-            except (AttributeError, PermissionError, OSError) as exc:
-                self.log(f"cannot use realtime_priority = {prio} ({exc}); normal scheduling")
+        if realtime_priority(prio, log=self.log):     # this thread only
+            self.log(f"receive thread runs SCHED_FIFO priority {prio}")
         try:
             self.source.run(self._emit, self._stop)
         finally:

@@ -332,8 +332,15 @@ def test_process_holds_before_the_first_command_then_follows(process):
     t = peer.truth[-1]
     assert t.pose[2] < 1.17316 and np.allclose(t.markers_base_m, kinematics.markers(
         np.asarray(t.pose), proc.plant.geometry), atol=1e-12)
-    periods = np.diff([m.stamp_ns for m in peer.states[-50:]]) * 1e-9
-    assert abs(np.median(periods) - PERIOD) < 0.5e-3  # one state per SYNC
+    # one state per SYNC: consecutive cycle numbers, each stamped with its SYNC's time (the
+    # period's jitter is benchmarks/bench_drives.py's to measure, not a unit test's)
+    last = peer.states[-50:]
+    assert [m.seq for m in last] == list(range(last[0].seq, last[0].seq + 50))
+    sync = list(proc.sync_ns)
+    first = sync.index(last[0].stamp_ns)
+    assert [m.stamp_ns for m in last] == sync[first:first + 50]
+    span_s = (last[-1].stamp_ns - last[0].stamp_ns) * 1e-9
+    assert span_s >= 49 * PERIOD * 0.95          # never faster than the SYNC period
 
 
 @pytest.mark.parametrize("process", [{"mode": "pp"}], indirect=True)

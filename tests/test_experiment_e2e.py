@@ -3,7 +3,6 @@ over real zenoh sessions on loopback (simulated drives on a virtual CAN bus, sim
 Motive over UDP), runs a plan, and writes log, summary and report."""
 import json
 
-import numpy as np
 import pytest
 
 from tse_fb.experiment import run_experiment

@@ -164,8 +164,10 @@ def test_end_to_end_markers_in_the_base_frame(rig, wanted):
     assert abs(err.reshape(-1, 3).mean(axis=0)).max() < 1e-4
     for f in frames:
         assert f.stamp_ns < f.received_ns <= f.publish_ns
-        # the sim sends 4 ms after exposure (later if its thread is late); the stamp accounts for it
-        assert sim_cfg.latency_s - 0.3e-3 < (f.received_ns - f.stamp_ns) * 1e-9 < sim_cfg.latency_s + 10e-3
+        # the sim sends 4 ms after exposure, later when its thread is starved (15 ms seen on a loaded
+        # machine); the stamp accounts for it: never after the exposure, and no clock-offset-sized error.
+        # How exact the stamp is, test_capture_time_is_the_exposure_time checks (0.3 ms).
+        assert sim_cfg.latency_s - 0.3e-3 < (f.received_ns - f.stamp_ns) * 1e-9 < sim_cfg.latency_s + 50e-3
         assert f.latency_s == pytest.approx((f.publish_ns - f.stamp_ns) * 1e-9)
 
 

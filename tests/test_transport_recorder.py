@@ -7,7 +7,6 @@ import textwrap
 import threading
 import time
 
-import pytest
 
 from tse_fb import messages as m
 from tse_fb.recorder import McapLog, iter_log, read_log, record

@@ -23,7 +23,7 @@ import msgspec
 import numba
 import numpy as np
 from mcap.exceptions import McapError
-from mcap.records import Channel, Message as McapMessage, Schema
+from mcap.records import Channel, Message as McapMessage
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -913,7 +913,6 @@ def record(config: SystemConfig, out: str | Path, stop: threading.Event, metadat
     try:
         with open_session(zcfg) as session:
             def on_sample(sample):
-                ts = sample.timestamp
                 log.write(str(sample.key_expr), sample.payload.to_bytes(), now_ns())
 
             sub = session.declare_subscriber(keys.all, on_sample)

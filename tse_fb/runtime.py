@@ -18,18 +18,39 @@ SWITCH_INTERVAL_S = 1e-4
 Python's default 5 ms behind another thread of the same process."""
 
 
-def realtime(priority: int = 0, log=print) -> bool:
-    """Short GIL hand-overs, and with ``priority`` > 0 SCHED_FIFO for the calling thread and
-    every thread it starts afterwards (so call it before opening zenoh). Returns whether
-    SCHED_FIFO was granted; without root or CAP_SYS_NICE it falls back to normal scheduling."""
-    import os
+def short_gil_handover(interval_s: float = SWITCH_INTERVAL_S) -> None:
     import sys
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    sys.setswitchinterval(interval_s)
+
+
+def realtime_priority(priority: int, *, whole_process: bool = False, log=print, hint: str = "") -> bool:
+    """SCHED_FIFO at ``priority`` (1-99) for the calling thread and the threads it starts
+    afterwards, or with ``whole_process`` for every thread the process has now (zenoh's,
+    python-can's) and those started later: they inherit the policy.
+
+    Returns whether it was granted. Without root, CAP_SYS_NICE or an rtprio limit it logs
+    one line (with ``hint``) and the caller runs at normal priority; ``priority`` <= 0: off."""
+    import os
     if priority <= 0:
         return False
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        tids = [0]
+        if whole_process:
+            try:
+                tids = [int(t) for t in os.listdir("/proc/self/task")]
+            except OSError:
+                pass
+        for tid in tids:   # on Linux 0 and a task id name one thread, not the process
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
         return True
     except (PermissionError, OSError, AttributeError) as exc:
-        log(f"realtime_priority = {priority} not granted ({exc}); normal scheduling")
+        log(f"realtime_priority = {priority} not granted ({exc}); normal scheduling "
+            f"(allow it with rtprio in /etc/security/limits.conf){hint}")
         return False
+
+
+def realtime(priority: int = 0, log=print) -> bool:
+    """Short GIL hand-overs, and with ``priority`` > 0 SCHED_FIFO for the calling thread and
+    every thread it starts afterwards (so call it before opening zenoh)."""
+    short_gil_handover()
+    return realtime_priority(priority, log=log)

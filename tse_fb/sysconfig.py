@@ -14,7 +14,6 @@ Going from the simulation to the robot is a change of this file, not of code.
 """
 from __future__ import annotations
 
-import dataclasses
 import socket
 from pathlib import Path
 from typing import TypeVar

@@ -49,7 +49,6 @@ import dataclasses
 import json
 import math
 import os
-import sys
 from pathlib import Path
 
 # The linear algebra here is many small products, for which BLAS threads only add start-up and, on a busy
@@ -559,7 +558,7 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
         ref_delay[i], ref_lag[i] = round(d.tuned.ref_delay_s, 6), round(d.tuned.ref_lag_s, 6)
     ff = feedforward_matrix(ident, base, axes) if feedforward else base.ff_matrix
     note = (f"tse-fb tune {data.source}: {', '.join(axes)} for {phase_margin:g} deg phase margin at "
-            f"{data.rate_hz:.0f} Hz" + (f"; others kept from the input gains" if len(axes) < 6 else ""))
+            f"{data.rate_hz:.0f} Hz" + ("; others kept from the input gains" if len(axes) < 6 else ""))
     gains = dataclasses.replace(base, kp=tuple(kp), ki=tuple(ki), ref_delay_s=tuple(ref_delay),
                                 ref_lag_s=tuple(ref_lag), ff_matrix=ff, note=note)
     table = report_table(ident, designs, data)
