@@ -35,8 +35,25 @@ def now_ns() -> int:
     return time.time_ns()
 
 
+def _total(value) -> float:
+    """Sum of every float in a field (nested tuples of floats); NaN or inf if any is."""
+    if isinstance(value, float):
+        return value
+    try:
+        return sum(value, 0.0)
+    except TypeError:                       # a tuple of tuples (markers, ...) or not numbers at all
+        try:
+            return sum((sum(row, 0.0) for row in value), 0.0)
+        except TypeError:
+            return math.nan                 # let the slow path below say what it is
+
+
 def _check_finite(msg, names):
+    # Fast path first (this runs for every message built or decoded inside the control loop): a sum
+    # of finite floats is finite unless it overflows, and then the slow scan finds nothing to refuse.
     for name in names:
+        if math.isfinite(_total(getattr(msg, name))):
+            continue
         value = getattr(msg, name)
         flat = value if isinstance(value, (tuple, list)) else (value,)
         for i, v in enumerate(flat):
