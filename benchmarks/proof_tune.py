@@ -35,7 +35,7 @@ def run(*argv: str) -> None:
 
 def drives_stopped_early(run_dir: Path) -> str:
     """Why the drives stopped before the plan was done (a starved process on a busy machine), or ''."""
-    from tse_fb.recorder import read_log
+    from tse_fb.log_reader import read_log
     log = read_log(run_dir / "log.mcap")
     done = [s.stamp_ns for s in log.get("control/status", []) if s.plan_state == "done"]
     end = done[0] if done else None

@@ -6,7 +6,7 @@ import json
 import pytest
 
 from tse_fb.experiment import run_experiment
-from tse_fb.recorder import read_log
+from tse_fb.log_reader import read_log
 from conftest import REPO
 
 PLANS = REPO / "experiments"

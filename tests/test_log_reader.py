@@ -5,8 +5,9 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from tse_fb import messages as m
-from tse_fb import recorder
-from tse_fb.recorder import McapLog, iter_log, read_log, read_topics
+from tse_fb import log_reader
+from tse_fb.log_reader import iter_log, read_log, read_topics
+from tse_fb.recorder import McapLog
 
 
 def _write(path, n=300):
@@ -33,7 +34,7 @@ def test_iter_log_equals_the_mcap_library(tmp_path, monkeypatch):
     ours = [(r.topic, r.log_time_ns, r.publish_time_ns, r.data) for r in iter_log(path)]
     assert ours == _library(path)
     # small blocks: records cut by block ends are carried over, not lost
-    monkeypatch.setattr(recorder, "_BLOCK_BYTES", 97)
+    monkeypatch.setattr(log_reader, "_BLOCK_BYTES", 97)
     assert [(r.topic, r.log_time_ns, r.publish_time_ns, r.data) for r in iter_log(path)] == ours
     assert [r.data for r in iter_log(path, {"tse/tse1/estop"})] == [o[3] for o in ours if o[0] == "tse/tse1/estop"]
 
@@ -84,7 +85,7 @@ def test_read_topics_decodes_in_bulk_and_skips_bad_messages(tmp_path):
 
 
 def test_read_columns_parses_fields_as_msgspec_does(tmp_path):
-    from tse_fb.recorder import Field, read_columns, text_code
+    from tse_fb.log_columns import Field, read_columns, text_code
     path = tmp_path / "c.mcap"
     rng = np.random.default_rng(4)
     log = McapLog(path, "tse/tse1")

@@ -9,7 +9,8 @@ import time
 
 
 from tse_fb import messages as m
-from tse_fb.recorder import McapLog, iter_log, read_log, record
+from tse_fb.log_reader import iter_log, read_log
+from tse_fb.recorder import McapLog, record
 from tse_fb.sysconfig import SystemConfig, loopback_mesh
 from tse_fb.transport import Keys, Publisher, RefusalCounter, loopback_config, open_session, subscribe
 from conftest import REPO, free_port_block, subprocess_env

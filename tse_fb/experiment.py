@@ -111,7 +111,7 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
                    sim: bool = True, rate_hz: float | None = None, progress: bool = True,
                    port_base: int | None = None) -> dict:
     """Run one experiment end to end; returns the summary (also written to ``out/summary.json``)."""
-    from .recorder import read_log
+    from .log_reader import read_log
     from .report import plot_run
     from .summary import summarize, write_summary
 

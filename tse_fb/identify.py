@@ -201,7 +201,7 @@ def pose_from_markers(markers_base: np.ndarray, geom: Geometry) -> np.ndarray:
 # --- the loop's signals from a log --------------------------------------------
 
 def _specs():
-    from .recorder import Field
+    from .log_columns import Field
     return {
         "mocap/markers": (Field("markers_base_m", count=9), Field("valid", "bool", 3), Field("latency_s"),
                           Field("received_ns", "int"), Field("stamp_ns", "int")),
@@ -345,7 +345,7 @@ def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
     defaults to the run's ``config.toml`` robot, else the reference robot.
     Raises ConfigError when the log lacks mocap frames or commands.
     """
-    from .recorder import read_columns, text_code
+    from .log_columns import read_columns, text_code
 
     path = Path(path)
     log_path = path / "log.mcap" if path.is_dir() else path
