@@ -2,6 +2,7 @@
 over real zenoh sessions on loopback (simulated drives on a virtual CAN bus, simulated
 Motive over UDP), runs a plan, and writes log, summary and report."""
 import json
+import os
 
 import pytest
 
@@ -20,8 +21,15 @@ def closed_loop(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def open_loop(tmp_path_factory):
-    out = tmp_path_factory.mktemp("open")
-    return run_experiment(PLANS / "short_jog.toml", "open-loop", out=out, progress=False), out
+    # as `tse-fb demo` does: a run folder relative to the working directory
+    cwd = tmp_path_factory.mktemp("cwd")
+    here = os.getcwd()
+    os.chdir(cwd)
+    try:
+        s = run_experiment(PLANS / "short_jog.toml", "open-loop", out="runs/open", progress=False)
+    finally:
+        os.chdir(here)
+    return s, cwd / "runs" / "open"
 
 
 def test_closed_loop_run_reaches_every_target(closed_loop):

@@ -127,7 +127,7 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
     if plant:
         from bridges.plant import PlantConfig
         PlantConfig.from_toml(plant)
-    run_dir = Path(out or Path("runs") / f"{plan.name}-{mode}-{time.strftime('%Y%m%d-%H%M%S')}")
+    run_dir = Path(out or Path("runs") / f"{plan.name}-{mode}-{time.strftime('%Y%m%d-%H%M%S')}").resolve()  # the programs run inside it
     run_dir.mkdir(parents=True, exist_ok=True)
     run_cfg = prepare_config(base, run_dir, sim, plant, rate_hz, port_base)
     system = SystemConfig(run_cfg)
