@@ -9,6 +9,10 @@ process noise (see :mod:`estimators.models`). Given each ballscrew nut's
 backlash, it keeps the load side of the nut instead of the encoder reading
 (a play operator: after a reversal the encoder moves through the dead band
 before the slide follows), so that the model pose is that of the slides.
+The owner may also store the model pose forward(q) of each sample as it
+arrives (:meth:`set_newest_pose`), so that a late mocap frame reads the model
+pose and its rate at its capture time by interpolation, without solving the
+forward kinematics inside the control loop.
 
 Storage is a doubled array: sample k is written at ``k % N`` and ``k % N + N``,
 so the newest ``n`` samples are always one contiguous, time-sorted slice and a
@@ -50,6 +54,7 @@ class EncoderHistory:
         self._stamps = np.zeros(2 * self.capacity, np.int64)
         self._q = np.zeros((2 * self.capacity, 6))
         self._path = np.zeros(2 * self.capacity)
+        self._pose = np.full((2 * self.capacity, 6), np.nan)  # forward(q) per sample, NaN where not stored
         self.count = 0  # samples ever appended (the newest is number count - 1)
 
     def __len__(self) -> int:
@@ -94,10 +99,21 @@ class EncoderHistory:
             self._stamps[j] = stamp_ns
             self._q[j] = q_m
             self._path[j] = path
+            self._pose[j] = np.nan
         self.count += 1
 
-    def at(self, stamp_ns: int) -> tuple[np.ndarray, float]:
+    def set_newest_pose(self, pose: np.ndarray) -> None:
+        """Store the model pose forward(q) of the newest sample (NaN: none, e.g. forward failed)."""
+        k = (self.count - 1) % self.capacity
+        self._pose[k] = pose
+        self._pose[k + self.capacity] = pose
+
+    def at(self, stamp_ns: int, with_pose: bool = False):
         """q (6,) m and cumulative slide path (m) at ``stamp_ns``, interpolated.
+
+        With ``with_pose``, also the stored model pose at ``stamp_ns`` and its rate
+        (per second) over the bracketing samples: ``(q, path, pose, pose_rate)``,
+        the last two None where a bracketing sample has no pose stored.
 
         Raises
         ------
@@ -117,7 +133,18 @@ class EncoderHistory:
                 raise HistoryError(f"capture time is {late / 1e6:.1f} ms after the newest encoder state "
                                    f"(limit {self.max_extrapolation_ns / 1e6:.1f} ms)")
             if n == 1 or late == 0:
-                return self._q[end - 1].copy(), float(self._path[end - 1])
+                q, path = self._q[end - 1].copy(), float(self._path[end - 1])
+                if not with_pose:
+                    return q, path
+                pose = self._pose[end - 1]
+                if np.isnan(pose[0]):
+                    return q, path, None, None
+                if n == 1:
+                    return q, path, pose.copy(), np.zeros(6)
+                prev = self._pose[end - 2]
+                if np.isnan(prev[0]):
+                    return q, path, None, None
+                return q, path, pose.copy(), (pose - prev) * (1e9 / (t_new - int(self._stamps[end - 2])))
             i0 = end - 2  # extrapolate along the last segment
         else:
             t_old = int(self._stamps[start])
@@ -127,7 +154,14 @@ class EncoderHistory:
             # stamps[start:end] is sorted; i0 is the last sample at or before stamp_ns.
             i0 = start + int(np.searchsorted(self._stamps[start:end], stamp_ns, side="right")) - 1
         t0 = int(self._stamps[i0])
-        w = (stamp_ns - t0) / (int(self._stamps[i0 + 1]) - t0)
+        span = int(self._stamps[i0 + 1]) - t0
+        w = (stamp_ns - t0) / span
         q = self._q[i0] + w * (self._q[i0 + 1] - self._q[i0])
-        path = self._path[i0] + w * (self._path[i0 + 1] - self._path[i0])
-        return q, float(path)
+        path = float(self._path[i0] + w * (self._path[i0 + 1] - self._path[i0]))
+        if not with_pose:
+            return q, path
+        a, b = self._pose[i0], self._pose[i0 + 1]
+        if np.isnan(a[0]) or np.isnan(b[0]):
+            return q, path, None, None
+        d = b - a
+        return q, path, a + w * d, d * (1e9 / span)

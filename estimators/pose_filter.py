@@ -15,6 +15,10 @@ grow with time and slide travel, G a slow random walk) and the measurement
 model (the valid markers' coordinates through ``kinematics.markers``) are
 written out with their noises in :mod:`estimators.models`. q is the encoders'
 slide positions (with ``backlash_m``, the load side of each nut, below).
+forward(q) is solved once per encoder state, as it arrives, and kept in the
+encoder history; a mocap frame reads the model pose and its rate at its capture
+time by interpolation (second-order error below 0.1 um during a jog), so the
+frame's path from arrival to command solves no forward kinematics.
 
 Why the gain states
 -------------------
@@ -179,6 +183,7 @@ from tse_fb.messages import DriveState, MarkerFrame, PoseEstimate
 from .history import EncoderHistory, HistoryError
 from .models import DIM_X, ProcessNoise, fit_pose, marker_rows, measure, pose_map, transition
 
+_NAN6 = np.full(6, np.nan)
 _ROWS_ALL = tuple(marker_rows(v) for v in
                   [(a, b, c) for a in (False, True) for b in (False, True) for c in (False, True)])
 
@@ -427,6 +432,10 @@ class PoseFilter:
             self._history.append(q, stamp)
             self.counters.drive_states += 1
             self._inputs += 1
+            # The model pose of this sample, now rather than when a mocap frame needs it: the
+            # frame's fuse then interpolates it (and its rate) instead of solving forward kinematics.
+            p = self._model_now()
+            self._history.set_newest_pose(p if not self._model_error else _NAN6)
             if self._t_fix_ns is None:
                 self._t_fix_ns = stamp
                 self._path_fix = 0.0
@@ -486,20 +495,22 @@ class PoseFilter:
         if self._history.count == 0:
             return self._refused("no encoder state", "no drive state received yet")
         try:
-            q_c, path_c = self._history.at(stamp)
+            q_c, path_c, p_model, v_model = self._history.at(stamp, with_pose=True)
         except HistoryError as exc:
             return self._refused("capture time outside encoder history", str(exc))
         if self._t_frame_ns is not None and stamp <= self._t_frame_ns:
             return self._refused("out of order", f"capture time {stamp} is not after the previous frame's "
                                                  f"{self._t_frame_ns} ({(self._t_frame_ns - stamp) / 1e6:.3f} ms "
                                                  f"earlier)")
-        try:
-            p_model = np.asarray(kinematics.forward(q_c, self.geom, guess=self._p_guess), dtype=float)
-        except ValueError as exc:  # WorkspaceError included
-            return self._refused("forward kinematics", str(exc))
-        if not np.isfinite(p_model).all():
-            return self._refused("forward kinematics", f"non-finite pose {p_model.tolist()}")
-        self._p_guess = p_model
+        if p_model is None:  # a bracketing sample has no model pose (its forward failed): solve here
+            try:
+                p_model = np.asarray(kinematics.forward(q_c, self.geom, guess=self._p_guess), dtype=float)
+            except ValueError as exc:  # WorkspaceError included
+                return self._refused("forward kinematics", str(exc))
+            if not np.isfinite(p_model).all():
+                return self._refused("forward kinematics", f"non-finite pose {p_model.tolist()}")
+            self._p_guess = p_model
+            v_model = None
 
         # Predict from the state's time to the capture time: delta moves by G times the model's translation.
         ekf = self._ekf
@@ -521,7 +532,7 @@ class PoseFilter:
         h, H = measure(x0[:6], p_model, self.geom, rows)
         R = self._R[rows.size]
         if cfg.capture_time_sigma_s > 0.0:
-            mv = self._marker_velocity(stamp, q_c, p_model, H)
+            mv = self._marker_velocity(stamp, q_c, p_model, H, v_model)
             if mv is not None:
                 R = R + (cfg.capture_time_sigma_s ** 2) * np.outer(mv, mv)
         ekf.update(z, HJacobian=lambda _x: H, Hx=lambda _x: h, R=R)
@@ -594,9 +605,13 @@ class PoseFilter:
         return FuseResult(True, (True,) * 3, (False,) * 3, nis, 3,
                           f"state initialised from this frame's pose fit (residual NIS {nis:.1f}, 3 dof)")
 
-    def _marker_velocity(self, stamp: int, q_c: np.ndarray, p_model: np.ndarray, H: np.ndarray):
+    def _marker_velocity(self, stamp: int, q_c: np.ndarray, p_model: np.ndarray, H: np.ndarray,
+                         v_model: np.ndarray | None = None):
         """Velocity (m/s) of the selected marker coordinates at the capture time, from the encoders: the
-        slides' velocity over the last 5 ms through the inverse Jacobian (eq 19) and the marker Jacobian."""
+        model pose's rate over the bracketing encoder samples (``v_model``) through the marker Jacobian;
+        without it, the slides' velocity over the last 5 ms through the inverse Jacobian (eq 19)."""
+        if v_model is not None:
+            return H[:, :6] @ v_model if v_model.any() else None
         h_ns = 5_000_000
         try:
             q_b, _ = self._history.at(stamp - h_ns)

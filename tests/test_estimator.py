@@ -523,6 +523,43 @@ def test_encoder_history_interpolates_extrapolates_and_wraps():
         h.at(10**9 + 19 * 10**6 + 6_000_000)
 
 
+def test_encoder_history_interpolates_stored_model_poses_and_their_rate():
+    h = EncoderHistory(capacity=8, max_extrapolation_ns=5_000_000)
+    rate = np.array([0.01, -0.02, 0.03, 1e-3, -2e-3, 3e-3])  # per second
+    for k in range(12):
+        h.append(np.full(6, 1e-3 * k), 10**9 + k * 10**7)
+        if k != 5:
+            h.set_newest_pose(np.array(CENTRE_POSE) + rate * 0.01 * k)
+    t = 10**9 + 8 * 10**7 + 2_500_000          # a quarter into the segment 8 -> 9
+    q, path, pose, v = h.at(t, with_pose=True)
+    assert np.allclose(q, 8.25e-3) and np.allclose(pose, np.array(CENTRE_POSE) + rate * 0.0825)
+    assert np.allclose(v, rate)
+    _, _, pose, v = h.at(10**9 + 11 * 10**7, with_pose=True)   # at the newest sample
+    assert np.allclose(pose, np.array(CENTRE_POSE) + rate * 0.11) and np.allclose(v, rate)
+    _, _, pose, v = h.at(10**9 + 11 * 10**7 + 3_000_000, with_pose=True)   # past it: along the last segment
+    assert np.allclose(pose, np.array(CENTRE_POSE) + rate * 0.113)
+    # a sample without a pose (its forward kinematics failed): no interpolation across it
+    assert h.at(10**9 + 5 * 10**7 + 10**6, with_pose=True)[2:] == (None, None)
+    assert h.at(10**9 + 4 * 10**7 + 10**6, with_pose=True)[2:] == (None, None)
+    assert h.at(10**9 + 6 * 10**7 + 10**6, with_pose=True)[2] is not None
+
+
+def test_fused_frame_uses_the_stored_model_pose_as_forward_would():
+    """The model pose read from the history at the capture time equals forward(q) there to the
+    interpolation's second-order error (q is not linear in the pose), far below the marker noise."""
+    q0 = kinematics.inverse(np.array(CENTRE_POSE), GEOM)
+    p1 = np.array(CENTRE_POSE) + (2e-4, -1e-4, 3e-4, 0, 0, 0)   # 10 ms at ~40 mm/s, a jog's speed
+    q1 = kinematics.inverse(p1, GEOM)
+    f = PoseFilter(GEOM)
+    t0 = 10**18
+    f.on_drive_state(q0, t0)
+    f.on_drive_state(q1, t0 + 10**7)
+    _, _, pose, v = f._history.at(t0 + 4 * 10**6, with_pose=True)
+    exact = kinematics.forward(q0 + 0.4 * (q1 - q0), GEOM)
+    assert np.abs(pose - exact)[:3].max() < 2e-7 and np.abs(pose - exact)[3:].max() < 1e-6   # seen 7e-8 m, 4e-7 rad
+    assert np.allclose(v[:3], (p1[:3] - np.array(CENTRE_POSE)[:3]) / 0.01, rtol=1e-6)
+
+
 def test_encoder_history_keeps_the_load_side_of_the_backlash():
     """Play operator: after a reversal the encoder crosses the dead band before the slide follows."""
     h = EncoderHistory(capacity=16, max_extrapolation_ns=0, backlash_m=[4e-6] * 6)
