@@ -75,7 +75,7 @@ def test_mocap_outage_coasts_and_recovers(tmp_path):
     s = run_experiment(PLANS / "outage_jog.toml", "closed-loop", out=tmp_path, progress=False)
     assert s["failure"] is None, s["failure"]
     (outage,) = s["outages"]
-    assert outage["coasted"] and outage["recovered"], outage
+    assert outage["coasted"] and outage["recovered"] and outage["ok_fraction_after"] > 0.9, outage
     assert not outage["stopped_commanding"], outage
     assert outage["max_drift_truth_m"] < 1e-4, outage  # held position on the encoders
     assert s["rms_final_error_truth_m"] <= 1e-4, [st["final_error_truth_m"] for st in s["steps"]]

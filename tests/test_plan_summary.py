@@ -84,3 +84,30 @@ def test_summary_of_a_synthetic_run():
     assert s["start"]["settle_s"] == 0.0
     assert s["latency_mocap_to_command_s"]["p50"] == pytest.approx((1_000_000 + 49.5 * 1000 - 1) * 1e-9, rel=1e-3)
     assert s["plan_completed"]
+
+
+def _outage(statuses_after, statuses_during=("coasting",) * 10):
+    """outage_report on a synthetic run: plan starts at t=0, a 1 s outage at 2 s, estimates every 0.1 s."""
+    from tse_fb.summary import outage_report
+    s0 = 10**18
+    status = [m.ControlStatus(seq=k, stamp_ns=s0 + k * 10**8, mode="closed-loop", target_pose=(0.0,) * 6,
+                              error_pose=(0.0,) * 6, kp=(1.0,) * 6, ki=(0.0,) * 6, step_index=1, commanding=True,
+                              reason="", loop_overruns=0, plan_state="running", plan_time_s=k * 0.1)
+              for k in range(70)]
+    sts = ["ok"] * 20 + list(statuses_during) + list(statuses_after)
+    est = [m.PoseEstimate(seq=k, stamp_ns=s0 + k * 10**8 + 1, pose=(0.0,) * 6, cov_pose=(0.0,) * 36, status=st)
+           for k, st in enumerate(sts)]
+    (r,) = outage_report([{"at_s": 2.0, "mocap_outage_s": 1.0}], status, est, [])
+    return r
+
+
+def test_outage_report_coasting_recovery_and_failures():
+    r = _outage(["coasting", "ok"] + ["ok"] * 38)
+    assert r["coasted"] and r["recovered"] and r["ok_fraction_after"] == 1.0 and not r["stopped_commanding"]
+    # a moment of coasting later (a late frame) is not a failure to recover, but it is counted
+    r = _outage(["ok"] * 15 + ["coasting"] + ["ok"] * 24)
+    assert r["recovered"] and 0.9 < r["ok_fraction_after"] < 1.0
+    assert not _outage(["coasting"] * 40)["recovered"]                     # never back
+    assert not _outage(["ok"] * 20 + ["unhealthy"] + ["ok"] * 19)["recovered"]  # went unhealthy after
+    assert not _outage(["ok"] * 29 + ["coasting"] + ["ok"] * 10)["recovered"]  # not ok at the end of the window
+    assert not _outage(["ok"] * 40, statuses_during=("ok",) * 10)["coasted"]

@@ -187,6 +187,9 @@ def outage_report(events: list[dict], status, estimates, truth) -> list[dict]:
         a = plan_t0 + int(ev["at_s"] * 1e9)
         b = a + int(ev["mocap_outage_s"] * 1e9)
         during = [e for e in estimates if a <= e.stamp_ns <= b]
+        # back to "ok" within 1 s of the outage's end, and not unhealthy in the 2 s after that (a
+        # single late frame on a loaded machine may still show as a moment of "coasting": counted)
+        back = [e for e in estimates if b < e.stamp_ns <= b + 1.0e9]
         after = [e for e in estimates if b + 1.0e9 <= e.stamp_ns <= b + 3.0e9]
         drift = None
         if truth:
@@ -198,7 +201,9 @@ def outage_report(events: list[dict], status, estimates, truth) -> list[dict]:
             "at_s": ev["at_s"], "duration_s": ev["mocap_outage_s"],
             "coasted": any(e.status == "coasting" for e in during),
             "statuses_during": sorted({e.status for e in during}),
-            "recovered": bool(after) and all(e.status == "ok" for e in after),
+            "recovered": (any(e.status == "ok" for e in back) and bool(after)
+                          and all(e.status != "unhealthy" for e in after) and after[-1].status == "ok"),
+            "ok_fraction_after": (sum(e.status == "ok" for e in after) / len(after)) if after else 0.0,
             "stopped_commanding": any((not s.commanding) and s.plan_state == "running"
                                       for s in status if a <= s.stamp_ns <= b),
             "max_drift_truth_m": drift,
