@@ -41,7 +41,10 @@ def realtime_priority(priority: int, *, whole_process: bool = False, log=print, 
             except OSError:
                 pass
         for tid in tids:   # on Linux 0 and a task id name one thread, not the process
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            except ProcessLookupError:
+                pass       # that thread ended since the listing
         return True
     except (PermissionError, OSError, AttributeError) as exc:
         log(f"realtime_priority = {priority} not granted ({exc}); normal scheduling "
