@@ -203,15 +203,20 @@ def csp_enabled(w, extra=()):
 def run_csp(w, targets):
     """One SYNC per target, 10 ms apart; the (statusword, position) answers and EMCY codes seen."""
     answers, emcy = [], []
-    for target in targets:
-        w.send(0x200 + NODE, struct.pack("<Hi", 0x0F, target))
-        w.send(0x080, b"")
-        time.sleep(0.01)
-        for cob, data in w.frames(0.0):
+
+    def take(frames):
+        for cob, data in frames:
             if cob == 0x180 + NODE:
                 answers.append(struct.unpack("<Hi", data))
             elif cob == 0x080 + NODE:
                 emcy.append(struct.unpack_from("<H", data)[0])
+
+    for target in targets:
+        w.send(0x200 + NODE, struct.pack("<Hi", 0x0F, target))
+        w.send(0x080, b"")
+        time.sleep(0.01)
+        take(w.frames(0.0))
+    take(w.frames(0.05))   # what the drive's thread answered late (a loaded machine)
     return answers, emcy
 
 
