@@ -13,8 +13,7 @@ import numba
 import numpy as np
 
 from .messages import MESSAGE_TYPES
-from .transport import Keys
-from .log_reader import _M_LEN, _M_LOG, _M_OFF, _M_PUB, _ChunkedLog, _block_rows, _guess_prefix, iter_log
+from .log_reader import _M_LEN, _M_LOG, _M_OFF, _M_PUB, _ChunkedLog, _block_rows, _suffixed_records
 
 
 # --- columns: numeric fields straight from the JSON bytes --------------------------
@@ -430,12 +429,7 @@ def read_columns(path: str | Path, specs: dict[str, tuple[Field, ...]], prefix: 
     except _ChunkedLog:
         tables = fresh()
         fallbacks = {s: 0 for s in specs}
-        for rec in iter_log(path):
-            if prefix is None:
-                prefix = _guess_prefix(rec.topic)
-                if prefix is None:
-                    continue
-            suffix = Keys(prefix).suffix(rec.topic)
+        for suffix, rec in _suffixed_records(path, prefix):
             if suffix in specs:
                 buf = np.frombuffer(rec.data, np.uint8)
                 run(suffix, buf, np.array([0]), np.array([len(buf)]), np.array([rec.log_time_ns]),

@@ -243,18 +243,26 @@ def _prefix_of(block: _Block) -> str | None:
     return None
 
 
+def _suffixed_records(path: str | Path, prefix: str | None) -> Iterator[tuple[str, LogRecord]]:
+    """(key suffix under ``prefix``, record) for each record; ``prefix`` None: the robot prefix of
+    the first topic that has one (records before it are skipped)."""
+    keys = None if prefix is None else Keys(prefix)
+    for rec in iter_log(path):
+        if keys is None:
+            guess = _guess_prefix(rec.topic)
+            if guess is None:
+                continue
+            keys = Keys(guess)
+        yield keys.suffix(rec.topic), rec
+
+
 def read_log(path: str | Path, prefix: str | None = None) -> dict[str, list[Message]]:
     """A log's messages decoded by type: {'mocap/markers': [MarkerFrame, ...], ...}.
 
     ``prefix`` defaults to the first topic's robot prefix. Undecodable messages are skipped.
     """
     out: dict[str, list[Message]] = {}
-    for rec in iter_log(path):
-        if prefix is None:
-            prefix = _guess_prefix(rec.topic)
-            if prefix is None:
-                continue
-        suffix = Keys(prefix).suffix(rec.topic)
+    for suffix, rec in _suffixed_records(path, prefix):
         cls = MESSAGE_TYPES.get(suffix)
         if cls is None:
             continue
@@ -358,12 +366,7 @@ def read_topics(path: str | Path, types: dict[str, type], prefix: str | None = N
             for s in types:
                 parts[s], cols[s], times[s] = [], [], []
             pending: dict[str, list] = {s: [] for s in types}
-            for rec in iter_log(path):
-                if prefix is None:
-                    prefix = _guess_prefix(rec.topic)
-                    if prefix is None:
-                        continue
-                suffix = Keys(prefix).suffix(rec.topic)
+            for suffix, rec in _suffixed_records(path, prefix):
                 if suffix not in types:
                     continue
                 try:
