@@ -1,4 +1,6 @@
-"""Shared test helpers: free loopback ports, the repo root for subprocesses."""
+"""Shared test helpers: free loopback ports, the repo root for subprocesses, a jog through the law."""
+import collections
+import dataclasses
 import os
 import sys
 from pathlib import Path
@@ -22,3 +24,31 @@ def subprocess_env() -> dict:
 @pytest.fixture
 def python():
     return sys.executable
+
+
+def jog_long_scissors(gains, delay_cycles=3, steps=150, dt=0.01, jog=(0.00635, 0.0, 0.0)):
+    """The real FeedbackLaw with the nominal model on a 'true' robot whose scissors are 2 % longer,
+    seeing the pose ``delay_cycles`` late, jogging ``jog`` (m) from the centre pose.
+
+    Returns (true poses after each cycle (steps, 6), the goal pose (6,), the law)."""
+    import numpy as np
+    from tse_fb import kinematics
+    from tse_fb.feedback import FeedbackLaw, ramp_towards
+    from tse_fb.geometry import CENTRE_POSE, Geometry
+    nominal = Geometry.reference()
+    true = dataclasses.replace(nominal, L=nominal.L * 1.02, l0=nominal.l0 * 1.02)
+    q = kinematics.inverse(np.array(CENTRE_POSE), nominal)
+    p_true = kinematics.forward(q, true)
+    law = FeedbackLaw(nominal, gains)
+    law.reset(q, p_true)
+    goal = p_true + np.r_[jog, 0, 0, 0]
+    p_ref = p_true.copy()
+    seen = collections.deque([p_true.copy()] * (delay_cycles + 1), maxlen=delay_cycles + 1)
+    poses = []
+    for _ in range(steps):
+        p_ref = ramp_towards(p_ref, goal, dt, gains)
+        q, _ = law.step(p_ref, seen[0], dt)
+        p_true = kinematics.forward(q, true, guess=p_true)
+        seen.append(p_true.copy())
+        poses.append(p_true)
+    return np.array(poses), goal, law

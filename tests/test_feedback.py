@@ -1,36 +1,19 @@
 """The feedback law: convergence on a plant with a gain error and a delay; rate limits; gains file."""
-import collections
-import dataclasses
-
 import numpy as np
 import pytest
 
 from tse_fb import kinematics
 from tse_fb.config import ConfigError
-from tse_fb.feedback import OPEN_LOOP_GAINS, FeedbackLaw, Gains, ramp_towards
+from tse_fb.feedback import OPEN_LOOP_GAINS, FeedbackLaw, Gains
 from tse_fb.geometry import CENTRE_POSE, Geometry
+from conftest import jog_long_scissors
 
 
 def _simulate(gains, delay_cycles=3, steps=150, dt=0.01, jog=(0.00635, 0.0, 0.0)):
-    """Nominal-model controller on a 'true' robot whose scissors are 2 % longer, seeing the pose late."""
-    nominal = Geometry.reference()
-    true = dataclasses.replace(nominal, L=nominal.L * 1.02, l0=nominal.l0 * 1.02)
-    start = np.array(CENTRE_POSE)
-    q = kinematics.inverse(start, nominal)
-    p_true = kinematics.forward(q, true)
-    law = FeedbackLaw(nominal, gains)
-    law.reset(q, p_true)
-    goal = p_true + np.r_[jog, 0, 0, 0]
-    p_ref = p_true.copy()
-    seen = collections.deque([p_true.copy()] * (delay_cycles + 1), maxlen=delay_cycles + 1)
-    errors = []
-    for _ in range(steps):
-        p_ref = ramp_towards(p_ref, goal, dt, gains)
-        q, _ = law.step(p_ref, seen[0], dt)
-        p_true = kinematics.forward(q, true, guess=p_true)
-        seen.append(p_true.copy())
-        errors.append(np.linalg.norm(p_true[:3] - goal[:3]))
-    return np.array(errors), law
+    """Nominal-model controller on a 'true' robot whose scissors are 2 % longer, seeing the pose late:
+    the position error to the goal after each cycle, and the law."""
+    poses, goal, law = jog_long_scissors(gains, delay_cycles, steps, dt, jog)
+    return np.linalg.norm(poses[:, :3] - goal[:3], axis=1), law
 
 
 def test_closed_loop_removes_the_model_error():

@@ -23,7 +23,7 @@ from tse_fb.plan import Plan
 from tse_fb.simlog import LoopPlant, write_log
 from tse_fb.tune import JITTER_FRACTION, design_axis, loop_tf, margins, tune
 
-from conftest import REPO, subprocess_env
+from conftest import REPO, jog_long_scissors, subprocess_env
 
 IDENTIFY_PLAN = REPO / "experiments" / "identify.toml"
 TRUE = LoopPlant(gain=(0.95, 0.96, 1.04, 0.97, 0.93, 1.03), delay_frames=3, pole=0.5)
@@ -214,26 +214,10 @@ def test_bad_arguments_are_one_line_errors(closed_log, tmp_path):
 
 
 def _jog_through_the_law(gains, delay_cycles=3, steps=120, dt=0.01):
-    """The real FeedbackLaw on a robot whose scissors are 2 % longer than its model, seeing the pose late."""
-    import collections
-    from tse_fb.feedback import FeedbackLaw, ramp_towards
-    nominal = Geometry.reference()
-    true = dataclasses.replace(nominal, L=nominal.L * 1.02, l0=nominal.l0 * 1.02)
-    q = kinematics.inverse(np.array(CENTRE_POSE), nominal)
-    p_true = kinematics.forward(q, true)
-    law = FeedbackLaw(nominal, gains)
-    law.reset(q, p_true)
-    goal = p_true + np.r_[0.00635, 0, 0, 0, 0, 0]
-    p_ref = p_true.copy()
-    seen = collections.deque([p_true.copy()] * (delay_cycles + 1), maxlen=delay_cycles + 1)
-    x = []
-    for _ in range(steps):
-        p_ref = ramp_towards(p_ref, goal, dt, gains)
-        q, _ = law.step(p_ref, seen[0], dt)
-        p_true = kinematics.forward(q, true, guess=p_true)
-        seen.append(p_true.copy())
-        x.append(p_true[0] - goal[0])
-    return np.array(x)
+    """The real FeedbackLaw on a robot whose scissors are 2 % longer than its model, seeing the pose late:
+    the x error to the goal after each cycle."""
+    poses, goal, _ = jog_long_scissors(gains, delay_cycles, steps, dt)
+    return poses[:, 0] - goal[0]
 
 
 def test_reference_model_takes_the_loop_delay_out_of_the_error():
