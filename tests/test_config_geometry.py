@@ -111,3 +111,31 @@ def test_system_config_sections():
     assert mesh["b"]["zenoh"] == {"listen": ["tcp/127.0.0.1:20001"],
                                   "connect": ["tcp/127.0.0.1:20000", "tcp/127.0.0.1:20002"]}
     assert mesh["zenoh"]["multicast_scouting"] is False
+
+
+def test_free_ports_are_below_the_ephemeral_range():
+    # a port the kernel could also hand out as a connection's source port may be taken
+    # between choice and bind (seen on CI); ours come from below that range, and are free
+    import socket
+
+    from tse_fb.sysconfig import _port_range, free_port, free_port_block
+    lo, hi = _port_range()
+    low = int(open("/proc/sys/net/ipv4/ip_local_port_range").read().split()[0])
+    assert hi <= low or lo >= low
+    for kind in (socket.SOCK_STREAM, socket.SOCK_DGRAM):
+        port = free_port(kind)
+        assert lo <= port < hi
+        with socket.socket(socket.AF_INET, kind) as s:
+            s.bind(("127.0.0.1", port))
+    base = free_port_block(6)
+    held = []
+    try:
+        for i in range(6):
+            s = socket.socket()
+            s.bind(("127.0.0.1", base + i))
+            held.append(s)
+    finally:
+        for s in held:
+            s.close()
+    # the block is random, so two runs side by side do not collide
+    assert len({free_port_block(6) for _ in range(5)}) > 1

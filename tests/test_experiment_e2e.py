@@ -79,3 +79,33 @@ def test_mocap_outage_coasts_and_recovers(tmp_path):
     assert not outage["stopped_commanding"], outage
     assert outage["max_drift_truth_m"] < 1e-4, outage  # held position on the encoders
     assert s["rms_final_error_truth_m"] <= 1e-4, [st["final_error_truth_m"] for st in s["steps"]]
+
+
+def test_a_taken_port_starts_the_run_again_on_new_ports(tmp_path, monkeypatch, capsys):
+    import socket
+
+    import tse_fb.experiment as experiment
+    from conftest import free_port_block
+
+    # the first block handed out has its drives port (second in the mesh) taken as the source
+    # port of a connection, as another process's outgoing zenoh link took one on CI
+    first = free_port_block(len(experiment.MESH))
+    peer = socket.socket()
+    peer.bind(("127.0.0.1", 0))
+    peer.listen()
+    squatter = socket.socket()
+    squatter.bind(("127.0.0.1", first + 1))
+    squatter.connect(peer.getsockname())
+    blocks = iter([first])
+    monkeypatch.setattr(experiment, "free_port_block", lambda n, *kind: next(blocks, None) or free_port_block(n, *kind))
+    plan = tmp_path / "one_jog.toml"
+    plan.write_text('name = "one_jog"\nstart_pose = [0.0, 0.0, 1.17316, 0.0, 0.0, 0.0]\n'
+                    'start_hold_s = 0.5\nhold_s = 0.5\n\n[[steps]]\njog_mm = [1.0, 0.0, 0.0]\n')
+    try:
+        s = run_experiment(plan, "open-loop", out=tmp_path / "run", progress=False)
+    finally:
+        squatter.close()
+        peer.close()
+    assert "was taken; starting again on new ports" in capsys.readouterr().err
+    assert s["failure"] is None, s["failure"]
+    assert s["plan_completed"] and len(s["steps"]) == 1

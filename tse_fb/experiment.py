@@ -27,7 +27,7 @@ from pathlib import Path
 from .config import ConfigError, read_toml
 from .messages import ControlStatus, MessageError, SimControl, decode, now_ns
 from .plan import Plan, check_reachable
-from .sysconfig import SystemConfig, free_port, free_port_block, loopback_mesh, write_config
+from .sysconfig import SystemConfig, free_port_block, loopback_mesh, write_config
 from .transport import Keys, Publisher, open_session
 
 REPO = Path(__file__).resolve().parents[1]
@@ -50,7 +50,8 @@ def prepare_config(base: Path, run_dir: Path, sim: bool, plant: str | None = Non
     if sim:
         data = loopback_mesh(data, port_base or free_port_block(len(MESH)), MESH)
         # the simulated Motive's NatNet ports, free ones so that runs can go side by side
-        cmd_port, data_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
+        cmd_port = free_port_block(2, socket.SOCK_DGRAM)
+        data_port = cmd_port + 1
         data.setdefault("motive_sim", {}).update(command_port=cmd_port, data_port=data_port)
         natnet = dict(data.setdefault("mocap", {}).get("natnet", {}))
         natnet.update(command_port=cmd_port, data_port=data_port)
@@ -129,31 +130,25 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
         PlantConfig.from_toml(plant)
     run_dir = Path(out or Path("runs") / f"{plan.name}-{mode}-{time.strftime('%Y%m%d-%H%M%S')}").resolve()  # the programs run inside it
     run_dir.mkdir(parents=True, exist_ok=True)
-    run_cfg = prepare_config(base, run_dir, sim, plant, rate_hz, port_base)
-    system = SystemConfig(run_cfg)
-    log_path = run_dir / "log.mcap"
-
-    programs = Programs(run_dir)
-    cfg_arg = str(run_cfg)
-    programs.start("recorder", ["record", cfg_arg, "--out", str(log_path.resolve())])
-    if sim:
-        programs.start("drives", ["drives", cfg_arg, "--sim"])
-        programs.start("motive_sim", ["motive-sim", cfg_arg])
-        programs.start("mocap", ["mocap", cfg_arg])
-    control_argv = ["control", cfg_arg, "--mode", mode, "--plan", str(Path(plan_path).resolve())]
-    if gains:
-        control_argv += ["--gains", str(Path(gains).resolve())]
-    programs.start("control", control_argv)
-
-    failure = None
     events = [{"at_s": e.at_s, "mocap_outage_s": e.mocap_outage_s} for e in plan.events]
-    try:
-        failure = _watch(system, plan, programs, events, progress, mode)
-    except KeyboardInterrupt:
-        failure = "interrupted"
-    finally:
-        time.sleep(0.3)  # let the recorder take the last messages
-        codes = programs.stop()
+    log_path = run_dir / "log.mcap"
+    for attempt in range(3):
+        run_cfg = prepare_config(base, run_dir, sim, plant, rate_hz, port_base)
+        system = SystemConfig(run_cfg)
+        programs = _start_programs(run_dir, run_cfg, log_path, sim, mode, plan_path, gains)
+        try:
+            failure = _watch(system, plan, programs, events, progress, mode)
+        except KeyboardInterrupt:
+            failure = "interrupted"
+        finally:
+            time.sleep(0.3)  # let the recorder take the last messages
+            codes = programs.stop()
+        # a loopback port taken by another process between choice and bind: the run has not
+        # begun (nothing moved), so choose new ports and start again
+        taken = [n for n in programs.dead_names() if "Address already in use" in programs.log_tail(n, 20)]
+        if not (taken and port_base is None and attempt < 2 and failure != "interrupted"):
+            break
+        print(f"experiment: a port of {', '.join(taken)} was taken; starting again on new ports", file=sys.stderr)
 
     if failure:
         failure += "".join(programs.log_tail(name) for name in programs.dead_names())
@@ -172,6 +167,22 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
     except Exception as exc:  # a report is not worth losing the summary for
         print(f"experiment: report not drawn: {exc}", file=sys.stderr)
     return summary
+
+
+def _start_programs(run_dir: Path, run_cfg: Path, log_path: Path, sim: bool, mode: str, plan_path, gains) -> Programs:
+    """Start the run's programs, recorder first so that it sees every message."""
+    programs = Programs(run_dir)
+    cfg_arg = str(run_cfg)
+    programs.start("recorder", ["record", cfg_arg, "--out", str(log_path.resolve())])
+    if sim:
+        programs.start("drives", ["drives", cfg_arg, "--sim"])
+        programs.start("motive_sim", ["motive-sim", cfg_arg])
+        programs.start("mocap", ["mocap", cfg_arg])
+    control_argv = ["control", cfg_arg, "--mode", mode, "--plan", str(Path(plan_path).resolve())]
+    if gains:
+        control_argv += ["--gains", str(Path(gains).resolve())]
+    programs.start("control", control_argv)
+    return programs
 
 
 def _watch(system: SystemConfig, plan: Plan, programs: Programs, events: list[dict], progress: bool, mode: str):

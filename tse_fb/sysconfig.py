@@ -14,6 +14,7 @@ Going from the simulation to the robot is a change of this file, not of code.
 """
 from __future__ import annotations
 
+import random
 import socket
 from pathlib import Path
 from typing import TypeVar
@@ -74,32 +75,45 @@ class SystemConfig:
         return {k: v for k, v in self.data.get(program, {}).items() if k != "zenoh"}
 
 
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    """A port on 127.0.0.1 that nothing listens on right now (TCP, or UDP with SOCK_DGRAM)."""
+def _port_range() -> tuple[int, int]:
+    """Loopback ports to choose from: below the kernel's ephemeral range.
+
+    A port the kernel hands out for ``bind(0)`` is also one it hands out as the source
+    port of any process's outgoing connection, so between our choice and a program's
+    listen, a zenoh peer connecting elsewhere could take it ("Address already in use",
+    seen on CI). The kernel never assigns ports below ``ip_local_port_range`` on its own.
+    """
+    try:
+        low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        low = 32768  # the Linux default; also a sane guess elsewhere (Windows/macOS use 49152+)
+    return (10000, low) if low >= 12000 else (low, 65000)
+
+
+def _bindable(port: int, kind: int) -> bool:
     with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def free_port_block(n: int) -> int:
-    """The first of ``n`` consecutive free TCP ports on 127.0.0.1 (for a loopback mesh)."""
-    for _ in range(200):
-        base = free_port()
-        if base + n >= 65000:
-            continue
-        socks = []
         try:
-            for i in range(n):
-                s = socket.socket()
-                s.bind(("127.0.0.1", base + i))
-                socks.append(s)
-            return base
+            s.bind(("127.0.0.1", port))
         except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no block of free loopback ports")
+            return False
+    return True
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A port on 127.0.0.1 that nothing uses right now (TCP, or UDP with SOCK_DGRAM),
+    chosen at random outside the ephemeral range so that it stays free until bound."""
+    return free_port_block(1, kind)
+
+
+def free_port_block(n: int, kind: int = socket.SOCK_STREAM) -> int:
+    """The first of ``n`` consecutive free ports on 127.0.0.1 (for a loopback mesh)."""
+    lo, hi = _port_range()
+    pick = random.SystemRandom()  # not the seeded global generator: runs side by side must differ
+    for _ in range(500):
+        base = pick.randrange(lo, hi - n)
+        if all(_bindable(base + i, kind) for i in range(n)):
+            return base
+    raise RuntimeError(f"no block of {n} free loopback ports in {lo}-{hi}")
 
 
 def loopback_mesh(data: dict, port_base: int, programs=PROGRAMS) -> dict:
