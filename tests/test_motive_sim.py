@@ -82,6 +82,7 @@ def running_sim(request):
         sim = MotiveSim(cfg, GEOM, log=lambda m: None).start()
         sims.append(sim)
         if pose is not None:
+            sim.set_truth(markers_at(pose), pose)  # before any client connects: no frame goes out without markers
             feed = threading.Event()
 
             def feeder():
