@@ -418,7 +418,9 @@ class DriveProcess:
                 fault_codes=tuple(int(r.fault_code) for r in readings),
                 enabled=enabled and not self._stopped, stop_reason=self._stopped,
                 last_command_seq=self._last_seq, refused_commands=self.refusals.total,
-                clamped_commands=self.counters.clamped, last_refusal=self.refusals.last)
+                clamped_commands=self.counters.clamped, last_refusal=self.refusals.last,
+                # CSP: the setpoint latched at this SYNC, where the drives will be at the next one
+                q_demand_m=tuple(self.generator.q.tolist()) if self.cfg.mode == "csp" else ())
         self.last_state = publish_state(state)  # first: the state is what the controller waits for
         _bounded_append(self.publish_delay_s, (self.last_state.publish_ns - sync_ns) * 1e-9)
         with self._lock:

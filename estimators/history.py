@@ -14,6 +14,16 @@ arrives (:meth:`set_newest_pose`), so that a late mocap frame reads the model
 pose and its rate at its capture time by interpolation, without solving the
 forward kinematics inside the control loop.
 
+A frame can arrive before the drive state that brackets its capture time (its
+exposure plus latency ends before the next SYNC's state). Past the newest
+sample, q is extrapolated along the position demand the drives latched at
+that SYNC (CSP: each drive interpolates linearly to it over one period), when
+the state carries it, and along the last segment otherwise. The last segment
+is the motion of the period before: at the start or end of a move it is off by
+a whole period's motion, and a filter that fuses frames against it learns that
+as model error (measured in loopsim: tuned gains settled in 0.37 s instead of
+0.17 s when the frames fell in that part of the SYNC period).
+
 Storage is a doubled array: sample k is written at ``k % N`` and ``k % N + N``,
 so the newest ``n`` samples are always one contiguous, time-sorted slice and a
 lookup is one ``searchsorted`` with no copies.
@@ -55,6 +65,8 @@ class EncoderHistory:
         self._q = np.zeros((2 * self.capacity, 6))
         self._path = np.zeros(2 * self.capacity)
         self._pose = np.full((2 * self.capacity, 6), np.nan)  # forward(q) per sample, NaN where not stored
+        self._demand: np.ndarray | None = None       # newest sample's demand, load side; None: none given
+        self._demand_pose: np.ndarray | None = None  # forward(demand) of the newest sample, None: not stored
         self.count = 0  # samples ever appended (the newest is number count - 1)
 
     def __len__(self) -> int:
@@ -78,9 +90,11 @@ class EncoderHistory:
         i = self._end - 1
         return self._q[i], int(self._stamps[i]), float(self._path[i])
 
-    def append(self, q_m: np.ndarray, stamp_ns: int) -> None:
-        """Add a sample; the caller has checked that q is finite and the stamp is newer.
+    def append(self, q_m: np.ndarray, stamp_ns: int, demand_m: np.ndarray | None = None) -> None:
+        """Add a sample; the caller has checked that q (and the demand) are finite and the stamp is newer.
 
+        ``demand_m`` is the position demand the drives latched with this sample: where they will be
+        one period later (None: unknown, e.g. profile position mode).
         With a backlash, what is kept is the load side of each nut's dead band (the play operator:
         the nut follows the encoder only when pushed at one end of the band; it starts in the middle).
         """
@@ -88,6 +102,10 @@ class EncoderHistory:
             self._nut = q_m.copy() if self._nut is None else np.clip(self._nut, q_m - self._half_band,
                                                                      q_m + self._half_band)
             q_m = self._nut
+            if demand_m is not None:  # where the nut will be once the encoder reaches the demand
+                demand_m = np.clip(self._nut, demand_m - self._half_band, demand_m + self._half_band)
+        self._demand = None if demand_m is None else np.array(demand_m, dtype=float)
+        self._demand_pose = None
         if self.count:
             i = self._end - 1
             dq = q_m - self._q[i]
@@ -102,11 +120,18 @@ class EncoderHistory:
             self._pose[j] = np.nan
         self.count += 1
 
-    def set_newest_pose(self, pose: np.ndarray) -> None:
-        """Store the model pose forward(q) of the newest sample (NaN: none, e.g. forward failed)."""
+    def set_newest_pose(self, pose: np.ndarray, demand_pose: np.ndarray | None = None) -> None:
+        """Store the model pose forward(q) of the newest sample (NaN: none, e.g. forward failed), and
+        forward(demand) of its demand (None: not known)."""
         k = (self.count - 1) % self.capacity
         self._pose[k] = pose
         self._pose[k + self.capacity] = pose
+        self._demand_pose = demand_pose
+
+    @property
+    def newest_demand(self) -> np.ndarray | None:
+        """The newest sample's position demand (load side of the nuts), or None. A view: do not modify."""
+        return self._demand
 
     def at(self, stamp_ns: int, with_pose: bool = False):
         """q (6,) m and cumulative slide path (m) at ``stamp_ns``, interpolated.
@@ -132,6 +157,8 @@ class EncoderHistory:
             if late > self.max_extrapolation_ns:
                 raise HistoryError(f"capture time is {late / 1e6:.1f} ms after the newest encoder state "
                                    f"(limit {self.max_extrapolation_ns / 1e6:.1f} ms)")
+            if self._demand is not None and n >= 2 and late > 0:
+                return self._toward_demand(late, end, with_pose)
             if n == 1 or late == 0:
                 q, path = self._q[end - 1].copy(), float(self._path[end - 1])
                 if not with_pose:
@@ -162,6 +189,36 @@ class EncoderHistory:
             return q, path
         a, b = self._pose[i0], self._pose[i0 + 1]
         if np.isnan(a[0]) or np.isnan(b[0]):
+            return q, path, None, None
+        d = b - a
+        return q, path, a + w * d, d * (1e9 / span)
+
+    def demand_reached(self, now_ns: int) -> tuple[np.ndarray, float, int] | None:
+        """(model pose, cumulative path, stamp) at the SYNC after the newest sample, once ``now_ns``
+        is past it: the drives then stand at the newest sample's demand. None before that instant,
+        or without a demand and its pose."""
+        if self._demand_pose is None or self.count < 2:
+            return None
+        i = self._end - 1
+        t_next = 2 * int(self._stamps[i]) - int(self._stamps[i - 1])
+        if now_ns < t_next:
+            return None
+        step = self._demand - self._q[i]
+        return self._demand_pose, float(self._path[i]) + math.sqrt(float(step @ step)), t_next
+
+    def _toward_demand(self, late_ns: int, end: int, with_pose: bool):
+        # The drives move from the newest sample to its demand over one period (the last sample
+        # spacing), linearly as CSP interpolates; past one period, on at the same rate.
+        i = end - 1
+        span = int(self._stamps[i]) - int(self._stamps[i - 1])
+        w = late_ns / span
+        step = self._demand - self._q[i]
+        q = self._q[i] + w * step
+        path = float(self._path[i]) + w * math.sqrt(float(step @ step))
+        if not with_pose:
+            return q, path
+        a, b = self._pose[i], self._demand_pose
+        if b is None or np.isnan(a[0]):
             return q, path, None, None
         d = b - a
         return q, path, a + w * d, d * (1e9 / span)

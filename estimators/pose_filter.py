@@ -408,34 +408,42 @@ class PoseFilter:
         self.counters.refusals[category] = self.counters.refusals.get(category, 0) + 1
         self.last_refusal = f"{category}: {detail}"
 
-    def on_drive_state(self, q_m, stamp_ns: int) -> bool:
+    def on_drive_state(self, q_m, stamp_ns: int, q_demand_m=None) -> bool:
         """Record the slides' encoder positions ``q_m`` (6,) m at host time ``stamp_ns``.
 
-        Returns False (and counts the reason) for a non-finite or mis-shaped q
+        ``q_demand_m`` (6,) m, optional: the position demand the drives latched at that instant,
+        where they will be one period later (CSP). A mocap frame captured after ``stamp_ns`` that
+        arrives before the next state is then fused against the slides' motion toward it.
+
+        Returns False (and counts the reason) for a non-finite or mis-shaped q or demand,
         or a stamp not newer than the previous one.
         """
         with self._lock:
             try:
                 q = np.asarray(q_m, dtype=float).reshape(6)
                 stamp = int(stamp_ns)
+                demand = None if q_demand_m is None or len(q_demand_m) == 0 else (
+                    np.asarray(q_demand_m, dtype=float).reshape(6))
             except (TypeError, ValueError) as exc:
-                self._refuse("bad drive state", f"q_m must be 6 numbers and stamp_ns an integer ({exc})")
+                self._refuse("bad drive state", f"q_m (and q_demand_m) must be 6 numbers and stamp_ns an "
+                                                f"integer ({exc})")
                 return False
-            if not np.isfinite(q).all():
-                bad = int(np.flatnonzero(~np.isfinite(q))[0])
-                self._refuse("non-finite drive state", f"q_m[{bad}] = {float(q[bad])!r}")
-                return False
+            for name, v in (("q_m", q), ("q_demand_m", demand)):
+                if v is not None and not np.isfinite(v).all():
+                    bad = int(np.flatnonzero(~np.isfinite(v))[0])
+                    self._refuse("non-finite drive state", f"{name}[{bad}] = {float(v[bad])!r}")
+                    return False
             if self._history.count and stamp <= self._history.newest_stamp_ns:
                 self._refuse("stale drive state", f"stamp_ns {stamp} is not after the previous "
                                                   f"{self._history.newest_stamp_ns}")
                 return False
-            self._history.append(q, stamp)
+            self._history.append(q, stamp, demand)
             self.counters.drive_states += 1
             self._inputs += 1
             # The model pose of this sample, now rather than when a mocap frame needs it: the
             # frame's fuse then interpolates it (and its rate) instead of solving forward kinematics.
             p = self._model_now()
-            self._history.set_newest_pose(p if not self._model_error else _NAN6)
+            self._history.set_newest_pose(p if not self._model_error else _NAN6, self._demand_pose(p))
             if self._t_fix_ns is None:
                 self._t_fix_ns = stamp
                 self._path_fix = 0.0
@@ -468,8 +476,23 @@ class PoseFilter:
         if isinstance(msg, MarkerFrame):
             return self.on_markers(msg.markers_base_m, msg.valid, msg.stamp_ns)
         if isinstance(msg, DriveState):
-            return self.on_drive_state(msg.q_m, msg.stamp_ns)
+            return self.on_drive_state(msg.q_m, msg.stamp_ns, msg.q_demand_m)
         raise TypeError(f"PoseFilter.feed takes DriveState or MarkerFrame, got {type(msg).__name__}")
+
+    def _demand_pose(self, p: np.ndarray) -> np.ndarray | None:
+        """forward() of the newest sample's demand, from its own pose (one or two Newton steps);
+        None without a demand, or where either solution fails."""
+        d = self._history.newest_demand
+        if d is None or self._model_error:
+            return None
+        q, _, _ = self._history.newest()
+        if np.array_equal(d, q):
+            return p
+        try:
+            pd = np.asarray(kinematics.forward(d, self.geom, guess=p), dtype=float)
+        except ValueError:  # WorkspaceError included: extrapolate along the last segment instead
+            return None
+        return pd if np.isfinite(pd).all() else None
 
     def _refused(self, category: str, detail: str) -> FuseResult:
         self._refuse(category, detail)
@@ -749,6 +772,13 @@ class PoseFilter:
         if p_model is None:
             self._status = ("unhealthy", self._model_error)
             return Estimate(np.full(6, np.nan), np.full((6, 6), np.nan), *self._status, t_new, src)
+        t_pose = t_new
+        reached = self._history.demand_reached(now)
+        if reached is not None and not self._model_error:
+            # The SYNC after the newest state has passed but its state is still on its way: the slides
+            # stand at the demand latched with the newest one. The pose is of that SYNC, so that the
+            # loop's delay does not grow by a period when a frame arrives just before the state.
+            p_model, path_new, t_pose = reached
         offset, cov = self._offset(p_model, (max(now, t_new) - self._t_fix_ns) * 1e-9, path_new - self._path_fix)
         cov = self._hold_envelope(cov)
         pose = p_model + offset
@@ -777,7 +807,7 @@ class PoseFilter:
             elif age > cfg.coast_after_s:
                 status, reason = "coasting", f"no mocap frame fused for {age:.3f} s, on encoders"
         self._status = (status, reason)
-        return Estimate(pose, cov, status, reason, t_new, src)
+        return Estimate(pose, cov, status, reason, t_pose, src)
 
     def to_message(self, seq: int, now_ns: int) -> PoseEstimate | None:
         """The ``estimate`` message at ``now_ns``; None before the first encoder state (no pose to give).

@@ -329,6 +329,13 @@ def test_process_holds_before_the_first_command_then_follows(process):
     s = peer.wait(lambda s: np.allclose(s.q_m, goal, atol=2e-6) and s.last_command_seq == peer.seq)
     assert s.refused_commands == 0
     assert s.clamped_commands >= 1  # the first 0.4 mm step asked 0.04 m/s and was approached at 0.02
+    assert np.allclose(s.q_demand_m, goal, atol=1e-9)  # CSP: the latched setpoint, here the goal reached
+    # while moving, each state's demand lies ahead of the slides, toward where the next state finds them
+    moving = [(a, b) for a, b in zip(peer.states, peer.states[1:]) if b.seq == a.seq + 1
+              and np.abs(np.subtract(b.q_m, a.q_m)).min() > 20e-6]
+    assert moving
+    for a, b in moving:
+        assert np.all(np.sign(np.subtract(a.q_demand_m, a.q_m)) == np.sign(np.subtract(b.q_m, a.q_m))), (a, b)
     t = peer.truth[-1]
     assert t.pose[2] < 1.17316 and np.allclose(t.markers_base_m, kinematics.markers(
         np.asarray(t.pose), proc.plant.geometry), atol=1e-12)
@@ -351,6 +358,7 @@ def test_process_in_profile_position_mode(process):
     hold(peer, goal, 0.3)  # the drive's own profile (0x6081 = the slide speed limit) gets there
     s = peer.wait(lambda s: np.allclose(s.q_m, goal, atol=2e-6))
     assert s.refused_commands == 0 and all(abs(v) < 1e-9 for v in s.qdot_m_s)
+    assert s.q_demand_m == ()  # the drive plans its own motion: no demand to extrapolate along
 
 
 def quick_stop_frames(channel, nodes):

@@ -544,6 +544,42 @@ def test_encoder_history_interpolates_stored_model_poses_and_their_rate():
     assert h.at(10**9 + 6 * 10**7 + 10**6, with_pose=True)[2] is not None
 
 
+def test_encoder_history_extrapolates_toward_the_latched_demand():
+    """Past the newest state, the slides move to the demand latched with it over one period (CSP),
+    whatever the last segment did: here they stood still and now start to move."""
+    h = EncoderHistory(capacity=8, max_extrapolation_ns=50_000_000)
+    q0, d = np.zeros(6), np.full(6, 1e-4)
+    h.append(q0, 10**9)
+    h.append(q0, 10**9 + 10**7, d)
+    h.set_newest_pose(np.zeros(6), np.ones(6))
+    q, path, pose, v = h.at(10**9 + 10**7 + 4 * 10**6, with_pose=True)   # 0.4 of the period on
+    assert np.allclose(q, 0.4 * d) and math.isclose(path, 0.4 * 1e-4 * math.sqrt(6))
+    assert np.allclose(pose, 0.4) and np.allclose(v, 100.0)
+    assert h.demand_reached(10**9 + 10**7 + 9 * 10**6) is None            # the next SYNC has not come
+    pose, path, stamp = h.demand_reached(10**9 + 2 * 10**7 + 3 * 10**5)
+    assert np.allclose(pose, 1.0) and stamp == 10**9 + 2 * 10**7 and math.isclose(path, 1e-4 * math.sqrt(6))
+    h.append(d, 10**9 + 2 * 10**7)                                       # no demand given: last segment
+    assert np.allclose(h.at(10**9 + 2 * 10**7 + 5 * 10**6)[0], 1.5 * d)
+    assert h.demand_reached(10**9 + 4 * 10**7) is None
+
+
+def test_estimate_is_of_the_sync_that_passed_before_its_state_arrived():
+    q0 = kinematics.inverse(np.array(CENTRE_POSE), GEOM)
+    p1 = np.array(CENTRE_POSE) + (2e-4, -1e-4, 3e-4, 0, 0, 0)
+    q1 = kinematics.inverse(p1, GEOM)
+    f = PoseFilter(GEOM)
+    t0 = 10**18
+    f.on_drive_state(q0, t0, q0)
+    f.on_drive_state(q0, t0 + 10**7, q1)      # latched: the slides reach q1 at t0 + 20 ms
+    before = f.estimate(t0 + 10**7 + 9 * 10**6)
+    after = f.estimate(t0 + 2 * 10**7 + 2 * 10**5)
+    assert before.stamp_ns == t0 + 10**7 and np.allclose(before.pose - f.delta, CENTRE_POSE, atol=1e-12)
+    assert after.stamp_ns == t0 + 2 * 10**7
+    assert np.allclose(after.pose - before.pose, p1 - np.array(CENTRE_POSE), atol=1e-9)
+    assert not f.on_drive_state(q0, t0 + 3 * 10**7, np.r_[q1[:5], np.nan])
+    assert "q_demand_m[5]" in f.last_refusal
+
+
 def test_fused_frame_uses_the_stored_model_pose_as_forward_would():
     """The model pose read from the history at the capture time equals forward(q) there to the
     interpolation's second-order error (q is not linear in the pose), far below the marker noise."""

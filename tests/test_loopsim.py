@@ -50,3 +50,22 @@ def test_a_10_ms_stamp_error_is_not_learned_as_a_gain_error():
     st0 = settles(run(PLAN, 100.0, 1, estimator=dataclasses.replace(SIM, capture_time_sigma_s=0.0),
                       stamp_error_s=-0.01))
     assert None in st0 or sum(x > 0.5 for x in st0) >= 3, st0
+
+
+def test_tuned_gains_settle_as_fast_whatever_the_frames_phase_to_the_sync():
+    """A frame that arrives after a SYNC but before that SYNC's drive state (here 0.2 ms after it, the
+    state 0.5 ms) saw the older encoders: the loop's delay grew by a period and the tuned 20 ms reference
+    model no longer fitted (0.37 s mean settle instead of 0.17 s). With the drives' latched demand in
+    the state, the estimate is of the SYNC that passed, and the phase no longer matters."""
+    from tse_fb.feedback import Gains
+    gains = Gains.from_toml(REPO / "configs" / "gains_tuned_sim.toml")
+    plan = Plan.from_toml(REPO / "experiments" / "short_jog.toml")
+
+    def mean_settle(phase_s, demand=True):
+        st = settles(run(plan, 100.0, 0, gains=gains, phase_s=phase_s, demand=demand))
+        assert None not in st, st
+        return sum(st) / len(st)
+
+    just_before_state, after_state = mean_settle(5.2e-3), mean_settle(7e-3)   # + 5 ms latency
+    assert just_before_state < 0.22 and after_state < 0.22, (just_before_state, after_state)
+    assert mean_settle(5.2e-3, demand=False) > 1.4 * just_before_state

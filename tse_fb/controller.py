@@ -104,7 +104,7 @@ class Controller:
         now = now_ns() if now is None else now
         self.q_meas = np.asarray(msg.q_m, float)
         self.drives_stopped = msg.stop_reason or ("" if msg.enabled else "drives not enabled")
-        self.filter.on_drive_state(self.q_meas, msg.stamp_ns)
+        self.filter.on_drive_state(self.q_meas, msg.stamp_ns, msg.q_demand_m)
         if self.mode == "open-loop" or now - self.last_command_ns > 1.5 * self.cfg.command_period_s * 1e9:
             return self._cycle(now, source_stamp_ns=msg.stamp_ns, source_received_ns=0)
         return None

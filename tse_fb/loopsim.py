@@ -49,11 +49,14 @@ CAB = dict(qdot_m_s=(0.0,) * 6, cia402_state=("operation enabled",) * 6, fault_c
 def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None = None, gains: Gains | None = None,
         noise_m: float = 0.3e-3, latency_s: float = 0.005, sync_s: float = 0.01, state_delay_s: float = 0.0005,
         command_delay_s: float = 0.0003, lead_s: float = 0.5, trace: bool = False,
-        plant: PlantConfig | None = None, stamp_error_s: float = 0.0) -> dict:
+        plant: PlantConfig | None = None, stamp_error_s: float = 0.0, phase_s: float | None = None,
+        demand: bool = True) -> dict:
     """One closed-loop run; returns the summary (and, with ``trace``, time series under ``"trace"``).
 
     ``stamp_error_s`` is added to every frame's capture stamp (a mis-calibrated mocap latency: positive means
-    the frames are stamped later than they were exposed)."""
+    the frames are stamped later than they were exposed). ``phase_s``: the first exposure's time after a
+    SYNC (default: drawn from the seed). ``demand``: the drive states carry the latched position demand
+    (``DriveState.q_demand_m``), as the drive process's do in CSP."""
     geom = Geometry.reference()
     rng = np.random.default_rng(seed)
     est_cfg = estimator if estimator is not None else EstimatorConfig.from_mapping(
@@ -78,7 +81,9 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
     s_prev, s_now = q0.copy(), q0.copy()  # setpoints latched at the last two SYNCs: motion s_prev -> s_now
     target = None
     truth_hist = []  # (t, markers (3,3)) at SYNCs
-    phase = int(rng.uniform(0, 1e9 / rate_hz))
+    phase = int(rng.uniform(0, 1e9 / rate_hz))  # drawn either way: the noise after it stays the seed's
+    if phase_s is not None:
+        phase = int(round(phase_s * 1e9))
     period = 1e9 / rate_hz
     k = 0
     while True:
@@ -105,6 +110,13 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
                 tr["status"].append(est.status)
         log["control/status"].append(stat)
 
+    def add_truth(t, seq, q_motor):
+        pose, q_true, markers = plant.update(q_motor)
+        log["sim/truth"].append(Truth(seq=seq, stamp_ns=t, pose=tuple(pose.tolist()), q_true_m=tuple(q_true.tolist()),
+                                      markers_base_m=tuple(map(tuple, markers.tolist()))))
+        truth_hist.append((t, markers, pose))
+
+    add_truth(T0_NS, -1, q0)
     frame_no = 0
     while events:
         t, _, kind, payload = heapq.heappop(events)
@@ -112,13 +124,12 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
             gen.commit()
             s_prev, s_now = s_now, gen.q.copy()
             q_motor = s_prev  # where the motor is at this SYNC (it now heads for s_now)
-            pose, q_true, markers = plant.update(q_motor)
-            log["sim/truth"].append(Truth(seq=payload, stamp_ns=t, pose=tuple(pose.tolist()),
-                                          q_true_m=tuple(q_true.tolist()),
-                                          markers_base_m=tuple(map(tuple, markers.tolist()))))
-            truth_hist.append((t, markers, pose))
+            # the truth of the next SYNC is known now, as in the drive process (its simulated axes are
+            # integrated one period ahead): a frame need not wait for the SYNC after its exposure
+            add_truth(t + T, payload, s_now)
             q_enc = np.round(q_motor * cpm) / cpm
-            msg = DriveState(seq=payload, stamp_ns=t, q_m=tuple(q_enc.tolist()), **CAB)
+            msg = DriveState(seq=payload, stamp_ns=t, q_m=tuple(q_enc.tolist()),
+                             q_demand_m=tuple(s_now.tolist()) if demand else (), **CAB)
             push(t + int(state_delay_s * 1e9), "state", msg)
             gen.plan(target if target is not None else gen.q)
         elif kind == "state":

@@ -99,7 +99,7 @@ class DriveState(Message, frozen=True):
     """``drives/state``: what the six drives report, in q order (sA1, sB1, ..., sB3)."""
 
     key: ClassVar[str] = "drives/state"
-    finite_fields: ClassVar[tuple[str, ...]] = ("q_m", "qdot_m_s")
+    finite_fields: ClassVar[tuple[str, ...]] = ("q_m", "qdot_m_s", "q_demand_m")
     q_m: Six
     qdot_m_s: Six
     cia402_state: tuple[str, str, str, str, str, str]
@@ -110,6 +110,14 @@ class DriveState(Message, frozen=True):
     refused_commands: int = 0
     clamped_commands: int = 0
     last_refusal: str = ""  # why the last refused command (or malformed payload) was refused
+    # the position demand the drives latched at this SYNC: where they will be at the next one (CSP,
+    # linear interpolation in between); empty where a drive plans its own motion (profile position)
+    q_demand_m: tuple[float, ...] = ()
+
+    def __post_init__(self):
+        super().__post_init__()
+        if len(self.q_demand_m) not in (0, 6):
+            raise MessageError(f"DriveState.q_demand_m has {len(self.q_demand_m)} values; 6 (or none) expected")
 
 
 class DriveCommand(Message, frozen=True):
