@@ -21,6 +21,26 @@ def subprocess_env() -> dict:
     return env
 
 
+def loopback_sessions(n: int, prefix: str = "tse/tse1", attempts: int = 3) -> list:
+    """``n`` zenoh peers in this process on free 127.0.0.1 ports, each connected to those before it,
+    scouting off. A port that another process takes between its choice and the bind is chosen again."""
+    from tse_fb.config import ConfigError
+    from tse_fb.transport import loopback_config, open_session
+    for attempt in range(attempts):
+        base = free_port_block(n)
+        sessions = []
+        try:
+            for i in range(n):
+                sessions.append(open_session(loopback_config(base + i, tuple(range(base, base + i)), prefix=prefix)))
+            return sessions
+        except ConfigError as exc:
+            for s in reversed(sessions):
+                s.close()
+            if "Address already in use" not in str(exc) or attempt == attempts - 1:
+                raise
+    raise AssertionError("unreachable")
+
+
 @pytest.fixture
 def python():
     return sys.executable

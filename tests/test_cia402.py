@@ -211,10 +211,12 @@ def run_csp(w, targets):
             elif cob == 0x080 + NODE:
                 emcy.append(struct.unpack_from("<H", data)[0])
 
+    due = time.monotonic()
     for target in targets:
         w.send(0x200 + NODE, struct.pack("<Hi", 0x0F, target))
         w.send(0x080, b"")
-        time.sleep(0.01)
+        due += 0.01  # SYNCs on a 10 ms grid, not 10 ms after the last one's work (a loaded machine drifts)
+        time.sleep(max(0.0, due - time.monotonic()))
         take(w.frames(0.0))
     take(w.frames(0.05))   # what the drive's thread answered late (a loaded machine)
     return answers, emcy

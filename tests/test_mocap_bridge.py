@@ -20,11 +20,11 @@ from bridges import natnet as nn
 from bridges.frames import rotation_rpy
 from bridges.mocap_bridge import MocapBridge, MocapConfig
 from bridges.motive_sim import MotiveSim, MotiveSimConfig, plate_markers
-from tests.conftest import REPO, free_port, free_port_block, subprocess_env
+from tests.conftest import REPO, free_port, free_port_block, loopback_sessions, subprocess_env
 from tse_fb.geometry import CENTRE_POSE, Geometry
 from tse_fb.messages import MarkerFrame, Truth, decode, encode, now_ns
 from tse_fb.sysconfig import SystemConfig, loopback_mesh, write_config
-from tse_fb.transport import loopback_config, open_session
+from tse_fb.transport import open_session
 
 GEOM = Geometry.reference()
 SIM_TOML = REPO / "configs" / "sim.toml"
@@ -89,10 +89,7 @@ class Rig:
     """Three zenoh peers on loopback (test, sim, bridge), the sim, the bridge and a subscriber."""
 
     def __init__(self, sim_cfg: MotiveSimConfig, mocap_cfg: MocapConfig):
-        ports = [free_port() for _ in range(3)]
-        self.sessions = [open_session(loopback_config(ports[0])),
-                         open_session(loopback_config(ports[1], (ports[0],))),
-                         open_session(loopback_config(ports[2], (ports[0], ports[1])))]
+        self.sessions = loopback_sessions(3)
         test, sim_s, bridge_s = self.sessions
         self.frames: list[tuple[int, MarkerFrame]] = []
         self.sub = test.declare_subscriber("tse/tse1/mocap/markers", self._on)

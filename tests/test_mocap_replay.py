@@ -11,11 +11,11 @@ from mcap.writer import CompressionType, Writer
 from bridges.mocap_bridge import MocapBridge, MocapConfig
 from bridges.mocap_replay import CsvReplayConfig, McapReplayConfig, MotiveCsv
 from bridges.motive_sim import MotiveSimConfig
-from tests.conftest import REPO, free_port, free_port_block, subprocess_env
+from tests.conftest import REPO, free_port_block, loopback_sessions, subprocess_env
 from tse_fb.config import ConfigError
 from tse_fb.messages import MarkerFrame, decode, encode, schema_bytes
 from tse_fb.sysconfig import SystemConfig, loopback_mesh, write_config
-from tse_fb.transport import loopback_config, open_session
+from tse_fb.transport import open_session
 
 SIM = SystemConfig(REPO / "configs" / "sim.toml")
 MOCAP = SIM.section("mocap", MocapConfig)
@@ -84,9 +84,7 @@ def test_motive_csv_reader_finds_columns_by_header(tmp_path):
 
 @pytest.fixture
 def pair():
-    p1, p2 = free_port(), free_port()
-    a = open_session(loopback_config(p1))
-    b = open_session(loopback_config(p2, (p1,)))
+    a, b = loopback_sessions(2)
     yield a, b
     b.close()
     a.close()

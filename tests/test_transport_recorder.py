@@ -13,7 +13,7 @@ from tse_fb.log_reader import iter_log, read_log
 from tse_fb.recorder import McapLog, record
 from tse_fb.sysconfig import SystemConfig, loopback_mesh
 from tse_fb.transport import Keys, Publisher, RefusalCounter, loopback_config, open_session, subscribe
-from conftest import REPO, free_port_block, subprocess_env
+from conftest import REPO, free_port_block, loopback_sessions, subprocess_env
 
 
 def _wait(pred, timeout=5.0):
@@ -35,11 +35,10 @@ def test_zenoh_config_is_loopback_without_scouting():
 
 
 def test_publish_subscribe_and_malformed_counted():
-    base = free_port_block(2)
     keys = Keys("tse/test")
     got, refusals = [], RefusalCounter()
-    with open_session(loopback_config(base, prefix="tse/test")) as a, \
-            open_session(loopback_config(base + 1, (base,), prefix="tse/test")) as b:
+    a, b = loopback_sessions(2, prefix="tse/test")
+    with a, b:
         sub = subscribe(b, keys, m.Target, got.append, refusals)
         pub = Publisher(a, keys, m.Target)
         raw = a.declare_publisher(keys("target"))
