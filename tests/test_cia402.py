@@ -9,6 +9,7 @@ import can
 import pytest
 
 from bridges import cia402
+from bridges.accelnet import VELOCITY_LIMIT
 from bridges.cia402 import Command, State
 from bridges.sim_drive import EDS_PATH, SimDriveBus
 
@@ -224,12 +225,14 @@ def run_csp(w, targets):
 
 def test_sim_drive_velocity_limit_builds_a_following_error_fault(wire):
     w, drive = wire
-    start = csp_enabled(w, [(0x2120, 0, 2000, 4)])  # tracking error fault at 2000 counts
-    # 1000 counts per 10 ms = 100000 counts/s, above the axis's 64000 counts/s
+    # tracking error fault at 4000 counts; the velocity loop limited to 16000 counts/s by SDO (0x2103, 0.1 counts/s)
+    start = csp_enabled(w, [(0x2120, 0, 4000, 4), (VELOCITY_LIMIT, 0, 160_000, 4)])
+    # 1000 counts per 10 ms = 100000 counts/s, far above the limit: the axis falls behind even when a loaded
+    # machine sends the SYNCs tens of ms late (a late SYNC lets it catch up for longer)
     targets = [start + 1000 * (k + 1) for k in range(25)]
     answers, emcy = run_csp(w, targets[:4])
     speed = w.sdo_read(cia402.VELOCITY_ACTUAL) * 0.1  # 0.1 counts/s units
-    assert 30000 < speed <= 64000
+    assert 8000 < speed <= 16000
     more, emcy = run_csp(w, targets[4:])
     assert emcy == [cia402.EMCY_FOLLOWING_ERROR]
     assert cia402.decode_state(more[-1][0]) is State.FAULT
