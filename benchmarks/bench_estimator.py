@@ -74,8 +74,10 @@ def run(rate_hz: float, seconds: float, seed: int) -> dict[str, list[float]]:
         for i in range(sc.enc_ns.size):
             q = sc.q_enc_m[i]
             s = int(sc.enc_ns[i])
+            # the CSP demand latched with this state: where the slides are at the next one
+            demand = sc.q_enc_m[i + 1] if i + 1 < sc.enc_ns.size else q
             a = time.perf_counter_ns()
-            f.on_drive_state(q, s)
+            f.on_drive_state(q, s, demand)
             t["on_drive_state"].append((time.perf_counter_ns() - a) / 1e3)
             t_next = sc.enc_ns[i + 1] if i + 1 < sc.enc_ns.size else np.iinfo(np.int64).max
             while j < len(m) and sc.arrival_ns[j] < t_next:
