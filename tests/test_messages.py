@@ -74,3 +74,16 @@ def test_nan_and_inf_refused():
     raw = json.dumps(d).replace("0.03", "null", 1).encode()  # what a NaN becomes in JSON
     with pytest.raises(m.MessageError, match=r"q_target_m\[0\]"):
         m.decode(raw, m.DriveCommand)
+
+
+def test_drive_state_demand_is_six_finite_values_or_none():
+    cab = dict(qdot_m_s=(0.0,) * 6, cia402_state=("operation enabled",) * 6, fault_codes=(0,) * 6, enabled=True)
+    state = m.DriveState(seq=1, stamp_ns=1, q_m=(0.03,) * 6, q_demand_m=(0.031,) * 6, **cab)
+    assert m.decode(m.encode(state), m.DriveState).q_demand_m == (0.031,) * 6
+    assert m.DriveState(seq=1, stamp_ns=1, q_m=(0.03,) * 6, **cab).q_demand_m == ()   # profile position: none
+    d = json.loads(m.encode(state))
+    d["q_demand_m"] = [0.031, 0.031]
+    with pytest.raises(m.MessageError, match=r"q_demand_m has 2 values; 6 \(or none\) expected"):
+        m.decode(json.dumps(d).encode(), m.DriveState)
+    with pytest.raises(m.MessageError, match=r"DriveState.q_demand_m\[3\] = inf is not finite"):
+        m.DriveState(seq=1, stamp_ns=1, q_m=(0.03,) * 6, q_demand_m=(0.031,) * 3 + (float("inf"),) * 3, **cab)
