@@ -51,7 +51,6 @@ STALE_WINDOW = 16             # a frame number at most this far back is a late o
 
 def _version_or_empty(v: str) -> str | None:
     return None if v == "" else nn.version_field_check(v)
-    return None
 
 
 @dataclasses.dataclass(frozen=True)
