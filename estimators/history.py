@@ -66,6 +66,7 @@ class EncoderHistory:
         self._path = np.zeros(2 * self.capacity)
         self._pose = np.full((2 * self.capacity, 6), np.nan)  # forward(q) per sample, NaN where not stored
         self._demand: np.ndarray | None = None       # newest sample's demand, load side; None: none given
+        self._demand_path = 0.0                      # cumulative slide path once the demand is reached
         self._demand_pose: np.ndarray | None = None  # forward(demand) of the newest sample, None: not stored
         self.count = 0  # samples ever appended (the newest is number count - 1)
 
@@ -104,7 +105,6 @@ class EncoderHistory:
             q_m = self._nut
             if demand_m is not None:  # where the nut will be once the encoder reaches the demand
                 demand_m = np.clip(self._nut, demand_m - self._half_band, demand_m + self._half_band)
-        self._demand = None if demand_m is None else np.array(demand_m, dtype=float)
         self._demand_pose = None
         if self.count:
             i = self._end - 1
@@ -112,6 +112,12 @@ class EncoderHistory:
             path = self._path[i] + math.sqrt(float(dq @ dq))
         else:
             path = 0.0
+        if demand_m is None:
+            self._demand = None
+        else:
+            self._demand = np.array(demand_m, dtype=float)
+            step = self._demand - q_m
+            self._demand_path = float(path) + math.sqrt(float(step @ step))  # the path once there
         k = self.count % self.capacity
         for j in (k, k + self.capacity):
             self._stamps[j] = stamp_ns
@@ -182,16 +188,8 @@ class EncoderHistory:
             i0 = start + int(np.searchsorted(self._stamps[start:end], stamp_ns, side="right")) - 1
         t0 = int(self._stamps[i0])
         span = int(self._stamps[i0 + 1]) - t0
-        w = (stamp_ns - t0) / span
-        q = self._q[i0] + w * (self._q[i0 + 1] - self._q[i0])
-        path = float(self._path[i0] + w * (self._path[i0 + 1] - self._path[i0]))
-        if not with_pose:
-            return q, path
-        a, b = self._pose[i0], self._pose[i0 + 1]
-        if np.isnan(a[0]) or np.isnan(b[0]):
-            return q, path, None, None
-        d = b - a
-        return q, path, a + w * d, d * (1e9 / span)
+        return _blend((stamp_ns - t0) / span, span, self._q[i0], self._q[i0 + 1], self._path[i0],
+                      self._path[i0 + 1], self._pose[i0], self._pose[i0 + 1], with_pose)
 
     def demand_reached(self, now_ns: int) -> tuple[np.ndarray, float, int] | None:
         """(model pose, cumulative path, stamp) at the SYNC after the newest sample, once ``now_ns``
@@ -203,22 +201,25 @@ class EncoderHistory:
         t_next = 2 * int(self._stamps[i]) - int(self._stamps[i - 1])
         if now_ns < t_next:
             return None
-        step = self._demand - self._q[i]
-        return self._demand_pose, float(self._path[i]) + math.sqrt(float(step @ step)), t_next
+        return self._demand_pose, self._demand_path, t_next
 
     def _toward_demand(self, late_ns: int, end: int, with_pose: bool):
         # The drives move from the newest sample to its demand over one period (the last sample
         # spacing), linearly as CSP interpolates; past one period, on at the same rate.
         i = end - 1
         span = int(self._stamps[i]) - int(self._stamps[i - 1])
-        w = late_ns / span
-        step = self._demand - self._q[i]
-        q = self._q[i] + w * step
-        path = float(self._path[i]) + w * math.sqrt(float(step @ step))
-        if not with_pose:
-            return q, path
-        a, b = self._pose[i], self._demand_pose
-        if b is None or np.isnan(a[0]):
-            return q, path, None, None
-        d = b - a
-        return q, path, a + w * d, d * (1e9 / span)
+        return _blend(late_ns / span, span, self._q[i], self._demand, self._path[i], self._demand_path,
+                      self._pose[i], self._demand_pose, with_pose)
+
+
+def _blend(w: float, span_ns: int, q_a, q_b, path_a, path_b, pose_a, pose_b, with_pose: bool):
+    """q, path (and pose, pose rate) the fraction ``w`` of the way from sample a to b, ``span_ns``
+    apart; the pose pair is None where either pose is unknown (NaN or None)."""
+    q = q_a + w * (q_b - q_a)
+    path = float(path_a + w * (path_b - path_a))
+    if not with_pose:
+        return q, path
+    if pose_b is None or np.isnan(pose_a[0]) or np.isnan(pose_b[0]):
+        return q, path, None, None
+    d = pose_b - pose_a
+    return q, path, pose_a + w * d, d * (1e9 / span_ns)
