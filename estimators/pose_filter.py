@@ -752,12 +752,11 @@ class PoseFilter:
             if last is not None and last[0] == now and last[1] == self._inputs:
                 est = last[2]  # e.g. to_message right after estimate at the same instant
                 self._status = (est.status, est.reason)
-                # Copies, not read-only views: a read-only array is a new type to the numba kinematics,
-                # and compiling for it takes seconds inside the control loop.
-                return Estimate(est.pose.copy(), est.cov_pose.copy(), est.status, est.reason, est.stamp_ns,
-                                est.source_stamp_ns)
-            est = self._estimate(now)
-            self._last_estimate = (now, self._inputs, est)
+            else:
+                est = self._estimate(now)
+                self._last_estimate = (now, self._inputs, est)
+            # Copies, not read-only views: a read-only array is a new type to the numba kinematics,
+            # and compiling for it takes seconds inside the control loop.
             return Estimate(est.pose.copy(), est.cov_pose.copy(), est.status, est.reason, est.stamp_ns,
                             est.source_stamp_ns)
 
@@ -773,8 +772,8 @@ class PoseFilter:
             self._status = ("unhealthy", self._model_error)
             return Estimate(np.full(6, np.nan), np.full((6, 6), np.nan), *self._status, t_new, src)
         t_pose = t_new
-        reached = self._history.demand_reached(now)
-        if reached is not None and not self._model_error:
+        reached = self._history.demand_reached(now)  # None after a failed forward (no demand pose then)
+        if reached is not None:
             # The SYNC after the newest state has passed but its state is still on its way: the slides
             # stand at the demand latched with the newest one. The pose is of that SYNC, so that the
             # loop's delay does not grow by a period when a frame arrives just before the state.
