@@ -404,20 +404,19 @@ def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
     # where the drives were not enabled (stopped: watchdog, fault, estop) the command moves nothing: those
     # frames, and the commands that could not be solved, are left out of the identification
     ds = data["drives/state"]
+    off = np.zeros(n, bool)
     if len(ds):
         dt_ns = _times(ds)
         o = np.argsort(dt_ns, kind="stable")
         enabled = _hold(t_ns, dt_ns[o], ds["enabled"][o].astype(float)[:, None])[:, 0]
         off = ~(enabled > 0.5)
         off[: int(np.argmax(enabled > 0.5))] = False  # before the drives came up the plate rests anyway
-        m[off] = np.nan
-        if h is not None:
-            h[off] = np.nan
     bad_c = ~np.isfinite(c).all(axis=1) & (np.arange(n) > int(np.argmax(np.isfinite(c).all(axis=1))))
-    m[bad_c] = np.nan
+    drop = off | bad_c
+    m[drop] = np.nan
     if h is not None:
-        h[bad_c] = np.nan
-    left_out = int(((off if len(ds) else np.zeros(n, bool)) | bad_c).sum())
+        h[drop] = np.nan
+    left_out = int(drop.sum())
 
     truth = None
     tr = data["sim/truth"]
