@@ -1,7 +1,7 @@
 """Rigid transforms between the robot's base frame and Motive's frame.
 
 Motive reports positions in its calibration frame, **Y up** by default (the
-ground plane is x-z); the robot's base frame is **z up** (KINEMATICS.md). A
+ground plane is x-z); the robot's base frame is **z up** (docs/kinematics.md). A
 transform ``a2b`` maps a point given in frame a to frame b:
 ``p_b = R @ p_a + t``. The mocap bridge is configured with ``mocap2base``
 (from the lab's calibration); the simulated Motive with its true ``base2motive``.

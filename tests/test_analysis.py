@@ -1,4 +1,4 @@
-"""`tse-fb analyze` on a coarse grid: files written, CSV values against KINEMATICS.md."""
+"""`tse-fb analyze` on a coarse grid: files written, CSV values against docs/kinematics.md, "Checked values"."""
 import csv
 import subprocess
 import sys

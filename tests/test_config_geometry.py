@@ -19,7 +19,7 @@ def test_reference_matches_kinematics_md():
     assert math.degrees(g.alpha_max) == pytest.approx(81.5)
     assert (g.slide_min, g.slide_max) == (0.004, 0.0475)
     assert g.c == pytest.approx((1 - (1 / 0.0247) ** 2) / 4)
-    # d = 2 gamma / sqrt(3) with gamma = 0.2598 m (KINEMATICS.md)
+    # d = 2 gamma / sqrt(3) with gamma = 0.2598 m (docs/kinematics.md, "Reference geometry")
     assert 2 * 0.2598 / math.sqrt(3) == pytest.approx(g.d, abs=1e-4)
 
 

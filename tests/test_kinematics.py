@@ -1,4 +1,4 @@
-"""TSE kinematics against the checked values of KINEMATICS.md, eq 24, and an independent model."""
+"""TSE kinematics against the checked values of docs/kinematics.md, eq 24, and an independent model."""
 import math
 
 import numpy as np
@@ -24,7 +24,7 @@ def sample_poses(n, seed, geom=GEOM):
     return np.concatenate(out)[:n]
 
 
-# --- an independent model: the geometric form of KINEMATICS.md, solved with scipy ----------------
+# --- an independent model: the geometric form of docs/kinematics.md, solved with scipy ----------------
 def oracle_inverse(p, geom=GEOM):
     """q from p without any code of tse_fb.kinematics: scipy rotations, plate-frame apex angles,
     base-frame slide directions, and (C - D).(B - A) = 0, |C - D|^2 = L^2 (1 - (w / 2 l0)^2)."""
@@ -62,7 +62,7 @@ def oracle_jacobian(p, h=1e-6):
 
 
 # --- checked values -------------------------------------------------------------------------------
-CHECKED = [  # KINEMATICS.md: z (m), s (mm), sorted translational gear ratios
+CHECKED = [  # docs/kinematics.md, "Checked values": z (m), s (mm), sorted translational gear ratios
     (0.32385, 45.733947, (2.124, 2.124, 71.014)),
     (0.9144, 38.704286, (2.389, 2.389, 21.292)),
     (1.17316, 32.553077, (2.714, 2.714, 13.964)),

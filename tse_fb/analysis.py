@@ -25,7 +25,7 @@ from .geometry import Geometry
 Z_ELLIPSOIDS = 0.9144
 """Height of the paper's Fig. 9 plane (914.40 mm)."""
 CHECKED_Z = (0.32385, 0.9144, 1.17316, 1.5, 1.61925)
-"""Heights of the checked table of KINEMATICS.md, always among the Fig. 8 samples."""
+"""Heights of the table in docs/kinematics.md, "Checked values", always among the Fig. 8 samples."""
 
 
 def add_arguments(parser):

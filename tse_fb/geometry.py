@@ -4,7 +4,7 @@ Lengths in metres, angles in radians inside the code. The TOML file carries the
 two hard-stop angles in degrees (``alpha_min_deg``), the only edge unit here.
 Symbols follow the paper: L (eq 7), l0 (lowest link), lt (eq 4), and d, the
 distance from the base centre to each scissor's slide intersection O_i (the
-paper's Δγ of eq 24; see KINEMATICS.md).
+paper's Δγ of eq 24; see docs/kinematics.md, "Scissor frames").
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from pathlib import Path
 
 from .config import ConfigError, dumps_toml, field, from_mapping, positive, read_toml, to_mapping
 
-# Reference values (KINEMATICS.md, "Reference geometry").
+# Reference values (docs/kinematics.md, "Reference geometry").
 _L = 1.651
 _PLATE_MARKERS = ((0.0, 0.0, 0.012),) * 3
 
@@ -76,7 +76,7 @@ class Geometry:
 
     @classmethod
     def reference(cls) -> "Geometry":
-        """The reference robot of KINEMATICS.md (inferred from the paper's figures)."""
+        """The reference robot of docs/kinematics.md (inferred from the paper's figures)."""
         return cls(L=_L, l0=0.0247 * _L, lt=0.100, d=0.300,
                    alpha_min=math.radians(13.5), alpha_max=math.radians(81.5),
                    slide_min=0.004, slide_max=0.0475)

@@ -54,7 +54,7 @@ FORWARD_PARALLEL_MIN_BATCH = 256
 
 SQ3 = math.sqrt(3.0)
 
-# Scissor frames (KINEMATICS.md): outward u_i, local x_i, as constants of the kernels.
+# Scissor frames (docs/kinematics.md, "Scissor frames"): outward u_i, local x_i, as constants of the kernels.
 _TH = np.radians([0.0, 240.0, 120.0])
 _UX = np.cos(_TH)
 _UY = np.sin(_TH)
@@ -935,7 +935,7 @@ def forward(q, geom: Geometry, guess=None) -> np.ndarray:
     q : array_like, shape (..., 6)
         Slides, m.
     guess : array_like, shape (..., 6) or (6,), optional
-        Starting pose(s); default the centre pose (KINEMATICS.md).
+        Starting pose(s); default the centre pose (docs/kinematics.md, "Reference geometry").
 
     Returns
     -------
