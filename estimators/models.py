@@ -1,91 +1,12 @@
 """Process and measurement models of the pose filter (:mod:`estimators.pose_filter`).
 
-State
------
-``x = (delta, G)`` (24,):
-
-* ``delta`` (6,): the model error ``p_true - forward(q)`` of the plate
-  pose (x, y, z in m, roll, pitch, yaw in rad, base frame) at the state's time,
-  i.e. everything the nominal kinematics (paper eq 4-17, solved forward) gets
-  wrong: geometry errors (L, l0, lt, d), lead and zero errors of the
-  ballscrews, sag under the payload, compliance. Angles add componentwise,
-  which is exact to first order for the small angles the TSE reaches about its
-  level pose (|rotation| of a few degrees).
-* ``G`` (6, 3), stored row-major as ``x[6:24]``: how the model error changes
-  with the model's translation, ``G[i, j] = d delta_i / d f_j`` with
-  ``f = forward(q)[:3]`` (m/m for the position rows, rad/m for the rotation
-  rows). Those errors are mostly *gain* errors: a lead error scales the slide
-  travel, an L error the scissor's amplification, sag grows with height, the
-  plate falls short of lateral offsets by a fraction; the cross terms are real
-  (z changes during x moves). Over the paper's workspace of +-12.7 mm about the
-  centre pose the default simulated plant's model error is this affine
-  function of ``f`` to 15-25 um (it varies by 1.2-2.5 mm).
-
-``q`` is the encoders' slide positions, or with a configured nut backlash the
-load side of each nut's dead band (:class:`estimators.history.EncoderHistory`).
-
-The pose estimate at an encoder state q, made at a state of time ``t_s`` where
-the model pose was ``f_s``, is ``forward(q) + delta + G (forward(q)[:3] - f_s)``.
-
-Process model
--------------
-From one instant to the next, with ``df = f(t2) - f(t1)`` the model's
-translation in between (m, from the encoders through the forward
-kinematics)::
-
-    delta(t2) = delta(t1) + G(t1) df + w_delta
-    G(t2)     = G(t1) + w_G
-
-i.e. ``x(t2) = F(df) x(t1) + w`` with ``F = [[I6, kron(I6, df')], [0, I18]]``
-(:func:`transition`), exact and linear in the state. The noise ``w ~ N(0,
-Q)`` is diagonal and grows with elapsed time ``dt`` (s) and with the slide
-path ``ds = sum |dq|`` (m, Euclidean norm over the six slides) between t1 and
-t2 (:func:`process_noise`)::
-
-    Q_delta_xyz = (drift_m**2    dt + motion_m**2    ds) I3
-    Q_delta_rpy = (drift_rad**2  dt + motion_rad**2  ds) I3
-    Q_G_xyz     = (gain_drift**2 dt + gain_motion**2 ds) I9        (per m/m entry)
-    Q_G_rpy     = (gain_drift_rad**2 dt + gain_motion_rad**2 ds) I9 (per rad/m entry)
-
-``w_delta`` now only covers what the affine model misses (curvature of the
-error over a move, backlash at a reversal, slow drift), so it is far smaller
-than a random walk that must follow the whole gain error on its own; ``w_G``
-lets G follow a slow change and its variation across the workspace. Variances
-add along the path, so the result does not depend on how finely the motion is
-sampled. Slide path rather than pose path keeps the drive-state callback free
-of kinematics. With the gain noises and the prior of G at zero, the model is
-the pure random walk of ``delta`` that an earlier version used.
-
-Measurement model
------------------
-The nine marker coordinates (base frame, m) of a frame captured at ``t_c``,
-with the state predicted to ``t_c``::
-
-    z = markers(forward(q(t_c)) + delta) + v,   v ~ N(0, R)
-    R = sigma_m**2 I + sigma_t**2 (J v_p)(J v_p)'
-
-The second term is the capture-time uncertainty ``sigma_t``
-(``capture_time_sigma_s``): a frame stamped ``e`` seconds off, taken while
-the plate moves at ``v_p`` (the model's velocity from the last 5 ms of
-encoder history, through the inverse Jacobian, eq 19), is off by
-``J v_p e`` along the markers' motion (``J``: the marker Jacobian). Without
-it, a stamp error of a few ms makes every move look like a gain error
-(80 um at 40 mm/s and 2 ms), G learns it, and the plate settles off by as
-much after each jog; with it, moving frames count less along their motion,
-and G is learned from the frames before and after a move, which no timing
-error touches. (In the closed-loop benchmark a 10 ms error turned 0.43 s
-into 0.73 s of settling without it, 0.39 s with 5 ms.)
-
-``markers`` is apexes (eq 4) plus the rotated marker offsets; only the rows of
-valid markers enter (3 per marker). Its Jacobian with respect to ``delta`` is
-``markers_jacobian`` at ``forward(q(t_c)) + delta`` (the pose offset enters
-additively); with respect to G it is zero at the state's own time, so G is
-learned through its correlation with delta that the prediction ``F`` builds
-during motion. One marker (``X + R r``) constrains translation and rotation
-jointly, so the plate centre is known only as well as the rotation is; two
-markers leave the rotation about the line through them unseen. The update
-needs no special case for either: the Jacobian has only the seen markers'
-rows, and the covariance carries what is not observed.
+The state is ``x = (delta, G)`` (24,): ``delta`` (6,) the model error ``p_true - forward(q)``
+(m and rad, base frame), ``G`` (6, 3), row-major in ``x[6:24]``, its derivative with respect to the
+model's translation ``forward(q)[:3]``. The process ``x(t2) = F(df) x(t1) + w`` is linear
+(:func:`transition`), its noise grows with elapsed time and slide path (:func:`process_noise`); the
+measurement is the valid markers' coordinates through ``kinematics.markers`` (:func:`measure`; the
+pose filter adds a capture-time term along their motion to its noise); :func:`fit_pose` fits a pose to three markers for
+acquisition. The equations and their reasoning: docs/estimator.md.
 """
 from __future__ import annotations
 
