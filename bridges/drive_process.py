@@ -1,53 +1,12 @@
 """The drive process: ``tse-fb drives CONFIG [--sim] [--set-zero]``.
 
-It owns the CAN bus and the six drives (:mod:`bridges.canopen_master`), obeys
-``drives/command`` within the robot's limits (:mod:`bridges.safety`), listens
-to ``estop``, and publishes ``drives/state`` once per SYNC cycle. With
-``--sim`` (or ``backend = "sim"`` in ``[drives]``) the six drives are simulated
-Accelnets (:mod:`bridges.sim_drive`) on a python-can virtual bus in this
-process, and the simulated robot (:mod:`bridges.plant`) publishes ``sim/truth``.
-
-The cycle (period ``sync_period_s``, slept to absolute deadlines, never spun)::
-
-    SYNC -> drives latch the RPDOs sent since the last SYNC, answer with TPDOs
-         -> read the TPDOs, check faults / silence / watchdog / estop
-         -> publish drives/state
-         -> next setpoint towards the target, RPDOs for the next SYNC (and sim/truth)
-    a command arriving in between is checked at once and its RPDOs sent at once.
-
-After start-up the cycle's thread reads the CAN bus itself (no receive thread
-between a TPDO and the cycle); with ``--sim`` the simulated drives' side of the
-virtual bus is served by the same thread right after each SYNC, so they answer
-at once, as real drives do. Measured by ``benchmarks/bench_drives.py``.
-
-Safety, and the choices made:
-
-* A refused command (stale, not finite, outside slide travel or the alpha hard
-  stops, outside the workspace, or too fast with ``speed_policy = "refuse"``)
-  is not obeyed: the drives keep going to the last obeyed target. It is counted
-  in ``refused_commands`` and described in ``last_refusal``. A too-fast command
-  with the default ``speed_policy = "clamp"`` is obeyed at the speed limit and
-  counted in ``clamped_commands``. A malformed payload is refused the same way.
-* Before the first command the drives are enabled and hold their position;
-  that is not a watchdog trip. The watchdog arms at the first obeyed command:
-  no obeyed command for longer than ``watchdog_s`` quick-stops all six drives
-  (CiA 402 quick stop, then they hold in QUICK_STOP_ACTIVE) with the reason in
-  ``stop_reason``. The loop wakes when the watchdog runs out, not only at SYNC,
-  so the quick-stop RPDOs go out at once and the drives latch them at the next
-  SYNC: within ``watchdog_s`` + one cycle of the last command. The next obeyed command resumes motion from where the drives
-  stand (a live controller coming back is the normal recovery).
-* ``estop`` and any drive fault (EMCY, FAULT state, a drive silent for
-  ``tpdo_timeout_cycles``) quick-stop all six and latch: commands are refused
-  until an ``Estop`` message with ``release = true`` arrives, which also resets
-  drive faults (CiA 402 transition 15). The next command after it resumes.
-
-Zero: the simulation starts its slides at the model's inverse kinematics of the
-centre pose (``CENTRE_POSE``), which is where the plant was "zeroed". For real
-drives, ``zero_counts`` of ``[robot.actuators]`` maps counts to slide metres;
-``--set-zero`` measures them: place the robot at ``zero_pose`` (a jig or known
-pose), run ``tse-fb drives CONFIG --set-zero``, and paste the printed
-``zero_counts`` into the robot file. Nothing moves and nothing is written to
-the drives.
+It owns the CAN bus and the six drives (:mod:`bridges.canopen_master`), obeys ``drives/command``
+within the robot's limits (:mod:`bridges.safety`), listens to ``estop``, and publishes
+``drives/state`` once per SYNC cycle. With ``--sim`` (or ``backend = "sim"`` in ``[drives]``) the
+drives are simulated Accelnets (:mod:`bridges.sim_drive`) on a virtual bus in this process, and the
+simulated robot (:mod:`bridges.plant`) publishes ``sim/truth``. ``--set-zero`` prints the
+``zero_counts`` of a robot placed at ``zero_pose``. The cycle, the watchdog, estop and fault
+latching, and the zero procedure: docs/drives.md.
 """
 from __future__ import annotations
 

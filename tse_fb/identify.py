@@ -1,57 +1,10 @@
 """System identification of the feedback loop, per pose axis, from a run's log.
 
-What is identified
-------------------
-Per axis ``i`` (x, y, z, roll, pitch, yaw) the controller's loop is, at the
-mocap frame period ``Ts``::
-
-    c_k      commanded pose: the commanded slides q_cmd through the nominal forward
-             kinematics (eq 19 integrated: c_k - c_{k-1} = J_I^-1 dq_k), base frame
-    y_k      a pose the loop measures: the mocap pose (a rigid fit of the three
-             apex markers) or the controller's estimate p_hat (what it feeds back)
-
-and the model of ``c -> y`` is a gain, a dead time and one lag::
-
-    y_k = b + g * (1 - a) / (1 - a z^-1) * z^-d * c_k + n_k           (m or rad)
-
-``g`` is the effective gain of a commanded pose change: the model error of the
-paper's open-loop jogs (eq 19 moves the plate "consistently the same amount,
-but not the desired amount") is ``g != 1``. ``d`` is the loop delay in frames
-(drive servo, mocap exposure-to-command latency, processing), counted from the
-cycle that computes a command: ``c_k`` is the command in effect between
-frames k and k+1, so a real loop has ``d >= 1``. ``a`` is the pole of a lag
-(the servo's or the estimator's), ``b`` an offset (the model error at the
-start pose) and ``n`` the measurement noise.
-
-Two paths are identified from the same command: the *plant* ``c -> mocap``
-(the robot as the cameras see it; its noise is the mocap noise) and the
-*feedback* ``c -> p_hat`` (what the controller closes its loop around: the
-estimator carries the fast motion on the encoders and corrects the gain error
-from the markers). A log without estimates feeds back the mocap pose.
-
-How
----
-1. ``d`` and ``a`` by a search (grid, then golden section on ``a``) for the
-   smallest residual of ``y = b + g lagdelay(c)`` on the logged levels. On
-   levels the mocap noise is white and each command depends only on earlier
-   measurements, so the least-squares fit stays consistent in closed loop
-   (differenced data would correlate the noise with the command).
-2. ``b``, ``g`` and the coupling from the other five commanded axes by least
-   squares for that ``d`` and ``a``.
-3. The fit: the model is *simulated* from the logged command (not one step
-   ahead) and compared with the log, ``fit = 100 (1 - |y - y_sim| / |y - mean y|)``
-   (normalised root-mean-square error, as in system identification toolboxes).
-4. The noise: ``noise_std`` is the residual where the command has rested for
-   QUIET_S (the measurement noise); ``residual_std`` and the AR colour
-   ``noise_ar`` describe the whole residual, what a feedback loop around this
-   signal would chase (for the estimate: its noise and its wander after motions).
-
-Frames where the drives were not enabled (a quick stop: the command then moves
-nothing) and commands that no pose satisfies are left out (``left_out``).
-
-An axis whose command does not move enough against the noise is refused with
-:class:`ExcitationError` (it names the axis, the motion measured and the
-motion needed): a gain fitted to noise would be a guess.
+Per axis, the commanded pose ``c`` to a measured pose ``y`` (the mocap pose for the plant, the
+controller's estimate for the feedback path) is fitted as a gain, a dead time and one lag,
+``y_k = b + g (1 - a) / (1 - a z^-1) z^-d c_k + n_k``, with the couplings from the other axes and
+the noise. An axis that the log does not excite enough is refused with :class:`ExcitationError`.
+The model, the method and its reasoning: docs/tuning.md.
 """
 from __future__ import annotations
 

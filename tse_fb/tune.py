@@ -1,46 +1,10 @@
 """Gains from a run's log: ``tse-fb tune RUN_DIR_OR_LOG [--out DIR] [--phase-margin 60] [--gains-out FILE]``.
 
-The loop per axis, at the mocap frame period ``Ts`` (python-control, ``dt = Ts``)
-------------------------------------------------------------------------------
-The feedback law (:mod:`tse_fb.feedback`) commands, each cycle, the pose
-increment ``dp_k = F (r_k - r_{k-1}) + Ts (K_p e_k + K_i I_k)`` with
-``I_k = I_{k-1} + Ts e_k`` and ``e = M(r) - y_fb``; the slides integrate it
-(eq 19), so the commanded pose is ``c = F r + C(z) e`` with::
-
-    C(z) = Ts z / (z - 1) * (K_p + K_i Ts z / (z - 1))
-
-``M`` is the law's reference model (the loop's own delay and lag) and ``F``
-its feed-forward matrix. The identified models (:mod:`tse_fb.identify`) give
-the feedback signal ``y_fb = P_fb(z) c`` (the estimate the controller feeds
-back) and the plate as the cameras see it ``y = P(z) c``. Per axis::
-
-    loop            L = C P_fb                          (margins, Bode)
-    reference       y / r = P (F + C M) / (1 + C P_fb)   (the jog response)
-    noise           y / n = -P C / (1 + C P_fb)          (feedback-signal errors into the plate)
-
-The design
-----------
-``M`` is the identified feedback path's delay and lag, ``F = G^-1`` the
-inverse of the identified gain matrix (gains and couplings): the feed-forward
-then jogs the plate by the right amount, which removes the paper's systematic
-error before any feedback, and the error the feedback sees is only what that
-model does not explain (``--no-reference-model``, ``--no-feedforward``: the
-plain law). For each ratio ``beta = K_i / K_p^2`` on a grid (0: proportional
-only) the largest ``K_p`` with the stated phase margin (default 60 degrees) is
-found by bisection, then lowered while the plate jitter the feedback's errors
-would cause exceeds JITTER_FRACTION of the settling tolerance (the feedback
-model's residual, with its colour, through ``y / n``: the estimator's noise
-and its wander after motions, which a high gain would chase), but not below
-the gain with which a jog still settles within ROBUST_SETTLE_S when the
-plant's gain error is doubled (the feed-forward then mis-scales it), while the jog
-overshoots more than 0.8 of the limit, or while the gain margin is below 2.
-Of these candidates the one whose predicted jog (the plan's ramped reference
-to a 6.35 mm, or 1 degree, target) settles first into the band wins; a tie
-goes to the one that settles soonest with the plant's gain error doubled.
-The report gives, per axis: the identified gain, delay, lag and noise with
-the fit, the gains, the reference model and feed-forward, gain and phase
-margins, bandwidth, the predicted overshoot and settling time, the same for
-the logged gains, and the margin and settling with the gain error doubled.
+From the loop identified per axis (:mod:`tse_fb.identify`) it designs, with python-control, the
+feedback law's gains (:mod:`tse_fb.feedback`), its reference model ``M`` (the loop's delay and lag)
+and its feed-forward ``F = G^-1``, for a phase margin, limited by the plate jitter the feedback's
+errors would cause and by robustness to a doubled plant error, and writes the report. The loop, the
+design rules and the report's contents: docs/tuning.md.
 """
 from __future__ import annotations
 
