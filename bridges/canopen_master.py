@@ -527,9 +527,6 @@ class DriveMaster:
         readings = self.snapshot() if readings is None else readings
         return self.units.counts_to_q([r.position_counts for r in readings])
 
-    def all_in(self, *states: State) -> bool:
-        return all(r.state in states for r in self.snapshot())
-
     # --- shutdown ----------------------------------------------------------------------
     def shutdown(self, timeout_s: float = 1.0) -> None:
         """Quick stop, wait until the drives stand still, power stage off, NMT pre-operational.

@@ -20,7 +20,9 @@ between a TPDO and the cycle); with ``--sim`` the simulated drives' side of the
 virtual bus is served by the same thread right after each SYNC, so they answer
 at once, as real drives do. Measured by ``benchmarks/bench_drives.py``.
 
-Safety, and the choices made:
+Safety, and the choices made (when the drives stop and go again is the
+transition table of :mod:`bridges.stop_logic`; what a command may ask, the
+check table of :mod:`bridges.safety`):
 
 * A refused command (stale, not finite, outside slide travel or the alpha hard
   stops, outside the workspace, or too fast with ``speed_policy = "refuse"``)
@@ -74,7 +76,8 @@ from tse_fb.transport import Keys, Publisher, RefusalCounter, open_session, subs
 from . import cia402
 from .canopen_master import CanBusConfig, DriveError, DriveMaster, Goal, MasterSettings
 from .cia402 import State
-from .safety import SLIDES, CommandGuard, SetpointGenerator
+from .safety import SLIDES, CommandGuard, GuardConfig, SetpointGenerator
+from .stop_logic import Action, Event, StopLogic
 
 log = logging.getLogger("tse_fb.drives")
 
@@ -173,19 +176,14 @@ class DriveProcess:
         self.stop_event = stop_event or threading.Event()
         self.refusals = RefusalCounter(log=lambda m: print(f"drives: {m}", file=sys.stderr))
         self.counters = Counters()
-        self.guard = CommandGuard(self.geom, self.cfg.sync_period_s, self.cfg.max_command_age_s,
-                                  self.cfg.speed_policy, self.cfg.speed_tolerance)
+        self.guard = CommandGuard(self.geom, GuardConfig.from_drives(self.cfg))
         self._lock = threading.RLock()
         self._target: np.ndarray | None = None
         self._last_seq = -1
         self._last_obeyed = 0.0           # monotonic time of the last obeyed command
         self.last_obeyed_ns = 0           # the same, host wall clock (ns)
-        self._armed = False               # watchdog armed (a command was obeyed)
-        self._stopped = ""                # reason of the present stop ("" = running)
-        self._latched = False             # estop/fault stop: needs a release
-        self._release = False
-        self._resume = False
-        self._reset_until = -1            # cycle until which a fault reset is in progress
+        self.stop = StopLogic()           # running, stopped, latched, ... (bridges.stop_logic)
+        self._reset_end_cycle: int | None = None  # the cycle at which the fault-reset window ends
         self.ready = threading.Event()    # set once the drives are configured and the cycle runs
         self.master: DriveMaster | None = None
         self.simbus = None
@@ -262,9 +260,10 @@ class DriveProcess:
     def on_command(self, msg: DriveCommand) -> None:
         t_in = time.time_ns()
         with self._lock:
-            if self._latched:
+            row = self.stop.peek(Event.COMMAND)
+            if row.action is Action.REFUSE:
                 self.refusals.refuse("stopped", f"command seq {msg.seq} from {msg.sender!r} refused: "
-                                                f"drives stopped ({self._stopped}); send an estop release first")
+                                                + row.note.format(reason=self.stop.reason))
                 return
             verdict = self.guard.check(msg.seq, msg.stamp_ns, msg.sender, msg.q_target_m, t_in)
             if not verdict.accepted:
@@ -278,11 +277,8 @@ class DriveProcess:
             self._last_seq = msg.seq
             self._last_obeyed = time.monotonic()
             self.last_obeyed_ns = t_in
-            self._armed = True
-            if self._stopped:
-                self._resume = True  # the cycle re-enables the drives
-                return
-            if self.master is not None and self.ready.is_set():
+            row = self._feed(Event.COMMAND)
+            if row.action is Action.FOLLOW and self.master is not None and self.ready.is_set():
                 # at once, unless the drives already have these setpoints (a repeated target)
                 sent_ns = self._send_setpoints(only_if_changed=True)
                 if sent_ns:
@@ -300,40 +296,52 @@ class DriveProcess:
                                                   f"stamped {age:.3f} s ago (max_command_age_s "
                                                   f"{self.cfg.max_command_age_s:g})")
                     return
-                if self._latched:
+                if self._feed(Event.RELEASE).action is Action.FAULT_RESET:
                     log.warning("estop released by %r", msg.sender)
-                    self._release = True
                 return
-            self._stop(f"estop from {msg.sender or '?'!r}: {msg.reason or 'no reason given'}", latch=True)
+            self._feed(Event.ESTOP, f"estop from {msg.sender or '?'!r}: {msg.reason or 'no reason given'}")
+
+    # --- the stop logic's actions ------------------------------------------------------------
+    def _feed(self, event: Event, reason: str = ""):
+        """Take the stop logic's row for ``event`` and do its action (FOLLOW: the caller's); the row."""
+        with self._lock:
+            row = self.stop.feed(event, reason)
+            m = self.master
+            if row.action is Action.QUICK_STOP:
+                self._quick_stop(reason)
+            elif m is None:
+                pass
+            elif row.action is Action.RE_ENABLE:
+                m.goal = Goal.ENABLED  # the RPDOs go out with the cycle
+            elif row.action is Action.FAULT_RESET:
+                m.reset_faults = True  # CiA 402 transition 15 for every faulted drive
+                self._reset_end_cycle = self.counters.cycles + self.RESET_CYCLES
+            elif row.action is Action.END_RESET:
+                m.reset_faults = False
+            return row
+
+    def _quick_stop(self, reason: str) -> None:
+        print(f"drives: quick stop of all six: {reason}", file=sys.stderr)
+        self.counters.stops += 1
+        if self.master is not None:
+            self.master.goal = Goal.QUICK_STOPPED
+            if self.ready.is_set():
+                self.master.send_rpdos()  # quick stop now, not at the next cycle
+                self.quick_stop_ns = self.master.rpdo_sent_ns
 
     # --- the cycle -------------------------------------------------------------------------
-    def _stop(self, reason: str, latch: bool) -> None:
-        with self._lock:
-            if not self._stopped or (latch and not self._latched):
-                print(f"drives: quick stop of all six: {reason}", file=sys.stderr)
-                self.counters.stops += 1
-                self._stopped = reason
-            self._latched = self._latched or latch
-            self._resume = False
-            if self.master is not None:
-                self.master.goal = Goal.QUICK_STOPPED
-                if self.ready.is_set():
-                    self.master.send_rpdos()  # quick stop now, not at the next cycle
-                    self.quick_stop_ns = self.master.rpdo_sent_ns
-
     def _watchdog_deadline(self) -> float | None:
         """Monotonic time at which the watchdog trips if no command comes (None: not armed or stopped)."""
         with self._lock:
-            if not self._armed or self._stopped:
+            if not self.stop.watching:
                 return None
             return self._last_obeyed + self.cfg.watchdog_s
 
     def _check_watchdog(self) -> None:
         with self._lock:
-            if (self._armed and not self._stopped
-                    and time.monotonic() - self._last_obeyed > self.cfg.watchdog_s):
-                self._stop(f"watchdog: no command for {time.monotonic() - self._last_obeyed:.3f} s "
-                           f"(watchdog_s {self.cfg.watchdog_s:g})", latch=False)
+            if self.stop.watching and time.monotonic() - self._last_obeyed > self.cfg.watchdog_s:
+                self._feed(Event.WATCHDOG, f"watchdog: no command for {time.monotonic() - self._last_obeyed:.3f} s "
+                                           f"(watchdog_s {self.cfg.watchdog_s:g})")
                 _bounded_append(self.watchdog_delay_s, (self.quick_stop_ns - self.last_obeyed_ns) * 1e-9)
 
     def _sleep_until(self, t: float) -> None:
@@ -388,35 +396,27 @@ class DriveProcess:
         q = m.units.counts_to_q([r.position_counts for r in readings])
         qdot = m.units.velocity_to_m_s([r.velocity_units for r in readings])
         with self._lock:
-            if self._release:
-                self._release = False
-                self._latched = False
-                m.reset_faults = True  # CiA 402 transition 15 for every faulted drive
-                self._reset_until = self.counters.cycles + self.RESET_CYCLES
-                self._stopped = "released; waiting for a command"
-            resetting = self.counters.cycles < self._reset_until
-            if m.reset_faults and not resetting:
-                m.reset_faults = False
-            problem = "" if resetting else self._check_drives(readings)
-            if problem and not (self._latched and self._stopped.startswith("drive")):
-                self._stop(problem, latch=True)
+            if self._reset_end_cycle is not None and self.counters.cycles >= self._reset_end_cycle:
+                self._reset_end_cycle = None
+                self._feed(Event.RESET_DONE)
+            if self.stop.peek(Event.FAULT).action is not Action.IGNORE:  # not while latched or resetting
+                problem = self._check_drives(readings)
+                if problem:
+                    self._feed(Event.FAULT, problem)
             self._check_watchdog()
-            if self._resume and not self._latched:
-                self._resume = False
-                self._stopped = ""
-                m.goal = Goal.ENABLED
+            stopped = self.stop.stopped
             enabled = all(r.state is State.OPERATION_ENABLED for r in readings)
-            if not enabled or self._stopped:
+            if not enabled or stopped:
                 # not following: the next motion starts where the drives stand
                 self.generator.reset(q)
                 self.guard.rebase(q)
-                if self._stopped:
+                if stopped:
                     self._target = None
             state = DriveState(
                 seq=self.counters.cycles, stamp_ns=sync_ns, q_m=tuple(q.tolist()), qdot_m_s=tuple(qdot.tolist()),
                 cia402_state=tuple(cia402.state_label(r.statusword) for r in readings),
                 fault_codes=tuple(int(r.fault_code) for r in readings),
-                enabled=enabled and not self._stopped, stop_reason=self._stopped,
+                enabled=enabled and not stopped, stop_reason=self.stop.reason,
                 last_command_seq=self._last_seq, refused_commands=self.refusals.total,
                 clamped_commands=self.counters.clamped, last_refusal=self.refusals.last,
                 # CSP: the setpoint latched at this SYNC, where the drives will be at the next one

@@ -1,14 +1,29 @@
 """The drive process's last line of safety: what a slide command may ask, and how fast.
 
-:class:`CommandGuard` decides whether a ``drives/command`` is obeyed. In order,
-it refuses a command that is stale (older than ``max_command_age_s``, stamped
-in the future by more than that, or older than the last one obeyed from the
-same sender), not finite, outside the slide travel or the alpha hard stops
-(:func:`tse_fb.kinematics.check_q`), or outside the workspace (no plate pose
-fits the slides, :func:`tse_fb.kinematics.forward`). A command whose step from
-the previous one asks for more than the slide speed limit is clamped (its
-target is approached at the limit) or, with ``speed_policy = "refuse"``,
-refused. Every verdict names the field and the value.
+:class:`CommandGuard` decides whether a ``drives/command`` is obeyed by running
+its table of checks in order (:func:`standard_checks`, built from a
+:class:`GuardConfig`): a command that is stale (older than
+``max_command_age_s``, stamped in the future by more than that, or older than
+the last one obeyed from the same sender), malformed, not finite, outside the
+slide travel or the alpha hard stops (:func:`tse_fb.kinematics.check_q`), or
+outside the workspace (no plate pose fits the slides,
+:func:`tse_fb.kinematics.forward`) is refused. A command whose step from the
+previous one asks for more than the slide speed limit is clamped (its target is
+approached at the limit) or, with ``speed_policy = "refuse"``, refused. Every
+verdict names the field and the value.
+
+Each check is one small object with one signature, ``check(cmd, ref) ->
+Finding | None`` (None: passes), as ros2_control's joint limiters: a new limit
+is one check and one row, e.g. ``GuardConfig(0.01, extra_checks=(MaxStep(1e-3),))``
+with::
+
+    @dataclasses.dataclass(frozen=True)
+    class MaxStep:
+        max_step_m: float
+        kind = "step"
+        def __call__(self, cmd, ref):
+            if ref.last_q is not None and np.max(np.abs(cmd.q - ref.last_q)) > self.max_step_m:
+                return Finding(self.kind, f"{cmd.what}: step above max_step_m {self.max_step_m:g}")
 
 :class:`SetpointGenerator` turns the obeyed target into one setpoint per SYNC
 period for cyclic synchronous position: straight in q (all six slides arrive
@@ -18,6 +33,7 @@ than the acceleration limit, and stopping on the target.
 from __future__ import annotations
 
 import dataclasses
+from typing import Literal, Protocol
 
 import numpy as np
 
@@ -38,87 +54,239 @@ class Verdict:
     pose: np.ndarray | None = None  # the model pose of the target (accepted commands)
 
 
+@dataclasses.dataclass
+class Candidate:
+    """One command under check."""
+
+    seq: int
+    stamp_ns: int
+    sender: str
+    q: np.ndarray          # q_target_m as given (m); its shape is checked by :class:`Shaped`
+    now_ns: int            # host time it arrived (ns)
+    pose: np.ndarray | None = None  # the model pose of the target, once :class:`Workspace` found it
+
+    @property
+    def what(self) -> str:
+        """How messages name the command."""
+        return f"command seq {self.seq} from {self.sender or '?'!r}"
+
+
+@dataclasses.dataclass
+class Reference:
+    """The last obeyed command, which the checks measure a new one against."""
+
+    last_stamp: dict[str, int] = dataclasses.field(default_factory=dict)  # per sender (ns)
+    last_q: np.ndarray | None = None
+    last_q_stamp_ns: int = 0
+    last_pose: np.ndarray = dataclasses.field(default_factory=lambda: np.asarray(CENTRE_POSE, dtype=float))
+
+
+@dataclasses.dataclass(frozen=True)
+class Finding:
+    """A check's objection: a refusal, or (``refuse=False``) a note the command is obeyed with."""
+
+    kind: str
+    message: str
+    refuse: bool = True
+
+
+class Check(Protocol):
+    """One limit: None if ``cmd`` passes, else what is wrong with it."""
+
+    kind: str
+
+    def __call__(self, cmd: Candidate, ref: Reference) -> Finding | None: ...
+
+
+# --- the checks, one per limit ---------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Fresh:
+    """Stamped no longer ago, and no further in the future, than ``max_age_s`` (0: off)."""
+
+    max_age_s: float
+    kind = "stale"
+
+    def __call__(self, cmd, ref):
+        max_age_ns = int(self.max_age_s * 1e9)
+        if max_age_ns <= 0:
+            return None
+        age = cmd.now_ns - cmd.stamp_ns
+        if age > max_age_ns:
+            return Finding(self.kind, f"{cmd.what} is stale: stamped {age * 1e-9:.3f} s ago "
+                                      f"(max_command_age_s {max_age_ns * 1e-9:g})")
+        if -age > max_age_ns:
+            return Finding(self.kind, f"{cmd.what} is stamped {-age * 1e-9:.3f} s in the future "
+                                      f"(clock skew? max_command_age_s {max_age_ns * 1e-9:g})")
+        return None
+
+
+@dataclasses.dataclass(frozen=True)
+class InOrder:
+    """Not older than the last command obeyed from the same sender."""
+
+    kind = "stale"
+
+    def __call__(self, cmd, ref):
+        last = ref.last_stamp.get(cmd.sender)
+        if last is not None and cmd.stamp_ns < last:
+            return Finding(self.kind, f"{cmd.what} is stale: stamp_ns {cmd.stamp_ns} is older than the last "
+                                      f"obeyed command's {last} (out of order)")
+        return None
+
+
+@dataclasses.dataclass(frozen=True)
+class Shaped:
+    """Six slide targets."""
+
+    kind = "malformed"
+
+    def __call__(self, cmd, ref):
+        if cmd.q.shape != (6,):
+            return Finding(self.kind, f"{cmd.what}: q_target_m has shape {cmd.q.shape}, not (6,)")
+        return None
+
+
+@dataclasses.dataclass(frozen=True)
+class Finite:
+    """No NaN or infinity."""
+
+    kind = "not finite"
+
+    def __call__(self, cmd, ref):
+        bad = np.flatnonzero(~np.isfinite(cmd.q))
+        if bad.size:
+            i = int(bad[0])
+            return Finding(self.kind, f"{cmd.what}: q_target_m[{i}] ({SLIDES[i]}) = {float(cmd.q[i])!r} "
+                                      f"is not finite")
+        return None
+
+
+@dataclasses.dataclass(frozen=True)
+class SlideLimits:
+    """Inside the slide travel and the alpha hard stops (:func:`tse_fb.kinematics.check_q`)."""
+
+    geom: Geometry
+    kind = "limits"
+
+    def __call__(self, cmd, ref):
+        try:
+            kinematics.check_q(cmd.q, self.geom)
+        except kinematics.WorkspaceError as exc:
+            return Finding(self.kind, f"{cmd.what} refused: {exc}")
+        return None
+
+
+@dataclasses.dataclass(frozen=True)
+class Workspace:
+    """A plate pose fits the slides (:func:`tse_fb.kinematics.forward`); sets ``cmd.pose``."""
+
+    geom: Geometry
+    kind = "workspace"
+
+    def __call__(self, cmd, ref):
+        try:
+            cmd.pose = kinematics.forward(cmd.q, self.geom, guess=ref.last_pose)
+        except kinematics.WorkspaceError as exc:
+            return Finding(self.kind, f"{cmd.what} refused, outside the workspace: {exc}")
+        return None
+
+
+@dataclasses.dataclass(frozen=True)
+class SlideSpeed:
+    """The step from the last obeyed command, over its time (at least one period), within the speed limit."""
+
+    max_speed_m_s: float
+    sync_period_s: float   # the shortest time a command step is spread over
+    tolerance: float       # fraction above the limit still taken as within it (timing noise of the sender)
+    policy: Literal["clamp", "refuse"]
+    kind = "speed"
+
+    def __call__(self, cmd, ref):
+        if ref.last_q is None:
+            return None
+        dt = max((cmd.stamp_ns - ref.last_q_stamp_ns) * 1e-9, self.sync_period_s) if ref.last_q_stamp_ns \
+            else self.sync_period_s
+        step = np.abs(cmd.q - ref.last_q)
+        i = int(np.argmax(step))
+        speed = step[i] / dt
+        if speed <= self.max_speed_m_s * (1.0 + self.tolerance):
+            return None
+        message = (f"{cmd.what}: step of {step[i] * 1e3:.4f} mm on q_target_m[{i}] ({SLIDES[i]}) in "
+                   f"{dt:.4f} s asks {speed:.4f} m/s, above max_speed_m_s {self.max_speed_m_s:g}")
+        if self.policy == "refuse":
+            return Finding(self.kind, message + ": refused")
+        return Finding(self.kind, message + ": approached at the limit", refuse=False)
+
+
+@dataclasses.dataclass(frozen=True)
+class GuardConfig:
+    """The guard's limits (from ``[drives]``: :meth:`from_drives`)."""
+
+    sync_period_s: float                     # the shortest time a command step is spread over (s)
+    max_command_age_s: float = 0.1           # oldest (and furthest in the future) a stamp may be (s); 0: off
+    speed_policy: Literal["clamp", "refuse"] = "clamp"
+    speed_tolerance: float = 0.1             # fraction above max_speed_m_s still taken as within it
+    extra_checks: tuple[Check, ...] = ()     # limits beyond the standard ones, checked after them
+
+    @classmethod
+    def from_drives(cls, drives) -> GuardConfig:
+        """From a ``DrivesConfig`` (``[drives]``): its keys of the same names."""
+        return cls(drives.sync_period_s, drives.max_command_age_s, drives.speed_policy, drives.speed_tolerance)
+
+
+def standard_checks(geom: Geometry, config: GuardConfig) -> tuple[Check, ...]:
+    """The table of limits, one row each, in the order they are checked (then ``extra_checks``)."""
+    return (
+        Fresh(config.max_command_age_s),
+        InOrder(),
+        Shaped(),
+        Finite(),
+        SlideLimits(geom),
+        Workspace(geom),
+        SlideSpeed(geom.actuators.max_speed_m_s, config.sync_period_s, config.speed_tolerance, config.speed_policy),
+    ) + tuple(config.extra_checks)
+
+
 class CommandGuard:
-    """Checks slide targets against the robot's limits and the speed limit.
+    """Checks slide targets against the table of limits (see module doc).
 
     Parameters
     ----------
     geom : Geometry
         Model geometry: slide travel, alpha hard stops, and ``actuators.max_speed_m_s``.
-    sync_period_s : float
-        The shortest time a command step is spread over.
-    max_command_age_s : float
-        Oldest (and furthest in the future) a command stamp may be; 0 turns the check off.
-    speed_policy : "clamp" or "refuse"
-    speed_tolerance : float
-        Fraction above the speed limit still taken as within it (timing noise of the sender).
+    config : GuardConfig
     """
 
-    def __init__(self, geom: Geometry, sync_period_s: float, max_command_age_s: float = 0.1,
-                 speed_policy: str = "clamp", speed_tolerance: float = 0.1):
+    def __init__(self, geom: Geometry, config: GuardConfig):
         self.geom = geom
-        self.sync_period_s = sync_period_s
-        self.max_age_ns = int(max_command_age_s * 1e9)
-        self.speed_policy = speed_policy
-        self.speed_tolerance = speed_tolerance
-        self.max_speed = geom.actuators.max_speed_m_s
-        self.last_stamp: dict[str, int] = {}
-        self.last_q: np.ndarray | None = None
-        self.last_q_stamp_ns = 0
-        self.last_pose = np.asarray(CENTRE_POSE, dtype=float)
+        self.config = config
+        self.checks = standard_checks(geom, config)
+        self.ref = Reference()
 
     def rebase(self, q_m, stamp_ns: int = 0) -> None:
         """Measure the next command's speed from ``q_m`` (after a stop, or at start)."""
-        self.last_q = np.asarray(q_m, dtype=float).copy()
-        self.last_q_stamp_ns = stamp_ns
+        self.ref.last_q = np.asarray(q_m, dtype=float).copy()
+        self.ref.last_q_stamp_ns = stamp_ns
 
     def check(self, seq: int, stamp_ns: int, sender: str, q_target_m, now_ns: int) -> Verdict:
         """The verdict on one command (see module doc); an accepted one becomes the new reference."""
-        what = f"command seq {seq} from {sender or '?'!r}"
-        if self.max_age_ns > 0:
-            age = now_ns - stamp_ns
-            if age > self.max_age_ns:
-                return Verdict(False, "stale", f"{what} is stale: stamped {age * 1e-9:.3f} s ago "
-                                               f"(max_command_age_s {self.max_age_ns * 1e-9:g})")
-            if -age > self.max_age_ns:
-                return Verdict(False, "stale", f"{what} is stamped {-age * 1e-9:.3f} s in the future "
-                                               f"(clock skew? max_command_age_s {self.max_age_ns * 1e-9:g})")
-        last = self.last_stamp.get(sender)
-        if last is not None and stamp_ns < last:
-            return Verdict(False, "stale", f"{what} is stale: stamp_ns {stamp_ns} is older than the last "
-                                           f"obeyed command's {last} (out of order)")
-        q = np.asarray(q_target_m, dtype=float)
-        if q.shape != (6,):
-            return Verdict(False, "malformed", f"{what}: q_target_m has shape {q.shape}, not (6,)")
-        bad = np.flatnonzero(~np.isfinite(q))
-        if bad.size:
-            i = int(bad[0])
-            return Verdict(False, "not finite", f"{what}: q_target_m[{i}] ({SLIDES[i]}) = {float(q[i])!r} is not finite")
-        try:
-            kinematics.check_q(q, self.geom)
-        except kinematics.WorkspaceError as exc:
-            return Verdict(False, "limits", f"{what} refused: {exc}")
-        try:
-            pose = kinematics.forward(q, self.geom, guess=self.last_pose)
-        except kinematics.WorkspaceError as exc:
-            return Verdict(False, "workspace", f"{what} refused, outside the workspace: {exc}")
-        clamped, message = False, ""
-        if self.last_q is not None:
-            dt = max((stamp_ns - self.last_q_stamp_ns) * 1e-9, self.sync_period_s) if self.last_q_stamp_ns \
-                else self.sync_period_s
-            step = np.abs(q - self.last_q)
-            i = int(np.argmax(step))
-            speed = step[i] / dt
-            if speed > self.max_speed * (1.0 + self.speed_tolerance):
-                message = (f"{what}: step of {step[i] * 1e3:.4f} mm on q_target_m[{i}] ({SLIDES[i]}) in "
-                           f"{dt:.4f} s asks {speed:.4f} m/s, above max_speed_m_s {self.max_speed:g}")
-                if self.speed_policy == "refuse":
-                    return Verdict(False, "speed", message + ": refused")
-                clamped, message = True, message + ": approached at the limit"
-        self.last_stamp[sender] = stamp_ns
-        self.last_q, self.last_q_stamp_ns = q.copy(), stamp_ns
-        self.last_pose = pose
-        return Verdict(True, "speed" if clamped else "", message, clamped, pose)
+        cmd = Candidate(seq, stamp_ns, sender, np.asarray(q_target_m, dtype=float), now_ns)
+        note: Finding | None = None
+        for check in self.checks:
+            finding = check(cmd, self.ref)
+            if finding is None:
+                continue
+            if finding.refuse:
+                return Verdict(False, finding.kind, finding.message)
+            note = note or finding
+        ref = self.ref
+        ref.last_stamp[sender] = stamp_ns
+        ref.last_q, ref.last_q_stamp_ns = cmd.q.copy(), stamp_ns
+        if cmd.pose is not None:
+            ref.last_pose = cmd.pose
+        if note is not None:
+            return Verdict(True, note.kind, note.message, True, cmd.pose)
+        return Verdict(True, pose=cmd.pose)
 
 
 class SetpointGenerator:
@@ -165,4 +333,6 @@ class SetpointGenerator:
         self.q, self.v = (x.copy() for x in self._pending)
 
 
-__all__ = ["CommandGuard", "SetpointGenerator", "Verdict", "SLIDES"]
+__all__ = ["CommandGuard", "GuardConfig", "standard_checks", "Check", "Candidate", "Reference", "Finding",
+           "Fresh", "InOrder", "Shaped", "Finite", "SlideLimits", "Workspace", "SlideSpeed",
+           "SetpointGenerator", "Verdict", "SLIDES"]

@@ -18,7 +18,7 @@ from bridges import cia402
 from bridges.canopen_master import CanBusConfig, DriveError, DriveMaster, Goal, MasterSettings, Units
 from bridges.cia402 import State
 from bridges.drive_process import DriveProcess
-from bridges.safety import CommandGuard, SetpointGenerator
+from bridges.safety import CommandGuard, GuardConfig, SetpointGenerator
 from bridges.sim_drive import SimDriveBus
 from tse_fb import kinematics
 from tse_fb.config import ConfigError, read_toml
@@ -175,7 +175,7 @@ def test_master_refuses_a_period_the_drive_cannot_take(drives):
 
 # --- the guard and the setpoint generator --------------------------------------------------
 def make_guard(**kw):
-    guard = CommandGuard(GEOM, PERIOD, **kw)
+    guard = CommandGuard(GEOM, GuardConfig(PERIOD, **kw))
     guard.rebase(Q0)
     return guard
 
