@@ -77,7 +77,7 @@ from . import cia402
 from .canopen_master import CanBusConfig, DriveError, DriveMaster, Goal, MasterSettings
 from .cia402 import State
 from .safety import SLIDES, CommandGuard, GuardConfig, SetpointGenerator
-from .stop_logic import Action, Event, StopLogic
+from .stop_logic import Action, Event, StopLogic, Transition
 
 log = logging.getLogger("tse_fb.drives")
 
@@ -302,21 +302,19 @@ class DriveProcess:
             self._feed(Event.ESTOP, f"estop from {msg.sender or '?'!r}: {msg.reason or 'no reason given'}")
 
     # --- the stop logic's actions ------------------------------------------------------------
-    def _feed(self, event: Event, reason: str = ""):
-        """Take the stop logic's row for ``event`` and do its action (FOLLOW: the caller's); the row."""
+    def _feed(self, event: Event, reason: str = "") -> Transition:
+        """Take the stop logic's row for ``event`` and do its action (FOLLOW is the caller's); the row."""
         with self._lock:
             row = self.stop.feed(event, reason)
             m = self.master
             if row.action is Action.QUICK_STOP:
                 self._quick_stop(reason)
-            elif m is None:
-                pass
-            elif row.action is Action.RE_ENABLE:
+            elif row.action is Action.RE_ENABLE and m is not None:
                 m.goal = Goal.ENABLED  # the RPDOs go out with the cycle
-            elif row.action is Action.FAULT_RESET:
+            elif row.action is Action.FAULT_RESET and m is not None:
                 m.reset_faults = True  # CiA 402 transition 15 for every faulted drive
                 self._reset_end_cycle = self.counters.cycles + self.RESET_CYCLES
-            elif row.action is Action.END_RESET:
+            elif row.action is Action.END_RESET and m is not None:
                 m.reset_faults = False
             return row
 
@@ -399,7 +397,7 @@ class DriveProcess:
             if self._reset_end_cycle is not None and self.counters.cycles >= self._reset_end_cycle:
                 self._reset_end_cycle = None
                 self._feed(Event.RESET_DONE)
-            if self.stop.peek(Event.FAULT).action is not Action.IGNORE:  # not while latched or resetting
+            if self.stop.peek(Event.FAULT).action is not Action.IGNORE:  # ignored while latched or resetting
                 problem = self._check_drives(readings)
                 if problem:
                     self._feed(Event.FAULT, problem)
