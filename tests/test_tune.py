@@ -21,7 +21,8 @@ from tse_fb.identify import (AXES, AxisModel, ExcitationError, commanded_pose, i
                              pose_from_markers)
 from tse_fb.plan import Plan
 from tse_fb.simlog import LoopPlant, write_log
-from tse_fb.tune import JITTER_FRACTION, design_axis, loop_tf, margins, tune
+from tse_fb.loop_model import loop_tf, margins
+from tse_fb.tune import JITTER_FRACTION, design_axis, tune
 
 from conftest import REPO, jog_long_scissors, subprocess_env
 

@@ -17,7 +17,33 @@ from pathlib import Path
 import numpy as np
 
 from .identify import AXES, Identification, LoopData, display_unit
-from .tune import AxisDesign, jog_response, loop_tf, measured_jogs, reference_model
+from .loop_model import AxisDesign, jog_response, loop_tf, reference_model
+
+
+def measured_jogs(data: LoopData, axis: int, window_s: float = 1.0, min_jog: float = 1e-4):
+    """The logged responses to plan steps that moved this axis: (t (n,), [(jog, y - y_start) (n,)], source name).
+
+    Uses the simulation's truth when the log has it, else the mocap pose.
+    """
+    if data.target is None or not data.steps:
+        return None, [], ""
+    y = data.truth if data.truth is not None else data.m
+    name = "truth" if data.truth is not None else "mocap"
+    n = int(round(window_s / data.ts))
+    out = []
+    for _, k0, k1 in data.steps:
+        if k0 < 2 or k0 + n > data.n:
+            continue
+        before = data.target[k0 - 2, axis]
+        after = data.target[min(k0 + 2, data.n - 1), axis]
+        others = np.delete(data.target[min(k0 + 2, data.n - 1)] - data.target[k0 - 2], axis)
+        jog = after - before
+        if not (abs(jog) >= min_jog) or np.any(np.abs(others) > 0.05 * abs(jog)):
+            continue
+        seg = y[k0:k0 + n, axis]
+        base = np.nanmean(y[max(0, k0 - int(0.05 / data.ts)):k0, axis])
+        out.append((float(jog), seg - base))
+    return np.arange(n) * data.ts, out, name
 
 
 def _model_window(data: LoopData, ident: Identification, axis: int, span_s: float = 1.5):
