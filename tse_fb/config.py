@@ -168,19 +168,6 @@ def to_mapping(obj) -> dict:
     return out
 
 
-def load_section(path: str | Path, section: str, cls: type[T], required: bool = True) -> T:
-    """Load table ``[section]`` (dotted for nested) of a TOML file into ``cls``."""
-    data = read_toml(path)
-    table: Any = data
-    for part in section.split("."):
-        if not isinstance(table, dict) or part not in table:
-            if not required:
-                return cls()
-            raise ConfigError(f"config file {str(path)!r} has no [{section}] table")
-        table = table[part]
-    return from_mapping(cls, table, section)
-
-
 def dumps_toml(table: dict, _prefix: str = "") -> str:
     """Write a table of scalars, arrays and sub-tables as TOML (enough for our configs)."""
     scalars, tables = [], []

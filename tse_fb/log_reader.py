@@ -139,12 +139,6 @@ class _Block:
         names = np.array([self.channels.get(int(c)) for c in lookup], dtype=object)
         return names[np.searchsorted(lookup, ids)]
 
-    def first_topic(self) -> str | None:
-        for cid in np.unique(self.msgs[:, _M_CH]):
-            if int(cid) in self.channels:
-                return self.channels[int(cid)]
-        return None
-
 
 def _scan_blocks(path: str | Path) -> Iterator[_Block]:
     """The messages of an unchunked MCAP file, block by block; stops quietly at a truncated tail.

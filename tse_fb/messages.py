@@ -243,8 +243,3 @@ def schema(cls: type[Message]) -> dict:
 
 def schema_bytes(cls: type[Message]) -> bytes:
     return json.dumps(schema(cls)).encode()
-
-
-def stamped(msg: Message) -> Message:
-    """A copy of ``msg`` with ``publish_ns`` set to now."""
-    return msgspec.structs.replace(msg, publish_ns=now_ns())

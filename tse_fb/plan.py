@@ -78,10 +78,6 @@ class Plan:
     def duration_s(self) -> float:
         return self.targets()[-1]["end_s"]
 
-    def to_dict(self) -> dict:
-        from .config import to_mapping
-        return to_mapping(self)
-
 
 def check_reachable(plan: Plan, geom) -> None:
     """Refuse a plan with a target outside the workspace, naming the step and the reason."""
