@@ -37,8 +37,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bridges.frames import rotation_rpy  # noqa: E402
-from bridges.motive_sim import plate_markers  # noqa: E402
+from tse_fb.frames import markers_plate, matrix_from_euler_xyz  # noqa: E402
 from tse_fb.geometry import CENTRE_POSE, Geometry  # noqa: E402
 from tse_fb.messages import MarkerFrame, Truth, decode, encode, now_ns  # noqa: E402
 from tse_fb.sysconfig import SystemConfig, free_port, free_port_block, loopback_mesh, write_config  # noqa: E402
@@ -65,7 +64,7 @@ def main(argv=None) -> int:
     duration = args.minutes * 60.0 if args.minutes else args.seconds
 
     geom = Geometry.reference()
-    plate = plate_markers(geom)
+    plate = markers_plate(geom)
     tmp = Path(tempfile.mkdtemp(prefix="bench_mocap_"))
     data = loopback_mesh(SystemConfig(REPO / "configs" / "sim.toml").data, free_port_block(5))
     data["robot_file"] = str(REPO / "configs" / "robot_reference.toml")
@@ -97,7 +96,7 @@ def main(argv=None) -> int:
             t = now_ns()
             pose = list(CENTRE_POSE)
             pose[0] = float(0.005 * np.sin(2 * np.pi * 0.5 * (t - t0) * 1e-9))
-            markers = np.asarray(pose[:3]) + plate @ rotation_rpy(*pose[3:]).T
+            markers = np.asarray(pose[:3]) + plate @ matrix_from_euler_xyz(pose[3:]).T
             seq += 1
             truth_pub.put(encode(Truth(seq=seq, stamp_ns=t, pose=tuple(pose), q_true_m=(0.03,) * 6,
                                        markers_base_m=tuple(map(tuple, markers.tolist())))))

@@ -45,10 +45,10 @@ import numpy as np
 import zenoh
 
 from tse_fb.config import ConfigError, field, positive
+from tse_fb.frames import MOTIVE2BASE_Y_UP, RigidTransform
 from tse_fb.messages import MarkerFrame, encode, now_ns
 from tse_fb.runtime import realtime_priority
 
-from .frames import MOTIVE2BASE_Y_UP, RigidTransform
 from .mocap_replay import CsvReplayConfig, CsvReplaySource, McapReplayConfig, McapReplaySource
 from .mocap_source import SOURCES, MocapSource, SourceFrame
 from .natnet_client import STALE_WINDOW, ApexSelection, NatNetClientConfig, NatNetSource

@@ -42,11 +42,11 @@ from typing import Literal
 import numpy as np
 
 from tse_fb.config import ConfigError, field, ipv4, non_negative, positive
+from tse_fb.frames import BASE2MOTIVE_Y_UP, RigidTransform, markers_plate, matrix_from_euler_xyz, matrix_from_point_pairs, quat_from_matrix
 from tse_fb.geometry import Geometry
 from tse_fb.messages import SimControl, Truth, now_ns
 
 from . import natnet as nn
-from .frames import BASE2MOTIVE_Y_UP, RigidTransform, matrix_from_quat, quat_from_matrix, rotation_rpy
 
 CLOCK_HZ = 10_000_000          # Motive's high-resolution clock (ticks per second)
 CLOCK_EPOCH_S = 5000.0         # the server clock reads this long after "boot" when the sim starts
@@ -129,14 +129,6 @@ class MotiveSimConfig:
             raise ValueError(f"app_version = {self.app_version!r} is not a version like '3.1.0.0'") from None
 
 
-def plate_markers(geom: Geometry) -> np.ndarray:
-    """The three apex markers in the plate frame (eq 4 at zero rotation plus the marker offsets), (3, 3) m."""
-    lt = geom.lt
-    s3 = math.sqrt(3.0) / 2.0
-    apex = np.array([[lt, 0.0, 0.0], [-0.5 * lt, -s3 * lt, 0.0], [-0.5 * lt, s3 * lt, 0.0]])
-    return apex + np.asarray(geom.marker_offsets_plate, dtype=float)
-
-
 class _Client:
     __slots__ = ("addr", "version", "last_seen_s")
 
@@ -170,9 +162,9 @@ class MotiveSim:
         self.b2m = cfg.base2motive
         self._R_bm = self.b2m.R
         # Rigid body layout: pivot at the markers' centroid; body axes = Motive axes at zero plate rotation.
-        markers_plate = plate_markers(geom)
-        self._centroid_plate = markers_plate.mean(axis=0)
-        self._offsets_body = (markers_plate - self._centroid_plate) @ self._R_bm.T
+        plate = markers_plate(geom)
+        self._centroid_plate = plate.mean(axis=0)
+        self._offsets_body = (plate - self._centroid_plate) @ self._R_bm.T
         self._lock = threading.Lock()
         self._truth: collections.deque = collections.deque(maxlen=256)  # (stamp_ns, markers (3,3), R_plate)
         self._truth_rx_s = -math.inf
@@ -266,7 +258,7 @@ class MotiveSim:
     def set_truth(self, markers_base_m, pose=None, stamp_ns: int | None = None):
         """The plant's true apex markers (base frame, (3, 3) m) at ``stamp_ns`` (host clock)."""
         m = np.asarray(markers_base_m, dtype=float).reshape(3, 3)
-        R = rotation_rpy(*pose[3:6]) if pose is not None else None
+        R = matrix_from_euler_xyz(pose[3:6]) if pose is not None else None
         with self._lock:
             stamp = now_ns() if stamp_ns is None else int(stamp_ns)
             if self._truth and stamp <= self._truth[-1][0]:
@@ -446,7 +438,7 @@ class MotiveSim:
             if R_plate is not None:
                 R_body = self._R_bm @ R_plate @ self._R_bm.T
             else:
-                R_body = _fit_rotation(self._offsets_body, true_m - true_m.mean(axis=0))
+                R_body = matrix_from_point_pairs(self._offsets_body, true_m - true_m.mean(axis=0))
             tracked = sum(not o for o in occluded) == 3
             pivot = meas.mean(axis=0) if tracked else true_m.mean(axis=0)
             model = pivot + self._offsets_body @ R_body.T          # model-filled marker positions
@@ -545,14 +537,6 @@ def _f3(v) -> tuple[float, float, float]:
     return (float(v[0]), float(v[1]), float(v[2]))
 
 
-def _fit_rotation(body, world) -> np.ndarray:
-    """Rotation that best maps centred body points onto centred world points (Kabsch)."""
-    H = np.asarray(body).T @ np.asarray(world)
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    return Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
-
-
 # --- command line -------------------------------------------------------------------------
 def add_arguments(parser):
     parser.add_argument("config", help="system config TOML (its [motive_sim] table)")
@@ -586,4 +570,4 @@ def main(args) -> int:
     return 0
 
 
-__all__ = ["MotiveSimConfig", "MotiveSim", "plate_markers", "CLOCK_HZ", "matrix_from_quat"]
+__all__ = ["MotiveSimConfig", "MotiveSim", "CLOCK_HZ"]

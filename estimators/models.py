@@ -195,36 +195,3 @@ def measure(delta: np.ndarray, p_model: np.ndarray, geom, rows: np.ndarray) -> t
     H = np.zeros((rows.size, DIM_X))
     H[:, :6] = np.asarray(kinematics.markers_jacobian(p, geom)).reshape(9, 6)[rows]
     return h, H
-
-
-def fit_pose(z: np.ndarray, p_start: np.ndarray, geom, iterations: int = 10,
-             tol: float = 1e-10) -> tuple[np.ndarray, np.ndarray, float]:
-    """The pose whose three markers best match ``z`` in least squares (Gauss-Newton).
-
-    Parameters
-    ----------
-    z : (9,) array
-        The three markers' coordinates, base frame (m).
-    p_start : (6,) array
-        Starting pose (m, rad), e.g. the model's pose.
-
-    Returns
-    -------
-    p : (6,) array
-        Fitted pose (m, rad, base frame).
-    info_inv : (6, 6) array
-        ``(J' J)^-1`` at the fit; times the marker variance it is the pose's covariance.
-    ss : float
-        Residual sum of squares (m^2); with 9 coordinates and 6 unknowns it has 3 degrees of freedom.
-    """
-    p = np.array(p_start, dtype=float)
-    for _ in range(iterations):
-        r = z - np.asarray(kinematics.markers(p, geom)).reshape(9)
-        J = np.asarray(kinematics.markers_jacobian(p, geom)).reshape(9, 6)
-        dp = np.linalg.solve(J.T @ J, J.T @ r)
-        p += dp
-        if np.abs(dp).max() < tol:
-            break
-    r = z - np.asarray(kinematics.markers(p, geom)).reshape(9)
-    J = np.asarray(kinematics.markers_jacobian(p, geom)).reshape(9, 6)
-    return p, np.linalg.inv(J.T @ J), float(r @ r)

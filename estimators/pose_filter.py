@@ -82,7 +82,7 @@ Acquisition
 -----------
 Until the first frame is fused (and after a reset) the filter initialises
 from the first full frame that fits a plate: a least-squares pose fit of the
-three markers (Gauss-Newton, :func:`estimators.models.fit_pose`) gives
+three markers (Gauss-Newton, :func:`tse_fb.frames.fit_pose`) gives
 ``delta = p_fit - forward(q(t_c))`` with covariance ``sigma_m**2 (J' J)^-1``,
 the exact posterior of a flat prior, so any model error (a 10 % lead error
 puts the model 93 mm off) is acquired in one frame; G keeps its value (zero at
@@ -178,10 +178,11 @@ from scipy.stats import chi2
 
 from tse_fb import kinematics
 from tse_fb.config import field, from_mapping, non_negative, positive
+from tse_fb.frames import fit_pose
 from tse_fb.messages import DriveState, MarkerFrame, PoseEstimate
 
 from .history import EncoderHistory, HistoryError
-from .models import DIM_X, ProcessNoise, fit_pose, marker_rows, measure, pose_map, transition
+from .models import DIM_X, ProcessNoise, marker_rows, measure, pose_map, transition
 
 _NAN6 = np.full(6, np.nan)
 _ROWS_ALL = tuple(marker_rows(v) for v in
@@ -602,7 +603,7 @@ class PoseFilter:
         flat prior, so the frame is not also fused as an update. None if the
         three markers do not fit a plate (residual above the 3-dof gate).
         """
-        p_fit, info_inv, ss = fit_pose(z, p_model + self._ekf.x[:6], self.geom)
+        p_fit, info_inv, ss = fit_pose(z.reshape(3, 3), p_model + self._ekf.x[:6], self.geom)
         nis = ss / self._var_marker
         if not (np.isfinite(p_fit).all() and nis <= self._gate[3]):
             # Say what does not fit: the measured triangle against the model's (lt, marker offsets).

@@ -7,6 +7,7 @@ from scipy.optimize import fsolve
 from scipy.spatial.transform import Rotation
 
 from tse_fb import kinematics as kin
+from tse_fb.frames import matrix_from_euler_xyz
 from tse_fb.geometry import CENTRE_POSE, Geometry
 
 GEOM = Geometry.reference()
@@ -122,7 +123,7 @@ def test_jacobian_matches_finite_differences():
 
 def test_rotation_and_apexes():
     P = sample_poses(20, seed=11)
-    np.testing.assert_allclose(kin.rotation(P), Rotation.from_euler("XYZ", P[:, 3:]).as_matrix(), atol=1e-15)
+    np.testing.assert_allclose(matrix_from_euler_xyz(P[:, 3:]), Rotation.from_euler("XYZ", P[:, 3:]).as_matrix(), atol=1e-15)
     C = kin.apexes([0, 0, 1.0, 0, 0, 0], GEOM)
     for i, deg in enumerate((0, 240, 120)):  # eq 4 at zero rotation
         th = math.radians(deg)
@@ -137,7 +138,7 @@ def test_markers_and_their_jacobian():
     geom = Geometry(**{**GEOM.__dict__, "marker_offsets_plate": ((0.01, 0.0, 0.012), (0.0, -0.02, 0.01),
                                                                  (0.005, 0.005, 0.02))})
     P = sample_poses(10, seed=5, geom=geom)
-    R = kin.rotation(P)
+    R = matrix_from_euler_xyz(P[..., 3:])
     off = np.asarray(geom.marker_offsets_plate)
     expected = kin.apexes(P, geom) + np.einsum("nij,kj->nki", R, off)
     np.testing.assert_allclose(kin.markers(P, geom), expected, atol=1e-15)

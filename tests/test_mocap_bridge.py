@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 
 from bridges import natnet as nn
-from bridges.frames import rotation_rpy
 from bridges.mocap_bridge import MocapBridge, MocapConfig
-from bridges.motive_sim import MotiveSim, MotiveSimConfig, plate_markers
+from bridges.motive_sim import MotiveSim, MotiveSimConfig
 from tests.conftest import REPO, free_port, free_port_block, loopback_sessions, subprocess_env
+from tse_fb.frames import markers_plate, matrix_from_euler_xyz
 from tse_fb.geometry import CENTRE_POSE, Geometry
 from tse_fb.messages import MarkerFrame, Truth, decode, encode, now_ns
 from tse_fb.sysconfig import SystemConfig, loopback_mesh, write_config
@@ -39,7 +39,7 @@ def pose_at(t_ns: int, t0_ns: int):
 
 
 def markers_at(pose) -> np.ndarray:
-    return np.asarray(pose[:3]) + plate_markers(GEOM) @ rotation_rpy(*pose[3:]).T
+    return np.asarray(pose[:3]) + markers_plate(GEOM) @ matrix_from_euler_xyz(pose[3:]).T
 
 
 class Plant:

@@ -5,7 +5,7 @@ import sys
 import numpy as np
 import pytest
 
-from bridges.frames import MOTIVE2BASE_Y_UP, RigidTransform
+from tse_fb.frames import MOTIVE2BASE_Y_UP, RigidTransform
 from bridges.mocap_bridge import MocapConfig
 from bridges.motive_sim import MotiveSimConfig
 from tests.conftest import REPO, subprocess_env

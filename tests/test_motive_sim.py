@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from bridges import natnet as nn
-from bridges.frames import BASE2MOTIVE_Y_UP, RigidTransform, rotation_rpy
-from bridges.motive_sim import MotiveSim, MotiveSimConfig, plate_markers
+from bridges.motive_sim import MotiveSim, MotiveSimConfig
 from tests.conftest import free_port
+from tse_fb.frames import BASE2MOTIVE_Y_UP, RigidTransform, markers_plate, matrix_from_euler_xyz
 from tse_fb.geometry import CENTRE_POSE, Geometry
 
 GEOM = Geometry.reference()
@@ -29,8 +29,8 @@ def sim_config(**kw) -> MotiveSimConfig:
 
 def markers_at(pose) -> np.ndarray:
     """The apex markers (base frame) of the nominal robot at a pose: X + R m_plate."""
-    R = rotation_rpy(*pose[3:])
-    return np.asarray(pose[:3]) + plate_markers(GEOM) @ R.T
+    R = matrix_from_euler_xyz(pose[3:])
+    return np.asarray(pose[:3]) + markers_plate(GEOM) @ R.T
 
 
 class RawClient:

@@ -8,7 +8,8 @@ from tse_fb import messages as m
 from tse_fb.config import ConfigError
 from tse_fb.geometry import Geometry
 from tse_fb.plan import Plan, Step
-from tse_fb.summary import marker_model_plate, plate_position_from_markers, step_windows, summarize
+from tse_fb.frames import markers_plate, pose_from_markers
+from tse_fb.summary import step_windows, summarize
 from conftest import REPO
 
 
@@ -47,11 +48,11 @@ def _rot(rpy):
 def test_rigid_fit_recovers_plate_centre():
     g = Geometry.reference()
     rng = np.random.default_rng(1)
-    model = marker_model_plate(g)
+    model = markers_plate(g)
     X = rng.uniform(-0.05, 0.05, (20, 3)) + (0, 0, 1.1)
     rpy = rng.uniform(-0.1, 0.1, (20, 3))
     markers = np.stack([X[i] + model @ _rot(rpy[i]).T for i in range(20)])
-    assert np.allclose(plate_position_from_markers(markers, g), X, atol=1e-12)
+    assert np.allclose(pose_from_markers(markers, g, method="svd")[:, :3], X, atol=1e-12)
 
 
 def _status(t_ns, idx, state="running", t_plan=0.0):

@@ -17,8 +17,8 @@ from tse_fb import kinematics
 from tse_fb.config import ConfigError
 from tse_fb.feedback import Gains
 from tse_fb.geometry import CENTRE_POSE, Geometry
-from tse_fb.identify import (AXES, AxisModel, ExcitationError, commanded_pose, identify, identify_axis, load_run,
-                             pose_from_markers)
+from tse_fb.frames import pose_from_markers
+from tse_fb.identify import AXES, AxisModel, ExcitationError, commanded_pose, identify, identify_axis, load_run
 from tse_fb.plan import Plan
 from tse_fb.simlog import LoopPlant, write_log
 from tse_fb.loop_model import loop_tf, margins

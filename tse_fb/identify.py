@@ -66,8 +66,8 @@ import scipy.ndimage
 import scipy.signal
 
 from .config import ConfigError
+from .frames import pose_from_markers
 from .geometry import Geometry
-from .summary import marker_model_plate
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 ROTATION = (False, False, False, True, True, True)
@@ -91,111 +91,6 @@ class ExcitationError(ConfigError):
     def __init__(self, axis: str, message: str):
         super().__init__(message)
         self.axis = axis
-
-
-# --- poses from markers ------------------------------------------------------
-
-@numba.njit(cache=True)
-def _cross(a0, a1, a2, b0, b1, b2):
-    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
-
-
-@numba.njit(parallel=True, cache=True)
-def _fit_triangles(P, A, out):
-    """Rigid fit of a model triangle A (rows 0-2 centred, plate frame; row 3 its centroid) onto each P[k]: poses.
-
-    Three points are coplanar, so the least-squares rotation (Kabsch) takes the
-    model's normal onto the measured one and then turns about it by the 2-D
-    Procrustes angle (exact when the measured triangle keeps the model's
-    orientation, as any real frame does). Written out in scalars: no
-    allocation per frame.
-    """
-    x0, y0, z0 = _cross(A[1, 0] - A[0, 0], A[1, 1] - A[0, 1], A[1, 2] - A[0, 2],
-                        A[2, 0] - A[0, 0], A[2, 1] - A[0, 1], A[2, 2] - A[0, 2])
-    nn = np.sqrt(x0 * x0 + y0 * y0 + z0 * z0)
-    na0, na1, na2 = x0 / nn, y0 / nn, z0 / nn
-    for k in numba.prange(P.shape[0]):
-        c0 = (P[k, 0, 0] + P[k, 1, 0] + P[k, 2, 0]) / 3.0
-        c1 = (P[k, 0, 1] + P[k, 1, 1] + P[k, 2, 1]) / 3.0
-        c2 = (P[k, 0, 2] + P[k, 1, 2] + P[k, 2, 2]) / 3.0
-        B = np.empty((3, 3))
-        for i in range(3):
-            B[i, 0] = P[k, i, 0] - c0
-            B[i, 1] = P[k, i, 1] - c1
-            B[i, 2] = P[k, i, 2] - c2
-        x, y, z = _cross(B[1, 0] - B[0, 0], B[1, 1] - B[0, 1], B[1, 2] - B[0, 2],
-                         B[2, 0] - B[0, 0], B[2, 1] - B[0, 1], B[2, 2] - B[0, 2])
-        nn = np.sqrt(x * x + y * y + z * z)
-        nb0, nb1, nb2 = x / nn, y / nn, z / nn
-        # R1 = I + [v]x + [v]x^2 / (1 + cos): the shortest rotation taking na to nb (Rodrigues)
-        v0, v1, v2 = _cross(na0, na1, na2, nb0, nb1, nb2)
-        f = 1.0 / (1.0 + na0 * nb0 + na1 * nb1 + na2 * nb2)
-        R1 = np.empty((3, 3))
-        R1[0, 0] = 1.0 - f * (v1 * v1 + v2 * v2)
-        R1[1, 1] = 1.0 - f * (v0 * v0 + v2 * v2)
-        R1[2, 2] = 1.0 - f * (v0 * v0 + v1 * v1)
-        R1[0, 1] = -v2 + f * v0 * v1
-        R1[1, 0] = v2 + f * v0 * v1
-        R1[0, 2] = v1 + f * v0 * v2
-        R1[2, 0] = -v1 + f * v0 * v2
-        R1[1, 2] = -v0 + f * v1 * v2
-        R1[2, 1] = v0 + f * v1 * v2
-        # the angle about nb that best aligns R1 A with B
-        sn = 0.0
-        cs = 0.0
-        for i in range(3):
-            a0 = R1[0, 0] * A[i, 0] + R1[0, 1] * A[i, 1] + R1[0, 2] * A[i, 2]
-            a1 = R1[1, 0] * A[i, 0] + R1[1, 1] * A[i, 1] + R1[1, 2] * A[i, 2]
-            a2 = R1[2, 0] * A[i, 0] + R1[2, 1] * A[i, 1] + R1[2, 2] * A[i, 2]
-            w0, w1, w2 = _cross(a0, a1, a2, B[i, 0], B[i, 1], B[i, 2])
-            sn += nb0 * w0 + nb1 * w1 + nb2 * w2
-            cs += a0 * B[i, 0] + a1 * B[i, 1] + a2 * B[i, 2]
-        th = np.arctan2(sn, cs)
-        st, ct = np.sin(th), np.cos(th)
-        # R2 = cos I + sin [n]x + (1 - cos) n n^T; R = R2 R1
-        n = (nb0, nb1, nb2)
-        R2 = np.empty((3, 3))
-        for i in range(3):
-            for j in range(3):
-                R2[i, j] = (1.0 - ct) * n[i] * n[j] + (ct if i == j else 0.0)
-        R2[0, 1] -= st * nb2
-        R2[1, 0] += st * nb2
-        R2[0, 2] += st * nb1
-        R2[2, 0] -= st * nb1
-        R2[1, 2] -= st * nb0
-        R2[2, 1] += st * nb0
-        R = R2 @ R1
-        out[k, 3] = np.arctan2(-R[1, 2], R[2, 2])                 # roll
-        out[k, 4] = np.arcsin(min(1.0, max(-1.0, R[0, 2])))       # pitch
-        out[k, 5] = np.arctan2(-R[0, 1], R[0, 0])                 # yaw (R = Rx Ry Rz, eq 1)
-        # the plate centre is the model origin: marker centroid = R (model centroid) + centre
-        out[k, 0] = c0 - (R[0, 0] * A[3, 0] + R[0, 1] * A[3, 1] + R[0, 2] * A[3, 2])
-        out[k, 1] = c1 - (R[1, 0] * A[3, 0] + R[1, 1] * A[3, 1] + R[1, 2] * A[3, 2])
-        out[k, 2] = c2 - (R[2, 0] * A[3, 0] + R[2, 1] * A[3, 1] + R[2, 2] * A[3, 2])
-
-
-def pose_from_markers(markers_base: np.ndarray, geom: Geometry) -> np.ndarray:
-    """Plate poses from the three apex markers by a least-squares rigid fit, base frame.
-
-    Parameters
-    ----------
-    markers_base : (..., 3, 3) marker positions, rows = markers C1..C3 (m), base frame
-    geom : the nominal geometry (marker model: eq 4 apexes plus marker offsets)
-
-    Returns
-    -------
-    (..., 6) pose (x, y, z, roll, pitch, yaw), m and rad, R = Rx Ry Rz (eq 1).
-    """
-    markers_base = np.asarray(markers_base, float)
-    batch = markers_base.shape[:-2]
-    P = np.ascontiguousarray(markers_base.reshape(-1, 3, 3))
-    model = marker_model_plate(geom)
-    mc = model.mean(axis=0)
-    A = np.concatenate([model - mc, mc[None]])  # rows 0-2: centred model, row 3: its centroid
-    out = np.empty((len(P), 6))
-    if len(P):
-        _fit_triangles(P, A, out)
-    return out.reshape(batch + (6,))
 
 
 # --- the loop's signals from a log --------------------------------------------
@@ -875,4 +770,4 @@ def identify(data: LoopData, axes: tuple[str, ...] = AXES, check: bool = True) -
 
 
 __all__ = ["AXES", "AxisModel", "ExcitationError", "Identification", "LoopData", "commanded_pose",
-           "identify", "identify_axis", "load_run", "pose_from_markers", "robust_noise"]
+           "identify", "identify_axis", "load_run", "robust_noise"]

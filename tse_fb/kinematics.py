@@ -1,7 +1,8 @@
 """Kinematics of the Triple Scissor Extender: apexes, inverse, forward, inverse Jacobian.
 
 SI units throughout. A pose ``p = (x, y, z, roll, pitch, yaw)`` is the top-plate
-centre in the base frame with ``R = Rx(roll) @ Ry(pitch) @ Rz(yaw)`` (eq 1); the
+centre in the base frame with ``R = Rx(roll) @ Ry(pitch) @ Rz(yaw)`` (eq 1,
+:func:`tse_fb.frames.matrix_from_euler_xyz`); the
 actuator vector is ``q = (sA1, sB1, sA2, sB2, sA3, sB3)`` (eq 2). Every function
 takes a batch over leading axes, ``(..., 6)``; a single pose is the batch of
 shape ``()``.
@@ -37,7 +38,7 @@ from numba import njit, prange
 from .geometry import CENTRE_POSE, Geometry
 
 __all__ = [
-    "WorkspaceError", "apexes", "markers", "markers_jacobian", "rotation", "inverse", "forward",
+    "WorkspaceError", "apexes", "markers", "markers_jacobian", "inverse", "forward",
     "inverse_jacobian", "gear_ratios", "check_q", "check_pose", "reachable", "alphas",
     "warmup", "LIMIT_TOL", "FORWARD_TOL", "FORWARD_MAX_ITER",
 ]
@@ -648,12 +649,6 @@ def _points_jac_batch(P, prm, with_marker, out):
 
 
 @njit(cache=True)
-def _rot_batch(P, out):
-    for n in range(P.shape[0]):
-        _rot(P[n, 3], P[n, 4], P[n, 5], out[n])
-
-
-@njit(cache=True)
 def _check_q_batch(Qb, prm, codes, vals):
     for n in range(Qb.shape[0]):
         k = _nonfinite(Qb[n])
@@ -725,25 +720,6 @@ def _raise_first(codes, vals, flat, shape, what, geom):
                              f"(z = {val:.6g} m)", sc, "base", val, index)
     raise WorkspaceError(f"{what}{where}: no pose satisfies these slides (forward Newton did not "
                          f"converge in {int(val)} iterations)", None, "convergence", val, index)
-
-
-def rotation(p) -> np.ndarray:
-    """Plate orientation R = Rx(roll) Ry(pitch) Rz(yaw) (eq 1).
-
-    Parameters
-    ----------
-    p : array_like, shape (..., 6)
-        Pose (x, y, z, roll, pitch, yaw), m and rad; only the angles are used.
-
-    Returns
-    -------
-    R : ndarray, shape (..., 3, 3)
-        Columns are the plate axes n, t, b in the base frame.
-    """
-    P, shape = _flat(p, "pose")
-    out = np.empty((P.shape[0], 3, 3))
-    _rot_batch(P, out)
-    return out.reshape(shape + (3, 3))
 
 
 def apexes(p, geom: Geometry) -> np.ndarray:
@@ -988,7 +964,6 @@ def warmup(geom: Geometry | None = None, parallel: bool = False) -> None:
     markers(p, geom)
     markers_jacobian(p, geom)
     apexes(p, geom)
-    rotation(p)
     if parallel:
         inverse(np.broadcast_to(p, (PARALLEL_MIN_BATCH, 6)), geom)
         forward(np.broadcast_to(q, (FORWARD_PARALLEL_MIN_BATCH, 6)), geom)

@@ -5,9 +5,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .frames import pose_from_markers
 from .geometry import Geometry
 from .plan import Plan
-from .summary import plate_position_from_markers, step_windows
+from .summary import step_windows
 
 
 def plot_run(log: dict, plan: Plan, geom: Geometry, title: str, path: str | Path) -> Path:
@@ -26,7 +27,7 @@ def plot_run(log: dict, plan: Plan, geom: Geometry, title: str, path: str | Path
     frames = [f for f in log.get("mocap/markers", []) if all(f.valid)]
     if frames:
         tm = (np.array([f.stamp_ns for f in frames]) - t0) * 1e-9
-        pm = plate_position_from_markers(np.array([f.markers_base_m for f in frames], float), geom)
+        pm = pose_from_markers(np.array([f.markers_base_m for f in frames], float), geom, method="svd")[:, :3]
     truth = log.get("sim/truth", [])
     if truth:
         tt = (np.array([m.stamp_ns for m in truth]) - t0) * 1e-9

@@ -5,39 +5,16 @@ from any recorded run (``tse-fb experiment summarize RUN_DIR``).
 """
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
 
+from .frames import pose_from_markers
 from .geometry import Geometry
 from .messages import ControlStatus, DriveCommand, MarkerFrame, PoseEstimate, Truth
 from .plan import Plan
 
 SETTLE_TOL_M = 1e-4  # "enter and stay within 0.1 mm"
-
-
-def marker_model_plate(geom: Geometry) -> np.ndarray:
-    """The three apex markers in the plate frame (3, 3), m: eq 4 at zero pose plus the marker offsets."""
-    s3 = math.sqrt(3.0) / 2.0
-    apex = np.array([[geom.lt, 0.0, 0.0], [-0.5 * geom.lt, -s3 * geom.lt, 0.0], [-0.5 * geom.lt, s3 * geom.lt, 0.0]])
-    return apex + np.asarray(geom.marker_offsets_plate, float)
-
-
-def plate_position_from_markers(markers_base: np.ndarray, geom: Geometry) -> np.ndarray:
-    """Plate-centre positions (N, 3) from three markers (N, 3, 3) by a rigid fit (Kabsch), base frame."""
-    model = marker_model_plate(geom)
-    mc = model.mean(axis=0)
-    pc = markers_base.mean(axis=1)
-    H = np.einsum("ki,nkj->nij", model - mc, markers_base - pc[:, None, :])
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.einsum("nij,njk->nik", U, Vt)))
-    D = np.zeros_like(H)
-    D[:, 0, 0] = 1
-    D[:, 1, 1] = 1
-    D[:, 2, 2] = d
-    R = np.einsum("nji,njk,nlk->nil", Vt, D, U)  # R = V D U^T maps plate -> base
-    return pc - np.einsum("nij,j->ni", R, mc)
 
 
 def _series(msgs, attr):
@@ -88,7 +65,7 @@ def summarize(log: dict, plan: Plan, geom: Geometry, mode: str, events: list[dic
     good = [f for f in frames if all(f.valid)]
     if good:
         t_moc = np.array([f.stamp_ns for f in good], dtype=np.int64)
-        p_moc = plate_position_from_markers(np.array([f.markers_base_m for f in good], float), geom)
+        p_moc = pose_from_markers(np.array([f.markers_base_m for f in good], float), geom, method="svd")[:, :3]
 
     def end_value(t, p, t_end, span_ns=50_000_000):
         """Mean over the last 50 ms of the step (averages mocap noise)."""
