@@ -17,11 +17,12 @@ from tse_fb import kinematics
 from tse_fb.config import ConfigError
 from tse_fb.feedback import Gains
 from tse_fb.geometry import CENTRE_POSE, Geometry
-from tse_fb.identify import (AXES, AxisModel, ExcitationError, commanded_pose, identify, identify_axis, load_run,
-                             pose_from_markers)
+from tse_fb.frames import pose_from_markers
+from tse_fb.identify import AXES, AxisModel, ExcitationError, commanded_pose, identify, identify_axis, load_run
 from tse_fb.plan import Plan
 from tse_fb.simlog import LoopPlant, write_log
-from tse_fb.tune import JITTER_FRACTION, design_axis, loop_tf, margins, tune
+from tse_fb.loop_model import loop_tf, margins
+from tse_fb.tune import JITTER_FRACTION, design_axis, tune
 
 from conftest import REPO, jog_long_scissors, subprocess_env
 
