@@ -1,6 +1,6 @@
 """Rotations, rigid transforms and the plate pose from its three markers: the project's one frames module.
 
-Conventions (KINEMATICS.md):
+Conventions (docs/kinematics.md):
 
 * The pose ``p = (x, y, z, roll, pitch, yaw)`` has ``R = Rx(roll) @ Ry(pitch) @ Rz(yaw)``
   (eq 1): intrinsic x-y'-z'' Euler angles, pytransform3d's
