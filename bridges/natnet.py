@@ -1076,10 +1076,6 @@ def pack_response(code: int | None = None, text: str | None = None) -> bytes:
     return pack_message(NAT_RESPONSE, _I32.pack(int(code or 0)))
 
 
-def pack_message_string(text: str) -> bytes:
-    return pack_message(NAT_MESSAGESTRING, _cstr(text, "message string"))
-
-
 def pack_unrecognized() -> bytes:
     return pack_message(NAT_UNRECOGNIZED_REQUEST)
 
