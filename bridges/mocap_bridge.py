@@ -44,52 +44,38 @@ from typing import Literal
 import numpy as np
 import zenoh
 
+from tse_fb import config
 from tse_fb.config import ConfigError, field, positive
 from tse_fb.messages import MarkerFrame, encode, now_ns
 from tse_fb.runtime import realtime_priority
 
 from .frames import MOTIVE2BASE_Y_UP, RigidTransform
-from .mocap_replay import CsvReplayConfig, CsvReplaySource, McapReplayConfig, McapReplaySource
-from .mocap_source import SOURCES, MocapSource, SourceFrame
-from .natnet_client import STALE_WINDOW, ApexSelection, NatNetClientConfig, NatNetSource
+from .mocap_source import MocapSource, SourceFrame, import_modules, lookup, sources
 
-
-MALFORMED_KINDS = ("truncated", "oversized", "garbage", "malformed", "unsupported", "bad csv rows",
-                   "bad messages", "bad log", "before server info")
+STALE_WINDOW = 16             # a frame number at most this far back is a late or repeated datagram;
+                              # further back means Motive restarted (or a replay looped)
 
 
 def _source_ok(v: str) -> str | None:
-    return None if v in SOURCES else f"must be one of {sorted(SOURCES)}"
+    return None if v in sources() else f"must be one of {sorted(sources())}"
 
 
-def _marker_ids(v) -> str | None:
-    if len(v) not in (0, 3):
-        return "must be empty or list three labeled-marker ids (apex 1, 2, 3)"
-    if any(i <= 0 for i in v) or len(set(v)) != len(v):
-        return "must be three different positive ids"
-    return None
-
-
-def _members(v) -> str | None:
-    return None if all(1 <= m <= 0xFFFF for m in v) and len(set(v)) == 3 else "must be three different member ids >= 1"
+def _modules_ok(v) -> str | None:
+    return None if all(all(p.isidentifier() for p in m.split(".")) for m in v) else "must be dotted module names"
 
 
 @dataclasses.dataclass(frozen=True)
 class MocapConfig:
-    """``[mocap]``: the mocap bridge."""
+    """``[mocap]``: the mocap bridge, what every source shares; each source's own table is ``[mocap.<kind>]``.
 
-    source: str = field("natnet", doc="where frames come from: 'natnet' (Motive), 'csv' (a Motive CSV export), "
-                                      "'mcap' (a recorded log)", check=_source_ok)
-    marker_ids: tuple[int, ...] = field((), doc="labeled-marker ids of apex 1, 2, 3 (model << 16 | member); "
-                                                "empty: use the rigid body below", check=_marker_ids)
-    rigid_body_name: str = field("plate", doc="Motive rigid body holding the three apex markers (looked up in "
-                                              "the model definitions when rigid_body_id = 0)")
-    rigid_body_id: int = field(0, doc="its streaming id (0: look it up by rigid_body_name)",
-                               check=lambda v: None if 0 <= v <= 0x7FFF else "must be within 0 .. 32767")
-    apex_members: tuple[int, int, int] = field((1, 2, 3), doc="the rigid body's member (marker) number of apex "
-                                                              "1, 2, 3, as Motive numbers them from 1",
-                                               check=_members)
-    accept_occluded: bool = field(False, doc="report occluded (model-filled) markers as valid")
+    Load it with :meth:`from_mapping` (or :func:`load_config`), which types each source table by the
+    registered source's ``config_class``.
+    """
+
+    modules: tuple[str, ...] = field((), doc="Python modules to import first, for the sources they register "
+                                             "(a source outside bridges/, e.g. 'lab.vicon')", check=_modules_ok)
+    source: str = field("natnet", doc="where frames come from, by kind: 'natnet' (Motive), 'csv' (a Motive CSV "
+                                      "export), 'mcap' (a recorded log), or a registered one", check=_source_ok)
     mocap2base: RigidTransform = field(
         default_factory=lambda: RigidTransform(MOTIVE2BASE_Y_UP, (0.0, 0.0, 0.0)),
         doc="the calibrated Motive -> base transform: p_base = R p_motive + t (Motive Y up, base z up)")
@@ -101,39 +87,55 @@ class MocapConfig:
                                           "scheduling)", check=lambda v: None if 0 <= v <= 99 else "must be 0 .. 99")
     stats_period_s: float = field(1.0, doc="period of the statistics on mocap/stats (s)", check=positive)
     latency_window: int = field(2000, doc="frames over which latency percentiles are taken", check=positive)
-    natnet: NatNetClientConfig = field(default_factory=NatNetClientConfig, doc="the live NatNet source")
-    csv: CsvReplayConfig = field(default_factory=CsvReplayConfig, doc="the Motive CSV replay source")
-    mcap: McapReplayConfig = field(default_factory=McapReplayConfig, doc="the MCAP log replay source")
+    tables: dict = field(default_factory=dict, doc="not a key: the [mocap.<kind>] tables given, typed by their "
+                                                   "source's config_class (a kind not given takes its defaults)")
 
-    def selection(self) -> ApexSelection:
-        return ApexSelection(tuple(self.marker_ids), self.rigid_body_name, self.rigid_body_id,
-                             tuple(self.apex_members), self.accept_occluded)
+    @classmethod
+    def from_mapping(cls, table: dict, where: str = "mocap") -> "MocapConfig":
+        """``[mocap]`` from its TOML table (``zenoh`` left out): the shared keys, then each
+        ``[mocap.<kind>]`` through its source; an unknown key, or a source's key left in
+        ``[mocap]``, is refused by name."""
+        shared = [f.name for f in dataclasses.fields(cls) if f.name != "tables"]
+        own = {k: v for k, v in table.items() if k in shared}
+        if "modules" in own:   # imported first: their sources are then known to the source check and below
+            import_modules(config.from_mapping(cls, {"modules": own["modules"]}, where).modules)
+        cfg = config.from_mapping(cls, own, where)
+        known = sources()
+        tables = {}
+        for key, value in table.items():
+            if key in shared or key == "zenoh":
+                continue
+            src = known.get(key)
+            if src is None:
+                homes = [k for k, c in sorted(known.items())
+                         if key in {f.name for f in dataclasses.fields(c.config_class)}]
+                hint = f"; it is a key of [{where}.{homes[0]}]" if homes else ""
+                raise ConfigError(f"unknown key {where}.{key} = {value!r} (known: {', '.join(shared)}, "
+                                  f"and the source tables {', '.join(sorted(known))}){hint}")
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}.{key} must be a table ([{where}.{key}]), got {value!r}")
+            tables[key] = config.from_mapping(src.config_class, value, f"{where}.{key}")
+        return dataclasses.replace(cfg, tables=tables)
+
+    def source_config(self, kind: str | None = None):
+        """The ``[mocap.<kind>]`` table (of ``source`` by default), typed; its defaults if not given."""
+        kind = self.source if kind is None else kind
+        return self.tables[kind] if kind in self.tables else lookup(kind).config_class()
+
+    def with_source(self, kind: str, **changes) -> "MocapConfig":
+        """This config with ``source = kind`` and ``changes`` made to ``[mocap.<kind>]``."""
+        own = dataclasses.replace(self.source_config(kind), **changes)
+        return dataclasses.replace(self, source=kind, tables={**self.tables, kind: own})
 
 
-# Each source type builds itself from the [mocap] config (the registry holds the classes).
-def _natnet_from(cfg: MocapConfig, base_dir: Path, log) -> MocapSource:
-    return NatNetSource(cfg.natnet, cfg.selection(), log)
-
-
-def _csv_from(cfg: MocapConfig, base_dir: Path, log) -> MocapSource:
-    return CsvReplaySource(cfg.csv, base_dir, log)
-
-
-def _mcap_from(cfg: MocapConfig, base_dir: Path, log) -> MocapSource:
-    return McapReplaySource(cfg.mcap, base_dir, log)
-
-
-NatNetSource.from_config = staticmethod(_natnet_from)
-CsvReplaySource.from_config = staticmethod(_csv_from)
-McapReplaySource.from_config = staticmethod(_mcap_from)
+def load_config(system) -> MocapConfig:
+    """``[mocap]`` of a :class:`tse_fb.sysconfig.SystemConfig` (defaults if it has none)."""
+    return MocapConfig.from_mapping(system.raw("mocap"), "mocap")
 
 
 def make_source(cfg: MocapConfig, base_dir: Path, log) -> MocapSource:
-    """The source named by ``cfg.source``, through the registry."""
-    cls = SOURCES.get(cfg.source)
-    if cls is None:
-        raise ConfigError(f"mocap.source = {cfg.source!r} must be one of {sorted(SOURCES)}")
-    return cls.from_config(cfg, Path(base_dir), log)
+    """The source named by ``cfg.source``, through the registry, built from its own table."""
+    return lookup(cfg.source).from_config(cfg.source_config(), Path(base_dir), log)
 
 
 class LatencyHistogram:
@@ -363,7 +365,8 @@ class MocapBridge:
 
     def malformed(self) -> int:
         """Datagrams or records refused as malformed (truncated, oversized, garbage, ...)."""
-        return sum(n for k, n in self.source.counts.items() if k in MALFORMED_KINDS)
+        kinds = self.source.malformed_kinds
+        return sum(n for k, n in self.source.counts.items() if k in kinds)
 
     def _publish_stats(self):
         self._stats_pub.put(json.dumps(self.stats()).encode())
@@ -422,18 +425,15 @@ def main(args) -> int:
     from tse_fb.transport import open_session
 
     cfg = SystemConfig(args.config)
-    mcfg = cfg.section("mocap", MocapConfig, required=False)
+    mcfg = load_config(cfg)
     base_dir = cfg.dir
     if args.replay:
         path = Path(args.replay).resolve()
-        if path.suffix.lower() == ".csv":
-            mcfg = dataclasses.replace(mcfg, source="csv", csv=dataclasses.replace(mcfg.csv, path=str(path)))
-        elif path.suffix.lower() == ".mcap":
-            mcfg = dataclasses.replace(mcfg, source="mcap", mcap=dataclasses.replace(mcfg.mcap, path=str(path)))
+        if path.suffix.lower() in (".csv", ".mcap"):
+            mcfg = mcfg.with_source(path.suffix.lower()[1:], path=str(path))
         else:
             raise ConfigError(f"--replay {args.replay!r}: give a .csv (Motive export) or .mcap (recorded log)")
     zcfg = cfg.zenoh("mocap")
-    stop = threading.Event()
     # A thread woken by a datagram waits for the GIL up to the switch interval (5 ms by default)
     # while another thread computes; keep that wait well under the per-frame budget.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
@@ -449,10 +449,9 @@ def main(args) -> int:
             pass
         finally:
             bridge.close()
-            stop.set()
     finally:
         session.close()
     return 0
 
 
-__all__ = ["MocapConfig", "MocapBridge", "make_source", "SOURCES"]
+__all__ = ["MocapConfig", "MocapBridge", "load_config", "make_source"]

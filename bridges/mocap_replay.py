@@ -175,6 +175,12 @@ class CsvReplaySource(MocapSource):
     """Replays the apex markers of a Motive CSV export."""
 
     kind = "csv"
+    config_class = CsvReplayConfig
+    malformed_kinds = frozenset({"bad csv rows"})
+
+    @classmethod
+    def from_config(cls, cfg: CsvReplayConfig, base_dir: Path, log) -> "CsvReplaySource":
+        return cls(cfg, base_dir, log)
 
     def __init__(self, cfg: CsvReplayConfig, base_dir: Path, log):
         super().__init__(log)
@@ -220,6 +226,12 @@ class McapReplaySource(MocapSource):
     """Replays MarkerFrame messages of a recorded MCAP log."""
 
     kind = "mcap"
+    config_class = McapReplayConfig
+    malformed_kinds = frozenset({"bad messages", "bad log"})
+
+    @classmethod
+    def from_config(cls, cfg: McapReplayConfig, base_dir: Path, log) -> "McapReplaySource":
+        return cls(cfg, base_dir, log)
 
     def __init__(self, cfg: McapReplayConfig, base_dir: Path, log):
         super().__init__(log)

@@ -45,17 +45,27 @@ from .mocap_source import MocapSource, SourceFrame, register
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 _TIMESPEC = struct.Struct("qq")
 _ZERO = (0.0, 0.0, 0.0)
-STALE_WINDOW = 16             # a frame number at most this far back is a late or repeated datagram;
-                              # further back means Motive restarted (or a replay looped)
 
 
 def _version_or_empty(v: str) -> str | None:
     return None if v == "" else nn.version_field_check(v)
 
 
+def _marker_ids(v) -> str | None:
+    if len(v) not in (0, 3):
+        return "must be empty or list three labeled-marker ids (apex 1, 2, 3)"
+    if any(i <= 0 for i in v) or len(set(v)) != len(v):
+        return "must be three different positive ids"
+    return None
+
+
+def _members(v) -> str | None:
+    return None if all(1 <= m <= 0xFFFF for m in v) and len(set(v)) == 3 else "must be three different member ids >= 1"
+
+
 @dataclasses.dataclass(frozen=True)
-class NatNetClientConfig:
-    """``[mocap.natnet]``: how to reach Motive."""
+class NatNetConfig:
+    """``[mocap.natnet]``: how to reach Motive, and which of its markers are the apexes."""
 
     server: str = field("127.0.0.1", doc="Motive's IPv4 address", check=ipv4)
     local: str = field("127.0.0.1", doc="this host's address on the mocap network (bind and multicast interface)",
@@ -80,6 +90,16 @@ class NatNetClientConfig:
     keepalive_s: float = field(1.0, doc="unicast keep-alive period (s)", check=positive)
     reconnect_s: float = field(3.0, doc="no frame for this long: connect again", check=positive)
     recv_buffer_bytes: int = field(4 << 20, doc="UDP receive buffer (absorbs bursts at 360 Hz)", check=positive)
+    marker_ids: tuple[int, ...] = field((), doc="labeled-marker ids of apex 1, 2, 3 (model << 16 | member); "
+                                                "empty: use the rigid body below", check=_marker_ids)
+    rigid_body_name: str = field("plate", doc="Motive rigid body holding the three apex markers (looked up in "
+                                              "the model definitions when rigid_body_id = 0)")
+    rigid_body_id: int = field(0, doc="its streaming id (0: look it up by rigid_body_name)",
+                               check=lambda v: None if 0 <= v <= 0x7FFF else "must be within 0 .. 32767")
+    apex_members: tuple[int, int, int] = field((1, 2, 3), doc="the rigid body's member (marker) number of apex "
+                                                              "1, 2, 3, as Motive numbers them from 1",
+                                               check=_members)
+    accept_occluded: bool = field(False, doc="report occluded (model-filled) markers as valid")
 
     def __post_init__(self):
         for name in ("command_port", "data_port"):
@@ -88,27 +108,18 @@ class NatNetClientConfig:
                 raise ValueError(f"{name} = {p} is not a UDP port")
 
 
-@dataclasses.dataclass(frozen=True)
-class ApexSelection:
-    """Which labeled markers are apex 1, 2, 3 (see the module doc)."""
-
-    marker_ids: tuple[int, ...] = ()
-    rigid_body_name: str = "plate"
-    rigid_body_id: int = 0
-    apex_members: tuple[int, int, int] = (1, 2, 3)
-    accept_occluded: bool = False
-
-
 @register
 class NatNetSource(MocapSource):
     """Frames from a live Motive (or the simulated one) over NatNet/UDP."""
 
     kind = "natnet"
+    config_class = NatNetConfig
+    malformed_kinds = frozenset({"truncated", "oversized", "garbage", "malformed", "unsupported",
+                                 "before server info"})
 
-    def __init__(self, cfg: NatNetClientConfig, select_: ApexSelection, log):
+    def __init__(self, cfg: NatNetConfig, log):
         super().__init__(log)
         self.cfg = cfg
-        self.sel = select_
         self.wanted = nn.Version.parse(cfg.natnet_version) if cfg.natnet_version else None
         self.info: nn.ServerInfo | None = None
         self.version: nn.Version | None = None
@@ -124,10 +135,14 @@ class NatNetSource(MocapSource):
         self._server = (cfg.server, cfg.command_port)
         self._models_changed = False
         self._bitstream_asked = False
-        if select_.marker_ids:
-            self._set_apex_ids(tuple(select_.marker_ids))
-        elif select_.rigid_body_id > 0:
-            self._set_apex_ids(tuple((select_.rigid_body_id << 16) | m for m in select_.apex_members))
+        if cfg.marker_ids:
+            self._set_apex_ids(tuple(cfg.marker_ids))
+        elif cfg.rigid_body_id > 0:
+            self._set_apex_ids(tuple((cfg.rigid_body_id << 16) | m for m in cfg.apex_members))
+
+    @classmethod
+    def from_config(cls, cfg: NatNetConfig, base_dir, log) -> "NatNetSource":
+        return cls(cfg, log)
 
     # --- sockets ----------------------------------------------------------------------
     def _socket(self, bind) -> socket.socket:
@@ -187,20 +202,20 @@ class NatNetSource(MocapSource):
         self._apex_index = {i: k for k, i in enumerate(ids)}
 
     def _resolve(self):
-        if self.sel.marker_ids or self.sel.rigid_body_id > 0 or self.defs is None:
+        if self.cfg.marker_ids or self.cfg.rigid_body_id > 0 or self.defs is None:
             return
-        rb = self.defs.rigid_body(self.sel.rigid_body_name)
+        rb = self.defs.rigid_body(self.cfg.rigid_body_name)
         if rb is None:
             names = [r.name for r in self.defs.rigid_bodies]
-            self.refuse("no such rigid body", f"Motive has no rigid body {self.sel.rigid_body_name!r} "
+            self.refuse("no such rigid body", f"Motive has no rigid body {self.cfg.rigid_body_name!r} "
                                               f"(it has {names}); apex markers unknown")
             return
-        if len(rb.markers) and max(self.sel.apex_members) > len(rb.markers):
+        if len(rb.markers) and max(self.cfg.apex_members) > len(rb.markers):
             self.refuse("apex members", f"rigid body {rb.name!r} has {len(rb.markers)} markers, "
-                                        f"apex_members = {list(self.sel.apex_members)}")
-        ids = tuple((rb.id << 16) | m for m in self.sel.apex_members)
+                                        f"apex_members = {list(self.cfg.apex_members)}")
+        ids = tuple((rb.id << 16) | m for m in self.cfg.apex_members)
         if ids != self.apex_ids:
-            self.log(f"apex markers: rigid body {rb.name!r} (id {rb.id}) members {list(self.sel.apex_members)} "
+            self.log(f"apex markers: rigid body {rb.name!r} (id {rb.id}) members {list(self.cfg.apex_members)} "
                      f"-> labeled marker ids {list(ids)}")
             self._set_apex_ids(ids)
 
@@ -351,7 +366,7 @@ class NatNetSource(MocapSource):
                     found[k] = m
                 else:
                     self.counts["duplicate labels"] += 1
-        accept_occluded = self.sel.accept_occluded
+        accept_occluded = self.cfg.accept_occluded
         pos, valid = [], []
         for m in found:
             if m is None or (m[5] & nn.MARKER_OCCLUDED and not accept_occluded):

@@ -18,7 +18,7 @@ import pytest
 
 from bridges import natnet as nn
 from bridges.frames import rotation_rpy
-from bridges.mocap_bridge import MocapBridge, MocapConfig
+from bridges.mocap_bridge import MocapBridge, MocapConfig, load_config
 from bridges.motive_sim import MotiveSim, MotiveSimConfig, plate_markers
 from tests.conftest import REPO, free_port, free_port_block, loopback_sessions, subprocess_env
 from tse_fb.geometry import CENTRE_POSE, Geometry
@@ -120,11 +120,10 @@ def configs(**sim_kw):
     """The sim.toml transforms (true base->Motive, calibrated Motive->base) on free UDP ports."""
     sys_cfg = SystemConfig(SIM_TOML)
     sim_cfg = sys_cfg.section("motive_sim", MotiveSimConfig)
-    mocap_cfg = sys_cfg.section("mocap", MocapConfig)
+    mocap_cfg = load_config(sys_cfg)
     cmd, data = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
     sim_cfg = dataclasses.replace(sim_cfg, command_port=cmd, data_port=data, **sim_kw)
-    mocap_cfg = dataclasses.replace(mocap_cfg, natnet=dataclasses.replace(mocap_cfg.natnet, command_port=cmd,
-                                                                          data_port=data))
+    mocap_cfg = mocap_cfg.with_source("natnet", command_port=cmd, data_port=data)
     return sim_cfg, mocap_cfg
 
 
@@ -144,7 +143,7 @@ def rig():
 @pytest.mark.parametrize("wanted", ["", "3.1"])
 def test_end_to_end_markers_in_the_base_frame(rig, wanted):
     sim_cfg, mocap_cfg = configs(rate_hz=100.0, noise_m=0.0003)
-    mocap_cfg = dataclasses.replace(mocap_cfg, natnet=dataclasses.replace(mocap_cfg.natnet, natnet_version=wanted))
+    mocap_cfg = mocap_cfg.with_source("natnet", natnet_version=wanted)
     r = rig(sim_cfg, mocap_cfg)
     frames = r.wait_frames(80)[5:]
     info = r.bridge.source.server_info()
@@ -183,7 +182,7 @@ def test_capture_time_is_the_exposure_time(rig):
 
 def test_usb_cameras_without_stamps_use_the_fixed_delay(rig):
     sim_cfg, mocap_cfg = configs(rate_hz=100.0, noise_m=0.0, camera_timestamps=False, latency_s=0.004)
-    mocap_cfg = dataclasses.replace(mocap_cfg, natnet=dataclasses.replace(mocap_cfg.natnet, fixed_delay_s=0.004))
+    mocap_cfg = mocap_cfg.with_source("natnet", fixed_delay_s=0.004)
     r = rig(sim_cfg, mocap_cfg)
     frames = r.wait_frames(40)[5:]
     assert all(f.received_ns - f.stamp_ns == 4_000_000 for f in frames)
@@ -360,7 +359,7 @@ def nn_frame(fn, markers):
 
 def test_sim_outage_and_motive_restart(rig):
     sim_cfg, mocap_cfg = configs(rate_hz=100.0)
-    mocap_cfg = dataclasses.replace(mocap_cfg, natnet=dataclasses.replace(mocap_cfg.natnet, reconnect_s=0.5))
+    mocap_cfg = mocap_cfg.with_source("natnet", reconnect_s=0.5)
     r = rig(sim_cfg, mocap_cfg)
     r.wait_frames(20)
     from tse_fb.messages import SimControl

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from bridges.frames import MOTIVE2BASE_Y_UP, RigidTransform
-from bridges.mocap_bridge import MocapConfig
+from bridges.mocap_bridge import MocapConfig, load_config
 from bridges.motive_sim import MotiveSimConfig
 from tests.conftest import REPO, subprocess_env
-from tse_fb.config import ConfigError, from_mapping
+from tse_fb.config import ConfigError
 from tse_fb.sysconfig import SystemConfig
 
 
@@ -20,11 +20,12 @@ def _is_identity(t: RigidTransform):
 def test_sim_config_true_and_calibrated_transforms_agree():
     cfg = SystemConfig(REPO / "configs" / "sim.toml")
     sim = cfg.section("motive_sim", MotiveSimConfig)
-    mocap = cfg.section("mocap", MocapConfig)
+    mocap = load_config(cfg)
     assert _is_identity(mocap.mocap2base.compose(sim.base2motive))
     assert not np.allclose(sim.base2motive.t, 0.0)           # a real offset, so the test means something
-    assert mocap.natnet.command_port == sim.command_port not in (1510, 1511)
-    assert mocap.natnet.server == sim.host == "127.0.0.1" and not sim.multicast and not mocap.natnet.multicast
+    natnet = mocap.source_config("natnet")
+    assert natnet.command_port == sim.command_port not in (1510, 1511)
+    assert natnet.server == sim.host == "127.0.0.1" and not sim.multicast and not natnet.multicast
     # the defaults agree too (Motive Y up, no offset)
     assert _is_identity(MocapConfig().mocap2base.compose(MotiveSimConfig().base2motive))
     # Y up -> z up: Motive's up axis (y) is the base's z
@@ -32,15 +33,16 @@ def test_sim_config_true_and_calibrated_transforms_agree():
 
 
 def test_lab_config_has_a_mocap_table():
-    mocap = SystemConfig(REPO / "configs" / "lab.toml").section("mocap", MocapConfig)
-    assert mocap.source == "natnet" and mocap.natnet.command_port == 1510
-    assert mocap.natnet.fixed_delay_s > 0                      # Flex 3 cameras give no exposure stamps
+    mocap = load_config(SystemConfig(REPO / "configs" / "lab.toml"))
+    assert mocap.source == "natnet" and mocap.source_config().command_port == 1510
+    assert mocap.source_config().fixed_delay_s > 0             # Flex 3 cameras give no exposure stamps
 
 
 @pytest.mark.parametrize("table, message", [
     ({"natnet": {"natnet_version": "2.0"}}, r"mocap.natnet.natnet_version = '2.0' is not a supported NatNet version"),
-    ({"marker_ids": [65537, 65538]}, r"mocap.marker_ids = \[65537, 65538\] must be empty or list three"),
-    ({"apex_members": [1, 1, 2]}, r"mocap.apex_members = \[1, 1, 2\] must be three different"),
+    ({"natnet": {"marker_ids": [65537, 65538]}}, r"mocap.natnet.marker_ids = \[65537, 65538\] must be empty or "
+                                                 r"list three"),
+    ({"natnet": {"apex_members": [1, 1, 2]}}, r"mocap.natnet.apex_members = \[1, 1, 2\] must be three different"),
     ({"mocap2base": {"rotation": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]}}, r"must be a proper rotation"),
     ({"natnet": {"server": "motive.local"}}, r"mocap.natnet.server = 'motive.local' must be an IPv4 address"),
     ({"natnet": {"capture_time": "guess"}}, r"mocap.natnet.capture_time must be one of \['auto', 'fixed'\]"),
@@ -49,7 +51,7 @@ def test_lab_config_has_a_mocap_table():
 ])
 def test_bad_mocap_values_are_named(table, message):
     with pytest.raises(ConfigError, match=message):
-        from_mapping(MocapConfig, table, "mocap")
+        MocapConfig.from_mapping(table, "mocap")
 
 
 def test_cli_bad_config_is_one_line_exit_2(tmp_path):

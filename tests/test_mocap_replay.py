@@ -1,5 +1,4 @@
 """Replay sources behind the bridge: a Motive CSV export and a recorded MCAP log, published over zenoh."""
-import dataclasses
 import subprocess
 import sys
 import time
@@ -8,8 +7,8 @@ import numpy as np
 import pytest
 from mcap.writer import CompressionType, Writer
 
-from bridges.mocap_bridge import MocapBridge, MocapConfig
-from bridges.mocap_replay import CsvReplayConfig, McapReplayConfig, MotiveCsv
+from bridges.mocap_bridge import MocapBridge, MocapConfig, load_config
+from bridges.mocap_replay import MotiveCsv
 from bridges.motive_sim import MotiveSimConfig
 from tests.conftest import REPO, free_port_block, loopback_sessions, subprocess_env
 from tse_fb.config import ConfigError
@@ -18,7 +17,7 @@ from tse_fb.sysconfig import SystemConfig, loopback_mesh, write_config
 from tse_fb.transport import open_session
 
 SIM = SystemConfig(REPO / "configs" / "sim.toml")
-MOCAP = SIM.section("mocap", MocapConfig)
+MOCAP = load_config(SIM)
 B2M = SIM.section("motive_sim", MotiveSimConfig).base2motive
 
 
@@ -111,7 +110,7 @@ def run_replay(pair, cfg, base_dir, n_expected, timeout=10.0):
 
 def test_csv_replay_to_base_frame(pair, tmp_path):
     write_motive_csv(tmp_path / "take.csv")
-    cfg = dataclasses.replace(MOCAP, source="csv", csv=CsvReplayConfig(path="take.csv", speed=0.0, delay_s=0.005))
+    cfg = MOCAP.with_source("csv", path="take.csv", speed=0.0, delay_s=0.005)
     got, bridge = run_replay(pair, cfg, tmp_path, 40)
     assert [f.frame_number for f in got] == list(range(100, 140))
     for k, f in enumerate(got):
@@ -126,7 +125,7 @@ def test_csv_replay_to_base_frame(pair, tmp_path):
 
 def test_csv_replay_keeps_the_recorded_pace(pair, tmp_path):
     write_motive_csv(tmp_path / "take.csv", n=25)
-    cfg = dataclasses.replace(MOCAP, source="csv", csv=CsvReplayConfig(path="take.csv", speed=1.0))
+    cfg = MOCAP.with_source("csv", path="take.csv", speed=1.0)
     got, _ = run_replay(pair, cfg, tmp_path, 25)
     dt = np.diff([f.publish_ns for f in got]) * 1e-9
     assert len(got) == 25 and abs(np.median(dt) - 0.01) < 0.002
@@ -164,7 +163,7 @@ def recorded_frames(n=30, t0=1_700_000_000_000_000_000):
 def test_mcap_replay_republishes_the_recorded_frames(pair, tmp_path):
     frames = recorded_frames()
     write_log(tmp_path / "log.mcap", frames)
-    cfg = dataclasses.replace(MOCAP, source="mcap", mcap=McapReplayConfig(path="log.mcap", speed=0.0))
+    cfg = MOCAP.with_source("mcap", path="log.mcap", speed=0.0)
     got, bridge = run_replay(pair, cfg, tmp_path, len(frames))
     assert [f.frame_number for f in got] == [f.frame_number for f in frames]
     for a, b in zip(got, frames):
@@ -179,8 +178,7 @@ def test_mcap_replay_of_a_log_cut_short(pair, tmp_path):
     path = write_log(tmp_path / "log.mcap", frames, extra_bad=False)
     data = path.read_bytes()
     path.write_bytes(data[: len(data) * 2 // 3])    # a recorder killed mid-write
-    cfg = dataclasses.replace(MOCAP, source="mcap",
-                              mcap=McapReplayConfig(path="log.mcap", speed=0.0, restamp=False))
+    cfg = MOCAP.with_source("mcap", path="log.mcap", speed=0.0, restamp=False)
     got, bridge = run_replay(pair, cfg, tmp_path, 10)
     assert 10 < len(got) < 40
     assert [(f.stamp_ns, f.frame_number) for f in got] == [(f.stamp_ns, f.frame_number) for f in frames[:len(got)]]
@@ -189,18 +187,17 @@ def test_mcap_replay_of_a_log_cut_short(pair, tmp_path):
 
 def test_replay_config_errors(tmp_path):
     with pytest.raises(ConfigError, match="mocap.mcap.path is empty"):
-        MocapBridge(dataclasses.replace(MOCAP, source="mcap"), None)
-    cfg = dataclasses.replace(MOCAP, source="mcap", mcap=McapReplayConfig(path="nope.mcap"))
+        MocapBridge(MOCAP.with_source("mcap"), None)
+    cfg = MOCAP.with_source("mcap", path="nope.mcap")
     with pytest.raises(ConfigError, match="does not exist"):
         MocapBridge(cfg, None, base_dir=tmp_path).source.open()
     write_log(tmp_path / "other.mcap", recorded_frames(2), topic="tse/tse2/estimate")
-    cfg = dataclasses.replace(MOCAP, source="mcap", mcap=McapReplayConfig(path="other.mcap"))
+    cfg = MOCAP.with_source("mcap", path="other.mcap")
     with pytest.raises(ConfigError, match=r"has no channel '\*/mocap/markers' \(it has \['tse/tse1/drives/state', "
                                           r"'tse/tse2/estimate'\]\)"):
         MocapBridge(cfg, None, base_dir=tmp_path).source.open()
-    from tse_fb.config import from_mapping
     with pytest.raises(ConfigError, match=r"mocap.source = 'vicon' must be one of \['csv', 'mcap', 'natnet'\]"):
-        from_mapping(MocapConfig, {"source": "vicon"}, "mocap")
+        MocapConfig.from_mapping({"source": "vicon"}, "mocap")
 
 
 def test_cli_replay_ends_by_itself(tmp_path):
