@@ -1,8 +1,10 @@
 """The mocap bridge: the plate's three apex markers from Motive (or a replay) onto zenoh.
 
 ``tse-fb mocap CONFIG [--print] [--replay FILE]`` reads ``[mocap]`` of the system
-config and runs one source (``source = "natnet" | "csv" | "mcap"``, see
-:mod:`bridges.mocap_source`). Per frame it:
+config and runs one source, looked up by kind in the registry of
+:mod:`bridges.mocap_source` (``source = "natnet" | "csv" | "mcap"`` or any
+registered one), built from its own table ``[mocap.<kind>]``; ``[mocap]`` holds
+what every source shares. Per frame it:
 
 1. counts missing frames (gaps in the frame numbers) and drops stale ones
    (a number at most 16 back: a late or repeated datagram; further back means
