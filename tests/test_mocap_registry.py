@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from bridges.mocap_bridge import MocapBridge, MocapConfig, load_config
-from bridges.mocap_source import MocapSource, SourceFrame, lookup, register, sources
+from bridges.mocap_source import SOURCES, MocapSource, SourceFrame, lookup, register, sources
 from tests.conftest import REPO, free_port_block, loopback_sessions, subprocess_env
 from tse_fb.config import ConfigError, field, non_negative, positive
 from tse_fb.messages import MarkerFrame, decode, now_ns
@@ -65,6 +65,13 @@ class ScriptedSource(MocapSource):
             rx = now_ns()
             markers = tuple(map(tuple, (APEX_MOCAP_M + [i * c.step_m, 0.0, 0.0]).tolist()))
             emit(SourceFrame(c.first_frame + i, markers, (True, True, True), "mocap", rx, rx - 2_000_000))
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _unregister_at_the_end():
+    """Leave the registry as the other test files expect it (registered at import, gone after this file)."""
+    yield
+    SOURCES.pop(ScriptedSource.kind, None)
 
 
 def scripted_markers_base(cfg: MocapConfig, i: int) -> np.ndarray:

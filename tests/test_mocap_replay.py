@@ -196,7 +196,9 @@ def test_replay_config_errors(tmp_path):
     with pytest.raises(ConfigError, match=r"has no channel '\*/mocap/markers' \(it has \['tse/tse1/drives/state', "
                                           r"'tse/tse2/estimate'\]\)"):
         MocapBridge(cfg, None, base_dir=tmp_path).source.open()
-    with pytest.raises(ConfigError, match=r"mocap.source = 'vicon' must be one of \['csv', 'mcap', 'natnet'\]"):
+    # the built-in kinds, and any a test file registered (tests/test_mocap_registry.py)
+    with pytest.raises(ConfigError,
+                       match=r"mocap.source = 'vicon' must be one of \['csv', 'mcap', 'natnet'(, '\w+')*\]"):
         MocapConfig.from_mapping({"source": "vicon"}, "mocap")
 
 
