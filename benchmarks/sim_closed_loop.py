@@ -1,4 +1,4 @@
-"""Settle times of a plan in the closed loop simulated in one process (:mod:`tse_fb.loopsim`), over seeds.
+"""Settle times of a plan in the closed loop simulated in one process (:mod:`programs.loopsim`), over seeds.
 
     python benchmarks/sim_closed_loop.py [--rate 100] [--seeds 1 2 3] [--plan experiments/paper_jog.toml]
                                          [--stamp-error 0.002] [--steps] [--json OUT]
@@ -16,7 +16,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from tse_fb.loopsim import run  # noqa: E402
+from programs.loopsim import run  # noqa: E402
 from tse_fb.plan import Plan  # noqa: E402
 
 

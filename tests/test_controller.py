@@ -9,7 +9,7 @@ import pytest
 
 from tse_fb import kinematics
 from tse_fb import messages as m
-from tse_fb.controller import ControlConfig, Controller, load
+from programs.controller import ControlConfig, Controller, load
 from tse_fb.feedback import Gains
 from tse_fb.geometry import CENTRE_POSE, Geometry
 from tse_fb.plan import Plan, Step

@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from tse_fb.experiment import run_experiment
+from programs.experiment import run_experiment
 from tse_fb.log_reader import read_log
 from conftest import REPO
 
@@ -84,7 +84,7 @@ def test_mocap_outage_coasts_and_recovers(tmp_path):
 def test_a_taken_port_starts_the_run_again_on_new_ports(tmp_path, monkeypatch, capsys):
     import socket
 
-    import tse_fb.experiment as experiment
+    import programs.experiment as experiment
     from conftest import free_port_block
 
     # the first block handed out has its drives port (second in the mesh) taken as the source

@@ -1,4 +1,8 @@
-"""The static import graph of tse_fb/, estimators/ and bridges/: tse_fb/ is the bottom layer, without cycles.
+"""The static import graph of tse_fb/, estimators/, bridges/ and programs/: the arrows run down.
+
+``programs`` -> ``estimators``, ``bridges`` -> ``tse_fb``: tse_fb/ is the bottom layer, without cycles,
+estimators/ and bridges/ do not import each other, and nothing imports programs/ but programs/ itself
+(the command line loads a program by its name, at run time).
 
 Every import counts, also one inside a function (a lazy import is still a
 dependency: the tune <-> tune_report loop was one). The graph is read with
@@ -14,15 +18,7 @@ from pathlib import Path
 
 from conftest import REPO, subprocess_env
 
-PACKAGES = ("tse_fb", "estimators", "bridges")
-
-ALLOWED_UPWARD = {
-    "tse_fb.controller": {"estimators.pose_filter"},
-    "tse_fb.experiment": {"bridges.plant"},
-    "tse_fb.loopsim": {"bridges.plant", "bridges.safety", "estimators.pose_filter"},
-}
-"""Imports from tse_fb/ up into estimators/ or bridges/ that are still allowed: the programs, until they leave
-tse_fb/. Each entry must still exist (the test says when one has gone), so the list only shrinks."""
+PACKAGES = ("tse_fb", "estimators", "bridges", "programs")
 
 
 def _module_name(path: Path) -> str:
@@ -97,15 +93,18 @@ def test_no_import_cycle_within_tse_fb():
     assert cycles(graph, core) == []
 
 
-def test_tse_fb_imports_nothing_above_it_but_the_listed_programs():
+def test_tse_fb_imports_nothing_above_it():
     graph = import_graph()
-    upward = {m: {t for t in targets if t.split(".")[0] != "tse_fb"}
+    upward = {m: sorted(t for t in targets if t.split(".")[0] != "tse_fb")
               for m, targets in graph.items() if m.split(".")[0] == "tse_fb"}
-    unexpected = {m: sorted(t - ALLOWED_UPWARD.get(m, set())) for m, t in upward.items()
-                  if t - ALLOWED_UPWARD.get(m, set())}
-    assert unexpected == {}, f"tse_fb/ is the bottom layer; these import upward: {unexpected}"
-    gone = {m: sorted(a - upward.get(m, set())) for m, a in ALLOWED_UPWARD.items() if a - upward.get(m, set())}
-    assert gone == {}, f"no longer imported, remove from ALLOWED_UPWARD: {gone}"
+    assert {m: t for m, t in upward.items() if t} == {}, "tse_fb/ is the bottom layer"
+
+
+def test_nothing_imports_the_programs():
+    graph = import_graph()
+    bad = {m: sorted(t for t in ts if t.split(".")[0] == "programs") for m, ts in graph.items()
+           if m.split(".")[0] != "programs" and any(t.split(".")[0] == "programs" for t in ts)}
+    assert bad == {}, f"the programs are the top layer; imported by: {bad}"
 
 
 def test_estimators_and_bridges_do_not_import_each_other():

@@ -1,4 +1,4 @@
-"""The paper's jog plan in the closed loop simulated in one process (tse_fb.loopsim): the settling target.
+"""The paper's jog plan in the closed loop simulated in one process (programs.loopsim): the settling target.
 
 Each 6.35 mm jog must settle (truth within 0.1 mm) in 0.5 s with 0.3 mm marker
 noise at 100 Hz. The pure random walk of the model error (the estimator before
@@ -13,7 +13,7 @@ import pytest
 
 from estimators.pose_filter import EstimatorConfig
 from tse_fb.config import read_toml
-from tse_fb.loopsim import REPO, run
+from programs.loopsim import REPO, run
 from tse_fb.plan import Plan
 
 PLAN = Plan.from_toml(REPO / "experiments" / "paper_jog.toml")

@@ -153,7 +153,7 @@ def test_one_axis_unexcited_names_that_axis(closed_log, tmp_path):
 
 
 def test_gains_file_round_trips_into_the_controller(closed_log, tmp_path):
-    from tse_fb.controller import Controller, load
+    from programs.controller import Controller, load
     from tse_fb.sysconfig import SystemConfig
 
     base = Gains(max_slide_speed_m_s=0.012, ref_speed_m_s=0.035, note="lab")

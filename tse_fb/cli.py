@@ -19,11 +19,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "drives": ("bridges.drive_process", "the CAN drive process (CiA 402 over python-can), or --sim"),
     "motive-sim": ("bridges.motive_sim", "a simulated OptiTrack Motive speaking NatNet over UDP"),
     "mocap": ("bridges.mocap_bridge", "the mocap bridge: NatNet (or replay) onto zenoh"),
-    "control": ("tse_fb.controller", "the controller: state estimation and the feedback law"),
+    "control": ("programs.controller", "the controller: state estimation and the feedback law"),
     "record": ("tse_fb.recorder", "record every message under the robot prefix into an MCAP file"),
-    "experiment": ("tse_fb.experiment", "run a positioning experiment (open or closed loop)"),
+    "experiment": ("programs.experiment", "run a positioning experiment (open or closed loop)"),
     "tune": ("tse_fb.tune", "identify the loop from a run's log and design gains"),
-    "demo": ("tse_fb.demo", "the README's main job: the paper's jog experiment, open and closed loop, on the simulation"),
+    "demo": ("programs.demo", "the README's main job: the paper's jog experiment, open and closed loop, on the simulation"),
 }
 
 

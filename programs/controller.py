@@ -34,15 +34,15 @@ import numpy as np
 
 from estimators.pose_filter import EstimatorConfig, PoseFilter
 
-from . import kinematics
-from .config import ConfigError, field, from_mapping, positive
-from .feedback import OPEN_LOOP_GAINS, FeedbackLaw, Gains, ramp_towards
-from .geometry import Geometry
-from .messages import (ControlStatus, DriveCommand, DriveState, MarkerFrame, PoseEstimate, Target, now_ns)
-from .plan import Plan, check_reachable
-from .runtime import freeze_startup_objects, realtime
-from .sysconfig import SystemConfig
-from .transport import Keys, Publisher, RefusalCounter, open_session, subscribe
+from tse_fb import kinematics
+from tse_fb.config import ConfigError, field, from_mapping, positive
+from tse_fb.feedback import OPEN_LOOP_GAINS, FeedbackLaw, Gains, ramp_towards
+from tse_fb.geometry import Geometry
+from tse_fb.messages import (ControlStatus, DriveCommand, DriveState, MarkerFrame, PoseEstimate, Target, now_ns)
+from tse_fb.plan import Plan, check_reachable
+from tse_fb.runtime import freeze_startup_objects, realtime
+from tse_fb.sysconfig import SystemConfig
+from tse_fb.transport import Keys, Publisher, RefusalCounter, open_session, subscribe
 
 Mode = Literal["open-loop", "closed-loop"]
 

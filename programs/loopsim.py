@@ -6,7 +6,7 @@ with scheduling. :func:`run` puts the same pieces in one process, on a
 simulated clock, so that a change can be measured on many seeds in seconds
 and tested deterministically:
 
-* the :class:`~tse_fb.controller.Controller` itself (filter, feedback law,
+* the :class:`~programs.controller.Controller` itself (filter, feedback law,
   plan), fed messages with explicit ``now`` stamps;
 * the drives as the drive process runs them in CSP: a SYNC every ``sync_s``; a
   command reaching the drives plans the next setpoint with the real
@@ -31,14 +31,14 @@ from bridges.plant import DEFAULT_PLANT_FILE, Plant, PlantConfig
 from bridges.safety import SetpointGenerator
 from estimators.pose_filter import EstimatorConfig
 
-from . import kinematics
-from .config import read_toml
+from tse_fb import kinematics
+from tse_fb.config import read_toml
 from .controller import ControlConfig, Controller
-from .feedback import Gains
-from .geometry import CENTRE_POSE, Geometry
-from .messages import DriveState, MarkerFrame, Truth
-from .plan import Plan
-from .summary import step_windows, summarize
+from tse_fb.feedback import Gains
+from tse_fb.geometry import CENTRE_POSE, Geometry
+from tse_fb.messages import DriveState, MarkerFrame, Truth
+from tse_fb.plan import Plan
+from tse_fb.summary import step_windows, summarize
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -24,11 +24,11 @@ import threading
 import time
 from pathlib import Path
 
-from .config import ConfigError, read_toml
-from .messages import ControlStatus, MessageError, SimControl, decode, now_ns
-from .plan import Plan, check_reachable
-from .sysconfig import SystemConfig, free_port_block, loopback_mesh, write_config
-from .transport import Keys, Publisher, open_session
+from tse_fb.config import ConfigError, read_toml
+from tse_fb.messages import ControlStatus, MessageError, SimControl, decode, now_ns
+from tse_fb.plan import Plan, check_reachable
+from tse_fb.sysconfig import SystemConfig, free_port_block, loopback_mesh, write_config
+from tse_fb.transport import Keys, Publisher, open_session
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = REPO / "configs" / "sim.toml"
@@ -112,9 +112,9 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
                    sim: bool = True, rate_hz: float | None = None, progress: bool = True,
                    port_base: int | None = None) -> dict:
     """Run one experiment end to end; returns the summary (also written to ``out/summary.json``)."""
-    from .log_reader import read_log
-    from .report import plot_run
-    from .summary import summarize, write_summary
+    from tse_fb.log_reader import read_log
+    from tse_fb.report import plot_run
+    from tse_fb.summary import summarize, write_summary
 
     plan = Plan.from_toml(plan_path)
     base = Path(config_path or DEFAULT_CONFIG)
@@ -123,7 +123,7 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
     check_reachable(plan, geom)
     # refuse bad files here, with their names, rather than as a child program's early death
     if gains:
-        from .feedback import Gains
+        from tse_fb.feedback import Gains
         Gains.from_toml(gains)
     if plant:
         from bridges.plant import PlantConfig
