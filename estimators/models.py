@@ -197,6 +197,14 @@ def measure(delta: np.ndarray, p_model: np.ndarray, geom, rows: np.ndarray) -> t
     return h, H
 
 
+def predict_markers(x: np.ndarray, p_model: np.ndarray, geom, rows: np.ndarray) -> np.ndarray:
+    """Predicted marker coordinates (..., m), base frame (m), of states ``x`` (..., 24) (batched: e.g. a UKF's
+    sigma points): the selected ``rows`` of ``markers(p_model + delta)``, as :func:`measure`."""
+    x = np.asarray(x, dtype=float)
+    m = np.asarray(kinematics.markers(p_model + x[..., :6], geom))
+    return m.reshape(x.shape[:-1] + (9,))[..., rows]
+
+
 def fit_pose(z: np.ndarray, p_start: np.ndarray, geom, iterations: int = 10,
              tol: float = 1e-10) -> tuple[np.ndarray, np.ndarray, float]:
     """The pose whose three markers best match ``z`` in least squares (Gauss-Newton).

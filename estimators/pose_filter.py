@@ -173,15 +173,16 @@ import math
 import threading
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
 from tse_fb import kinematics
 from tse_fb.config import field, from_mapping, non_negative, positive
 from tse_fb.messages import DriveState, MarkerFrame, PoseEstimate
 
+from . import core as filter_core
 from .history import EncoderHistory, HistoryError
-from .models import DIM_X, ProcessNoise, fit_pose, marker_rows, measure, pose_map, transition
+from .models import (DIM_X, ProcessNoise, fit_pose, marker_rows, measure, pose_map, predict_markers,
+                     transition)
 
 _NAN6 = np.full(6, np.nan)
 _ROWS_ALL = tuple(marker_rows(v) for v in
@@ -202,8 +203,11 @@ def _at_least_1(v) -> str | None:
 
 @dataclasses.dataclass(frozen=True)
 class EstimatorConfig:
-    """Noises, gate and health limits of :class:`PoseFilter` (TOML table ``[control.estimator]``)."""
+    """Filter core, noises, gate and health limits of :class:`PoseFilter` (TOML table ``[control.estimator]``)."""
 
+    kind: str = field(
+        "ekf", doc="filter core: \"ekf\" (extended, estimators.ekf) or \"ukf\" (unscented, estimators.ukf)",
+        check=filter_core.check_kind)
     marker_sigma_m: float = field(
         0.3e-3, doc="standard deviation of each marker coordinate from mocap, base frame (m)", check=positive)
     drift_m_per_sqrt_s: float = field(
@@ -279,6 +283,9 @@ class EstimatorConfig:
                  "at most 10)", check=positive)
 
     def __post_init__(self):
+        problem = filter_core.check_kind(self.kind)
+        if problem:
+            raise ValueError(f"kind = {self.kind!r} {problem}")
         if not self.unhealthy_after_s > self.coast_after_s:
             raise ValueError(f"unhealthy_after_s ({self.unhealthy_after_s}) must be > coast_after_s "
                              f"({self.coast_after_s})")
@@ -350,7 +357,10 @@ class Counters:
 
 
 class PoseFilter:
-    """Extended Kalman filter of the plate pose from encoders, kinematics and mocap markers.
+    """Kalman filter of the plate pose from encoders, kinematics and mocap markers.
+
+    The aid source around a filter core (:mod:`estimators.core`, kind ``config.kind``): it decides
+    what to fuse, gates it, acquires and resets, and reports health; the core predicts and updates.
 
     Parameters
     ----------
@@ -370,11 +380,9 @@ class PoseFilter:
                                       cfg.backlash_m)
         self._P0 = np.diag([cfg.initial_sigma_m ** 2] * 3 + [cfg.initial_sigma_rad ** 2] * 3
                            + [cfg.initial_sigma_gain ** 2] * 9 + [cfg.initial_sigma_gain_rad_per_m ** 2] * 9)
-        self._ekf = ExtendedKalmanFilter(dim_x=DIM_X, dim_z=9)
-        self._ekf.x = np.zeros(DIM_X)  # 1-D state, so K @ y stays 1-D
-        self._ekf.P = self._P0.copy()
-        self._ekf.Q = np.zeros((DIM_X, DIM_X))
-        self._ekf.F = np.eye(DIM_X)
+        self._core = filter_core.make(cfg.kind, self._P0)
+        self._Q = np.zeros((DIM_X, DIM_X))  # process noise and transition, rewritten in place each frame
+        self._F = np.eye(DIM_X)
         self._var_marker = cfg.marker_sigma_m ** 2
         self._R = {m: np.eye(m) * self._var_marker for m in (3, 6, 9)}
         self._ALL = np.arange(9)
@@ -536,10 +544,10 @@ class PoseFilter:
             v_model = None
 
         # Predict from the state's time to the capture time: delta moves by G times the model's translation.
-        ekf = self._ekf
-        self._set_q((stamp - self._t_fix_ns) * 1e-9, path_c - self._path_fix, ekf.Q)
-        transition(np.zeros(3) if self._f_fix is None else p_model[:3] - self._f_fix[:3], ekf.F)
-        ekf.predict()
+        kf = self._core
+        self._set_q((stamp - self._t_fix_ns) * 1e-9, path_c - self._path_fix, self._Q)
+        transition(np.zeros(3) if self._f_fix is None else p_model[:3] - self._f_fix[:3], self._F)
+        kf.predict(self._F, self._Q)
         self._t_fix_ns = stamp
         self._path_fix = path_c
         self._f_fix = p_model
@@ -550,21 +558,21 @@ class PoseFilter:
             if res is not None:
                 return res
 
-        # First update with every valid marker; its innovation nu and covariance S give the gate.
-        x0, P0 = ekf.x, ekf.P  # filterpy rebinds x and P to new arrays, so the prior survives
-        h, H = measure(x0[:6], p_model, self.geom, rows)
+        # The innovation nu of every valid marker and its covariance S give the gate.
+        h, H = measure(kf.x[:6], p_model, self.geom, rows)
         R = self._R[rows.size]
         if cfg.capture_time_sigma_s > 0.0:
             mv = self._marker_velocity(stamp, q_c, p_model, H, v_model)
             if mv is not None:
                 R = R + (cfg.capture_time_sigma_s ** 2) * np.outer(mv, mv)
-        ekf.update(z, HJacobian=lambda _x: H, Hx=lambda _x: h, R=R)
-        nu, S = ekf.y, ekf.S
-        nis = nis_full = float(nu @ ekf.SI @ nu)
+        geom = self.geom
+        meas = filter_core.Measurement(z, R, lambda x: predict_markers(x, p_model, geom, rows), h, H)
+        inn = kf.innovation(meas)  # the state is not changed until the gate passes
+        nu, S = inn.y, inn.S
+        nis = nis_full = inn.nis
         use = self._ALL
         dropped = -1
         if nis > self._gate[rows.size]:
-            ekf.x, ekf.P = x0, P0  # undo
             k = rows.size // 3
             best = None
             if cfg.leave_one_out and k >= 2:
@@ -576,10 +584,10 @@ class PoseFilter:
             if best is None or best[0] > self._gate[best[2].size]:
                 return self._reject(stamp, ok, nis, rows.size)
             nis, dropped, use = best
-            ekf.update(z[use], HJacobian=lambda _x: H[use], Hx=lambda _x: h[use], R=R[np.ix_(use, use)])
+            kf.update(meas.subset(use))
         else:
             use = use[:rows.size]
-        ekf.P = 0.5 * (ekf.P + ekf.P.T)
+            kf.update(meas, inn)
 
         valid_idx = [i for i in range(3) if ok[i]]
         used = list(ok)
@@ -602,7 +610,7 @@ class PoseFilter:
         flat prior, so the frame is not also fused as an update. None if the
         three markers do not fit a plate (residual above the 3-dof gate).
         """
-        p_fit, info_inv, ss = fit_pose(z, p_model + self._ekf.x[:6], self.geom)
+        p_fit, info_inv, ss = fit_pose(z, p_model + self._core.x[:6], self.geom)
         nis = ss / self._var_marker
         if not (np.isfinite(p_fit).all() and nis <= self._gate[3]):
             # Say what does not fit: the measured triangle against the model's (lt, marker offsets).
@@ -617,11 +625,11 @@ class PoseFilter:
             return None
         self._acquire_problem = ""
         # delta from the fit; G keeps its value (zero at the start) and its prior, uncorrelated with delta.
-        x = self._ekf.x.copy()
+        x = self._core.x.copy()
         x[:6] = p_fit - p_model
         P = self._P0.copy()
         P[:6, :6] = 0.5 * (info_inv + info_inv.T) * self._var_marker
-        self._ekf.x, self._ekf.P = x, P
+        self._core.reset(x, P)
         self._acquiring = False
         self._accept(stamp, nis, 3)
         self.counters.initialisations += 1
@@ -659,10 +667,10 @@ class PoseFilter:
         """Model error (6,) at an encoder state whose forward pose is ``p_model``, ``dt_s`` and ``path_m``
         after the state's time, and its covariance (6, 6): ``delta + G u`` with u the model's translation
         since the state's time, ``M P M' + Q_delta``."""
-        x = self._ekf.x
+        x = self._core.x
         u = np.zeros(3) if self._f_fix is None else p_model[:3] - self._f_fix[:3]
         M = pose_map(u)
-        cov = M @ self._ekf.P @ M.T
+        cov = M @ self._core.P @ M.T
         vt, vr, _, _ = self._noise.variances(dt_s, path_m)
         cov[0, 0] += vt; cov[1, 1] += vt; cov[2, 2] += vt  # noqa: E702
         cov[3, 3] += vr; cov[4, 4] += vr; cov[5, 5] += vr  # noqa: E702
@@ -707,7 +715,7 @@ class PoseFilter:
         since = (stamp - (self._last_fused_ns if self._last_fused_ns is not None else self._history.oldest_stamp_ns))
         if self._consecutive_rejected >= cfg.reset_after_frames and since * 1e-9 >= cfg.reset_after_s:
             # Every frame for a while disagrees: stop trusting the estimate, widen to the prior, reacquire.
-            self._ekf.P = self._P0.copy()
+            self._core.reset(self._core.x, self._P0)
             self._acquiring = True
             self.counters.resets += 1
             self._consecutive_rejected = 0
@@ -833,7 +841,7 @@ class PoseFilter:
         """
         with self._lock:
             if self._history.count == 0:
-                return self._ekf.x[:6].copy()
+                return self._core.x[:6].copy()
             p_model = self._model_now()
             if p_model is None:
                 return np.full(6, np.nan)
@@ -843,13 +851,13 @@ class PoseFilter:
     def gain(self) -> np.ndarray:
         """The gain-error state G (6, 3): d delta / d forward(q)[:3] (m/m rows x y z, rad/m rows r p y)."""
         with self._lock:
-            return self._ekf.x[6:].reshape(6, 3).copy()
+            return self._core.x[6:].reshape(6, 3).copy()
 
     @property
     def state(self) -> tuple[np.ndarray, np.ndarray]:
         """(x (24,), P (24, 24)) copies: delta at the last frame's capture time, then G row-major."""
         with self._lock:
-            return self._ekf.x.copy(), self._ekf.P.copy()
+            return self._core.x.copy(), self._core.P.copy()
 
     @property
     def frames_fused(self) -> int:
