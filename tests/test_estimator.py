@@ -30,6 +30,7 @@ ENC = sim.EncoderErrors(lead_scale=(1.01, 1, 1, 1, 0.995, 1), zero_m=(0, 1e-4, 0
 JOGS = sim.paper_jogs()  # +x -x +y -y +z -z, 0.6 s apart from t = 0.5 s
 DURATION_S = 4.5
 CONVERGED_S = 1.0  # after this the filter has settled (first jog done)
+KINDS = ("ekf", "ukf")  # filter cores (estimators.core); the key tests run on both
 
 
 def trajectory(t_s):
@@ -44,10 +45,14 @@ def since_start(rep):
     return (rep.now_ns - rep.now_ns[0]) * 1e-9
 
 
-@pytest.fixture(scope="module")
-def run1():
+def make(kind="ekf", **kw):
+    return PoseFilter(GEOM, EstimatorConfig(kind=kind, **kw))
+
+
+@pytest.fixture(scope="module", params=KINDS)
+def run1(request):
     sc = realistic(1)
-    f = PoseFilter(GEOM)
+    f = make(request.param)
     return sc, f, sim.replay(f, sc)
 
 
@@ -139,8 +144,8 @@ def test_gain_error_learned_from_one_jog_per_axis(run1):
 
 def test_gain_states_track_a_repeated_jog_better_than_a_random_walk(run1):
     """The return jogs (-x, -y, -z) follow a move along an axis already seen: G predicts them."""
-    sc, _, rep = run1
-    rep_rw = sim.replay(PoseFilter(GEOM, RANDOM_WALK), sc)
+    sc, f, rep = run1
+    rep_rw = sim.replay(PoseFilter(GEOM, dataclasses.replace(RANDOM_WALK, kind=f.config.kind)), sc)
     t = since_start(rep)
     ret = np.zeros(t.size, bool)
     for k in (1, 3, 5):  # jog k and its hold
@@ -164,8 +169,8 @@ def test_backlash_model_removes_the_reversal_error():
 
 # ---------------------------------------------------------------- late frames
 def test_late_frames_fused_at_capture_time_beat_ignoring_the_delay(run1):
-    sc, _, rep = run1
-    rep_naive = sim.replay(PoseFilter(GEOM), sc, stamp_offset_ns=sc.arrival_ns - sc.capture_ns)
+    sc, f, rep = run1
+    rep_naive = sim.replay(make(f.config.kind), sc, stamp_offset_ns=sc.arrival_ns - sc.capture_ns)
     t = since_start(rep)
     speed = np.linalg.norm(np.gradient(rep.pose_true[:, :3], t, axis=0), axis=1)
     moving = (t > CONVERGED_S) & (speed > 5e-3)  # m/s; jogs peak at ~33 mm/s
@@ -189,7 +194,8 @@ def test_latency_and_rates(latency_s, enc_rate_hz, mocap_rate_hz):
 
 
 # ---------------------------------------------------------------- partial frames
-def test_frames_with_one_or_two_markers_missing():
+@pytest.mark.parametrize("kind", KINDS)
+def test_frames_with_one_or_two_markers_missing(kind):
     sc = realistic(4)
     rng = np.random.default_rng(5)
     u = rng.random(sc.valid.shape[0])
@@ -200,7 +206,7 @@ def test_frames_with_one_or_two_markers_missing():
             sc.valid[j] = False
             sc.valid[j, rng.integers(3)] = True  # only one seen
             sc.markers_base_m[j][~sc.valid[j]] = np.nan  # what is not valid may hold anything
-    f = PoseFilter(GEOM)
+    f = make(kind)
     rep = sim.replay(f, sc)
     partial = 0
     assert "initialised" in rep.results[0].reason
@@ -214,13 +220,14 @@ def test_frames_with_one_or_two_markers_missing():
     assert f.counters.refused == 0
 
 
-def test_single_marker_keeps_translation_and_lets_rotation_grow():
+@pytest.mark.parametrize("kind", KINDS)
+def test_single_marker_keeps_translation_and_lets_rotation_grow(kind):
     """Only marker 1 for the last 3 s: only 3 of 6 directions observed; the covariance says so, honestly."""
     sc = realistic(6)
     t = (sc.capture_ns - sc.capture_ns[0]) * 1e-9
     only1 = t > 1.5
     sc.valid[only1, 1:] = False
-    f = PoseFilter(GEOM)
+    f = make(kind)
     rep = sim.replay(f, sc)
     ts = since_start(rep)
     assert all(r.dof == 3 for r, o in zip(rep.results, only1) if o)
@@ -230,7 +237,7 @@ def test_single_marker_keeps_translation_and_lets_rotation_grow():
     # (the gain error's tilt columns of y and z were never learned), and back at the centre it is still
     # more than twice what three markers give there.
     assert sig[i0:, 3:5].max(axis=0).min() > 2 * sig[i0, 3:5].max()
-    sig3 = np.sqrt(np.diagonal(sim.replay(PoseFilter(GEOM), realistic(6)).cov, axis1=1, axis2=2))
+    sig3 = np.sqrt(np.diagonal(sim.replay(make(kind), realistic(6)).cov, axis1=1, axis2=2))
     assert sig[-1, 3:5].min() > 2 * sig3[-1, 3:5].max()
     # The estimate stays within its (grown) uncertainty, and the marker's own position stays right.
     z = np.abs(rep.error) / sig
@@ -240,11 +247,12 @@ def test_single_marker_keeps_translation_and_lets_rotation_grow():
     assert np.sqrt(((m_est - m_true) ** 2).sum(-1).mean()) < 0.25e-3
 
 
-def test_acquires_a_large_model_error_from_the_first_full_frame():
+@pytest.mark.parametrize("kind", KINDS)
+def test_acquires_a_large_model_error_from_the_first_full_frame(kind):
     """Leads 10 % long: the model is 93 mm low. The first frame's pose fit sets the state; it then tracks."""
     enc = sim.EncoderErrors(lead_scale=(1.1,) * 6)
     sc = sim.geometry_error_scenario(GEOM, GEOM, enc, trajectory, DURATION_S, np.random.default_rng(11))
-    f = PoseFilter(GEOM)
+    f = make(kind)
     rep = sim.replay(f, sc)
     assert np.abs(rep.model_pose - rep.pose_true)[:, 2].max() > 0.09
     assert "initialised" in rep.results[0].reason and f.counters.initialisations == 1
@@ -276,7 +284,8 @@ def test_marker_triangle_mismatch_is_flagged():
 
 
 # ---------------------------------------------------------------- outliers
-def test_swapped_and_stray_markers_rejected_and_counted():
+@pytest.mark.parametrize("kind", KINDS)
+def test_swapped_and_stray_markers_rejected_and_counted(kind):
     sc = realistic(7)
     j_swap, j_stray, j_stray2, j_swap2 = 150, 200, 250, 300
     sc.markers_base_m[j_swap] = sc.markers_base_m[j_swap][[1, 0, 2]]  # Motive swapped labels 1 and 2
@@ -285,7 +294,7 @@ def test_swapped_and_stray_markers_rejected_and_counted():
     sc.markers_base_m[j_stray2, 1] += (4e-3, 0.0, -3e-3)  # two markers seen, one of them stray
     sc.valid[j_swap2, 2] = False
     sc.markers_base_m[j_swap2] = sc.markers_base_m[j_swap2][[1, 0, 2]]  # two markers seen, swapped
-    f = PoseFilter(GEOM)
+    f = make(kind)
     rep = sim.replay(f, sc)
     r = rep.results
     assert not r[j_swap].fused and r[j_swap].rejected == (True, True, True) and "gate" in r[j_swap].reason
@@ -311,13 +320,14 @@ def test_leave_one_out_can_be_switched_off():
     assert not rep.results[200].fused and f.counters.frames_rejected == 1 and f.counters.markers_rejected == 0
 
 
-def test_reacquires_after_persistent_disagreement():
+@pytest.mark.parametrize("kind", KINDS)
+def test_reacquires_after_persistent_disagreement(kind):
     """The mocap frame jumps 8 mm for good (recalibrated): rejected for a while, then the filter resets and follows."""
     sc = realistic(8)
     t = (sc.capture_ns - sc.capture_ns[0]) * 1e-9
     jump = t > 2.0
     sc.markers_base_m[jump] += np.array([0.0, 0.0, 8e-3])
-    f = PoseFilter(GEOM)
+    f = make(kind)
     rep = sim.replay(f, sc)
     fused = np.array([r.fused for r in rep.results])
     assert not fused[jump][:20].any()  # rejected at first ...
@@ -328,13 +338,14 @@ def test_reacquires_after_persistent_disagreement():
 
 
 # ---------------------------------------------------------------- outage
-def test_mocap_outage_coasts_then_recovers():
+@pytest.mark.parametrize("kind", KINDS)
+def test_mocap_outage_coasts_then_recovers(kind):
     """2 s without frames during the jogs: coasting, covariance growing, honest error; ok again after."""
     sc = realistic(9)
     t_cap = (sc.capture_ns - sc.enc_ns[0]) * 1e-9
     a_s, b_s = 1.9, 3.9  # outage, covers the -y, +z and -z jogs
     sc = sc.drop((t_cap >= a_s) & (t_cap < b_s))
-    f = PoseFilter(GEOM)
+    f = make(kind)
     trace = []  # (t, status, sigma_xyz max, error norm) at every encoder sample
 
     def each(i, now):
