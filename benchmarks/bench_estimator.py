@@ -11,7 +11,9 @@ one or two markers missing), ``estimate`` and ``to_message``, and what the
 controller pays per frame (on_markers, then estimate, then to_message, which
 reuses the forward kinematics that estimate cached).
 
-    python benchmarks/bench_estimator.py [--rate 360] [--seconds 4.5] [--repeat 3]
+``--kind`` picks the filter core (``ekf``, ``ukf`` or ``both``, one after the other).
+
+    python benchmarks/bench_estimator.py [--kind ekf|ukf|both] [--rate 360] [--seconds 4.5] [--repeat 3]
 """
 from __future__ import annotations
 
@@ -28,7 +30,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from estimators import sim  # noqa: E402
-from estimators.pose_filter import PoseFilter  # noqa: E402
+from estimators.pose_filter import EstimatorConfig, PoseFilter  # noqa: E402
 from tse_fb.geometry import Geometry  # noqa: E402
 
 
@@ -42,7 +44,7 @@ def stats(us: list[float]) -> str:
             f"max {a.max():8.1f} us")
 
 
-def run(rate_hz: float, seconds: float, seed: int) -> dict[str, list[float]]:
+def run(rate_hz: float, seconds: float, seed: int, kind: str = "ekf") -> dict[str, list[float]]:
     geom = Geometry.reference()
     true_geom = dataclasses.replace(geom, L=geom.L * 1.005)
     enc = sim.EncoderErrors(lead_scale=(1.01, 1, 1, 1, 1, 1), zero_m=(0, 1e-4, 0, 0, 0, 0))
@@ -64,7 +66,7 @@ def run(rate_hz: float, seconds: float, seed: int) -> dict[str, list[float]]:
         elif j % 11 == 4:
             valid[j, 1:] = False
             kind[j] = "one marker"
-    f = PoseFilter(geom)
+    f = PoseFilter(geom, EstimatorConfig(kind=kind))
     t = {k: [] for k in ("on_drive_state", "on_markers full", "on_markers stray", "on_markers two markers",
                          "on_markers one marker", "estimate", "to_message", PER_FRAME, PER_FRAME_CPU)}
     j = 0
@@ -110,20 +112,23 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=360.0, help="mocap frame rate (Hz)")
     ap.add_argument("--seconds", type=float, default=4.5, help="simulated time per repeat (s)")
     ap.add_argument("--repeat", type=int, default=3, help="repeats (the first also warms up numba)")
+    ap.add_argument("--kind", choices=("ekf", "ukf", "both"), default="ekf", help="filter core (estimators.core)")
     args = ap.parse_args()
     print(f"python {platform.python_version()} on {platform.machine()} ({platform.processor() or '?'}), "
           f"mocap {args.rate:.0f} Hz, encoders 1000 Hz")
-    run(args.rate, 0.5, 0)  # warm-up: numba kernels, scipy imports
-    total: dict[str, list[float]] = {}
-    for r in range(args.repeat):
-        t, f = run(args.rate, args.seconds, r + 1)
-        for k, v in t.items():
-            total.setdefault(k, []).extend(v)
-    for k, v in total.items():
-        print(f"{k:46s} {stats(v)}")
-    c = f.counters
-    print(f"last run: fused {c.frames_fused}, partial {c.frames_partial}, rejected {c.frames_rejected}, "
-          f"markers rejected {c.markers_rejected}, refused {c.refused}")
+    for kind in ("ekf", "ukf") if args.kind == "both" else (args.kind,):
+        run(args.rate, 0.5, 0, kind)  # warm-up: numba kernels, scipy imports
+        total: dict[str, list[float]] = {}
+        for r in range(args.repeat):
+            t, f = run(args.rate, args.seconds, r + 1, kind)
+            for k, v in t.items():
+                total.setdefault(k, []).extend(v)
+        print(f"-- kind = {kind}")
+        for k, v in total.items():
+            print(f"{k:46s} {stats(v)}")
+        c = f.counters
+        print(f"last run: fused {c.frames_fused}, partial {c.frames_partial}, rejected {c.frames_rejected}, "
+              f"markers rejected {c.markers_rejected}, refused {c.refused}")
     return 0
 
 
