@@ -44,7 +44,7 @@ def stats(us: list[float]) -> str:
             f"max {a.max():8.1f} us")
 
 
-def run(rate_hz: float, seconds: float, seed: int, kind: str = "ekf") -> dict[str, list[float]]:
+def run(rate_hz: float, seconds: float, seed: int, core: str = "ekf") -> dict[str, list[float]]:
     geom = Geometry.reference()
     true_geom = dataclasses.replace(geom, L=geom.L * 1.005)
     enc = sim.EncoderErrors(lead_scale=(1.01, 1, 1, 1, 1, 1), zero_m=(0, 1e-4, 0, 0, 0, 0))
@@ -66,7 +66,7 @@ def run(rate_hz: float, seconds: float, seed: int, kind: str = "ekf") -> dict[st
         elif j % 11 == 4:
             valid[j, 1:] = False
             kind[j] = "one marker"
-    f = PoseFilter(geom, EstimatorConfig(kind=kind))
+    f = PoseFilter(geom, EstimatorConfig(kind=core))
     t = {k: [] for k in ("on_drive_state", "on_markers full", "on_markers stray", "on_markers two markers",
                          "on_markers one marker", "estimate", "to_message", PER_FRAME, PER_FRAME_CPU)}
     j = 0

@@ -29,7 +29,7 @@ BUILTIN = ("estimators.ekf", "estimators.ukf")
 _REGISTRY: dict[str, Callable[..., "FilterCore"]] = {}
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(slots=True)
 class Measurement:
     """One measurement to fuse: ``z = hx(x) + v``, ``v ~ N(0, R)``.
 
@@ -53,7 +53,7 @@ class Measurement:
                            None if self.h is None else self.h[rows], None if self.H is None else self.H[rows])
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(slots=True)
 class Innovation:
     """``y = z - E[hx(x)]`` (m,) and its covariance ``S`` (m, m), with ``SI = S^-1``.
 
@@ -126,7 +126,7 @@ def kinds() -> tuple[str, ...]:
 def check_kind(kind) -> str | None:
     """None if ``kind`` names a registered core, else the problem (a config check)."""
     known = kinds()
-    return None if kind in known else f"is not a filter core kind (known: {', '.join(known)})"
+    return None if isinstance(kind, str) and kind in known else f"is not a filter core kind (known: {', '.join(known)})"
 
 
 def make(kind: str, P0: np.ndarray, x0: np.ndarray | None = None) -> FilterCore:
