@@ -116,3 +116,12 @@ def measure(delta: np.ndarray, p_model: np.ndarray, geom, rows: np.ndarray) -> t
     H = np.zeros((rows.size, DIM_X))
     H[:, :6] = np.asarray(kinematics.markers_jacobian(p, geom)).reshape(9, 6)[rows]
     return h, H
+
+
+def predict_markers(x: np.ndarray, p_model: np.ndarray, geom, rows: np.ndarray) -> np.ndarray:
+    """Predicted marker coordinates (..., m), base frame (m), of states ``x`` (..., 24) (batched: e.g. a UKF's
+    sigma points): the selected ``rows`` of ``markers(p_model + delta)``, as :func:`measure`."""
+    x = np.asarray(x, dtype=float)
+    m = np.asarray(kinematics.markers(p_model + x[..., :6], geom))
+    return m.reshape(x.shape[:-1] + (9,))[..., rows]
+
