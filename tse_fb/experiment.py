@@ -113,6 +113,7 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
                    port_base: int | None = None) -> dict:
     """Run one experiment end to end; returns the summary (also written to ``out/summary.json``)."""
     from .log_reader import read_log
+    from .recorder import recover_unclean
     from .report import plot_run
     from .summary import summarize, write_summary
 
@@ -152,6 +153,9 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
 
     if failure:
         failure += "".join(programs.log_tail(name) for name in programs.dead_names())
+    note = recover_unclean(log_path, codes.get("recorder"))  # a killed recorder's log: given its summary
+    if note:
+        print(f"experiment: {note}", file=sys.stderr)
     if not log_path.exists():
         raise ConfigError(f"the run recorded nothing ({failure or 'the recorder did not start'}); "
                           f"see the program logs in {run_dir}")

@@ -2,24 +2,30 @@
 
 Each zenoh key becomes an MCAP channel (topic = the full key, message encoding
 ``json``) with the message type's JSON Schema (schema encoding ``jsonschema``),
-so that the log opens in Foxglove. The file is written unchunked and flushed
-after every message: a run that is killed keeps every message received up to
-the kill (the file then lacks only its summary section; :func:`tse_fb.log_reader.read_log` and
-Foxglove both read such a file). A clean stop writes the summary and footer.
+so that the log opens in Foxglove. The file is written unchunked and, after
+every message, ends in a footer (:class:`SealedFile`): a run that is killed
+keeps every message received up to the kill in a file that any MCAP reader
+opens (mcap's ``make_reader``, Foxglove), lacking only the summary's index. A
+clean stop writes the summary. ``tse-fb record --recover FILE`` rewrites a
+log cut short otherwise (a torn last write, a full disk) into a complete one
+(:mod:`tse_fb.log_recover`).
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import io
 import signal
 import sys
 import threading
 import time
 from pathlib import Path
 
-from mcap.writer import CompressionType, Writer
+from mcap.data_stream import RecordBuilder
+from mcap.records import DataEnd, Footer
 
-from .config import field
+from .config import ConfigError, field
+from .log_recover import MAGIC, LogRecoveryError, log_writer, recover
 from .messages import MESSAGE_TYPES, now_ns, schema_bytes
 from .sysconfig import SystemConfig
 from .transport import Keys, open_session
@@ -32,15 +38,66 @@ class RecorderConfig:
     out: str = field("runs/log.mcap", doc="MCAP file to write (relative to the working directory)")
 
 
+def _seal() -> bytes:
+    """A data-section end, a footer pointing at no summary, and the closing magic."""
+    rb = RecordBuilder()
+    DataEnd(data_section_crc=0).write(rb)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(rb)
+    return rb.end() + MAGIC
+
+
+class SealedFile:
+    """A file that is a complete MCAP file after every flush.
+
+    The mcap Writer writes into it; a flush writes the pending records followed by
+    a seal (DataEnd, a footer with no summary, the magic) in one system call, and
+    the next flush overwrites the seal with the next records. A kill between two
+    flushes leaves a file that readers open without repair; a kill inside one
+    (a write torn by the kernel) leaves what ``--recover`` repairs.
+    """
+
+    SEAL = _seal()
+
+    def __init__(self, path: str | Path):
+        self._raw = io.FileIO(path, "w")  # unbuffered: one write call per flush
+        self._pos = 0  # file offset where the seal starts (end of the records)
+        self._pending = bytearray()
+
+    def write(self, data) -> int:
+        self._pending += data
+        return len(data)
+
+    def tell(self) -> int:
+        return self._pos + len(self._pending)
+
+    def flush(self, seal: bool = True) -> None:
+        end = len(self._pending)
+        if seal:
+            self._pending += self.SEAL
+        view = memoryview(self._pending)
+        done = 0
+        while done < len(view):  # a regular file may take a write in parts
+            done += self._raw.write(view[done:])
+        view.release()
+        self._pos += end
+        self._raw.seek(self._pos)
+        self._pending.clear()
+
+    def close(self) -> None:
+        """Write what is pending without a seal (the writer has written its own footer) and close."""
+        self.flush(seal=False)
+        self._raw.truncate(self._pos)
+        self._raw.close()
+
+
 class McapLog:
     """An MCAP file being written: one channel per key, a schema per message type."""
 
     def __init__(self, path: str | Path, prefix: str, metadata: dict[str, str] | None = None):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "wb")
-        self._writer = Writer(self._file, use_chunking=False, compression=CompressionType.NONE,
-                              repeat_channels=True, repeat_schemas=True)
+        self._file = SealedFile(self.path)
+        self._writer = log_writer(self._file)
         self._writer.start(profile="", library="tse-fb")
         if metadata:
             self._writer.add_metadata("tse-fb", {k: str(v) for k, v in metadata.items()})
@@ -69,7 +126,8 @@ class McapLog:
 
     def write(self, key: str, data: bytes, log_time_ns: int | None = None, publish_time_ns: int | None = None,
               sequence: int = 0) -> None:
-        """Append one message and flush it to the OS (so a kill cannot lose it)."""
+        """Append one message and write it to the OS with a seal after it (so a kill neither loses it
+        nor leaves a file that needs repair)."""
         log_time_ns = now_ns() if log_time_ns is None else log_time_ns
         with self._lock:
             if self.closed:
@@ -110,12 +168,39 @@ def record(config: SystemConfig, out: str | Path, stop: threading.Event, metadat
     return log.count
 
 
+def recover_unclean(path: str | Path, exit_code: int | None) -> str | None:
+    """Recover the log ``path`` in place when the recorder that wrote it did not exit cleanly
+    (``exit_code`` not 0: killed or crashed); returns a line saying what was done, or None."""
+    if exit_code == 0 or not Path(path).exists():
+        return None
+    try:
+        got = recover(path)
+    except LogRecoveryError as exc:
+        return f"recorder exited with {exit_code}; its log was not recovered: {exc}"
+    return f"recorder exited with {exit_code}; {_recovered_line(got)}"
+
+
+def _recovered_line(got) -> str:
+    state = f"kept {got.kept_bytes} of {got.total_bytes} bytes" + ("; it had its summary already" if got.had_summary else "")
+    return f"recovered {got.messages} messages on {got.channels} channels ({state}) -> {got.out}"
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("config", help="system config TOML (uses [recorder] and [zenoh])")
-    p.add_argument("--out", help="MCAP file to write (default: [recorder].out)")
+    p.add_argument("config", nargs="?", help="system config TOML (uses [recorder] and [zenoh]); not with --recover")
+    p.add_argument("--out", help="MCAP file to write (default: [recorder].out; with --recover: FILE, rewritten in place)")
+    p.add_argument("--recover", metavar="FILE",
+                   help="rewrite a log cut short (a killed recorder, a full disk) into a complete MCAP with summary "
+                        "and footer, keeping every whole record, then exit")
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.recover is not None:
+        if args.config is not None:
+            raise ConfigError(f"--recover takes no config (got {args.config!r})")
+        print(f"recorder: {_recovered_line(recover(args.recover, args.out))}", file=sys.stderr)
+        return 0
+    if args.config is None:
+        raise ConfigError("a system config TOML is needed to record (or --recover FILE to repair a log)")
     config = SystemConfig(args.config)
     rcfg = config.section("recorder", RecorderConfig, required=False)
     out = args.out or rcfg.out
