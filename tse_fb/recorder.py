@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import io
+import os
 import signal
 import sys
 import threading
@@ -59,35 +60,49 @@ class SealedFile:
     SEAL = _seal()
 
     def __init__(self, path: str | Path):
-        self._raw = io.FileIO(path, "w")  # unbuffered: one write call per flush
+        self._raw = io.FileIO(path, "w")
+        self._fd = self._raw.fileno()
         self._pos = 0  # file offset where the seal starts (end of the records)
-        self._pending = bytearray()
+        self._pending: list[bytes] = []
+        self._pending_bytes = 0
 
-    def write(self, data) -> int:
-        self._pending += data
-        return len(data)
+    def write(self, data: bytes) -> int:
+        self._pending.append(data)
+        n = len(data)
+        self._pending_bytes += n
+        return n
 
     def tell(self) -> int:
-        return self._pos + len(self._pending)
+        return self._pos + self._pending_bytes
 
     def flush(self, seal: bool = True) -> None:
-        end = len(self._pending)
+        parts = self._pending
+        size = self._pending_bytes
         if seal:
-            self._pending += self.SEAL
-        view = memoryview(self._pending)
-        done = 0
-        while done < len(view):  # a regular file may take a write in parts
-            done += self._raw.write(view[done:])
-        view.release()
-        self._pos += end
+            parts.append(self.SEAL)
+            size += len(self.SEAL)
+        if _pwritev is None or _pwritev(self._fd, parts, self._pos) != size:
+            self._write_rest(parts)
+        self._pos += self._pending_bytes
+        self._pending, self._pending_bytes = [], 0
+
+    def _write_rest(self, parts: list[bytes]) -> None:
+        """Write ``parts`` at the seal's offset with seek and write: where the OS has no pwritev,
+        or a write was taken in parts (writing it all again is harmless)."""
+        data = memoryview(b"".join(parts))
         self._raw.seek(self._pos)
-        self._pending.clear()
+        done = 0
+        while done < len(data):
+            done += self._raw.write(data[done:])
 
     def close(self) -> None:
         """Write what is pending without a seal (the writer has written its own footer) and close."""
         self.flush(seal=False)
         self._raw.truncate(self._pos)
         self._raw.close()
+
+
+_pwritev = getattr(os, "pwritev", None)  # one system call for the records and the seal (POSIX)
 
 
 class McapLog:
