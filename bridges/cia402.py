@@ -38,12 +38,25 @@ INTERPOLATION_PERIOD = 0x60C2
 FOLLOWING_ERROR_ACTUAL = 0x60F4
 SUPPORTED_DRIVE_MODES = 0x6502
 
-# --- modes of operation (0x6060) ---------------------------------------------
+# --- modes of operation (0x6060) and their bits in 0x6502 ---------------------
 MODE_PROFILE_POSITION = 1
 MODE_HOMING = 6
 MODE_CSP = 8
-SUPPORTED_MODE_BIT = {MODE_PROFILE_POSITION: 1 << 0, MODE_HOMING: 1 << 5, MODE_CSP: 1 << 7}
+MODE_NAMES = {1: "pp", 2: "vl", 3: "pv", 4: "tq", 6: "hm", 7: "ip", 8: "csp", 9: "csv", 10: "cst"}
+SUPPORTED_MODE_BIT = {1: 1 << 0, 2: 1 << 1, 3: 1 << 2, 4: 1 << 3, 6: 1 << 5, 7: 1 << 6,
+                      8: 1 << 7, 9: 1 << 8, 10: 1 << 9}
+"""Bit of 0x6502 (supported drive modes) that advertises each mode of 0x6060 (CiA 402-2)."""
 HOMING_ON_CURRENT_POSITION = 35
+
+
+def supported_modes(word: int) -> list[int]:
+    """The modes of operation a 0x6502 value advertises, in mode order."""
+    return [mode for mode, bit in SUPPORTED_MODE_BIT.items() if word & bit]
+
+
+def mode_names(modes) -> str:
+    """Modes as their short names ("pp, hm, csp"), for messages."""
+    return ", ".join(MODE_NAMES.get(m, str(m)) for m in modes) or "none"
 
 # --- EMCY error codes (CiA 301 / CiA 402) ------------------------------------
 EMCY_FOLLOWING_ERROR = 0x8611
@@ -95,6 +108,47 @@ class Command(enum.Enum):
         return self.value[1]
 
 
+class Ramp(enum.Enum):
+    """How a quick stop slows the motor down (CiA 402-2, quick stop option code 0x605A)."""
+
+    COAST = "coast"                  # drive function disabled at once: the motor runs down freely
+    SLOW_DOWN = "slow_down"          # slow-down ramp: profile deceleration 0x6084 in the position modes
+    QUICK_STOP = "quick_stop"        # quick-stop ramp: quick-stop deceleration 0x6085
+    CURRENT_LIMIT = "current_limit"  # as hard as the current (torque) limit allows
+    VOLTAGE_LIMIT = "voltage_limit"  # as hard as the DC-bus voltage limit allows
+
+
+@dataclasses.dataclass(frozen=True)
+class QuickStopOption:
+    """One quick stop option code: the ramp, and where the drive ends once stopped."""
+
+    code: int
+    ramp: Ramp
+    holds: bool  # True: stays in QUICK_STOP_ACTIVE, powered (16 re-enables); False: 12 to SWITCH_ON_DISABLED
+
+
+QUICK_STOP_OPTIONS: dict[int, QuickStopOption] = {o.code: o for o in (
+    QuickStopOption(0, Ramp.COAST, False),
+    QuickStopOption(1, Ramp.SLOW_DOWN, False),
+    QuickStopOption(2, Ramp.QUICK_STOP, False),
+    QuickStopOption(3, Ramp.CURRENT_LIMIT, False),
+    QuickStopOption(4, Ramp.VOLTAGE_LIMIT, False),
+    QuickStopOption(5, Ramp.SLOW_DOWN, True),
+    QuickStopOption(6, Ramp.QUICK_STOP, True),
+    QuickStopOption(7, Ramp.CURRENT_LIMIT, True),
+    QuickStopOption(8, Ramp.VOLTAGE_LIMIT, True),
+)}
+"""The standard's quick stop option codes 0-8; -32768..-1 are manufacturer-specific, 9..32767 reserved."""
+
+
+def quick_stop_option(code: int) -> QuickStopOption:
+    """The meaning of quick stop option ``code`` (0x605A); ValueError for a code outside 0-8."""
+    try:
+        return QUICK_STOP_OPTIONS[code]
+    except (KeyError, TypeError):
+        raise ValueError(f"quick stop option code 0x605A must be one of 0-8 (CiA 402-2), got {code!r}") from None
+
+
 # Controlword bits beyond the device-control command.
 CW_NEW_SETPOINT = 1 << 4        # profile position: new set-point (rising edge)
 CW_HOMING_START = 1 << 4        # homing: start homing (rising edge)
@@ -142,7 +196,7 @@ TRANSITIONS: tuple[Transition, ...] = (
     Transition(10, S.SWITCHED_ON, S.SWITCH_ON_DISABLED, C.QUICK_STOP),
     Transition(11, S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE, C.QUICK_STOP),
     Transition(12, S.QUICK_STOP_ACTIVE, S.SWITCH_ON_DISABLED, C.DISABLE_VOLTAGE),
-    Transition(12, S.QUICK_STOP_ACTIVE, S.SWITCH_ON_DISABLED, None),  # stop done, option code 1-3
+    Transition(12, S.QUICK_STOP_ACTIVE, S.SWITCH_ON_DISABLED, None),  # stop done, option code 0-4
     # 13: any state -> FAULT_REACTION_ACTIVE on a fault (see FAULT_TRANSITION)
     Transition(14, S.FAULT_REACTION_ACTIVE, S.FAULT, None),  # fault reaction done
     Transition(15, S.FAULT, S.SWITCH_ON_DISABLED, C.FAULT_RESET),
@@ -206,11 +260,25 @@ def decode_command(controlword: int, previous: int = 0) -> Command | None:
     return None
 
 
-def transition_for(state: State, command: Command | None) -> Transition | None:
-    """The transition ``command`` causes from ``state`` (None: the command does nothing there)."""
+def transition_for(state: State, command: Command | None, *,
+                   quick_stop_option: int = 6) -> Transition | None:
+    """The transition ``command`` causes from ``state`` (None: the command does nothing there).
+
+    Enable operation re-enables a quick-stopped drive (16) only with a quick stop
+    option code (0x605A) of 5-8; with 0-4 the quick stop runs on to SWITCH_ON_DISABLED.
+    """
     if command is None:
         return None
-    return _BY_SOURCE.get((state, command))
+    t = _BY_SOURCE.get((state, command))
+    if t is not None and t.number == 16 and not quick_stop_option_holds(quick_stop_option):
+        return None
+    return t
+
+
+def quick_stop_option_holds(code: int) -> bool:
+    """True if option ``code`` keeps a stopped drive in QUICK_STOP_ACTIVE (5-8), False if it ends in
+    SWITCH_ON_DISABLED (0-4)."""
+    return quick_stop_option(code).holds
 
 
 def automatic_transition(state: State, *, quick_stop_done: bool = False,
@@ -219,12 +287,13 @@ def automatic_transition(state: State, *, quick_stop_done: bool = False,
     """The transition a drive takes by itself from ``state`` (1, 12 or 14), if any.
 
     Transition 12 is automatic only when the quick stop has finished and the
-    quick-stop option code (0x605A) is 1-3 ("then switch on disabled"); codes
-    5-8 keep the drive in QUICK_STOP_ACTIVE, holding position.
+    quick-stop option code (0x605A) is 0-4 ("then switch on disabled"; 0 has no
+    ramp, so it is finished at once); codes 5-8 keep the drive in QUICK_STOP_ACTIVE,
+    holding position.
     """
     for t in TRANSITIONS:
         if t.source is state and t.command is None:
-            if t.number == 12 and not (quick_stop_done and 1 <= quick_stop_option <= 3):
+            if t.number == 12 and not (quick_stop_done and not quick_stop_option_holds(quick_stop_option)):
                 continue
             if t.number == 14 and not fault_reaction_done:
                 continue
@@ -261,15 +330,21 @@ def path(source: State, goal: State) -> list[Transition]:
     raise ValueError(f"CiA 402 has no commanded path from {source.label} to {goal.label}")
 
 
-def next_command(state: State | None, goal: State) -> Command | None:
+def next_command(state: State | None, goal: State, *, quick_stop_option: int = 6) -> Command | None:
     """The command to send now to walk a drive from ``state`` towards ``goal``.
 
     None when the drive is there, when the state is unknown, or when only the
-    drive itself can move on (NOT_READY_TO_SWITCH_ON, FAULT_REACTION_ACTIVE).
+    drive itself can move on (NOT_READY_TO_SWITCH_ON, FAULT_REACTION_ACTIVE, and
+    QUICK_STOP_ACTIVE with a quick stop option code of 0-4: the drive ends its
+    stop in SWITCH_ON_DISABLED by itself, 12, where a disable voltage now would
+    let a moving axis coast). With option codes 5-8 the way back from
+    QUICK_STOP_ACTIVE is enable operation (16).
     """
     if state is None or state is goal:
         return None
     if state in (State.NOT_READY_TO_SWITCH_ON, State.FAULT_REACTION_ACTIVE):
+        return None
+    if state is State.QUICK_STOP_ACTIVE and not quick_stop_option_holds(quick_stop_option):
         return None
     route = path(state, goal)
     return route[0].command if route else None

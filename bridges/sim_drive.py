@@ -14,7 +14,18 @@ Modes: cyclic synchronous position (8; the target of each SYNC is reached by
 linear interpolation over the interpolation period 0x60C2), profile position
 (1; trapezoidal profile from 0x6081/0x6083/0x6084, new set-point handshake on
 controlword bit 4 / statusword bit 12) and homing (6, method 35 only: the
-current position becomes the home offset 0x607C).
+current position becomes the home offset 0x607C). 0x6502 advertises these three
+only (a real Accelnet advertises more), and 0x6060 refuses every other mode
+with SDO abort 0x06090030.
+
+Quick stop (transition 11) follows the option code 0x605A as CiA 402-2 says
+(:data:`bridges.cia402.QUICK_STOP_OPTIONS`): 0 disables the power stage at once
+(the axis coasts, slowed only by friction) and goes on to SWITCH_ON_DISABLED;
+1/5 ramp down on the profile deceleration 0x6084, 2/6 on the quick-stop
+deceleration 0x6085, 3/7 and 4/8 as hard as the axis can (the simulation has
+no electrical model, so the current and the voltage limit are both its
+acceleration limit); 1-4 then go to SWITCH_ON_DISABLED (12), 5-8 hold position
+in QUICK_STOP_ACTIVE until enable operation (16). Codes outside 0-8 are refused.
 
 Units follow the Accelnet: positions in counts, velocities in 0.1 counts/s,
 accelerations in 10 counts/s^2 (``VELOCITY_UNIT``, ``ACCEL_UNIT``). The Copley
@@ -69,6 +80,7 @@ class ServoParams:
     substep_s: float = 0.001                    # integration step inside one SYNC interval
     max_gap_s: float = 0.2                      # longest SYNC gap integrated in one go
     quick_stop_decel_counts_s2: float = 1.6e6   # starting value of 0x6085
+    coast_decel_counts_s2: float = 3.2e5        # friction slowing the axis while the power stage is off
     tracking_error_counts: int = 16000          # starting value of 0x2120 (10 mm)
     warning_window_counts: int = 1600           # starting value of 0x6065 (1 mm)
     position_window_counts: int = 16            # starting value of 0x6067 (target reached)
@@ -102,6 +114,11 @@ def _starting_values(node_id: int, position_counts: int, p: ServoParams) -> dict
     for sub in range(1, 8):
         v[(0x1003, sub)] = 0
     return v
+
+
+MODES = (cia402.MODE_PROFILE_POSITION, cia402.MODE_HOMING, cia402.MODE_CSP)
+"""The modes of operation the simulated drive implements (and advertises in 0x6502)."""
+SUPPORTED_DRIVE_MODES = sum(cia402.SUPPORTED_MODE_BIT[m] for m in MODES)
 
 
 @dataclasses.dataclass
@@ -164,6 +181,7 @@ class SimDrive:
 
         for (index, sub), value in _starting_values(node_id, self._start_counts, self.params).items():
             self._put(index, sub, value)
+        self._put_supported_modes()
         self.node.add_write_callback(self._on_sdo_write)
         network.add_node(self.node)
         self.network = network
@@ -184,6 +202,15 @@ class SimDrive:
     def _put(self, index: int, sub: int, value) -> None:
         """Store a value without running the write callbacks (the drive's own updates)."""
         self.node.data_store.setdefault(index, {})[sub] = self._od(index, sub).encode_raw(value)
+
+    def _put_supported_modes(self) -> None:
+        """0x6502: the modes this simulation implements. Stored raw, since the Copley EDS pins the
+        object to a real Accelnet's 1005 (pp, pv, tq, hm, ip, csp, csv, cst) by its limits."""
+        self.node.data_store.setdefault(cia402.SUPPORTED_DRIVE_MODES, {})[0] = \
+            SUPPORTED_DRIVE_MODES.to_bytes(4, "little")
+
+    def _quick_stop(self) -> cia402.QuickStopOption:
+        return cia402.quick_stop_option(self._get(cia402.QUICK_STOP_OPTION))
 
     def _raw(self, index: int, sub: int) -> bytes:
         raw = self.node.data_store.get(index, {}).get(sub)
@@ -266,6 +293,7 @@ class SimDrive:
             if application or 0x1000 <= index < 0x2000:
                 self._put(index, sub, value)
         if application:
+            self._put_supported_modes()
             self._state = State.SWITCH_ON_DISABLED
             self._controlword = 0
             self._demand, self._demand_v = self._x, 0.0
@@ -283,13 +311,14 @@ class SimDrive:
             elif index == cia402.CONTROLWORD:
                 self._on_controlword(od.decode_raw(data))
             elif index == cia402.MODES_OF_OPERATION:
-                mode = od.decode_raw(data)
-                supported = self._get(cia402.SUPPORTED_DRIVE_MODES)
-                bit = cia402.SUPPORTED_MODE_BIT.get(mode)
-                if mode != 0 and (bit is None or not supported & bit):
+                mode = od.decode_raw(data)  # 0: no mode; any mode 0x6502 does not advertise is refused
+                if mode != 0 and mode not in cia402.supported_modes(self._get(cia402.SUPPORTED_DRIVE_MODES)):
                     raise SdoAbortedError(ABORT_VALUE_RANGE)
                 self._put(cia402.MODES_OF_OPERATION_DISPLAY, 0, mode)
                 self._homing_attained = self._homing_error = False
+            elif index == cia402.QUICK_STOP_OPTION:
+                if od.decode_raw(data) not in cia402.QUICK_STOP_OPTIONS:  # no manufacturer-specific codes
+                    raise SdoAbortedError(ABORT_VALUE_RANGE)
             elif index == cia402.INTERPOLATION_PERIOD and subindex == 1:
                 if od.decode_raw(data) == 0:
                     raise SdoAbortedError(ABORT_VALUE_RANGE)
@@ -326,7 +355,8 @@ class SimDrive:
         if cw == previous:
             return  # the same word every cycle: no command, no edge
         command = cia402.decode_command(cw, previous)
-        transition = cia402.transition_for(self._state, command)
+        option = self._get(cia402.QUICK_STOP_OPTION)
+        transition = cia402.transition_for(self._state, command, quick_stop_option=option)
         if transition is not None:
             self._take_transition(transition)
             if transition.number == 3 and command is Command.ENABLE_OPERATION:
@@ -355,6 +385,10 @@ class SimDrive:
         self._state = t.target
         if t.number == 11:  # quick-stop ramp starts from where the axis is and how fast it moves
             self._demand, self._demand_v = self._x, self._v
+            option = self._quick_stop()
+            if option.ramp is cia402.Ramp.COAST:  # option code 0: drive function off at once, stop done: 12
+                self._take_transition(cia402.automatic_transition(
+                    self._state, quick_stop_done=True, quick_stop_option=option.code))
         if t.number in (4, 16):  # power stage on: hold where the axis is, then follow targets
             self._demand, self._demand_v = self._x, 0.0
             target = float(self._get(cia402.TARGET_POSITION) - self._home_shift)
@@ -533,14 +567,19 @@ class SimDrive:
                   self._get(cia402.SOFTWARE_POSITION_LIMIT, 2))
         mode = self._mode()
         profile = (self._profile_limits(vmax, amax) if mode == cia402.MODE_PROFILE_POSITION else None)
+        option = self._quick_stop()
+        stop_decel = {cia402.Ramp.SLOW_DOWN: self._profile_limits(vmax, amax)[2],
+                      cia402.Ramp.QUICK_STOP: qs_decel}.get(option.ramp, amax)  # current/voltage limit: amax
         for k in range(steps):
             powered = self._state in cia402.POWERED
             if not powered:
-                self._v = 0.0
-                self._demand, self._demand_v = self._x, 0.0
-                self._ramp = (self._x, self._x)
-                break
-            if self._state in (State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE):
+                self._coast(h)
+                if self._v == 0.0:
+                    break
+                continue
+            if self._state is State.QUICK_STOP_ACTIVE:
+                self._stop_demand(h, stop_decel)
+            elif self._state is State.FAULT_REACTION_ACTIVE:
                 self._stop_demand(h, qs_decel)
             elif mode == cia402.MODE_CSP:
                 # linear interpolation of the last two SYNC targets over the interpolation period
@@ -563,10 +602,10 @@ class SimDrive:
             self._check_limits(*limits)
             if self._state is State.FAULT:
                 break
-        if self._state is State.QUICK_STOP_ACTIVE and self._demand_v == 0.0 and abs(self._v) < 1.0:
-            option = self._get(cia402.QUICK_STOP_OPTION)
+        if self._state is State.QUICK_STOP_ACTIVE and (
+                option.ramp is cia402.Ramp.COAST or self._demand_v == 0.0 and abs(self._v) < 1.0):
             self._take_transition(cia402.automatic_transition(
-                self._state, quick_stop_done=True, quick_stop_option=option))
+                self._state, quick_stop_done=True, quick_stop_option=option.code))
         if self._state is State.FAULT_REACTION_ACTIVE and self._demand_v == 0.0 and abs(self._v) < 1.0:
             self._take_transition(cia402.automatic_transition(self._state))  # 14
             self._v = 0.0
@@ -577,6 +616,15 @@ class SimDrive:
         acc = self._get(cia402.PROFILE_ACCELERATION) * ACCEL_UNIT or amax
         dec = self._get(cia402.PROFILE_DECELERATION) * ACCEL_UNIT or acc
         return min(pv, vmax), acc, dec
+
+    def _coast(self, h: float) -> None:
+        """Power stage off: no torque, friction slows the axis; the demand follows it."""
+        step = self.params.coast_decel_counts_s2 * h
+        v = 0.0 if self._jammed or abs(self._v) <= step else self._v - math.copysign(step, self._v)
+        self._x += 0.5 * (self._v + v) * h
+        self._v = v
+        self._demand, self._demand_v = self._x, 0.0
+        self._ramp = (self._x, self._x)
 
     def _stop_demand(self, h: float, decel: float) -> None:
         v = self._demand_v
@@ -719,4 +767,4 @@ class SimDriveBus:
         self.close()
 
 
-__all__ = ["SimDrive", "SimDriveBus", "ServoParams", "EDS_PATH"]
+__all__ = ["SimDrive", "SimDriveBus", "ServoParams", "EDS_PATH", "MODES", "SUPPORTED_DRIVE_MODES"]

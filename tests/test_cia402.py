@@ -11,7 +11,7 @@ import pytest
 from bridges import cia402
 from bridges.accelnet import VELOCITY_LIMIT
 from bridges.cia402 import Command, State
-from bridges.sim_drive import EDS_PATH, SimDriveBus
+from bridges.sim_drive import EDS_PATH, ServoParams, SimDriveBus
 
 NODE = 3
 
@@ -80,6 +80,44 @@ def test_automatic_quick_stop_end_depends_on_option_code():
     assert cia402.automatic_transition(qsa, quick_stop_done=True, quick_stop_option=2).number == 12
     assert cia402.automatic_transition(qsa, quick_stop_done=True, quick_stop_option=6) is None
     assert cia402.automatic_transition(qsa, quick_stop_done=False, quick_stop_option=2) is None
+
+
+# CiA 402-2, object 0x605A: 0 disable drive function; 1-4 slow-down ramp, quick-stop ramp, current
+# limit, voltage limit, then SWITCH_ON_DISABLED; 5-8 the same four ramps, then stay in QUICK_STOP_ACTIVE
+STANDARD_OPTIONS = {0: ("coast", False), 1: ("slow_down", False), 2: ("quick_stop", False),
+                    3: ("current_limit", False), 4: ("voltage_limit", False), 5: ("slow_down", True),
+                    6: ("quick_stop", True), 7: ("current_limit", True), 8: ("voltage_limit", True)}
+
+
+@pytest.mark.parametrize("code", range(9))
+def test_quick_stop_option_codes_as_the_standard_says(code):
+    ramp, holds = STANDARD_OPTIONS[code]
+    option = cia402.quick_stop_option(code)
+    assert (option.ramp.value, option.holds) == (ramp, holds)
+    qsa = State.QUICK_STOP_ACTIVE
+    end = cia402.automatic_transition(qsa, quick_stop_done=True, quick_stop_option=code)
+    assert (end is None) if holds else (end.number, end.target) == (12, State.SWITCH_ON_DISABLED)
+    # enable operation leaves QUICK_STOP_ACTIVE (16) only where the drive holds there
+    back = cia402.transition_for(qsa, Command.ENABLE_OPERATION, quick_stop_option=code)
+    assert (back.number, back.target) == (16, State.OPERATION_ENABLED) if holds else back is None
+    # the master's walk: 16 for 5-8; for 0-4 nothing until the drive is in SWITCH_ON_DISABLED, then 2
+    step = cia402.next_command(qsa, State.OPERATION_ENABLED, quick_stop_option=code)
+    assert step is (Command.ENABLE_OPERATION if holds else None)
+    assert cia402.next_command(State.SWITCH_ON_DISABLED, State.OPERATION_ENABLED,
+                               quick_stop_option=code) is Command.SHUTDOWN
+
+
+@pytest.mark.parametrize("code", [-1, 9, 32767, -32768, None])
+def test_quick_stop_option_outside_the_standard_is_refused_by_value(code):
+    with pytest.raises(ValueError, match=rf"0x605A must be one of 0-8 \(CiA 402-2\), got {code}"):
+        cia402.quick_stop_option(code)
+
+
+def test_supported_mode_bits_are_the_standard_layout():
+    # CiA 402-2 0x6502: bit 0 pp, 1 vl, 2 pv, 3 tq, 5 hm, 6 ip, 7 csp, 8 csv, 9 cst
+    assert cia402.SUPPORTED_MODE_BIT == {1: 1, 2: 2, 3: 4, 4: 8, 6: 32, 7: 64, 8: 128, 9: 256, 10: 512}
+    assert cia402.supported_modes(1005) == [1, 3, 4, 6, 7, 8, 9, 10]  # a real Accelnet's 0x6502
+    assert cia402.mode_names(cia402.supported_modes(0xA1)) == "pp, hm, csp"
 
 
 # --- frame level against the simulated drive ------------------------------------------------
@@ -170,7 +208,7 @@ def test_sdo_configuration_and_refusals(wire):
     reply = w.sdo_write(cia402.MODES_OF_OPERATION, 0, 8, 1)
     assert reply[0] == 0x60  # download acknowledged
     assert w.sdo_read(cia402.MODES_OF_OPERATION_DISPLAY) & 0xFF == 8
-    assert w.sdo_read(cia402.SUPPORTED_DRIVE_MODES) == 1005  # PP, PV, PT, HM, IP, CSP, CSV, CST
+    assert w.sdo_read(cia402.SUPPORTED_DRIVE_MODES) == 0b10100001  # pp (bit 0), hm (bit 5), csp (bit 7)
     reply = w.sdo_write(cia402.MODES_OF_OPERATION, 0, 5, 1)  # no mode 5 on an Accelnet
     assert reply[0] == 0x80 and struct.unpack_from("<I", reply, 4)[0] == 0x06090030
     reply = w.sdo_write(0x1A00, 1, (0x1000 << 16) | 32, 4)  # device type is not PDO-mappable
@@ -201,8 +239,9 @@ def csp_enabled(w, extra=()):
     return 1000
 
 
-def run_csp(w, targets):
-    """One SYNC per target, 10 ms apart; the (statusword, position) answers and EMCY codes seen."""
+def run_csp(w, targets, cw=0x0F):
+    """One SYNC per target (with controlword ``cw``), 10 ms apart; the (statusword, position) answers
+    and EMCY codes seen."""
     answers, emcy = [], []
 
     def take(frames):
@@ -214,7 +253,7 @@ def run_csp(w, targets):
 
     due = time.monotonic()
     for target in targets:
-        w.send(0x200 + NODE, struct.pack("<Hi", 0x0F, target))
+        w.send(0x200 + NODE, struct.pack("<Hi", cw, target))
         w.send(0x080, b"")
         due += 0.01  # SYNCs on a 10 ms grid, not 10 ms after the last one's work (a loaded machine drifts)
         time.sleep(max(0.0, due - time.monotonic()))
@@ -321,3 +360,106 @@ def test_homing_on_current_position(wire):
 def test_packaged_eds_is_the_corrected_copley_file():
     text = EDS_PATH.read_text()
     assert "Lines=0" in text and "VendorNumber=0x000000AB" in text
+
+
+# --- quick stop option codes and supported modes, over SDO / RPDO / SYNC ---------------------------
+def test_supported_drive_modes_are_exactly_the_modes_0x6060_accepts(wire):
+    w, drive = wire
+    advertised = w.sdo_read(cia402.SUPPORTED_DRIVE_MODES)
+    bits = {1: 0, 2: 1, 3: 2, 4: 3, 6: 5, 7: 6, 8: 7, 9: 8, 10: 9}  # CiA 402-2 layout of 0x6502
+    accepted, refused = set(), set()
+    for mode in range(-128, 128):
+        reply = w.sdo_write(cia402.MODES_OF_OPERATION, 0, mode, 1)
+        if reply[0] == 0x60:
+            accepted.add(mode)
+            assert w.sdo_read(cia402.MODES_OF_OPERATION_DISPLAY) & 0xFF == mode & 0xFF
+        else:
+            assert reply[0] == 0x80 and struct.unpack_from("<I", reply, 4)[0] == 0x06090030, (mode, reply.hex())
+            refused.add(mode)
+    assert accepted == {0} | {m for m, b in bits.items() if advertised >> b & 1}  # 0: no mode
+    assert accepted == {0, 1, 6, 8}  # what the simulation implements: pp, homing, csp
+    assert advertised & ~sum(1 << b for b in bits.values()) == 0  # no reserved bit set
+
+
+def test_quick_stop_option_code_outside_0_to_8_is_refused(wire):
+    w, drive = wire
+    for code in (-1, 9, 100):
+        reply = w.sdo_write(cia402.QUICK_STOP_OPTION, 0, code, 2)
+        assert reply[0] == 0x80 and struct.unpack_from("<I", reply, 4)[0] == 0x06090030, code
+    for code in range(9):
+        assert w.sdo_write(cia402.QUICK_STOP_OPTION, 0, code, 2)[0] == 0x60
+        assert w.sdo_read(cia402.QUICK_STOP_OPTION) & 0xFFFF == code
+
+
+PROFILE_DECEL = 2e5      # counts/s^2 written to 0x6084 (the slow-down ramp)
+QUICK_STOP_DECEL = 8e5   # counts/s^2 written to 0x6085 (the quick-stop ramp)
+COAST_DECEL = 1e5        # friction of the simulated axis with the power stage off
+CURRENT_LIMIT = ServoParams().max_accel_counts_s2  # the hardest stop the simulated axis can make
+
+
+@pytest.fixture
+def coasting_wire():
+    """As ``wire``, with an axis whose friction (``COAST_DECEL``) tells coasting from every ramp."""
+    channel = f"test-cia402-{uuid.uuid4().hex}"
+    wire = Wire(channel)
+    sim = SimDriveBus(channel, [NODE], [1000], ServoParams(coast_decel_counts_s2=COAST_DECEL))
+    try:
+        yield wire, sim[NODE]
+    finally:
+        sim.close()
+        wire.close()
+
+
+def moving_at_speed(w, code):
+    """Quick stop option ``code`` and both ramps set; the axis cruising at 30000 counts/s in profile
+    position (whose profile, unlike CSP's interpolation, does not depend on when the SYNCs come).
+    Returns (target, velocity in counts/s at the next SYNC)."""
+    csp_enabled(w, [(cia402.MODES_OF_OPERATION, 0, cia402.MODE_PROFILE_POSITION, 1),
+                    (cia402.QUICK_STOP_OPTION, 0, code, 2),
+                    (cia402.PROFILE_VELOCITY, 0, 300_000, 4),        # 0.1 counts/s units
+                    (cia402.PROFILE_ACCELERATION, 0, 160_000, 4),    # 10 counts/s^2 units
+                    (cia402.PROFILE_DECELERATION, 0, int(PROFILE_DECEL / 10), 4),
+                    (cia402.QUICK_STOP_DECELERATION, 0, int(QUICK_STOP_DECEL / 10), 4)])
+    target = 1000 + 500_000  # far away: still cruising when the quick stop comes
+    run_csp(w, [target] * 8, cw=0x1F)  # bit 4 rising at the first: new set-point, go
+    v0 = w.sdo_read(cia402.VELOCITY_ACTUAL) * 0.1  # the state the next SYNC samples
+    assert v0 == pytest.approx(30000, rel=0.02)
+    return target, v0
+
+
+@pytest.mark.parametrize("code", range(9))
+def test_quick_stop_ramp_and_end_state_follow_the_option_code(coasting_wire, code):
+    w, drive = coasting_wire
+    target, v0 = moving_at_speed(w, code)
+    answers, emcy = run_csp(w, [target] * 45, cw=0x02)  # quick stop latched at the first SYNC (bit 4 low)
+    assert emcy == []
+    x0 = answers[0][1]  # sampled at the SYNC that latched the quick stop
+    states = [cia402.decode_state(sw) for sw, _ in answers[1:]]
+    ramp, holds = STANDARD_OPTIONS[code]
+    decel = {"coast": COAST_DECEL, "slow_down": PROFILE_DECEL, "quick_stop": QUICK_STOP_DECEL,
+             "current_limit": CURRENT_LIMIT, "voltage_limit": CURRENT_LIMIT}[ramp]
+    expected = v0 * v0 / (2 * decel)
+    travelled = answers[-1][1] - x0
+    assert abs(travelled - expected) <= 0.1 * expected + 20, (code, travelled, expected)
+    assert answers[-1][1] == answers[-2][1]  # at rest
+    final = State.QUICK_STOP_ACTIVE if holds else State.SWITCH_ON_DISABLED
+    assert states[-1] is final
+    if code == 0:  # drive function off at once: SWITCH_ON_DISABLED while the axis still runs on
+        assert states[0] is State.SWITCH_ON_DISABLED and answers[2][1] - answers[1][1] > 100
+    else:  # ramping down in QUICK_STOP_ACTIVE (statusword bit 5 low), then where the code says
+        assert states[0] is State.QUICK_STOP_ACTIVE and not answers[1][0] & cia402.SW_QUICK_STOP
+        assert set(states) == {State.QUICK_STOP_ACTIVE, final}
+
+
+@pytest.mark.parametrize("code", [1, 5])
+def test_enable_operation_ends_a_quick_stop_only_for_codes_5_to_8(coasting_wire, code):
+    w, drive = coasting_wire
+    target, v0 = moving_at_speed(w, code)
+    stopping, _ = run_csp(w, [target] * 3, cw=0x02)  # slow-down ramp: 0.15 s from 30000 counts/s
+    assert cia402.decode_state(stopping[-1][0]) is State.QUICK_STOP_ACTIVE
+    answers, _ = run_csp(w, [target] * 3, cw=0x0F)  # enable operation
+    states = [cia402.decode_state(sw) for sw, _ in answers[1:]]
+    if code == 5:  # transition 16: following the target again
+        assert states == [State.OPERATION_ENABLED] * 2
+    else:  # no transition 16 for 0-4: the stop runs on in QUICK_STOP_ACTIVE
+        assert states == [State.QUICK_STOP_ACTIVE] * 2
