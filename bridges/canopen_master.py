@@ -4,10 +4,12 @@ The same code runs on a Kvaser Leaf (the paper's adapter), SocketCAN, PEAK or
 python-can's ``virtual`` interface; :class:`CanBusConfig` picks one.
 
 Start-up (:meth:`DriveMaster.start`), per drive: NMT reset communication and
-wait for the boot-up; SDO checks (device type CiA 402, supported modes) and
-configuration (mode of operation, interpolation period 0x60C2 = SYNC period,
-quick-stop option "stay in quick stop", decelerations, following-error window
-and fault distance, software position limits, profile velocity); PDO mapping
+wait for the boot-up; SDO checks (device type CiA 402; the configured mode must
+be one 0x6502 advertises, else :class:`DriveError`) and configuration (mode of
+operation, interpolation period 0x60C2 = SYNC period, quick-stop option code
+0x605A, 6 by default: quick-stop ramp, then hold in QUICK_STOP_ACTIVE,
+decelerations, following-error window and fault distance, software position
+limits, profile velocity); PDO mapping
 (RPDO1 = controlword + target position, TPDO1 = statusword + position actual,
 TPDO2 = velocity actual + following error, all synchronous, every other PDO
 switched off); NMT start.
@@ -17,7 +19,11 @@ Each cycle the caller sends the RPDOs (:meth:`DriveMaster.send_rpdos`), a SYNC
 (:meth:`DriveMaster.wait_tpdos`). The CiA 402 state of every drive is walked
 towards a *goal* (enabled, quick-stopped, disabled) one controlword per cycle
 with :func:`bridges.cia402.next_command`; while a drive is not enabled its
-target is its actual position, so enabling never jumps.
+target is its actual position, so enabling never jumps. Back from a quick stop
+the walk follows the option code written: 16 (enable operation) from
+QUICK_STOP_ACTIVE for codes 5-8; for 0-4 the master keeps the quick stop
+command until the drive has ended its stop in SWITCH_ON_DISABLED by itself
+(12), then walks 2, 3, 4.
 
 Units: slide metres <-> encoder counts with ``counts_per_m``, ``zero_counts``
 and ``direction`` of :class:`tse_fb.geometry.Actuators` (:class:`Units`).
@@ -124,7 +130,7 @@ class Goal(enum.Enum):
     """Where the master walks a drive's CiA 402 state machine."""
 
     ENABLED = "enabled"          # OPERATION_ENABLED, following targets
-    QUICK_STOPPED = "quick_stop"  # quick stop if moving, then hold (QUICK_STOP_ACTIVE)
+    QUICK_STOPPED = "quick_stop"  # quick stop; then QUICK_STOP_ACTIVE (option 5-8) or SWITCH_ON_DISABLED (0-4)
     DISABLED = "disabled"        # power stage off (READY_TO_SWITCH_ON)
 
 
@@ -146,6 +152,9 @@ class DriveReading:
         return None if self.statusword is None else cia402.decode_state(self.statusword)
 
 
+_MODES = {"csp": cia402.MODE_CSP, "pp": cia402.MODE_PROFILE_POSITION}  # MasterSettings.mode -> 0x6060
+
+
 @dataclasses.dataclass(frozen=True)
 class MasterSettings:
     """Drive parameters written at start-up, in SI units (converted per actuator)."""
@@ -155,11 +164,20 @@ class MasterSettings:
     max_speed_m_s: float = 0.02             # PP profile velocity
     accel_m_s2: float = 0.5                 # PP profile acceleration / deceleration
     quick_stop_decel_m_s2: float = 1.0      # 0x6085
+    quick_stop_option: int = 6              # 0x605A (CiA 402-2, 0-8): 6 = quick-stop ramp 0x6085, then hold
     following_error_warning_m: float = 0.001  # 0x6065 (statusword bit 13)
     following_error_fault_m: float = 0.003    # 0x2120 (Copley tracking error -> fault)
     soft_limits_m: tuple[float, float] | None = None  # 0x607D in slide metres, None: leave the drive's
     boot_timeout_s: float = 2.0
     tpdo_timeout_s: float = 0.004           # wait for a cycle's TPDOs
+
+    def __post_init__(self):
+        if self.mode not in _MODES:
+            raise ValueError(f"MasterSettings.mode must be one of {sorted(_MODES)}, got {self.mode!r}")
+        try:
+            cia402.quick_stop_option(self.quick_stop_option)
+        except ValueError as exc:
+            raise ValueError(f"MasterSettings.quick_stop_option: {exc}") from None
 
 
 class DriveMaster:
@@ -177,6 +195,8 @@ class DriveMaster:
         The drives' velocity and acceleration units.
     """
 
+    STANDSTILL_M_S = 1e-4  # slide speed below which a quick-stopped drive counts as stopped (re-enable, 16)
+
     def __init__(self, bus_config: CanBusConfig, actuators: Actuators, settings: MasterSettings,
                  eds: str | Path | None = None, velocity_unit_counts_s: float = 0.1,
                  accel_unit_counts_s2: float = 10.0):
@@ -190,7 +210,7 @@ class DriveMaster:
         self.network.NOTIFIER_CYCLE = 0.1  # idle wake-up of the receive thread; bounds close() time
         self.nodes: dict[int, canopen.RemoteNode] = {}
         self.readings = {nid: DriveReading(nid) for nid in self.node_ids}
-        self.mode = cia402.MODE_CSP if settings.mode == "csp" else cia402.MODE_PROFILE_POSITION
+        self.mode = _MODES[settings.mode]
         self.goal = Goal.ENABLED
         self.reset_faults = False
         self.sync_count = 0
@@ -303,11 +323,10 @@ class DriveMaster:
             raise DriveError(f"drive node {nid}: device type 0x{device_type:08X} is not a CiA 402 drive")
         supported = self._read(nid, cia402.SUPPORTED_DRIVE_MODES)
         mode = self.mode
-        if mode == cia402.MODE_CSP and not supported & cia402.SUPPORTED_MODE_BIT[cia402.MODE_CSP]:
-            log.warning("drive node %d lacks cyclic synchronous position; using profile position", nid)
-            mode = self.mode = cia402.MODE_PROFILE_POSITION
         if not supported & cia402.SUPPORTED_MODE_BIT[mode]:
-            raise DriveError(f"drive node {nid} supports neither CSP nor profile position (0x6502 = 0x{supported:X})")
+            raise DriveError(f"drive node {nid} does not support the configured mode {s.mode!r} "
+                             f"(0x6060 = {mode}): its 0x6502 = 0x{supported:08X} advertises "
+                             f"{cia402.mode_names(cia402.supported_modes(supported))}")
         period_ms = s.sync_period_s * 1e3
         self._write(nid, cia402.CONTROLWORD, 0, 0)
         self._write(nid, cia402.MODES_OF_OPERATION, 0, mode)
@@ -318,7 +337,9 @@ class DriveMaster:
             raise DriveError(f"drive node {nid}: SYNC period {s.sync_period_s} s is not a whole number of "
                              f"10^{exponent} s units in 1..255 (0x60C2)")
         self._write(nid, cia402.INTERPOLATION_PERIOD, 1, int(round(value)))
-        self._write(nid, cia402.QUICK_STOP_OPTION, 0, 6)  # quick-stop ramp, then stay in QUICK_STOP_ACTIVE
+        # 6 by default: stop on the quick-stop ramp 0x6085 (a known stopping distance) and hold position
+        # with the loop closed, instead of letting the slides go slack in SWITCH_ON_DISABLED (0-4)
+        self._write(nid, cia402.QUICK_STOP_OPTION, 0, s.quick_stop_option)
         self._write(nid, cia402.QUICK_STOP_DECELERATION, 0, u.accel_to_units(s.quick_stop_decel_m_s2, i))
         self._write(nid, cia402.FOLLOWING_ERROR_WINDOW, 0, u.length_to_counts(s.following_error_warning_m, i))
         self._write(nid, TRACKING_ERROR_DISTANCE, 0, u.length_to_counts(s.following_error_fault_m, i))
@@ -408,6 +429,11 @@ class DriveMaster:
             self._target_counts[nid] = hold
         if state is None:
             return 0, hold
+        option = self.settings.quick_stop_option
+        if state is State.QUICK_STOP_ACTIVE and not cia402.quick_stop_option_holds(option):
+            # option 0-4: the drive ends its stop in SWITCH_ON_DISABLED by itself (12); whatever the goal,
+            # keep the quick stop until then (a disable voltage now would let a moving axis coast)
+            return Command.QUICK_STOP.controlword, hold
         if state is State.FAULT:
             if self.reset_faults:  # fault reset is the rising edge of bit 7
                 cw = 0 if previous & cia402.CW_FAULT_RESET else Command.FAULT_RESET.controlword
@@ -421,9 +447,11 @@ class DriveMaster:
                 if self.mode == cia402.MODE_PROFILE_POSITION:
                     cw, target = self._pp_handshake(nid, r, cw, target)
                 return cw, target
-            cmd = cia402.next_command(state, State.OPERATION_ENABLED)
+            cmd = cia402.next_command(state, State.OPERATION_ENABLED, quick_stop_option=option)  # 16 or 2, 3, 4
             if state is State.QUICK_STOP_ACTIVE:
                 self._pp_sent[nid] = None
+                if not self._standstill(nid, r):  # 16 only from rest: its target is where the drive stopped
+                    return Command.QUICK_STOP.controlword, hold
             return (cmd.controlword if cmd else previous & 0x8F), hold
         if self.goal is Goal.QUICK_STOPPED:
             if state is State.OPERATION_ENABLED:
@@ -432,8 +460,13 @@ class DriveMaster:
                 return Command.QUICK_STOP.controlword, hold
             steady = {State.READY_TO_SWITCH_ON: 0x06, State.SWITCHED_ON: 0x07}
             return steady.get(state, 0x00), hold
-        cmd = cia402.next_command(state, State.READY_TO_SWITCH_ON)
+        cmd = cia402.next_command(state, State.READY_TO_SWITCH_ON, quick_stop_option=option)
         return (cmd.controlword if cmd else Command.SHUTDOWN.controlword), hold
+
+    def _standstill(self, nid: int, r: DriveReading) -> bool:
+        """True if the drive's last velocity actual is below ``STANDSTILL_M_S``."""
+        i = self.node_ids.index(nid)
+        return abs(r.velocity_units) * self.units.velocity_unit / self.units.counts_per_m[i] <= self.STANDSTILL_M_S
 
     def _pp_handshake(self, nid, r, cw, target):
         """Profile position: hand a new target over with bit 4 until the drive acknowledges (bit 12)."""

@@ -149,13 +149,61 @@ def test_master_profile_position_handshake(drives):
     assert sim[1]._get(cia402.MODES_OF_OPERATION) == cia402.MODE_PROFILE_POSITION
 
 
-def test_master_falls_back_to_profile_position_without_csp(drives):
+@pytest.mark.parametrize("mode, advertised, names", [
+    ("csp", 0x21, "pp, hm"),     # bits 0 and 5: no cyclic synchronous position (bit 7)
+    ("pp", 0x80, "csp"),         # bit 7 only: no profile position (bit 0)
+])
+def test_master_refuses_a_mode_the_drive_does_not_advertise(drives, mode, advertised, names):
     sim, make = drives
-    for drive in sim.drives.values():
-        drive._put(cia402.SUPPORTED_DRIVE_MODES, 0, 1005 & ~(1 << 7))
-    master = make(mode="csp")
+    sim[4].node.data_store[cia402.SUPPORTED_DRIVE_MODES] = {0: advertised.to_bytes(4, "little")}
+    master = make(mode=mode)
+    number = {"csp": 8, "pp": 1}[mode]
+    with pytest.raises(DriveError, match=rf"drive node 4 does not support the configured mode '{mode}' "
+                                         rf"\(0x6060 = {number}\): its 0x6502 = 0x{advertised:08X} "
+                                         rf"advertises {names}$"):
+        master.start()
+    assert sim[4]._get(cia402.MODES_OF_OPERATION) == 0  # nothing written to the drive that cannot
+
+
+def test_master_settings_refuse_a_quick_stop_option_outside_the_standard():
+    with pytest.raises(ValueError, match=r"quick_stop_option: .*0x605A must be one of 0-8 .*got 9"):
+        MasterSettings(quick_stop_option=9)
+
+
+@pytest.mark.parametrize("option, between", [
+    (2, {State.SWITCH_ON_DISABLED, State.READY_TO_SWITCH_ON, State.SWITCHED_ON}),  # 12 by itself, then 2, 3, 4
+    (6, set()),                                                                     # 16
+])
+def test_master_re_enables_after_a_quick_stop_as_the_option_code_says(drives, option, between):
+    sim, make = drives
+    master = make(quick_stop_option=option, quick_stop_decel_m_s2=0.1)  # 10 mm/s stop in 0.1 s
     master.start()
-    assert master.mode == cia402.MODE_PROFILE_POSITION
+    assert all(d._get(cia402.QUICK_STOP_OPTION) == option for d in sim.drives.values())
+    cycles_until(master, State.OPERATION_ENABLED)
+    u = master.units
+    run_cycles(master, 20, lambda k: u.q_to_counts(Q0 + 1e-4 * (k + 1)))  # all slides at 10 mm/s
+    assert all(abs(r.velocity_units) * 0.1 > 10000 for r in master.snapshot())
+    master.goal = Goal.QUICK_STOPPED
+    snap = run_cycles(master, 2)
+    assert all(r.state is State.QUICK_STOP_ACTIVE for r in snap)
+    master.goal = Goal.ENABLED  # at once, while the drives are still ramping down
+    states, words = [], []
+    for _ in range(30):
+        snap = run_cycles(master, 1)
+        states.append({r.state for r in snap})
+        words.append(set(master._cw.values()))
+        if states[-1] == {State.OPERATION_ENABLED}:
+            break
+    assert states[-1] == {State.OPERATION_ENABLED}
+    assert set().union(*states) - {State.QUICK_STOP_ACTIVE, State.OPERATION_ENABLED} == between
+    stopping = [w for s, w in zip(states, words) if s == {State.QUICK_STOP_ACTIVE}]
+    # option 2: the quick stop held until the drives ended it (no disable voltage that lets them coast);
+    # option 6: at rest the drives are told enable operation (16)
+    assert set().union(*stopping) <= ({0x02} if option == 2 else {0x02, 0x0F})
+    held = master.positions_m(snap)
+    run_cycles(master, 5)  # enabled again, the target is where the drives stopped: nothing moves
+    assert np.allclose(master.positions_m(), held, atol=2e-6)
+    assert np.all(held > Q0 + 2e-3)  # they stopped on the ramp, beyond the last target before it
 
 
 def test_master_names_a_drive_that_does_not_boot(drives):
