@@ -421,17 +421,33 @@ def moving_at_speed(w, code):
                     (cia402.PROFILE_DECELERATION, 0, int(PROFILE_DECEL / 10), 4),
                     (cia402.QUICK_STOP_DECELERATION, 0, int(QUICK_STOP_DECEL / 10), 4)])
     target = 1000 + 500_000  # far away: still cruising when the quick stop comes
-    run_csp(w, [target] * 8, cw=0x1F)  # bit 4 rising at the first: new set-point, go
-    v0 = w.sdo_read(cia402.VELOCITY_ACTUAL) * 0.1  # the state the next SYNC samples
-    assert v0 == pytest.approx(30000, rel=0.02)
+    for _ in range(20):  # bit 4 rising at the first SYNC: new set-point, go
+        # SYNCs handled in a burst by a starved drive thread integrate little time: go on until at speed
+        run_csp(w, [target] * 4, cw=0x1F)
+        v0 = w.sdo_read(cia402.VELOCITY_ACTUAL) * 0.1  # the state the next SYNC samples
+        if abs(v0 - 30000) < 300:
+            break
+    assert v0 == pytest.approx(30000, rel=0.01)
     return target, v0
+
+
+def stop_until_at_rest(w, target, cw=0x02):
+    """SYNCs with ``cw`` until the position stands still for three SYNCs; the (statusword, position) answers."""
+    answers, emcy = [], []
+    for _ in range(10):  # 45 SYNCs are enough unless a starved drive thread handles them in bursts
+        more, more_emcy = run_csp(w, [target] * (45 if not answers else 15), cw=cw)
+        answers += more
+        emcy += more_emcy
+        if len({pos for _, pos in answers[-3:]}) == 1:
+            break
+    return answers, emcy
 
 
 @pytest.mark.parametrize("code", range(9))
 def test_quick_stop_ramp_and_end_state_follow_the_option_code(coasting_wire, code):
     w, drive = coasting_wire
     target, v0 = moving_at_speed(w, code)
-    answers, emcy = run_csp(w, [target] * 45, cw=0x02)  # quick stop latched at the first SYNC (bit 4 low)
+    answers, emcy = stop_until_at_rest(w, target)  # quick stop latched at the first SYNC (bit 4 low)
     assert emcy == []
     x0 = answers[0][1]  # sampled at the SYNC that latched the quick stop
     states = [cia402.decode_state(sw) for sw, _ in answers[1:]]
@@ -455,7 +471,8 @@ def test_quick_stop_ramp_and_end_state_follow_the_option_code(coasting_wire, cod
 def test_enable_operation_ends_a_quick_stop_only_for_codes_5_to_8(coasting_wire, code):
     w, drive = coasting_wire
     target, v0 = moving_at_speed(w, code)
-    stopping, _ = run_csp(w, [target] * 3, cw=0x02)  # slow-down ramp: 0.15 s from 30000 counts/s
+    assert w.sdo_write(cia402.PROFILE_DECELERATION, 0, 5000, 4)[0] == 0x60  # slow-down ramp 0.6 s from 30000 counts/s
+    stopping, _ = run_csp(w, [target] * 2, cw=0x02)
     assert cia402.decode_state(stopping[-1][0]) is State.QUICK_STOP_ACTIVE
     answers, _ = run_csp(w, [target] * 3, cw=0x0F)  # enable operation
     states = [cia402.decode_state(sw) for sw, _ in answers[1:]]
