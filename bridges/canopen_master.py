@@ -40,7 +40,7 @@ from canopen.sdo import SdoAbortedError, SdoArray, SdoCommunicationError, SdoRec
 
 from tse_fb.geometry import Actuators
 
-from . import cia402
+from . import cia402, heartbeat
 from .accelnet import EDS_PATH, TRACKING_ERROR_DISTANCE
 from .cia402 import Command, State
 
@@ -160,6 +160,9 @@ class MasterSettings:
     soft_limits_m: tuple[float, float] | None = None  # 0x607D in slide metres, None: leave the drive's
     boot_timeout_s: float = 2.0
     tpdo_timeout_s: float = 0.004           # wait for a cycle's TPDOs
+    master_node_id: int = 127               # the master's own node id (its heartbeat COB-ID 0x700 + id)
+    master_heartbeat_s: float = 0.0         # master heartbeat period; drives quick-stop after 3 missed; 0: off
+    drive_heartbeat_s: float = 0.0          # drives' heartbeat period 0x1017; lost after 3 missed; 0: off
 
 
 class DriveMaster:
@@ -206,6 +209,10 @@ class DriveMaster:
         self._rpdo_lock = threading.Lock()
         self._connected = False
         self.rpdo_sent_ns = 0  # host clock of the last RPDO burst (for latency measurement)
+        self._heartbeat_due = 0.0  # monotonic time the master's next heartbeat is due
+        self.heartbeat_seen: dict[int, float] = {}  # node -> monotonic time of its last heartbeat
+        self.heartbeat_state: dict[int, int] = {}   # node -> NMT state byte of its last heartbeat
+        self._heartbeat_since: float | None = None  # monotonic time heartbeats are watched from (start)
 
     # --- connection --------------------------------------------------------------------
     def connect(self) -> "DriveMaster":
@@ -218,6 +225,7 @@ class DriveMaster:
             node.sdo.RESPONSE_TIMEOUT = 0.5
             self.network.add_node(node)
             node.emcy.add_callback(lambda entry, nid=nid: self._on_emcy(nid, entry))
+            self.network.subscribe(0x700 + nid, self._on_heartbeat)
             self.nodes[nid] = node
         return self
 
@@ -244,6 +252,9 @@ class DriveMaster:
             self._configure(nid)
         for nid in self.node_ids:
             self.nodes[nid].nmt.state = "OPERATIONAL"
+        self.heartbeat_seen.clear()  # watched from now on (the boot-up and pre-operational ones are past)
+        self.heartbeat_state.clear()
+        self._heartbeat_since = time.monotonic()
         log.info("drives %s operational, mode %s, SYNC %.1f ms", list(self.node_ids),
                  "CSP" if self.mode == cia402.MODE_CSP else "PP", self.settings.sync_period_s * 1e3)
 
@@ -330,7 +341,78 @@ class DriveMaster:
                                            u.q_to_counts(np.full(6, s.soft_limits_m[1]))[i]))
             self._write(nid, cia402.SOFTWARE_POSITION_LIMIT, 1, ends[0])
             self._write(nid, cia402.SOFTWARE_POSITION_LIMIT, 2, ends[1])
+        self._configure_heartbeat(nid)
         self._map_pdos(nid)
+
+    # --- heartbeats (bridges.heartbeat) -------------------------------------------------
+    def _write_checked(self, nid: int, index: int, sub: int, value: int, what: str) -> None:
+        """Write an object by raw SDO (the EDS need not list it) and read it back; DriveError if the
+        drive lacks it, refuses it or keeps another value."""
+        fmt = heartbeat.OBJECT_FORMATS[index]
+        sdo = self.nodes[nid].sdo
+        where = f"drive node {nid} 0x{index:04X}:{sub:02X} ({what})"
+        try:
+            sdo.download(index, sub, fmt.pack(value))
+            back, = fmt.unpack(sdo.upload(index, sub)[:fmt.size].ljust(fmt.size, b"\0"))
+        except SdoAbortedError as exc:
+            hint = (" the drive lacks this object: set [drives] master_heartbeat_s = 0 and drive_heartbeat_s = 0 "
+                    "only if you accept that it will not stop on its own when the drive process dies"
+                    if exc.code == heartbeat.ABORT_NO_OBJECT else "")
+            raise DriveError(f"{where} = {value}: refused ({exc}){hint}") from None
+        except SdoCommunicationError as exc:
+            raise DriveError(f"{where}: no answer ({exc})") from None
+        if back != value:
+            raise DriveError(f"{where}: wrote {value}, the drive reads back {back}")
+
+    def _configure_heartbeat(self, nid: int) -> None:
+        """Drive heartbeat producer 0x1017; consumer of the master's heartbeat 0x1016 with the
+        communication-loss reaction 0x1029:1 = pre-operational and 0x6007 = quick stop."""
+        s = self.settings
+        hb = heartbeat
+        if s.drive_heartbeat_s > 0:
+            self._write_checked(nid, hb.PRODUCER_HEARTBEAT_TIME, 0, hb.consumer_time_ms(s.drive_heartbeat_s),
+                                "producer heartbeat time, ms")
+        if s.master_heartbeat_s > 0:
+            entry = hb.consumer_entry(s.master_node_id, s.master_heartbeat_s * hb.CONSUMER_FACTOR)
+            self._write_checked(nid, hb.CONSUMER_HEARTBEAT_TIME, 1, entry, "consumer heartbeat time of the master")
+            self._write_checked(nid, hb.ERROR_BEHAVIOUR, 1, hb.COMM_ERROR_PRE_OPERATIONAL,
+                                "error behaviour on communication error")
+            self._write_checked(nid, hb.ABORT_CONNECTION_OPTION, 0, hb.ABORT_QUICK_STOP,
+                                "abort connection option code")
+
+    def _on_heartbeat(self, can_id: int, data, timestamp) -> None:
+        if data:
+            nid = can_id - 0x700
+            self.heartbeat_seen[nid] = time.monotonic()
+            self.heartbeat_state[nid] = data[0] & 0x7F
+
+    def produce_heartbeat(self, now: float | None = None) -> None:
+        """Send the master's heartbeat when due (called from :meth:`sync`: a stalled cycle stops it)."""
+        s = self.settings
+        if s.master_heartbeat_s <= 0:
+            return
+        now = time.monotonic() if now is None else now
+        if now >= self._heartbeat_due:
+            self.network.send_message(0x700 + s.master_node_id, bytes([0x05]))  # OPERATIONAL
+            self._heartbeat_due = max(self._heartbeat_due + s.master_heartbeat_s, now - s.master_heartbeat_s)
+
+    def heartbeat_problem(self, now: float | None = None) -> tuple[int, str] | None:
+        """(node, why) for the first drive whose heartbeat stopped for 3 periods or says it is not
+        operational; None if all are fine or drive heartbeats are off."""
+        s = self.settings
+        if s.drive_heartbeat_s <= 0 or self._heartbeat_since is None:
+            return None
+        now = time.monotonic() if now is None else now
+        limit = s.drive_heartbeat_s * heartbeat.CONSUMER_FACTOR
+        settled = now - self._heartbeat_since > limit  # heartbeats sent before the NMT start are past
+        for nid in self.node_ids:
+            seen = self.heartbeat_seen.get(nid, self._heartbeat_since)
+            if now - seen > limit:
+                return nid, f"heartbeat lost (none for {now - seen:.3f} s; limit {limit:g} s = 3 x drive_heartbeat_s)"
+            state = self.heartbeat_state.get(nid, 5)
+            if settled and state != 5:
+                return nid, f"heartbeat says NMT {heartbeat.NMT_STATE_NAMES.get(state, state)}, not operational"
+        return None
 
     def _map_pdos(self, nid: int) -> None:
         node = self.nodes[nid]
@@ -473,6 +555,7 @@ class DriveMaster:
             self.sync_count += 1
             self._tpdo_fresh = 0
         self.network.sync.transmit()
+        self.produce_heartbeat()
         if hooks:
             self.run_sync_hooks()
 

@@ -52,6 +52,14 @@ def _period_ok(v) -> str | None:
     return None
 
 
+def _heartbeat_ok(v) -> str | None:
+    if v == 0:
+        return None
+    if not 0.001 <= v <= 20.0 or abs(v * 1e3 - round(v * 1e3)) > 1e-9:
+        return "must be 0 (off) or a whole number of milliseconds, 0.001 to 20 s (3 periods fit 0x1016's 16 bits)"
+    return None
+
+
 @dataclasses.dataclass(frozen=True)
 class DrivesConfig:
     """``[drives]``: the drive process (see ``configs/sim.toml`` for one comment per key)."""
@@ -89,6 +97,12 @@ class DrivesConfig:
     gil_switch_interval_s: float = field(0.0005, doc="Python's thread switch interval in the drive process (s): "
                                          "bounds how long the SYNC loop waits for the GIL", check=positive)
     zero_pose: Pose = field(CENTRE_POSE, doc="--set-zero: the pose the robot stands at (m, rad)")
+    master_node_id: int = field(127, doc="the drive process's own CANopen node id (heartbeat COB-ID 0x700 + id)",
+                                check=lambda v: None if 1 <= v <= 127 else "must be 1..127")
+    master_heartbeat_s: float = field(0.05, doc="heartbeat period of the drive process; a drive that misses 3 "
+                                      "(0x1016) quick-stops on its own (0x6007 = 3); 0: off", check=_heartbeat_ok)
+    drive_heartbeat_s: float = field(0.02, doc="heartbeat period of each drive (0x1017); 3 missed is a drive "
+                                     "fault; 0: off", check=_heartbeat_ok)
 
 
 @dataclasses.dataclass
@@ -177,7 +191,8 @@ class DriveProcess:
                               following_error_warning_m=c.following_error_warning_m,
                               following_error_fault_m=c.following_error_fault_m,
                               soft_limits_m=(self.geom.slide_min - m, self.geom.slide_max + m),
-                              tpdo_timeout_s=min(0.5 * c.sync_period_s, 0.02))
+                              tpdo_timeout_s=min(0.5 * c.sync_period_s, 0.02), master_node_id=c.master_node_id,
+                              master_heartbeat_s=c.master_heartbeat_s, drive_heartbeat_s=c.drive_heartbeat_s)
 
     def _start_sim(self, bus: CanBusConfig) -> None:
         from .plant import DEFAULT_PLANT_FILE, Plant, PlantConfig
@@ -333,6 +348,15 @@ class DriveProcess:
                 return f"drive {name} silent: no TPDO for {sync - r.tpdo_sync} cycles"
         return ""
 
+    def _check_heartbeats(self) -> str:
+        """A reason to stop when a drive's heartbeat stopped or says it left OPERATIONAL, or ''."""
+        found = self.master.heartbeat_problem()
+        if found is None:
+            return ""
+        nid, why = found
+        i = self.geom.actuators.node_ids.index(nid)
+        return f"drive {nid} ({SLIDES[i]}) {why}"
+
     def _cycle(self, sync_ns: int, publish_state, publish_truth) -> None:
         m = self.master
         with self._lock:  # the setpoint the drives latch at this SYNC becomes the generator's state
@@ -356,7 +380,7 @@ class DriveProcess:
             resetting = self.counters.cycles < self._reset_until
             if m.reset_faults and not resetting:
                 m.reset_faults = False
-            problem = "" if resetting else self._check_drives(readings)
+            problem = "" if resetting else (self._check_drives(readings) or self._check_heartbeats())
             if problem and not (self._latched and self._stopped.startswith("drive")):
                 self._stop(problem, latch=True)
             self._check_watchdog()

@@ -42,7 +42,7 @@ import can
 import canopen
 from canopen.sdo import SdoAbortedError
 
-from . import cia402
+from . import cia402, heartbeat
 from .accelnet import (ACCEL_LIMIT, ACCEL_UNIT, DECEL_LIMIT, EDS_PATH, TRACKING_ERROR_DISTANCE, VELOCITY_LIMIT,
                        VELOCITY_UNIT)
 from .cia402 import Command, State
@@ -127,9 +127,15 @@ class SimDrive:
     """
 
     def __init__(self, network: canopen.Network, node_id: int, position_counts: int = 0,
-                 params: ServoParams | None = None, eds: str | Path = EDS_PATH):
+                 params: ServoParams | None = None, eds: str | Path = EDS_PATH, heartbeat_objects: bool = True):
         self.params = params or ServoParams()
-        self.node = canopen.LocalNode(node_id, canopen.import_od(str(eds), node_id))
+        od = canopen.import_od(str(eds), node_id)
+        if heartbeat_objects:  # 0x1016/0x1029/0x6007, which the shipped EDS does not list (bridges.heartbeat)
+            heartbeat.add_objects(od)
+        self.node = canopen.LocalNode(node_id, od)
+        self._heartbeat_seen: dict[int, float] = {}  # producer node -> monotonic time of its last heartbeat
+        self._heartbeat_subscribed: set[int] = set()
+        self.communication_lost = ""  # why the drive reacted to a lost master ("" = it did not)
         self.id = node_id
         self._lock = threading.RLock()
         self._start_counts = int(position_counts)
@@ -272,6 +278,7 @@ class SimDrive:
             self._ramp = (self._x, self._x)
         self._pending_rpdo.clear()
         self._pdo_dirty = True
+        self._heartbeat_seen.clear()  # 0x1016 is back to 0: nothing watched
         self._publish_status()
 
     # --- SDO writes (and RPDO contents) ----------------------------------------------
@@ -293,6 +300,9 @@ class SimDrive:
             elif index == cia402.INTERPOLATION_PERIOD and subindex == 1:
                 if od.decode_raw(data) == 0:
                     raise SdoAbortedError(ABORT_VALUE_RANGE)
+            elif index in (heartbeat.CONSUMER_HEARTBEAT_TIME, heartbeat.ERROR_BEHAVIOUR,
+                           heartbeat.ABORT_CONNECTION_OPTION):
+                self._on_heartbeat_object(index, subindex, od.decode_raw(data))
 
     def _check_pdo_write(self, index, subindex, od, data):
         """Refuse a mapping the drive could not carry (CiA 301 abort codes)."""
@@ -385,6 +395,85 @@ class SimDrive:
             self.frames_sent += 1
         self._publish_status()
         self._send_tpdos(sync=False)
+
+    # --- heartbeat consumer and communication-loss reaction (bridges.heartbeat) ------------
+    def _on_heartbeat_object(self, index: int, sub: int, value: int) -> None:
+        if index == heartbeat.ERROR_BEHAVIOUR and sub == 1 and not 0 <= value <= 2:
+            raise SdoAbortedError(ABORT_VALUE_RANGE)
+        if index == heartbeat.ABORT_CONNECTION_OPTION and value > 3:
+            raise SdoAbortedError(ABORT_VALUE_RANGE)
+        if index == heartbeat.CONSUMER_HEARTBEAT_TIME and sub >= 1:
+            producer = (value >> 16) & 0xFF
+            if producer and value & 0xFFFF and producer not in self._heartbeat_subscribed:
+                self.network.subscribe(0x700 + producer, self._on_consumed_heartbeat)
+                self._heartbeat_subscribed.add(producer)
+            self._heartbeat_seen.pop(producer, None)  # CiA 301: watching starts at its next heartbeat
+
+    def _on_consumed_heartbeat(self, can_id, data, timestamp) -> None:
+        with self._lock:
+            self._heartbeat_seen[can_id - 0x700] = time.monotonic()
+
+    def _consumers(self) -> list[tuple[int, float]]:
+        """(producer node, consumer time s) of every active 0x1016 entry."""
+        if heartbeat.CONSUMER_HEARTBEAT_TIME not in self.node.object_dictionary:
+            return []
+        out = []
+        for sub in range(1, self._get(heartbeat.CONSUMER_HEARTBEAT_TIME, 0) + 1):
+            value = self._get(heartbeat.CONSUMER_HEARTBEAT_TIME, sub)
+            if (value >> 16) & 0xFF and value & 0xFFFF:
+                out.append(((value >> 16) & 0xFF, (value & 0xFFFF) * 1e-3))
+        return out
+
+    def check_communication(self, now: float | None = None) -> None:
+        """Heartbeat consumer: a watched producer silent for its consumer time is a communication
+        error; the drive reacts as 0x1029:1 and 0x6007 say (call every few ms)."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            for producer, limit in self._consumers():
+                seen = self._heartbeat_seen.get(producer)
+                if seen is not None and now - seen > limit:
+                    del self._heartbeat_seen[producer]  # watched again from its next heartbeat
+                    self._communication_lost_reaction(producer, now - seen)
+
+    def _communication_lost_reaction(self, producer: int, silent_s: float) -> None:
+        option = self._get(heartbeat.ABORT_CONNECTION_OPTION) if (
+            heartbeat.ABORT_CONNECTION_OPTION in self.node.object_dictionary) else 0
+        self.communication_lost = f"node {producer} heartbeat silent for {silent_s:.3f} s, 0x6007 = {option}"
+        log.info("node %d: %s", self.id, self.communication_lost)
+        if self.node.nmt.state in ("OPERATIONAL", "PRE-OPERATIONAL"):
+            self.node.emcy.send(heartbeat.EMCY_HEARTBEAT, 0x11)  # communication + generic error
+            self.frames_sent += 1
+        # CiA 402 0x6007: the state machine's own commands (the same entry points as the controlword's)
+        if option == 1:
+            self._fault(heartbeat.EMCY_HEARTBEAT, "heartbeat_lost")
+        elif option in (2, 3):
+            command = Command.DISABLE_VOLTAGE if option == 2 else Command.QUICK_STOP
+            self._take_transition(cia402.transition_for(self._state, command))
+        behaviour = self._get(heartbeat.ERROR_BEHAVIOUR, 1) if (
+            heartbeat.ERROR_BEHAVIOUR in self.node.object_dictionary) else 1
+        if behaviour == 0 and self.node.nmt.state == "OPERATIONAL":
+            self.node.nmt.state = "PRE-OPERATIONAL"
+        elif behaviour == 2:
+            self.node.nmt.state = "STOPPED"
+        self._publish_status()
+
+    def free_run(self, now: float | None = None) -> None:
+        """Run the servo on when the SYNCs stopped (a real drive's clock does not wait for the master):
+        integrate the axis up to ``now`` if the expected SYNC is more than one period overdue."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            period = self._interpolation_period()
+            if self._t_phys is None:
+                self._t_phys = now
+                return
+            if now - self._t_phys < period:
+                return
+            dt = min(now - self._t_phys, self.params.max_gap_s)
+            self._t_phys = now
+            if self._mode() == cia402.MODE_CSP:
+                self._ramp = (self._ramp[1], self._ramp[1])  # no new target: hold the last one
+            self._advance(dt, period)
+            self._publish_status()
 
     def _home(self) -> None:
         method = self._get(cia402.HOMING_METHOD)
@@ -658,15 +747,17 @@ class SimDriveBus:
     params : ServoParams, optional
     """
 
-    def __init__(self, channel: str, node_ids, position_counts, params: ServoParams | None = None):
+    def __init__(self, channel: str, node_ids, position_counts, params: ServoParams | None = None,
+                 interface: str = "virtual", heartbeat_objects: bool = True):
         self.channel = channel
         self.network = canopen.Network()
         self.network.NOTIFIER_SHUTDOWN_TIMEOUT = 2.0
         self.network.NOTIFIER_CYCLE = 0.1  # idle wake-up of the receive thread; bounds close() time
-        self.network.connect(interface="virtual", channel=channel, receive_own_messages=False)
+        extra = {"receive_own_messages": False} if interface == "virtual" else {}
+        self.network.connect(interface=interface, channel=channel, **extra)
         self.drives: dict[int, SimDrive] = {}
         for nid, counts in zip(node_ids, position_counts):
-            self.drives[nid] = SimDrive(self.network, nid, int(counts), params)
+            self.drives[nid] = SimDrive(self.network, nid, int(counts), params, heartbeat_objects=heartbeat_objects)
         self.network.subscribe(0x80, self._on_sync)
         self.sync_hooks = []
         self._polling = False
@@ -695,9 +786,23 @@ class SimDriveBus:
         for _ in range(1000):
             msg = self.network.bus.recv(0.0)
             if msg is None:
-                return
+                break
             if not (msg.is_error_frame or msg.is_remote_frame):
                 self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
+        self.check_communication()
+
+    def check_communication(self, now: float | None = None) -> None:
+        """Every drive's heartbeat consumer (see :meth:`SimDrive.check_communication`)."""
+        now = time.monotonic() if now is None else now
+        for drive in self.drives.values():
+            drive.check_communication(now)
+
+    def run_alone(self, now: float | None = None) -> None:
+        """What the drives do between frames: heartbeat consumers, and the servo when SYNCs stopped."""
+        now = time.monotonic() if now is None else now
+        for drive in self.drives.values():
+            drive.check_communication(now)
+            drive.free_run(now)
 
     def __getitem__(self, node_id: int) -> SimDrive:
         return self.drives[node_id]

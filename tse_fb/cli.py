@@ -17,6 +17,7 @@ from .config import ConfigError
 COMMANDS: dict[str, tuple[str, str]] = {
     "analyze": ("tse_fb.analysis", "the paper's kinematic analysis: gear ratios, Jacobian ellipsoids, workspace"),
     "drives": ("bridges.drive_process", "the CAN drive process (CiA 402 over python-can), or --sim"),
+    "sim-drives": ("bridges.sim_drive_process", "simulated drives as a program of their own, on a shared CAN bus"),
     "motive-sim": ("bridges.motive_sim", "a simulated OptiTrack Motive speaking NatNet over UDP"),
     "mocap": ("bridges.mocap_bridge", "the mocap bridge: NatNet (or replay) onto zenoh"),
     "control": ("tse_fb.controller", "the controller: state estimation and the feedback law"),
