@@ -213,6 +213,7 @@ class DriveMaster:
         self.heartbeat_seen: dict[int, float] = {}  # node -> monotonic time of its last heartbeat
         self.heartbeat_state: dict[int, int] = {}   # node -> NMT state byte of its last heartbeat
         self._heartbeat_since: float | None = None  # monotonic time heartbeats are watched from (start)
+        self._heartbeat_operational: set[int] = set()  # drives whose heartbeat said OPERATIONAL since start
 
     # --- connection --------------------------------------------------------------------
     def connect(self) -> "DriveMaster":
@@ -254,6 +255,7 @@ class DriveMaster:
             self.nodes[nid].nmt.state = "OPERATIONAL"
         self.heartbeat_seen.clear()  # watched from now on (the boot-up and pre-operational ones are past)
         self.heartbeat_state.clear()
+        self._heartbeat_operational.clear()
         self._heartbeat_since = time.monotonic()
         log.info("drives %s operational, mode %s, SYNC %.1f ms", list(self.node_ids),
                  "CSP" if self.mode == cia402.MODE_CSP else "PP", self.settings.sync_period_s * 1e3)
@@ -385,6 +387,8 @@ class DriveMaster:
             nid = can_id - 0x700
             self.heartbeat_seen[nid] = time.monotonic()
             self.heartbeat_state[nid] = data[0] & 0x7F
+            if data[0] & 0x7F == 5:
+                self._heartbeat_operational.add(nid)
 
     def produce_heartbeat(self, now: float | None = None) -> None:
         """Send the master's heartbeat when due (called from :meth:`sync`: a stalled cycle stops it)."""
@@ -397,20 +401,19 @@ class DriveMaster:
             self._heartbeat_due = max(self._heartbeat_due + s.master_heartbeat_s, now - s.master_heartbeat_s)
 
     def heartbeat_problem(self, now: float | None = None) -> tuple[int, str] | None:
-        """(node, why) for the first drive whose heartbeat stopped for 3 periods or says it is not
-        operational; None if all are fine or drive heartbeats are off."""
+        """(node, why) for the first drive whose heartbeat stopped for 3 periods, or says it left
+        OPERATIONAL (reset, pre-operational, stopped); None if all are fine or drive heartbeats are off."""
         s = self.settings
         if s.drive_heartbeat_s <= 0 or self._heartbeat_since is None:
             return None
         now = time.monotonic() if now is None else now
         limit = s.drive_heartbeat_s * heartbeat.CONSUMER_FACTOR
-        settled = now - self._heartbeat_since > limit  # heartbeats sent before the NMT start are past
         for nid in self.node_ids:
             seen = self.heartbeat_seen.get(nid, self._heartbeat_since)
             if now - seen > limit:
                 return nid, f"heartbeat lost (none for {now - seen:.3f} s; limit {limit:g} s = 3 x drive_heartbeat_s)"
             state = self.heartbeat_state.get(nid, 5)
-            if settled and state != 5:
+            if nid in self._heartbeat_operational and state != 5:  # it was operational and left it
                 return nid, f"heartbeat says NMT {heartbeat.NMT_STATE_NAMES.get(state, state)}, not operational"
         return None
 

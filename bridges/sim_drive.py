@@ -32,6 +32,7 @@ statusword sent at SYNC k+1.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 import threading
@@ -755,6 +756,9 @@ class SimDriveBus:
         self.network.NOTIFIER_CYCLE = 0.1  # idle wake-up of the receive thread; bounds close() time
         extra = {"receive_own_messages": False} if interface == "virtual" else {}
         self.network.connect(interface=interface, channel=channel, **extra)
+        if interface == "remote":  # periodic frames (the heartbeats) from a thread here, not the server:
+            bus = self.network.bus  # they must stop when this process dies or stalls, as a drive's would
+            bus._send_periodic_internal = functools.partial(can.BusABC._send_periodic_internal, bus)
         self.drives: dict[int, SimDrive] = {}
         for nid, counts in zip(node_ids, position_counts):
             self.drives[nid] = SimDrive(self.network, nid, int(counts), params, heartbeat_objects=heartbeat_objects)
