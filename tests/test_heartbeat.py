@@ -6,6 +6,7 @@ import signal
 import struct
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -168,12 +169,11 @@ class Rig:
         self.observer = net
         nodes = {}
         for nid in NODES:
-            node = canopen.BaseNode(nid, canopen.ObjectDictionary())
-            node.sdo = canopen.sdo.SdoClient(0x600 + nid, 0x580 + nid, canopen.ObjectDictionary())
-            node.sdo.network = net
-            net.subscribe(0x580 + nid, node.sdo.on_response)
-            node.sdo.RESPONSE_TIMEOUT = 0.3
-            nodes[nid] = node
+            sdo = canopen.sdo.SdoClient(0x600 + nid, 0x580 + nid, canopen.ObjectDictionary())
+            sdo.network = net
+            net.subscribe(0x580 + nid, sdo.on_response)
+            sdo.RESPONSE_TIMEOUT = 0.3
+            nodes[nid] = sdo
         return nodes
 
     def log(self, name):
@@ -195,9 +195,9 @@ class Rig:
 
 def _statuses(nodes):
     out = {}
-    for nid, node in nodes.items():
-        sw = struct.unpack("<H", node.sdo.upload(0x6041, 0)[:2])[0]
-        vel = struct.unpack("<i", node.sdo.upload(0x606C, 0)[:4])[0]
+    for nid, sdo in nodes.items():
+        sw = struct.unpack("<H", sdo.upload(0x6041, 0)[:2])[0]
+        vel = struct.unpack("<i", sdo.upload(0x606C, 0)[:4])[0]
         out[nid] = (decode_state(sw), vel)
     return out
 
@@ -211,16 +211,26 @@ def kill_master_and_time_quick_stop(tmp_path: Path) -> float:
         with open_session(zcfg) as session:
             peer = Peer(session, Keys(zcfg.prefix))
             peer.wait(lambda s: s.enabled, timeout=40)
-            goal = Q0 + 0.004
-            for _ in range(20):  # moving at the slide speed limit when the process dies
-                peer.command(goal)
-                time.sleep(0.01)
-            assert peer.states[-1].enabled and not peer.states[-1].stop_reason, peer.states[-1]
             nodes = rig.observe()
-            before = _statuses(nodes)
-            assert all(s is State.OPERATION_ENABLED for s, _ in before.values()), before
-            rig.procs["drives"].send_signal(signal.SIGKILL)
-            t_kill = time.monotonic()
+            commanding = threading.Event()
+
+            def command():  # towards a goal 4 mm away, within the watchdog, until the kill
+                while not commanding.is_set():
+                    peer.command(Q0 + 0.004)
+                    time.sleep(0.01)
+
+            sender = threading.Thread(target=command, daemon=True)
+            sender.start()
+            try:
+                time.sleep(0.15)  # moving when the process dies
+                assert peer.states[-1].enabled and not peer.states[-1].stop_reason, peer.states[-1]
+                before = _statuses(nodes)
+                assert all(s is State.OPERATION_ENABLED for s, _ in before.values()), before
+                rig.procs["drives"].send_signal(signal.SIGKILL)
+                t_kill = time.monotonic()
+            finally:
+                commanding.set()
+                sender.join(2)
             rig.procs["drives"].wait(5)
             seen = None
             while time.monotonic() - t_kill < 2.0:
