@@ -2,19 +2,23 @@
 
 Every program's config is a dataclass whose fields carry a one-line comment in
 ``metadata["doc"]``. :func:`from_mapping` turns a TOML table into such a
-dataclass and refuses a missing key, an unknown key, a wrong type or a value a
-field's own check rejects, with an error that names ``section.field`` and the
-value. Nested dataclasses are nested TOML tables.
+dataclass with ``msgspec.convert`` and refuses a missing key, an unknown key, a
+wrong type, a non-finite float or a value a field's own check rejects, with an
+error that names ``section.field`` and the value. Nested dataclasses are nested
+TOML tables. ``python -m tse_fb.config_template`` writes each field's doc above
+its key in the shipped TOMLs.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
-import types
 import typing
 from pathlib import Path
 from typing import Any, TypeVar
+
+import msgspec
 
 T = TypeVar("T")
 
@@ -64,93 +68,143 @@ def read_toml(path: str | Path) -> dict:
         raise ConfigError(f"config file {str(path)!r} is not valid TOML: {exc}") from None
 
 
-def _convert(tp, value, where: str):
-    """Convert one TOML value to the annotated type ``tp`` or raise ConfigError."""
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _convert(a, value, where)
-            except ConfigError as exc:
-                errors.append(str(exc))
-        raise ConfigError(errors[0] if errors else f"{where} = {value!r} has the wrong type")
-    if dataclasses.is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise ConfigError(f"{where} must be a table, got {value!r}")
-        return from_mapping(tp, value, where)
-    if origin is tuple:
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where} must be an array, got {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
-        if len(value) != len(args):
-            raise ConfigError(f"{where} must have {len(args)} elements, got {len(value)}: {value!r}")
-        return tuple(_convert(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
-    if origin is dict:
-        if not isinstance(value, dict):
-            raise ConfigError(f"{where} must be a table, got {value!r}")
-        return {str(k): _convert(args[1], v, f"{where}.{k}") for k, v in value.items()}
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where} must be a number, got {value!r}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise ConfigError(f"{where} must be finite, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where} must be an integer, got {value!r}")
-        return value
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where} must be true or false, got {value!r}")
-        return value
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where} must be a string, got {value!r}")
-        return value
-    if typing.get_origin(tp) is typing.Literal:
-        if value not in args:
-            raise ConfigError(f"{where} must be one of {list(args)}, got {value!r}")
-        return value
-    return value
+def _info(tp) -> msgspec.inspect.Type:
+    """msgspec's description of type ``tp`` (cached: it resolves every annotation)."""
+    try:
+        return _INFO[tp]
+    except (KeyError, TypeError):
+        info = msgspec.inspect.type_info(tp)
+        try:
+            _INFO[tp] = info
+        except TypeError:  # an unhashable annotation
+            pass
+        return info
 
 
-def from_mapping(cls: type[T], data: dict, where: str = "") -> T:
-    """Build dataclass ``cls`` from a TOML table, refusing bad or unknown keys."""
-    hints = typing.get_type_hints(cls)
+_INFO: dict = {}
+_HINTS: dict = {}
+
+
+def _hints(cls) -> dict:
+    if cls not in _HINTS:
+        _HINTS[cls] = typing.get_type_hints(cls)
+    return _HINTS[cls]
+
+
+def _join(where: str, key: str) -> str:
+    return f"{where}.{key}" if where else key
+
+
+def _convert(value, tp, where: str):
+    """``msgspec.convert`` of a TOML value to ``tp``; its error worded with ``where`` and the value."""
+    try:
+        return msgspec.convert(value, type=tp, strict=True)
+    except msgspec.ValidationError as exc:
+        if isinstance(exc.__cause__, ConfigError):  # raised by a __post_init__ as it is
+            raise exc.__cause__ from None
+        raise ConfigError(_explain(str(exc), value, _info(tp), where)) from None
+
+
+def _explain(message: str, value, info, where: str) -> str:
+    """msgspec's ``"Expected `float`, got `str` - at `$.a[1]`"`` as ``"where.a[1] must be a number, got 'x'"``."""
+    text, _, path = message.rpartition(" - at `")
+    if not text:
+        text, path = message, "$`"
+    for part in re.findall(r"\.([^.\[`]+)|\[(\d+)\]", path[1:-1]):
+        key, index = part
+        where = _join(where, key) if key else f"{where}[{index}]"
+        value = value[key] if key else value[int(index)]
+        info = _member(info, key or int(index))
+    got = f", got {value!r}"
+    if isinstance(info, msgspec.inspect.UnionType):
+        members = [t for t in info.types if not isinstance(t, msgspec.inspect.NoneType)]
+        info = members[0] if len(members) == 1 else info  # several: msgspec's "`int | str`" says it
+    if isinstance(info, msgspec.inspect.TupleType) and text.startswith("Expected `array` of length"):
+        return f"{where} must have {len(info.item_types)} elements, got {len(value)}: {value!r}"
+    if text.startswith("Expected `") or text.startswith("Invalid enum value"):
+        if isinstance(info, msgspec.inspect.LiteralType):
+            return f"{where} must be one of {list(info.values)}{got}"
+        return f"{where} must be {_KIND.get(type(info), text.removeprefix('Expected ').split(', got')[0])}{got}"
+    return f"{where or 'config'}: {text}"  # a __post_init__ cross-field check
+
+
+_KIND = {msgspec.inspect.FloatType: "a number", msgspec.inspect.IntType: "an integer",
+         msgspec.inspect.BoolType: "true or false", msgspec.inspect.StrType: "a string",
+         msgspec.inspect.TupleType: "an array", msgspec.inspect.VarTupleType: "an array",
+         msgspec.inspect.ListType: "an array", msgspec.inspect.DictType: "a table",
+         msgspec.inspect.DataclassType: "a table"}
+
+
+def _member(info, key):
+    """The type of item ``key`` (field name or index) inside type ``info``."""
+    if isinstance(info, msgspec.inspect.UnionType):
+        info = next(t for t in info.types if not isinstance(t, msgspec.inspect.NoneType))
+    if isinstance(info, msgspec.inspect.DataclassType):
+        return next(f.type for f in info.fields if f.name == key)
+    if isinstance(info, msgspec.inspect.TupleType):
+        return info.item_types[key]
+    if isinstance(info, (msgspec.inspect.VarTupleType, msgspec.inspect.ListType)):
+        return info.item_type
+    if isinstance(info, msgspec.inspect.DictType):
+        return info.value_type
+    return info
+
+
+def _refuse(info, value, where: str) -> None:
+    """What msgspec does not check, leaves first: unknown and missing keys, non-finite
+    floats, each field's own ``check``. ``info`` is the msgspec type of ``value``."""
+    if isinstance(info, msgspec.inspect.DataclassType):
+        if isinstance(value, dict):
+            _refuse_table(info.cls, value, where)
+    elif isinstance(info, msgspec.inspect.UnionType):
+        for t in info.types:
+            if isinstance(t, msgspec.inspect.DataclassType) and isinstance(value, dict):
+                _refuse(t, value, where)
+                break
+    elif isinstance(value, (list, tuple)) and isinstance(
+            info, (msgspec.inspect.TupleType, msgspec.inspect.VarTupleType, msgspec.inspect.ListType)):
+        for i, v in enumerate(value):
+            if isinstance(info, msgspec.inspect.TupleType) and i >= len(info.item_types):
+                break  # the length error is msgspec's
+            _refuse(_member(info, i), v, f"{where}[{i}]")
+    elif isinstance(info, msgspec.inspect.DictType) and isinstance(value, dict):
+        for k, v in value.items():
+            _refuse(info.value_type, v, _join(where, str(k)))
+    elif isinstance(info, msgspec.inspect.FloatType) and isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{where} must be finite, got {value!r}")
+
+
+def _refuse_table(cls, data: dict, where: str) -> None:
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
-    prefix = f"{where}." if where else ""
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ConfigError(f"unknown key {prefix}{unknown[0]} = {data[unknown[0]]!r} "
-                          f"(known: {', '.join(sorted(fields))})")
-    kwargs = {}
+        key = unknown[0]
+        raise ConfigError(f"unknown key {_join(where, key)} = {data[key]!r} (known: {', '.join(sorted(fields))})")
+    types = {f.name: f.type for f in _info(cls).fields}
     for name, f in fields.items():
-        key = f"{prefix}{name}"
+        key = _join(where, name)
         if name not in data:
             if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
                 raise ConfigError(f"missing key {key}" + (f" ({f.metadata['doc']})" if f.metadata.get("doc") else ""))
             continue
-        value = _convert(hints[name], data[name], key)
+        _refuse(types[name], data[name], key)
         check = f.metadata.get("check")
         if check is not None:
-            problem = check(value)
+            problem = check(_convert(data[name], _hints(cls)[name], key))
             if problem:
                 raise ConfigError(f"{key} = {data[name]!r} {problem}")
-        kwargs[name] = value
-    try:
-        return cls(**kwargs)
-    except ConfigError:
-        raise
-    except ValueError as exc:  # a dataclass's __post_init__ cross-field check
-        raise ConfigError(f"{where or cls.__name__}: {exc}") from None
+
+
+def from_mapping(cls: type[T], data: dict, where: str = "") -> T:
+    """Build dataclass ``cls`` from a TOML table with msgspec, refusing bad or unknown keys.
+
+    Errors name ``where.field`` and the value: a missing or unknown key, a wrong type,
+    a non-finite float, a value the field's ``check`` rejects, a ``__post_init__`` error.
+    """
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where or cls.__name__} must be a table, got {data!r}")
+    _refuse_table(cls, data, where)
+    return _convert(data, cls, where)
 
 
 def to_mapping(obj) -> dict:
