@@ -97,39 +97,39 @@ def _period_ok(v) -> str | None:
 class DrivesConfig:
     """``[drives]``: the drive process (see ``configs/sim.toml`` for one comment per key)."""
 
-    backend: Literal["sim", "can"] = field("sim", doc="sim: simulated drives and plant here; can: real drives")
-    can_interface: str = field("virtual", doc="python-can interface: kvaser, socketcan, pcan, virtual, ...")
-    can_channel: str | int = field("tse-fb", doc="python-can channel (0 for a Kvaser Leaf, 'can0' for SocketCAN)")
-    can_bitrate: int = field(1_000_000, doc="CAN bit rate (bit/s)", check=positive)
+    backend: Literal["sim", "can"] = field("sim", doc="sim: simulated drives and plant in the drive process (virtual CAN); can: real drives over CAN")
+    can_interface: str = field("virtual", doc="python-can interface: kvaser (Kvaser Leaf), socketcan, pcan, virtual, ...")
+    can_channel: str | int = field("tse-fb", doc="python-can channel: 0 for a Kvaser Leaf, 'can0' for SocketCAN, 'PCAN_USBBUS1' for PEAK")
+    can_bitrate: int = field(1_000_000, doc="CAN bit rate (bit/s), as set in the drives", check=positive)
     eds_file: str = field("", doc="the drives' EDS; empty: the Copley Accelnet EDS shipped with tse-fb")
-    mode: Literal["csp", "pp"] = field("csp", doc="csp: cyclic synchronous position (8); pp: profile position (1)")
-    sync_period_s: float = field(0.01, doc="SYNC period = 0x60C2 interpolation period (s)", check=_period_ok)
-    watchdog_s: float = field(0.1, doc="quick stop when no command was obeyed for this long (s)", check=positive)
-    max_command_age_s: float = field(0.1, doc="refuse commands stamped longer ago than this (s); 0: off",
+    mode: Literal["csp", "pp"] = field("csp", doc="csp: cyclic synchronous position (mode 8; needs realtime_priority granted); pp: profile position (mode 1)")
+    sync_period_s: float = field(0.01, doc="SYNC period = the drives' interpolation period 0x60C2, whole ms (s)", check=_period_ok)
+    watchdog_s: float = field(0.1, doc="quick stop of all six when no command was obeyed for this long (s); armed by the first command", check=positive)
+    max_command_age_s: float = field(0.1, doc="refuse commands stamped longer ago than this (s; across PCs needs NTP/PTP); 0: off",
                                      check=non_negative)
-    speed_policy: Literal["clamp", "refuse"] = field("clamp", doc="too-fast command: approach at the limit, or refuse")
-    speed_tolerance: float = field(0.1, doc="fraction above max_speed_m_s still taken as within it", check=non_negative)
+    speed_policy: Literal["clamp", "refuse"] = field("clamp", doc="a step above the slide speed limit: 'clamp' (approach at the limit) or 'refuse'")
+    speed_tolerance: float = field(0.1, doc="fraction above max_speed_m_s taken as timing noise, not a too-fast step", check=non_negative)
     max_accel_m_s2: float = field(1.0, doc="slide acceleration limit of the CSP setpoints (m/s^2)", check=positive)
     quick_stop_decel_m_s2: float = field(1.0, doc="drive quick-stop deceleration 0x6085 (m/s^2)", check=positive)
     following_error_warning_m: float = field(0.001, doc="following error warning window 0x6065 (m)", check=positive)
-    following_error_fault_m: float = field(0.003, doc="following error that faults a drive, 0x2120 (m)",
+    following_error_fault_m: float = field(0.003, doc="following error that faults a drive (EMCY 0x8611), 0x2120 (m)",
                                            check=positive)
     soft_limit_margin_m: float = field(0.0005, doc="drive software limits 0x607D this far outside slide travel (m)",
                                        check=non_negative)
-    tpdo_timeout_cycles: int = field(10, doc="a drive silent this many cycles is a fault", check=_positive_int)
+    tpdo_timeout_cycles: int = field(10, doc="a drive silent for this many cycles counts as a fault", check=_positive_int)
     velocity_unit_counts_s: float = field(0.1, doc="counts/s per unit of the drive's velocity objects", check=positive)
     accel_unit_counts_s2: float = field(10.0, doc="counts/s^2 per unit of the drive's acceleration objects",
                                         check=positive)
-    plant_file: str = field("plant_default.toml", doc="sim: plant TOML ([plant]), relative to this config")
+    plant_file: str = field("plant_default.toml", doc="sim: the simulated robot's deviations from the model, a plant TOML ([plant]) relative to this config")
     truth_every: int = field(1, doc="sim: publish sim/truth every this many cycles", check=_positive_int)
     sim_max_speed_m_s: float = field(0.04, doc="sim: the simulated drives' own velocity limit (m/s)", check=positive)
     sim_max_accel_m_s2: float = field(2.0, doc="sim: the simulated drives' own acceleration limit (m/s^2)",
                                       check=positive)
-    realtime_priority: int = field(0, doc="SCHED_FIFO priority (1-99) of the SYNC loop if the OS allows; 0: off",
+    realtime_priority: int = field(0, doc="SCHED_FIFO priority (1-99) of the drive process's threads if the OS grants it (rtprio in /etc/security/limits.conf); 0: off",
                                    check=lambda v: None if 0 <= v <= 99 else "must be 0 (off) or 1..99")
     gil_switch_interval_s: float = field(0.0005, doc="Python's thread switch interval in the drive process (s): "
                                          "bounds how long the SYNC loop waits for the GIL", check=positive)
-    zero_pose: Pose = field(CENTRE_POSE, doc="--set-zero: the pose the robot stands at (m, rad)")
+    zero_pose: Pose = field(CENTRE_POSE, doc="`tse-fb drives CONFIG --set-zero`: the pose the robot stands at (m, rad)")
 
 
 @dataclasses.dataclass

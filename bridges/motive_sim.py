@@ -76,7 +76,7 @@ class MotiveSimConfig:
     multicast: bool = field(False, doc="stream to multicast_group:data_port instead of unicast to each client "
                                        "(lab only, never in tests)")
     multicast_group: str = field("239.255.42.99", doc="multicast group for multicast streaming", check=ipv4)
-    natnet_version: str = field("4.1", doc="NatNet version streamed unless a client asks for another",
+    natnet_version: str = field("4.1", doc="NatNet version streamed unless a client asks for another (3.0, 3.1, 4.0, 4.1, 4.2)",
                                 check=nn.version_field_check)
     app_name: str = field("Motive", doc="server application name in the server info")
     app_version: str = field("3.1.0.0", doc="server application version in the server info")

@@ -59,9 +59,9 @@ class ControlConfig:
     ready_frames: int = field(20, doc="closed loop: fused frames needed before the plan starts", check=lambda v: None if v >= 1 else "must be >= 1")
     ready_timeout_s: float = field(20.0, doc="give up if drives/mocap are not ready by then", check=positive)
     sender: str = field("controller", doc="name in the commands' sender field")
-    realtime_priority: int = field(0, doc="SCHED_FIFO priority (1-99) of the controller's threads; 0: normal",
+    realtime_priority: int = field(0, doc="SCHED_FIFO priority (1-99) of the controller's threads (needs root or CAP_SYS_NICE; else normal); 0: off",
                                    check=lambda v: None if 0 <= v <= 99 else "must be 0..99")
-    estimator: EstimatorConfig = field(default_factory=EstimatorConfig, doc="Kalman filter settings ([control.estimator])")
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig, doc="pose filter (estimators.pose_filter.EstimatorConfig); every key optional")
 
 
 class Controller:

@@ -14,18 +14,43 @@ Going from the simulation to the robot is a change of this file, not of code.
 """
 from __future__ import annotations
 
+import dataclasses
 import random
 import socket
 from pathlib import Path
 from typing import TypeVar
 
-from .config import ConfigError, from_mapping, read_toml
+from .config import ConfigError, field, from_mapping, read_toml
 from .geometry import Geometry
 from .transport import ZenohConfig
 
 T = TypeVar("T")
 
 PROGRAMS = ("drives", "motive_sim", "mocap", "control", "recorder")
+
+
+@dataclasses.dataclass(frozen=True)
+class SystemFile:
+    """The top-level keys of a system config (read by :meth:`SystemConfig.robot`)."""
+
+    robot_file: str = field("", doc="robot geometry TOML ([robot]), relative to this file; or an inline [robot] table")
+
+
+# The dataclass of each table of a system config, as "module:name", imported only by
+# tools that need them all (tse_fb.config_template), so that tse_fb imports no program.
+# "" is the top level, "*" any one table name; a nested table not listed is its parent's
+# field. A name may be a function (path, table) -> dataclass, for a table whose dataclass
+# a kind string in it (or its name) chooses through a registry.
+TABLES = {
+    "": "tse_fb.sysconfig:SystemFile",
+    "zenoh": "tse_fb.transport:ZenohConfig",
+    "*.zenoh": "tse_fb.transport:ZenohConfig",
+    "drives": "bridges.drive_process:DrivesConfig",
+    "motive_sim": "bridges.motive_sim:MotiveSimConfig",
+    "mocap": "bridges.mocap_bridge:MocapConfig",
+    "control": "tse_fb.controller:ControlConfig",
+    "recorder": "tse_fb.recorder:RecorderConfig",
+}
 
 
 class SystemConfig:
@@ -144,4 +169,4 @@ def write_config(data: dict, path: str | Path) -> Path:
     return path
 
 
-__all__ = ["SystemConfig", "loopback_mesh", "free_port", "free_port_block", "write_config", "PROGRAMS"]
+__all__ = ["SystemConfig", "SystemFile", "TABLES", "loopback_mesh", "free_port", "free_port_block", "write_config", "PROGRAMS"]
