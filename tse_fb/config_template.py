@@ -2,10 +2,10 @@
 
 Each key's description lives once, in ``field(doc=...)``. This tool writes it as
 the comment lines directly above the key (and above a nested table's header) in
-a TOML such as ``configs/sim.toml``; values, other comments (file header, notes
-above a program's table, a note after a value) and blank lines stay as they are.
-A comment block directly above a key is the tool's: put free notes above a table
-header or after a blank line. The dataclass of each table comes from
+a TOML such as ``configs/sim.toml``; values, other comments (the file's opening
+comment, notes above a program's table, a note after a value) and blank lines stay
+as they are. A comment block directly above a key is the tool's: put a free note
+above a table header or part it from the key by a blank line. The dataclass of each table comes from
 :data:`tse_fb.sysconfig.TABLES`.
 
     python -m tse_fb.config_template --check configs/sim.toml configs/lab.toml
@@ -101,7 +101,11 @@ def render(text: str, tables: dict = TABLES) -> tuple[str, list[str]]:
     out: list[str] = []
     problems: list[str] = []
     path = ""
-    i = 0
+    head = next((n for n, line in enumerate(lines) if not line.lstrip().startswith("#")), len(lines))
+    out.extend(lines[:head])  # the file's header comment: never the tool's
+    if head and head < len(lines) and lines[head].strip():
+        out.append("")  # a blank line parts it from the first key's doc
+    i = head
     while i < len(lines):
         line = lines[i]
         header, key = _HEADER.match(line), _KEY.match(line)
@@ -123,7 +127,7 @@ def render(text: str, tables: dict = TABLES) -> tuple[str, list[str]]:
                 elif not f.metadata.get("doc"):
                     problems.append(f"{path}.{name}: the field has no doc")
             if owned and f is not None:
-                while out and out[-1].lstrip().startswith("#"):
+                while len(out) > head and out[-1].lstrip().startswith("#"):
                     out.pop()  # the block above is the tool's: written again from the doc
                 out.extend(_comment(f.metadata.get("doc", ""), indent))
             out.append(line)
