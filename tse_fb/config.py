@@ -14,6 +14,7 @@ import dataclasses
 import math
 import re
 import tomllib
+import types
 import typing
 from pathlib import Path
 from typing import Any, TypeVar
@@ -68,24 +69,11 @@ def read_toml(path: str | Path) -> dict:
         raise ConfigError(f"config file {str(path)!r} is not valid TOML: {exc}") from None
 
 
-def _info(tp) -> msgspec.inspect.Type:
-    """msgspec's description of type ``tp`` (cached: it resolves every annotation)."""
-    try:
-        return _INFO[tp]
-    except (KeyError, TypeError):
-        info = msgspec.inspect.type_info(tp)
-        try:
-            _INFO[tp] = info
-        except TypeError:  # an unhashable annotation
-            pass
-        return info
-
-
-_INFO: dict = {}
 _HINTS: dict = {}
 
 
 def _hints(cls) -> dict:
+    """``cls``'s resolved annotations (cached: start-up only, but resolving is slow)."""
     if cls not in _HINTS:
         _HINTS[cls] = typing.get_type_hints(cls)
     return _HINTS[cls]
@@ -102,75 +90,73 @@ def _convert(value, tp, where: str):
     except msgspec.ValidationError as exc:
         if isinstance(exc.__cause__, ConfigError):  # raised by a __post_init__ as it is
             raise exc.__cause__ from None
-        raise ConfigError(_explain(str(exc), value, _info(tp), where)) from None
+        raise ConfigError(_explain(str(exc), value, tp, where)) from None
 
 
-def _explain(message: str, value, info, where: str) -> str:
+def _members(tp) -> tuple:
+    """The types of ``X | Y | None`` but None; ``(tp,)`` for any other type."""
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        return tuple(a for a in typing.get_args(tp) if a is not type(None))
+    return (tp,)
+
+
+def _explain(message: str, value, tp, where: str) -> str:
     """msgspec's ``"Expected `float`, got `str` - at `$.a[1]`"`` as ``"where.a[1] must be a number, got 'x'"``."""
     text, _, path = message.rpartition(" - at `")
     if not text:
         text, path = message, "$`"
-    for part in re.findall(r"\.([^.\[`]+)|\[(\d+)\]", path[1:-1]):
-        key, index = part
+    for key, index in re.findall(r"\.([^.\[`]+)|\[(\d+)\]", path[1:-1]):
         where = _join(where, key) if key else f"{where}[{index}]"
         value = value[key] if key else value[int(index)]
-        info = _member(info, key or int(index))
+        tp = _member(tp, key or int(index))
     got = f", got {value!r}"
-    if isinstance(info, msgspec.inspect.UnionType):
-        members = [t for t in info.types if not isinstance(t, msgspec.inspect.NoneType)]
-        info = members[0] if len(members) == 1 else info  # several: msgspec's "`int | str`" says it
-    if isinstance(info, msgspec.inspect.TupleType) and text.startswith("Expected `array` of length"):
-        return f"{where} must have {len(info.item_types)} elements, got {len(value)}: {value!r}"
+    members = _members(tp)
+    tp = members[0] if len(members) == 1 else tp  # several: msgspec's "`int | str`" says it
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is tuple and text.startswith("Expected `array` of length"):
+        return f"{where} must have {len(args)} elements, got {len(value)}: {value!r}"
     if text.startswith("Expected `") or text.startswith("Invalid enum value"):
-        if isinstance(info, msgspec.inspect.LiteralType):
-            return f"{where} must be one of {list(info.values)}{got}"
-        return f"{where} must be {_KIND.get(type(info), text.removeprefix('Expected ').split(', got')[0])}{got}"
+        if origin is typing.Literal:
+            return f"{where} must be one of {list(args)}{got}"
+        kind = "a table" if dataclasses.is_dataclass(tp) else _KIND.get(origin or tp)
+        return f"{where} must be {kind or text.removeprefix('Expected ').split(', got')[0]}{got}"
     return f"{where or 'config'}: {text}"  # a __post_init__ cross-field check
 
 
-_KIND = {msgspec.inspect.FloatType: "a number", msgspec.inspect.IntType: "an integer",
-         msgspec.inspect.BoolType: "true or false", msgspec.inspect.StrType: "a string",
-         msgspec.inspect.TupleType: "an array", msgspec.inspect.VarTupleType: "an array",
-         msgspec.inspect.ListType: "an array", msgspec.inspect.DictType: "a table",
-         msgspec.inspect.DataclassType: "a table"}
+_KIND = {float: "a number", int: "an integer", bool: "true or false", str: "a string",
+         tuple: "an array", list: "an array", dict: "a table"}
 
 
-def _member(info, key):
-    """The type of item ``key`` (field name or index) inside type ``info``."""
-    if isinstance(info, msgspec.inspect.UnionType):
-        info = next(t for t in info.types if not isinstance(t, msgspec.inspect.NoneType))
-    if isinstance(info, msgspec.inspect.DataclassType):
-        return next(f.type for f in info.fields if f.name == key)
-    if isinstance(info, msgspec.inspect.TupleType):
-        return info.item_types[key]
-    if isinstance(info, (msgspec.inspect.VarTupleType, msgspec.inspect.ListType)):
-        return info.item_type
-    if isinstance(info, msgspec.inspect.DictType):
-        return info.value_type
-    return info
+def _member(tp, key):
+    """The type of item ``key`` (field name or index) inside type ``tp``."""
+    tp = _members(tp)[0]
+    if dataclasses.is_dataclass(tp):
+        return _hints(tp)[key]
+    args = typing.get_args(tp)
+    if typing.get_origin(tp) is tuple:
+        return args[0] if len(args) == 2 and args[1] is Ellipsis else args[key]
+    if typing.get_origin(tp) in (list, dict):
+        return args[-1]
+    return tp
 
 
-def _refuse(info, value, where: str) -> None:
+def _refuse(tp, value, where: str) -> None:
     """What msgspec does not check, leaves first: unknown and missing keys, non-finite
-    floats, each field's own ``check``. ``info`` is the msgspec type of ``value``."""
-    if isinstance(info, msgspec.inspect.DataclassType):
-        if isinstance(value, dict):
-            _refuse_table(info.cls, value, where)
-    elif isinstance(info, msgspec.inspect.UnionType):
-        for t in info.types:
-            if isinstance(t, msgspec.inspect.DataclassType) and isinstance(value, dict):
-                _refuse(t, value, where)
-                break
-    elif isinstance(value, (list, tuple)) and isinstance(
-            info, (msgspec.inspect.TupleType, msgspec.inspect.VarTupleType, msgspec.inspect.ListType)):
+    floats, each field's own ``check``. ``tp`` is the annotated type of ``value``."""
+    if isinstance(value, dict):
+        cls = next((t for t in _members(tp) if dataclasses.is_dataclass(t)), None)
+        if cls is not None:
+            _refuse_table(cls, value, where)
+        elif typing.get_origin(tp) is dict:
+            for k, v in value.items():
+                _refuse(_member(tp, k), v, _join(where, str(k)))
+    elif isinstance(value, (list, tuple)) and typing.get_origin(_members(tp)[0]) in (tuple, list):
+        fixed = typing.get_args(_members(tp)[0])
         for i, v in enumerate(value):
-            if isinstance(info, msgspec.inspect.TupleType) and i >= len(info.item_types):
+            if typing.get_origin(_members(tp)[0]) is tuple and fixed[-1] is not Ellipsis and i >= len(fixed):
                 break  # the length error is msgspec's
-            _refuse(_member(info, i), v, f"{where}[{i}]")
-    elif isinstance(info, msgspec.inspect.DictType) and isinstance(value, dict):
-        for k, v in value.items():
-            _refuse(info.value_type, v, _join(where, str(k)))
-    elif isinstance(info, msgspec.inspect.FloatType) and isinstance(value, float) and not math.isfinite(value):
+            _refuse(_member(tp, i), v, f"{where}[{i}]")
+    elif isinstance(value, float) and not math.isfinite(value) and float in _members(tp):
         raise ConfigError(f"{where} must be finite, got {value!r}")
 
 
@@ -180,17 +166,17 @@ def _refuse_table(cls, data: dict, where: str) -> None:
     if unknown:
         key = unknown[0]
         raise ConfigError(f"unknown key {_join(where, key)} = {data[key]!r} (known: {', '.join(sorted(fields))})")
-    types = {f.name: f.type for f in _info(cls).fields}
+    hints = _hints(cls)
     for name, f in fields.items():
         key = _join(where, name)
         if name not in data:
             if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
                 raise ConfigError(f"missing key {key}" + (f" ({f.metadata['doc']})" if f.metadata.get("doc") else ""))
             continue
-        _refuse(types[name], data[name], key)
+        _refuse(hints[name], data[name], key)
         check = f.metadata.get("check")
         if check is not None:
-            problem = check(_convert(data[name], _hints(cls)[name], key))
+            problem = check(_convert(data[name], hints[name], key))
             if problem:
                 raise ConfigError(f"{key} = {data[name]!r} {problem}")
 
