@@ -40,6 +40,7 @@ import signal
 import sys
 import threading
 import time
+import typing
 from pathlib import Path
 from typing import Literal
 
@@ -118,6 +119,16 @@ class MocapConfig:
                 raise ConfigError(f"{where}.{key} must be a table ([{where}.{key}]), got {value!r}")
             tables[key] = config.from_mapping(src.config_class, value, f"{where}.{key}")
         return dataclasses.replace(cfg, tables=tables)
+
+    @staticmethod
+    def table_class(path: str, table: dict):
+        """The dataclass of the sub-table ``path`` (``mocap.<name>``) for the TOML comment tool
+        (:mod:`tse_fb.config_template`): a shared field's own dataclass, else the source's config."""
+        name = path.split(".")[1]
+        hints = typing.get_type_hints(MocapConfig)
+        if name in hints and name != "tables" and dataclasses.is_dataclass(hints[name]):
+            return hints[name]
+        return lookup(name).config_class
 
     def source_config(self, kind: str | None = None):
         """The ``[mocap.<kind>]`` table (of ``source`` by default), typed; its defaults if not given."""
