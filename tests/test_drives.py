@@ -181,7 +181,12 @@ def test_master_re_enables_after_a_quick_stop_as_the_option_code_says(drives, op
     assert all(d._get(cia402.QUICK_STOP_OPTION) == option for d in sim.drives.values())
     cycles_until(master, State.OPERATION_ENABLED)
     u = master.units
-    run_cycles(master, 20, lambda k: u.q_to_counts(Q0 + 1e-4 * (k + 1)))  # all slides at 10 mm/s
+    # all slides ramped at 10 mm/s for 20 cycles at least; a starved drive thread simulates less time per
+    # late SYNC, so go on (the same ramp) until they are at speed
+    for k in range(60):
+        snap = run_cycles(master, 1, lambda _: u.q_to_counts(Q0 + 1e-4 * (k + 1)))
+        if k >= 19 and all(abs(r.velocity_units) * 0.1 > 10000 for r in snap):
+            break
     assert all(abs(r.velocity_units) * 0.1 > 10000 for r in master.snapshot())
     master.goal = Goal.QUICK_STOPPED
     snap = run_cycles(master, 2)
