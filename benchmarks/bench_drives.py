@@ -90,7 +90,8 @@ def run_case(mode: str, period: float, seconds: float, workdir: Path, extra: dic
                 if phase < pause_every - pause_s:
                     seq += 1
                     q = q0 + 0.5e-3 * math.sin(2 * math.pi * 0.25 * (t - t0)) * np.array([1, 1, 1, 1, 1, 1])
-                    pub.put(DriveCommand(seq=seq, stamp_ns=now_ns(), q_target_m=tuple(q.tolist()), sender="bench"))
+                    pub.put(DriveCommand(seq=seq, stamp_ns=now_ns(), q_target_m=tuple(q.tolist()), sender="bench",
+                                         claim_id="bench"))
                 next_t += period
                 time.sleep(max(0.0, next_t - time.monotonic()))
             sub.undeclare()

@@ -25,9 +25,9 @@ from typing import Literal
 import numpy as np
 
 from tse_fb import kinematics
-from tse_fb.config import field, non_negative, positive
+from tse_fb.config import ConfigError, field, non_negative, positive
 from tse_fb.geometry import CENTRE_POSE, Geometry
-from tse_fb.messages import DriveCommand, DriveState, Estop, Truth
+from tse_fb.messages import DriveCommand, DriveState, Estop, MessageError, Truth, clip
 from tse_fb.runtime import freeze_startup_objects, realtime_priority, short_gil_handover
 from tse_fb.sysconfig import SystemConfig
 from tse_fb.transport import Keys, Publisher, RefusalCounter, open_session, subscribe
@@ -69,6 +69,10 @@ class DrivesConfig:
     watchdog_s: float = field(0.1, doc="quick stop when no command was obeyed for this long (s)", check=positive)
     max_command_age_s: float = field(0.1, doc="refuse commands stamped longer ago than this (s); 0: off",
                                      check=non_negative)
+    max_clock_skew_s: float = field(0.02, doc="refuse commands and releases stamped further ahead of this "
+                                    "host's clock than this (s)", check=non_negative)
+    lease_s: float = field(0.5, doc="a controller's claim on the drives lapses this long after its last obeyed "
+                           "command (s); longer than watchdog_s, so lapsed means stopped", check=positive)
     speed_policy: Literal["clamp", "refuse"] = field("clamp", doc="too-fast command: approach at the limit, or refuse")
     speed_tolerance: float = field(0.1, doc="fraction above max_speed_m_s still taken as within it", check=non_negative)
     max_accel_m_s2: float = field(1.0, doc="slide acceleration limit of the CSP setpoints (m/s^2)", check=positive)
@@ -129,6 +133,9 @@ class DriveProcess:
         self.allow_realtime = allow_realtime  # only a process of its own takes realtime_priority
         self.cfg: DrivesConfig = config.section("drives", DrivesConfig, required=False)
         self.sim = self.cfg.backend == "sim" if sim is None else bool(sim)
+        if self.cfg.lease_s <= self.cfg.watchdog_s:
+            raise ConfigError(f"[drives] lease_s = {self.cfg.lease_s:g} must be longer than watchdog_s = "
+                              f"{self.cfg.watchdog_s:g} (a lapsed claim must find the drives stopped)")
         self.geom: Geometry = config.robot()
         self.zenoh_cfg = config.zenoh("drives")
         self.keys = Keys(self.zenoh_cfg.prefix)
@@ -143,6 +150,7 @@ class DriveProcess:
         self.last_obeyed_ns = 0           # the same, host wall clock (ns)
         self.stop = StopLogic()           # running, stopped, latched, ... (bridges.stop_logic)
         self._reset_end_cycle: int | None = None  # the cycle at which the fault-reset window ends
+        self._last_release: dict[str, int] = {}   # estop release: the last obeyed seq per sender
         self.ready = threading.Event()    # set once the drives are configured and the cycle runs
         self.master: DriveMaster | None = None
         self.simbus = None
@@ -219,12 +227,19 @@ class DriveProcess:
     def on_command(self, msg: DriveCommand) -> None:
         t_in = time.time_ns()
         with self._lock:
+            if msg.release:
+                verdict = self.guard.release(msg.seq, msg.stamp_ns, msg.sender, t_in, msg.claim_id)
+                if verdict.accepted:
+                    print(f"drives: released by {msg.sender!r} (claim {msg.claim_id})", file=sys.stderr)
+                else:
+                    self.refusals.refuse(verdict.kind, verdict.message)
+                return
             row = self.stop.peek(Event.COMMAND)
             if row.action is Action.REFUSE:
                 self.refusals.refuse("stopped", f"command seq {msg.seq} from {msg.sender!r} refused: "
                                                 + row.note.format(reason=self.stop.reason))
                 return
-            verdict = self.guard.check(msg.seq, msg.stamp_ns, msg.sender, msg.q_target_m, t_in)
+            verdict = self.guard.check(msg.seq, msg.stamp_ns, msg.sender, msg.q_target_m, t_in, msg.claim_id)
             if not verdict.accepted:
                 self.refusals.refuse(verdict.kind, verdict.message)
                 return
@@ -246,19 +261,36 @@ class DriveProcess:
                     self.counters.rpdo_unchanged += 1
 
     def on_estop(self, msg: Estop) -> None:
-        """Any estop stops, whatever its stamp; a release must be fresh (an old one replayed must not unlatch)."""
+        """Any estop stops, whatever its stamp; a release must be fresh and in order (an old one
+        replayed must not unlatch): stamped within max_command_age_s ago, at most max_clock_skew_s
+        ahead, and after the sender's last obeyed release."""
         with self._lock:
             if msg.release:
-                age = (time.time_ns() - msg.stamp_ns) * 1e-9
-                if self.cfg.max_command_age_s > 0 and abs(age) > self.cfg.max_command_age_s:
+                problem = self._stale_release(msg)
+                if problem:
                     self.refusals.refuse("stale", f"estop release seq {msg.seq} from {msg.sender!r} refused: "
-                                                  f"stamped {age:.3f} s ago (max_command_age_s "
-                                                  f"{self.cfg.max_command_age_s:g})")
+                                                  + problem)
                     return
+                self._last_release[msg.sender] = msg.seq
                 if self._feed(Event.RELEASE).action is Action.FAULT_RESET:
                     log.warning("estop released by %r", msg.sender)
                 return
-            self._feed(Event.ESTOP, f"estop from {msg.sender or '?'!r}: {msg.reason or 'no reason given'}")
+            self._feed(Event.ESTOP, clip(f"estop from {msg.sender or '?'!r}: {msg.reason or 'no reason given'}"))
+
+    def on_malformed_estop(self, exc: MessageError) -> None:
+        """A payload on ``estop`` that does not decode stops too (fail-safe): only a release must be valid."""
+        self._feed(Event.ESTOP, clip(f"malformed estop: {exc}"))
+
+    def _stale_release(self, msg: Estop) -> str:
+        age = (time.time_ns() - msg.stamp_ns) * 1e-9
+        if self.cfg.max_command_age_s > 0 and age > self.cfg.max_command_age_s:
+            return f"stamped {age:.3f} s ago (max_command_age_s {self.cfg.max_command_age_s:g})"
+        if -age > self.cfg.max_clock_skew_s:
+            return f"stamped {-age:.3f} s in the future (max_clock_skew_s {self.cfg.max_clock_skew_s:g})"
+        last = self._last_release.get(msg.sender)
+        if last is not None and msg.seq <= last:
+            return f"seq {msg.seq} is not after the last obeyed release's {last} (replayed?)"
+        return ""
 
     # --- the stop logic's actions ------------------------------------------------------------
     def _feed(self, event: Event, reason: str = "") -> Transition:
@@ -362,6 +394,7 @@ class DriveProcess:
                     self._feed(Event.FAULT, problem)
             self._check_watchdog()
             stopped = self.stop.stopped
+            holder = self.guard.holder(sync_ns)
             enabled = all(r.state is State.OPERATION_ENABLED for r in readings)
             if not enabled or stopped:
                 # not following: the next motion starts where the drives stand
@@ -377,7 +410,9 @@ class DriveProcess:
                 last_command_seq=self._last_seq, refused_commands=self.refusals.total,
                 clamped_commands=self.counters.clamped, last_refusal=self.refusals.last,
                 # CSP: the setpoint latched at this SYNC, where the drives will be at the next one
-                q_demand_m=tuple(self.generator.q.tolist()) if self.cfg.mode == "csp" else ())
+                q_demand_m=tuple(self.generator.q.tolist()) if self.cfg.mode == "csp" else (),
+                claim_id=holder.claim_id if holder else "", claimed_by=holder.sender if holder else "",
+                claim_refusals=self.refusals.counts.get("claimed", 0))
         self.last_state = publish_state(state)  # first: the state is what the controller waits for
         _bounded_append(self.publish_delay_s, (self.last_state.publish_ns - sync_ns) * 1e-9)
         with self._lock:
@@ -407,7 +442,8 @@ class DriveProcess:
                 pub_state = Publisher(session, self.keys, DriveState)
                 pub_truth = Publisher(session, self.keys, Truth) if self.sim else None
                 subs = [subscribe(session, self.keys, DriveCommand, self.on_command, self.refusals),
-                        subscribe(session, self.keys, Estop, self.on_estop, self.refusals)]
+                        subscribe(session, self.keys, Estop, self.on_estop, self.refusals,
+                                  on_malformed=self.on_malformed_estop)]
                 print(f"drives: {'simulated' if self.sim else self.cfg.can_interface} drives "
                       f"{list(self.geom.actuators.node_ids)} ready, {self.cfg.mode.upper()}, "
                       f"SYNC {period * 1e3:g} ms, watchdog {self.cfg.watchdog_s:g} s", file=sys.stderr)

@@ -3,8 +3,10 @@
 :class:`CommandGuard` decides whether a ``drives/command`` is obeyed by running
 its table of checks in order (:func:`standard_checks`, built from a
 :class:`GuardConfig`): a command that is stale (older than
-``max_command_age_s``, stamped in the future by more than that, or older than
-the last one obeyed from the same sender), malformed, not finite, outside the
+``max_command_age_s``, or stamped ahead of the receiver's clock by more than
+``max_clock_skew_s``), from another controller than the one that claims the
+drives (:class:`Claimed`: one claim, renewed by its commands, lapses after
+``lease_s``), not after the claimant's last obeyed ``seq``, malformed, not finite, outside the
 slide travel or the alpha hard stops (:func:`tse_fb.kinematics.check_q`), or
 outside the workspace (no plate pose fits the slides,
 :func:`tse_fb.kinematics.forward`) is refused. A command whose step from the
@@ -64,6 +66,7 @@ class Candidate:
     q: np.ndarray          # q_target_m as given (m); its shape is checked by :class:`Shaped`
     now_ns: int            # host time it arrived (ns)
     pose: np.ndarray | None = None  # the model pose of the target, once :class:`Workspace` found it
+    claim: str = ""        # the sender's claim id (DriveCommand.claim_id)
 
     @property
     def what(self) -> str:
@@ -71,11 +74,24 @@ class Candidate:
         return f"command seq {self.seq} from {self.sender or '?'!r}"
 
 
+@dataclasses.dataclass(frozen=True)
+class Claim:
+    """The controller the drives obey: its id, its name, and its last obeyed command."""
+
+    claim_id: str
+    sender: str
+    last_seq: int
+    last_ns: int    # host time its last command was obeyed (ns): the lease runs from here
+
+    def __str__(self) -> str:
+        return f"{self.sender or '?'!r} (claim {self.claim_id})"
+
+
 @dataclasses.dataclass
 class Reference:
     """The last obeyed command, which the checks measure a new one against."""
 
-    last_stamp: dict[str, int] = dataclasses.field(default_factory=dict)  # per sender (ns)
+    claim: Claim | None = None  # who holds the drives (None: nobody yet, or released)
     last_q: np.ndarray | None = None
     last_q_stamp_ns: int = 0
     last_pose: np.ndarray = dataclasses.field(default_factory=lambda: np.asarray(CENTRE_POSE, dtype=float))
@@ -101,36 +117,58 @@ class Check(Protocol):
 # --- the checks, one per limit ---------------------------------------------------------------
 @dataclasses.dataclass(frozen=True)
 class Fresh:
-    """Stamped no longer ago, and no further in the future, than ``max_age_s`` (0: off)."""
+    """Stamped no longer ago than ``max_age_s`` (0: off), and no further ahead of the receiver's
+    clock than ``max_skew_s`` (a stamp from the future would outlive every genuine command)."""
 
     max_age_s: float
+    max_skew_s: float = 0.02
     kind = "stale"
 
     def __call__(self, cmd, ref):
-        max_age_ns = int(self.max_age_s * 1e9)
-        if max_age_ns <= 0:
-            return None
+        max_age_ns, max_skew_ns = int(self.max_age_s * 1e9), int(self.max_skew_s * 1e9)
         age = cmd.now_ns - cmd.stamp_ns
-        if age > max_age_ns:
+        if max_age_ns > 0 and age > max_age_ns:
             return Finding(self.kind, f"{cmd.what} is stale: stamped {age * 1e-9:.3f} s ago "
                                       f"(max_command_age_s {max_age_ns * 1e-9:g})")
-        if -age > max_age_ns:
+        if -age > max_skew_ns:
             return Finding(self.kind, f"{cmd.what} is stamped {-age * 1e-9:.3f} s in the future "
-                                      f"(clock skew? max_command_age_s {max_age_ns * 1e-9:g})")
+                                      f"(stamp_ns {cmd.stamp_ns}; max_clock_skew_s {self.max_skew_s:g})")
         return None
 
 
 @dataclasses.dataclass(frozen=True)
+class Claimed:
+    """From the controller that holds the drives, or the drives are free: no claim yet, released,
+    or the holder's lease (``lease_s`` since its last obeyed command) lapsed. A command without a
+    claim id is refused: two unnamed controllers would both be obeyed."""
+
+    lease_s: float
+    kind = "claimed"
+
+    def __call__(self, cmd, ref):
+        if not cmd.claim:
+            return Finding(self.kind, f"{cmd.what} refused: it carries no claim_id")
+        held = ref.claim
+        if held is None or held.claim_id == cmd.claim:
+            return None
+        since = (cmd.now_ns - held.last_ns) * 1e-9
+        if since > self.lease_s:
+            return None
+        return Finding(self.kind, f"{cmd.what} (claim {cmd.claim}) refused: the drives are claimed by {held}, "
+                                  f"lease renewed {since:.3f} s ago (lease_s {self.lease_s:g})")
+
+
+@dataclasses.dataclass(frozen=True)
 class InOrder:
-    """Not older than the last command obeyed from the same sender."""
+    """After the last command obeyed from the same claimant, by the claimant's own ``seq``."""
 
     kind = "stale"
 
     def __call__(self, cmd, ref):
-        last = ref.last_stamp.get(cmd.sender)
-        if last is not None and cmd.stamp_ns < last:
-            return Finding(self.kind, f"{cmd.what} is stale: stamp_ns {cmd.stamp_ns} is older than the last "
-                                      f"obeyed command's {last} (out of order)")
+        held = ref.claim
+        if held is not None and held.claim_id == cmd.claim and cmd.seq <= held.last_seq:
+            return Finding(self.kind, f"{cmd.what} is out of order: seq {cmd.seq} is not after the last "
+                                      f"obeyed seq {held.last_seq} of claim {held.claim_id}")
         return None
 
 
@@ -227,17 +265,21 @@ class GuardConfig:
     speed_policy: Literal["clamp", "refuse"] = "clamp"
     speed_tolerance: float = 0.1             # fraction above max_speed_m_s still taken as within it
     extra_checks: tuple[Check, ...] = ()     # limits beyond the standard ones, checked after them
+    lease_s: float = 0.5                     # a claim lapses this long after its last obeyed command (s)
+    max_clock_skew_s: float = 0.02           # furthest ahead of the receiver's clock a stamp may be (s)
 
     @classmethod
     def from_drives(cls, drives) -> GuardConfig:
         """From a ``DrivesConfig`` (``[drives]``): its keys of the same names."""
-        return cls(drives.sync_period_s, drives.max_command_age_s, drives.speed_policy, drives.speed_tolerance)
+        return cls(drives.sync_period_s, drives.max_command_age_s, drives.speed_policy, drives.speed_tolerance,
+                   lease_s=drives.lease_s, max_clock_skew_s=drives.max_clock_skew_s)
 
 
 def standard_checks(geom: Geometry, config: GuardConfig) -> tuple[Check, ...]:
     """The table of limits, one row each, in the order they are checked (then ``extra_checks``)."""
     return (
-        Fresh(config.max_command_age_s),
+        Fresh(config.max_command_age_s, config.max_clock_skew_s),
+        Claimed(config.lease_s),
         InOrder(),
         Shaped(),
         Finite(),
@@ -268,9 +310,10 @@ class CommandGuard:
         self.ref.last_q = np.asarray(q_m, dtype=float).copy()
         self.ref.last_q_stamp_ns = stamp_ns
 
-    def check(self, seq: int, stamp_ns: int, sender: str, q_target_m, now_ns: int) -> Verdict:
-        """The verdict on one command (see module doc); an accepted one becomes the new reference."""
-        cmd = Candidate(seq, stamp_ns, sender, np.asarray(q_target_m, dtype=float), now_ns)
+    def check(self, seq: int, stamp_ns: int, sender: str, q_target_m, now_ns: int, claim: str = "") -> Verdict:
+        """The verdict on one command (see module doc); an accepted one becomes the new reference
+        and renews (or takes) the claim."""
+        cmd = Candidate(seq, stamp_ns, sender, np.asarray(q_target_m, dtype=float), now_ns, claim=claim)
         note: Finding | None = None
         for check in self.checks:
             finding = check(cmd, self.ref)
@@ -280,13 +323,32 @@ class CommandGuard:
                 return Verdict(False, finding.kind, finding.message)
             note = note or finding
         ref = self.ref
-        ref.last_stamp[sender] = stamp_ns
+        ref.claim = Claim(claim, sender, seq, now_ns)
         ref.last_q, ref.last_q_stamp_ns = cmd.q.copy(), stamp_ns
         if cmd.pose is not None:
             ref.last_pose = cmd.pose
         if note is not None:
             return Verdict(True, note.kind, note.message, True, cmd.pose)
         return Verdict(True, pose=cmd.pose)
+
+    def release(self, seq: int, stamp_ns: int, sender: str, now_ns: int, claim: str) -> Verdict:
+        """Give the drives up: the holder's own fresh, in-order release frees the claim."""
+        cmd = Candidate(seq, stamp_ns, sender, np.zeros(6), now_ns, claim=claim)
+        for check in (c for c in self.checks if isinstance(c, (Fresh, Claimed, InOrder))):  # the holder's, new
+            finding = check(cmd, self.ref)
+            if finding is not None:
+                return Verdict(False, finding.kind, "release: " + finding.message)
+        if self.ref.claim is None or self.ref.claim.claim_id != claim:
+            return Verdict(False, "claimed", f"release: {cmd.what} (claim {claim}) holds no claim")
+        self.ref.claim = None
+        return Verdict(True)
+
+    def holder(self, now_ns: int) -> Claim | None:
+        """The claim whose lease is live at ``now_ns`` (None: the drives are free)."""
+        held = self.ref.claim
+        if held is None or (now_ns - held.last_ns) * 1e-9 > self.config.lease_s:
+            return None
+        return held
 
 
 class SetpointGenerator:
@@ -334,5 +396,5 @@ class SetpointGenerator:
 
 
 __all__ = ["CommandGuard", "GuardConfig", "standard_checks", "Check", "Candidate", "Reference", "Finding",
-           "Fresh", "InOrder", "Shaped", "Finite", "SlideLimits", "Workspace", "SlideSpeed",
+           "Fresh", "Claimed", "Claim", "InOrder", "Shaped", "Finite", "SlideLimits", "Workspace", "SlideSpeed",
            "SetpointGenerator", "Verdict", "SLIDES"]

@@ -181,7 +181,7 @@ def make_guard(**kw):
 
 
 def test_guard_accepts_a_good_command_and_knows_its_pose():
-    v = make_guard().check(1, now_ns(), "c", Q0, now_ns())
+    v = make_guard().check(1, now_ns(), "c", Q0, now_ns(), claim="k")
     assert v.accepted and not v.clamped and np.allclose(v.pose, CENTRE_POSE, atol=1e-9)
 
 
@@ -194,7 +194,7 @@ def test_guard_accepts_a_good_command_and_knows_its_pose():
 def test_guard_refusals_name_what_they_refused(mutate, kind, text):
     q = Q0.copy()
     mutate(q)
-    v = make_guard().check(7, now_ns(), "ctl", q, now_ns())
+    v = make_guard().check(7, now_ns(), "ctl", q, now_ns(), claim="k")
     assert not v.accepted and v.kind == kind and text in v.message and "command seq 7 from 'ctl'" in v.message
 
 
@@ -206,27 +206,27 @@ def test_unassemblable_slides_pass_the_slide_check():
 
 def test_guard_refuses_stale_future_and_out_of_order_commands():
     guard, now = make_guard(max_command_age_s=0.1), now_ns()
-    v = guard.check(1, now - 300_000_000, "c", Q0, now)
+    v = guard.check(1, now - 300_000_000, "c", Q0, now, claim="k")
     assert not v.accepted and v.kind == "stale" and "0.300 s ago" in v.message
-    v = guard.check(1, now + 300_000_000, "c", Q0, now)
+    v = guard.check(1, now + 300_000_000, "c", Q0, now, claim="k")
     assert not v.accepted and "in the future" in v.message
-    assert guard.check(2, now, "c", Q0, now).accepted
-    v = guard.check(3, now - 1_000_000, "c", Q0, now)
+    assert guard.check(2, now, "c", Q0, now, claim="k").accepted
+    v = guard.check(2, now, "c", Q0, now, claim="k")  # ordered by the claimant's own seq, not by stamps
     assert not v.accepted and "out of order" in v.message
-    assert guard.check(3, now - 1_000_000, "other sender", Q0, now).accepted
+    assert guard.check(3, now - 1_000_000, "c", Q0, now, claim="k").accepted
 
 
 def test_guard_clamps_or_refuses_too_fast_steps():
     now = now_ns()
     far = Q0.copy()
     far[4] += 0.002  # 2 mm in one 10 ms step: 0.2 m/s against 0.02 m/s
-    v = make_guard().check(1, now, "c", far, now)
+    v = make_guard().check(1, now, "c", far, now, claim="k")
     assert v.accepted and v.clamped and "sA3" in v.message and "0.2000 m/s" in v.message
-    v = make_guard(speed_policy="refuse").check(1, now, "c", far, now)
+    v = make_guard(speed_policy="refuse").check(1, now, "c", far, now, claim="k")
     assert not v.accepted and v.kind == "speed" and "refused" in v.message
     slow = Q0.copy()
     slow[4] += 0.00015  # 0.015 m/s
-    assert not make_guard(speed_policy="refuse").check(1, now, "c", slow, now).clamped
+    assert not make_guard(speed_policy="refuse").check(1, now, "c", slow, now, claim="k").clamped
 
 
 def test_setpoint_generator_respects_speed_and_acceleration():
@@ -270,11 +270,12 @@ class Peer:
         self.cmd = Publisher(session, keys, DriveCommand)
         self.estop = Publisher(session, keys, Estop)
         self.seq = 0
+        self.claim_id = uuid.uuid4().hex
 
     def command(self, q, stamp_ns=None):
         self.seq += 1
         self.cmd.put(DriveCommand(seq=self.seq, stamp_ns=stamp_ns or now_ns(), q_target_m=tuple(map(float, q)),
-                                  sender="test"))
+                                  sender="test", claim_id=self.claim_id))
 
     def raw(self, payload: bytes):
         self.session.put(self.keys.drives_command, payload)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bridges.drive_process import DrivesConfig
-from bridges.safety import (SLIDES, Candidate, CommandGuard, Finding, Finite, Fresh, GuardConfig, InOrder,
+from bridges.safety import (SLIDES, Candidate, Claim, Claimed, CommandGuard, Finding, Finite, Fresh, GuardConfig, InOrder,
                             Reference, Shaped, SlideLimits, SlideSpeed, Workspace, standard_checks)
 from bridges.stop_logic import (RELEASED, STOPPED_STATES, TRANSITIONS, Action, Event, State, StopLogic, acts_on,
                                 lookup)
@@ -168,9 +168,9 @@ def test_an_estop_during_the_reset_latches_and_the_window_still_ends():
 
 
 # --- the guard's checks ----------------------------------------------------------------------
-def candidate(q=Q0, stamp_ns=None, sender="ctl", now=None, seq=7):
+def candidate(q=Q0, stamp_ns=None, sender="ctl", now=None, seq=7, claim="k"):
     now = now_ns() if now is None else now
-    return Candidate(seq, now if stamp_ns is None else stamp_ns, sender, np.asarray(q, dtype=float), now)
+    return Candidate(seq, now if stamp_ns is None else stamp_ns, sender, np.asarray(q, dtype=float), now, claim=claim)
 
 
 def reference(q=Q0, **kw):
@@ -186,9 +186,12 @@ def with_q(i, value):
 NOW = 1_700_000_000_000_000_000
 CHECK_CASES = [  # (check, command, reference, kind, text naming the value)
     (Fresh(0.1), candidate(stamp_ns=NOW - 250_000_000, now=NOW), reference(), "stale", "stamped 0.250 s ago"),
-    (Fresh(0.1), candidate(stamp_ns=NOW + 250_000_000, now=NOW), reference(), "stale", "0.250 s in the future"),
-    (InOrder(), candidate(stamp_ns=NOW - 5, now=NOW), reference(last_stamp={"ctl": NOW}), "stale",
-     f"stamp_ns {NOW - 5} is older than the last obeyed command's {NOW}"),
+    (Fresh(0.1, 0.02), candidate(stamp_ns=NOW + 90_000_000, now=NOW), reference(), "stale",
+     f"0.090 s in the future (stamp_ns {NOW + 90_000_000}; max_clock_skew_s 0.02)"),
+    (Claimed(0.5), candidate(now=NOW, claim="b"), reference(claim=Claim("a", "other", 3, NOW - 100_000_000)),
+     "claimed", "(claim b) refused: the drives are claimed by 'other' (claim a), lease renewed 0.100 s ago"),
+    (InOrder(), candidate(now=NOW), reference(claim=Claim("k", "ctl", 7, NOW)), "stale",
+     "seq 7 is not after the last obeyed seq 7 of claim k"),
     (Shaped(), candidate(q=[0.03, 0.03]), reference(), "malformed", "q_target_m has shape (2,), not (6,)"),
     (Finite(), candidate(q=with_q(4, float("inf"))), reference(), "not finite", f"q_target_m[4] ({SLIDES[4]}) = inf"),
     (SlideLimits(GEOM), candidate(q=with_q(3, 0.06)), reference(), "limits", "scissor 2 alpha"),
@@ -212,16 +215,17 @@ def test_each_check_passes_a_good_command(check):
 
 def test_the_standard_table_is_every_check_in_order_from_the_drives_config():
     cfg = GuardConfig.from_drives(DrivesConfig(speed_policy="refuse", max_command_age_s=0.2, speed_tolerance=0.3))
-    assert cfg == GuardConfig(0.01, 0.2, "refuse", 0.3)
+    assert cfg == GuardConfig(0.01, 0.2, "refuse", 0.3, lease_s=0.5, max_clock_skew_s=0.02)
     checks = standard_checks(GEOM, cfg)
-    assert [type(c) for c in checks] == [Fresh, InOrder, Shaped, Finite, SlideLimits, Workspace, SlideSpeed]
+    assert [type(c) for c in checks] == [Fresh, Claimed, InOrder, Shaped, Finite, SlideLimits, Workspace,
+                                         SlideSpeed]
     assert checks[0].max_age_s == 0.2 and checks[-1] == SlideSpeed(GEOM.actuators.max_speed_m_s, 0.01, 0.3, "refuse")
 
 
 def test_a_clamp_is_obeyed_with_its_note():
     guard = CommandGuard(GEOM, GuardConfig(PERIOD))
     guard.rebase(Q0)
-    v = guard.check(1, now_ns(), "c", with_q(0, Q0[0] + 0.001), now_ns())
+    v = guard.check(1, now_ns(), "c", with_q(0, Q0[0] + 0.001), now_ns(), claim="k")
     assert v.accepted and v.clamped and v.kind == "speed" and "approached at the limit" in v.message
 
 
@@ -244,15 +248,15 @@ def test_a_new_limit_is_one_check_and_one_row():
     assert isinstance(guard.checks[-1], MaxStep)
     guard.rebase(Q0)
     now = now_ns()
-    assert guard.check(1, now, "c", with_q(2, Q0[2] + 0.0001), now).accepted
-    v = guard.check(2, now + 1, "c", with_q(2, Q0[2] + 0.0005), now + 1)
+    assert guard.check(1, now, "c", with_q(2, Q0[2] + 0.0001), now, claim="k").accepted
+    v = guard.check(2, now + 1, "c", with_q(2, Q0[2] + 0.0005), now + 1, claim="k")
     assert not v.accepted and v.kind == "step" and "step of 0.0004 m above max_step_m 0.0002" in v.message
     assert np.allclose(guard.ref.last_q, with_q(2, Q0[2] + 0.0001))  # a refused command is no reference
-    v = guard.check(3, now + 2, "c", with_q(2, float("nan")), now + 2)
+    v = guard.check(3, now + 2, "c", with_q(2, float("nan")), now + 2, claim="k")
     assert v.kind == "not finite"  # the standard rows still run first
     without = CommandGuard(GEOM, GuardConfig(PERIOD))
     without.rebase(with_q(2, Q0[2] + 0.0001))
-    assert without.check(2, now + 1, "c", with_q(2, Q0[2] + 0.0005), now + 1).accepted
+    assert without.check(2, now + 1, "c", with_q(2, Q0[2] + 0.0005), now + 1, claim="k").accepted
 
 
 # --- the drive process acts on the rows ---------------------------------------------------

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import secrets
 import signal
 import sys
 import threading
@@ -97,6 +98,8 @@ class Controller:
         self.last_error = np.zeros(6)
         self.command_sink = None  # if set, called with each command the moment it exists
         self.drives_stopped = ""  # the drive process's present stop reason ("" while they run)
+        self.claim_id = secrets.token_hex(8)  # this run's claim on the drives (64 random bits)
+        self.drives_claimed = ""  # who else holds the drives, from drives/state ("" if free or ours)
 
     # --- inputs ---------------------------------------------------------------
     def on_drive_state(self, msg: DriveState, now: int | None = None):
@@ -104,6 +107,8 @@ class Controller:
         now = now_ns() if now is None else now
         self.q_meas = np.asarray(msg.q_m, float)
         self.drives_stopped = msg.stop_reason or ("" if msg.enabled else "drives not enabled")
+        self.drives_claimed = (f"{msg.claimed_by!r} (claim {msg.claim_id})"
+                               if msg.claim_id and msg.claim_id != self.claim_id else "")
         self.filter.on_drive_state(self.q_meas, msg.stamp_ns, msg.q_demand_m)
         if self.mode == "open-loop" or now - self.last_command_ns > 1.5 * self.cfg.command_period_s * 1e9:
             return self._cycle(now, source_stamp_ns=msg.stamp_ns, source_received_ns=0)
@@ -135,6 +140,15 @@ class Controller:
             self.step_index += 1
             if self.mode == "open-loop" and self.p_des is not None and self.q_goal is not None:
                 self._open_loop_jog(pose)
+
+    def release_command(self) -> DriveCommand | None:
+        """The command that gives the drives up (at shutdown); None if this run never commanded."""
+        if self.q_meas is None or self.seq == 0:
+            return None
+        with self.lock:
+            self.seq += 1
+            return DriveCommand(seq=self.seq, stamp_ns=now_ns(), q_target_m=tuple(self.q_meas.tolist()),
+                                sender=self.cfg.sender, claim_id=self.claim_id, release=True)
 
     # --- the cycle ------------------------------------------------------------
     def _estimate(self, now: int):
@@ -188,6 +202,11 @@ class Controller:
                 reason = "waiting for drive state"
             elif self.plan is not None and self.plan_state == "waiting":
                 reason = "waiting for estimate" if self.mode == "closed-loop" else "waiting for drives"
+            elif self.drives_claimed:
+                # another controller holds the drives: commanding would only be refused, and must not
+                # look like control in this status; the law starts again from the drives once free
+                reason = f"drives claimed by {self.drives_claimed}: not commanding"
+                self.law.q_cmd = None
             elif status == "unhealthy" and self.mode == "closed-loop":
                 reason = f"estimate unhealthy ({self.filter.status_reason})"
             else:
@@ -201,7 +220,7 @@ class Controller:
                 self.seq += 1
                 command = DriveCommand(seq=self.seq, stamp_ns=now, q_target_m=tuple(command.tolist()),
                                        sender=self.cfg.sender, source_stamp_ns=source_stamp_ns,
-                                       source_received_ns=source_received_ns)
+                                       source_received_ns=source_received_ns, claim_id=self.claim_id)
                 self.last_command_ns = now
                 if self.command_sink is not None:
                     command = self.command_sink(command)  # out first: estimate and status can wait
@@ -304,6 +323,9 @@ def run(config: SystemConfig, controller: Controller, stop: threading.Event) -> 
                       file=sys.stderr)
         for s in subs:
             s.undeclare()
+        release = controller.release_command()
+        if release is not None:
+            pub_cmd.put(release)  # hand the drives over now, not after the lease
     return controller
 
 

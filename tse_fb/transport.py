@@ -17,7 +17,7 @@ from typing import Callable, Literal
 import zenoh
 
 from .config import ConfigError, field
-from .messages import MESSAGE_TYPES, Message, MessageError, decode, encode, now_ns
+from .messages import MESSAGE_TYPES, Message, MessageError, clip, decode, encode, now_ns
 
 DEFAULT_PREFIX = "tse/tse1"
 
@@ -121,7 +121,7 @@ class RefusalCounter:
 
     def refuse(self, kind: str, message: str) -> None:
         self.counts[kind] = self.counts.get(kind, 0) + 1
-        self.last = message
+        self.last = message = clip(message)  # it goes into status messages: bounded
         if self._log is not None and (self.counts[kind] <= 10 or self.counts[kind] % 1000 == 0):
             self._log(f"refused ({kind}, #{self.counts[kind]}): {message}")
 
@@ -131,14 +131,19 @@ class RefusalCounter:
 
 
 def subscribe(session: zenoh.Session, keys: Keys, cls: type[Message],
-              handler: Callable[[Message], None], refusals: RefusalCounter):
-    """Subscribe to ``cls``'s key; decoded messages go to ``handler``, bad payloads are counted."""
+              handler: Callable[[Message], None], refusals: RefusalCounter,
+              on_malformed: Callable[[MessageError], None] | None = None):
+    """Subscribe to ``cls``'s key; decoded messages go to ``handler``, bad payloads are counted
+    and, if given, passed to ``on_malformed`` (the estop's path: a payload that fails to decode
+    must act too)."""
 
     def on_sample(sample):
         try:
             msg = decode(sample.payload.to_bytes(), cls)
         except MessageError as exc:
             refusals.refuse(f"malformed {cls.key}", str(exc))
+            if on_malformed is not None:
+                on_malformed(exc)
             return
         handler(msg)
 
