@@ -87,3 +87,49 @@ def test_drive_state_demand_is_six_finite_values_or_none():
         m.decode(json.dumps(d).encode(), m.DriveState)
     with pytest.raises(m.MessageError, match=r"DriveState.q_demand_m\[3\] = inf is not finite"):
         m.DriveState(seq=1, stamp_ns=1, q_m=(0.03,) * 6, q_demand_m=(0.031,) * 3 + (float("inf"),) * 3, **cab)
+
+
+# --- bounded payloads (issue 10, item 7) ---------------------------------------------------
+def _command_json(**kw):
+    d = json.loads(m.encode(m.DriveCommand(seq=1, stamp_ns=1, q_target_m=(0.03,) * 6, claim_id="k")))
+    d.update(kw)
+    return d
+
+
+@pytest.mark.parametrize("raw, expect", [
+    (json.dumps(_command_json(colour="red")).encode(), r"DriveCommand: Object contains unknown field `colour`"),
+    (json.dumps(_command_json()).replace('"seq": 1,', '"seq": 1, "seq": 2,').encode(), r"DriveCommand: key 'seq' given twice"),
+    (json.dumps(_command_json()).replace('"seq": 1,', '"seq" : 2, "seq" :1,').encode(), r"key 'seq' given twice"),
+    (json.dumps(_command_json(seq=10 ** 30)).encode(),
+     r"Expected `int` <= 9223372036854775807 - at `\$.seq` \(DriveCommand.seq = 1000000000000000000000000000000\)"),
+    (json.dumps(_command_json(stamp_ns=-5)).encode(), r"Expected `int` >= 0 - at `\$.stamp_ns` \(DriveCommand.stamp_ns = -5\)"),
+    (json.dumps(_command_json(q_target_m=[0.03, float("nan"), 0.03, 0.03, 0.03, 0.03])).encode(),
+     r"^DriveCommand: q_target_m\[1\] = nan is not finite$"),
+    (json.dumps(_command_json(q_target_m=[0.03] * 5 + [float("-inf")])).encode(),
+     r"^DriveCommand: q_target_m\[5\] = -inf is not finite$"),
+    (json.dumps(_command_json(sender="s" * 201)).encode(),
+     r"Expected `str` of length <= 200 - at `\$.sender` \(DriveCommand.sender has 201 characters\)"),
+    (b'{"seq": 1, "stamp_ns": 1, "reason": "' + b"r" * 100_000 + b'"}', r"Estop: payload of 100039 bytes, more than MAX_PAYLOAD_BYTES 65536"),
+])
+def test_unbounded_or_ambiguous_payloads_refused_by_name(raw, expect):
+    cls = m.Estop if b'"reason"' in raw[:40] else m.DriveCommand
+    with pytest.raises(m.MessageError, match=expect):
+        m.decode(raw, cls)
+
+
+def test_a_payload_from_another_encoder_without_duplicates_is_accepted():
+    d = _command_json(sender="a \\\"seq\\\": 2 : colon")
+    assert m.decode(json.dumps(d, indent=1).encode(), m.DriveCommand).sender == d["sender"]
+
+
+def test_text_built_here_is_clipped_and_every_text_field_bounded():
+    s = m.Estop(seq=1, stamp_ns=1, reason="x" * 10_000)
+    assert len(s.reason) == m.TEXT_MAX and s.reason.endswith("...")
+    assert m.decode(m.encode(s), m.Estop) == s  # what a program sends, a program accepts
+    assert m.DriveState.text_fields == ("stop_reason", "last_refusal", "claim_id", "claimed_by")
+    for cls in m.MESSAGE_TYPES.values():
+        for name, prop in m.schema(cls)["$defs"][cls.__name__]["properties"].items():
+            if prop.get("type") == "string":
+                assert prop["maxLength"] == m.TEXT_MAX, (cls, name)
+            if prop.get("type") == "integer":
+                assert prop["maximum"] == 2 ** 63 - 1, (cls, name)
