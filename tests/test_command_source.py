@@ -6,6 +6,7 @@ drives/state; a hand-over needs a release or the lapse of the lease; ordering is
 claimant's own seq; stamps ahead of the receiver's clock beyond max_clock_skew_s are refused.
 The controller sees another's claim in drives/state, says so, and does not command.
 """
+import re
 import threading
 import time
 
@@ -117,7 +118,9 @@ def test_a_stamp_ahead_of_the_clock_is_refused_and_genuine_commands_go_on(proces
         # the claimant's own command stamped 90 ms ahead: refused with the value
         a.command(Q0, stamp_ns=now_ns() + 90_000_000)
         s = a.wait(lambda s: "in the future" in s.last_refusal)
-        assert "0.09" in s.last_refusal and "max_clock_skew_s 0.02" in s.last_refusal
+        # the value as the receiver saw it: 90 ms less the message's transit
+        ahead_s = float(re.search(r"stamped ([0-9.]+) s in the future", s.last_refusal).group(1))
+        assert 0.07 <= ahead_s <= 0.09 and "max_clock_skew_s 0.02" in s.last_refusal
         # a stranger stamping 90 ms ahead every cycle: every one refused, every genuine one obeyed
         obeyed_before, refused_before = a.states[-1].last_command_seq, a.states[-1].refused_commands
         for _ in range(20):
@@ -134,7 +137,7 @@ def test_a_stamp_ahead_of_the_clock_is_refused_and_genuine_commands_go_on(proces
 
 def test_the_controller_defers_to_another_claimant_and_releases_at_shutdown():
     from test_controller import LoopSim, PLAN
-    from tse_fb.controller import ControlConfig, Controller
+    from programs.controller import ControlConfig, Controller
     from tse_fb.feedback import Gains
     from test_controller import NOMINAL
     c = Controller(NOMINAL, ControlConfig(mode="closed-loop", ready_frames=5), Gains(), PLAN)
