@@ -119,11 +119,11 @@ def test_master_names_a_drive_whose_heartbeat_stops(drives):
 
 
 # --- real processes on a python-can-remote bus ------------------------------------------------
-def _config(tmp_path: Path, port: int) -> Path:
+def _config(tmp_path: Path, port: int, drive_heartbeat_s: float = DRIVE_HB_S) -> Path:
     data = read_toml(REPO / "configs" / "sim.toml")
     data["robot_file"] = str(REPO / "configs" / "robot_reference.toml")
     data["drives"].update(backend="can", can_interface="remote", can_channel=f"127.0.0.1:{port}",
-                          master_heartbeat_s=MASTER_HB_S, drive_heartbeat_s=DRIVE_HB_S, realtime_priority=0)
+                          master_heartbeat_s=MASTER_HB_S, drive_heartbeat_s=drive_heartbeat_s, realtime_priority=0)
     data = loopback_mesh(data, free_port_block(2), ("drives", "control"))
     return write_config(data, tmp_path / "config.toml")
 
@@ -142,9 +142,9 @@ def _wait_port(port: int, timeout: float = 15.0) -> None:
 class Rig:
     """CAN server, simulated drives and drive process as processes; a zenoh peer; an SDO observer."""
 
-    def __init__(self, tmp_path: Path):
+    def __init__(self, tmp_path: Path, drive_heartbeat_s: float = DRIVE_HB_S):
         self.port = free_port()
-        self.path = _config(tmp_path, self.port)
+        self.path = _config(tmp_path, self.port, drive_heartbeat_s)
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs = tmp_path
         self.observer = None
@@ -205,7 +205,9 @@ def _statuses(nodes):
 def kill_master_and_time_quick_stop(tmp_path: Path) -> float:
     """Enable and move the drives through the drive process, kill -9 it, and return the seconds
     from the kill to the first SDO reading with every drive stopped (for the benchmark too)."""
-    with Rig(tmp_path) as rig:
+    # The drives' own heartbeat is not what this measures: slower (0.15 s to lost), so that a loaded
+    # machine delaying the sim-drives' heartbeats through the CAN server cannot stop the drives first.
+    with Rig(tmp_path, drive_heartbeat_s=0.05) as rig:
         system = SystemConfig(rig.path)
         zcfg = system.zenoh("control")
         with open_session(zcfg) as session:
