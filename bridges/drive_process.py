@@ -27,6 +27,7 @@ import numpy as np
 from tse_fb import kinematics
 from tse_fb.config import field, non_negative, positive
 from tse_fb.geometry import CENTRE_POSE, Geometry
+from tse_fb.logs import logger
 from tse_fb.messages import DriveCommand, DriveState, Estop, Truth
 from tse_fb.runtime import freeze_startup_objects, realtime_priority, short_gil_handover
 from tse_fb.sysconfig import SystemConfig
@@ -39,6 +40,7 @@ from .safety import SLIDES, CommandGuard, GuardConfig, SetpointGenerator
 from .stop_logic import Action, Event, StopLogic, Transition
 
 log = logging.getLogger("tse_fb.drives")
+say = logger("drives")
 
 Pose = tuple[float, float, float, float, float, float]
 
@@ -133,7 +135,7 @@ class DriveProcess:
         self.zenoh_cfg = config.zenoh("drives")
         self.keys = Keys(self.zenoh_cfg.prefix)
         self.stop_event = stop_event or threading.Event()
-        self.refusals = RefusalCounter(log=lambda m: print(f"drives: {m}", file=sys.stderr))
+        self.refusals = RefusalCounter(log=say)
         self.counters = Counters()
         self.guard = CommandGuard(self.geom, GuardConfig.from_drives(self.cfg))
         self._lock = threading.RLock()
@@ -231,7 +233,7 @@ class DriveProcess:
             if verdict.clamped:
                 self.counters.clamped += 1
                 if self.counters.clamped <= 5 or self.counters.clamped % 1000 == 0:
-                    print(f"drives: clamped (#{self.counters.clamped}): {verdict.message}", file=sys.stderr)
+                    say(f"clamped (#{self.counters.clamped}): {verdict.message}")
             self._target = np.asarray(msg.q_target_m, dtype=float)
             self._last_seq = msg.seq
             self._last_obeyed = time.monotonic()
@@ -278,7 +280,7 @@ class DriveProcess:
             return row
 
     def _quick_stop(self, reason: str) -> None:
-        print(f"drives: quick stop of all six: {reason}", file=sys.stderr)
+        say(f"quick stop of all six: {reason}")
         self.counters.stops += 1
         if self.master is not None:
             self.master.goal = Goal.QUICK_STOPPED
@@ -396,7 +398,7 @@ class DriveProcess:
         try:
             self._open()
         except DriveError as exc:
-            print(f"drives: {exc}", file=sys.stderr)
+            say(f"{exc}")
             self.close()
             return 1
         self._units = self.master.units
@@ -408,9 +410,9 @@ class DriveProcess:
                 pub_truth = Publisher(session, self.keys, Truth) if self.sim else None
                 subs = [subscribe(session, self.keys, DriveCommand, self.on_command, self.refusals),
                         subscribe(session, self.keys, Estop, self.on_estop, self.refusals)]
-                print(f"drives: {'simulated' if self.sim else self.cfg.can_interface} drives "
+                say(f"{'simulated' if self.sim else self.cfg.can_interface} drives "
                       f"{list(self.geom.actuators.node_ids)} ready, {self.cfg.mode.upper()}, "
-                      f"SYNC {period * 1e3:g} ms, watchdog {self.cfg.watchdog_s:g} s", file=sys.stderr)
+                      f"SYNC {period * 1e3:g} ms, watchdog {self.cfg.watchdog_s:g} s")
                 # everything allocated so far lives for the whole run: keep it out of the garbage
                 # collector's way, so that a full collection (25-50 ms measured) never stalls a cycle
                 freeze_startup_objects()
@@ -438,9 +440,8 @@ class DriveProcess:
             self.ready.clear()
             self.close()
         c = self.counters
-        print(f"drives: stopped after {c.cycles} cycles; overruns {c.overruns}, TPDO timeouts {c.tpdo_timeouts}, "
-              f"refused {self.refusals.total} {self.refusals.counts or ''}, clamped {c.clamped}, stops {c.stops}",
-              file=sys.stderr)
+        say(f"stopped after {c.cycles} cycles; overruns {c.overruns}, TPDO timeouts {c.tpdo_timeouts}, "
+              f"refused {self.refusals.total} {self.refusals.counts or ''}, clamped {c.clamped}, stops {c.stops}")
         return 0
 
     def _tune_timing(self) -> None:
@@ -452,7 +453,7 @@ class DriveProcess:
         short_gil_handover(self.cfg.gil_switch_interval_s)
         hint = "; SYNC jitter will be ms, not tenths of ms: consider mode = \"pp\"" if self.cfg.mode == "csp" else ""
         self.realtime = realtime_priority(self.cfg.realtime_priority, whole_process=True, hint=hint,
-                                          log=lambda m: print(f"drives: {m}", file=sys.stderr))
+                                          log=say)
 
     def stats(self) -> dict:
         """Timing and counts of this run (seconds), for ``--stats`` and the benchmark."""
@@ -483,7 +484,7 @@ class DriveProcess:
                 time.sleep(self.cfg.sync_period_s)
             counts = np.array([r.position_counts for r in master.snapshot()], dtype=float)
         except DriveError as exc:
-            print(f"drives: {exc}", file=sys.stderr)
+            say(f"{exc}")
             return 1
         finally:
             self.close()

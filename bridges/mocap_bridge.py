@@ -49,6 +49,7 @@ import zenoh
 from tse_fb import config
 from tse_fb.config import ConfigError, field, positive
 from tse_fb.frames import MOTIVE2BASE_Y_UP, RigidTransform
+from tse_fb.logs import logger
 from tse_fb.messages import MarkerFrame, encode, now_ns
 from tse_fb.runtime import realtime_priority
 
@@ -199,7 +200,7 @@ class MocapBridge:
         self.cfg = cfg
         self.session = session
         self.prefix = prefix
-        self.log = log or (lambda m: print(f"mocap: {m}", file=sys.stderr, flush=True))
+        self.log = log or logger("mocap")
         self.source = make_source(cfg, Path(base_dir), self.log)
         self.status = status
         self._m2b = cfg.mocap2base.fast()

@@ -44,6 +44,7 @@ import numpy as np
 from tse_fb.config import ConfigError, field, ipv4, non_negative, positive
 from tse_fb.frames import BASE2MOTIVE_Y_UP, RigidTransform, markers_plate, matrix_from_euler_xyz, matrix_from_point_pairs, quat_from_matrix
 from tse_fb.geometry import Geometry
+from tse_fb.logs import logger
 from tse_fb.messages import SimControl, Truth, now_ns
 
 from . import natnet as nn
@@ -156,7 +157,7 @@ class MotiveSim:
         self.geom = geom
         self.session = session
         self.prefix = prefix
-        self.log = log or (lambda msg: print(f"motive-sim: {msg}", file=sys.stderr, flush=True))
+        self.log = log or logger("motive-sim")
         self.default_version = nn.Version.parse(cfg.natnet_version)
         self.rng = np.random.default_rng(cfg.seed)
         self.b2m = cfg.base2motive

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import signal
-import sys
 import threading
 import time
 from pathlib import Path
@@ -38,6 +37,7 @@ from tse_fb import kinematics
 from tse_fb.config import ConfigError, field, from_mapping, positive
 from tse_fb.feedback import OPEN_LOOP_GAINS, FeedbackLaw, Gains, ramp_towards
 from tse_fb.geometry import Geometry
+from tse_fb.logs import logger
 from tse_fb.messages import (ControlStatus, DriveCommand, DriveState, MarkerFrame, PoseEstimate, Target, now_ns)
 from tse_fb.plan import Plan, check_reachable
 from tse_fb.runtime import freeze_startup_objects, realtime
@@ -45,6 +45,7 @@ from tse_fb.sysconfig import SystemConfig
 from tse_fb.transport import Keys, Publisher, RefusalCounter, open_session, subscribe
 
 Mode = Literal["open-loop", "closed-loop"]
+say = logger("control")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,7 +79,7 @@ class Controller:
         self.targets = plan.targets() if plan is not None else None
         self.filter = PoseFilter(geom, cfg.estimator)
         self.law = FeedbackLaw(geom, self.gains)
-        self.refusals = RefusalCounter(log=lambda m: print(f"control: {m}", file=sys.stderr))
+        self.refusals = RefusalCounter(log=say)
         self.lock = threading.Lock()
         self.seq = 0
         self.q_meas: np.ndarray | None = None
@@ -300,8 +301,7 @@ def run(config: SystemConfig, controller: Controller, stop: threading.Event) -> 
             if (not warned and controller.plan_state == "waiting"
                     and time.monotonic() - t_start > controller.cfg.ready_timeout_s):
                 warned = True
-                print(f"control: not ready after {controller.cfg.ready_timeout_s:.0f} s: {controller.stop_reason}",
-                      file=sys.stderr)
+                say(f"not ready after {controller.cfg.ready_timeout_s:.0f} s: {controller.stop_reason}")
         for s in subs:
             s.undeclare()
     return controller
@@ -318,13 +318,13 @@ def main(args: argparse.Namespace) -> int:
     config = SystemConfig(args.config)
     geom, cfg, gains, plan = load(config, args.mode, args.plan, args.gains)
     controller = Controller(geom, cfg, gains, plan)
-    realtime(cfg.realtime_priority, log=lambda m: print(f"control: {m}", file=sys.stderr))
+    realtime(cfg.realtime_priority, log=say)
     freeze_startup_objects()
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     run(config, controller, stop)
-    print(f"control: stopped; {controller.seq} commands, refusals {controller.refusals.counts}", file=sys.stderr)
+    say(f"stopped; {controller.seq} commands, refusals {controller.refusals.counts}")
     return 0
 
 

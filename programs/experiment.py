@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 from tse_fb.config import ConfigError, read_toml
+from tse_fb.logs import logger
 from tse_fb.messages import ControlStatus, MessageError, SimControl, decode, now_ns
 from tse_fb.plan import Plan, check_reachable
 from tse_fb.sysconfig import SystemConfig, free_port_block, loopback_mesh, write_config
@@ -34,6 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = REPO / "configs" / "sim.toml"
 PROGRAMS_SIM = ("recorder", "drives", "motive_sim", "mocap", "control")
 MESH = PROGRAMS_SIM + ("runner",)
+say = logger("experiment")
 
 
 def prepare_config(base: Path, run_dir: Path, sim: bool, plant: str | None = None, rate_hz: float | None = None,
@@ -148,7 +150,7 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
         taken = [n for n in programs.dead_names() if "Address already in use" in programs.log_tail(n, 20)]
         if not (taken and port_base is None and attempt < 2 and failure != "interrupted"):
             break
-        print(f"experiment: a port of {', '.join(taken)} was taken; starting again on new ports", file=sys.stderr)
+        say(f"a port of {', '.join(taken)} was taken; starting again on new ports")
 
     if failure:
         failure += "".join(programs.log_tail(name) for name in programs.dead_names())
@@ -165,7 +167,7 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
     try:
         plot_run(log, plan, geom, f"{plan.name}: {mode}", run_dir / "report.png")
     except Exception as exc:  # a report is not worth losing the summary for
-        print(f"experiment: report not drawn: {exc}", file=sys.stderr)
+        say(f"report not drawn: {exc}")
     return summary
 
 
@@ -260,7 +262,7 @@ def main(args: argparse.Namespace) -> int:
     print(format_table([summary]))
     print(f"run folder: {summary['run_dir']}")
     if summary["failure"]:
-        print(f"experiment: {summary['failure']}", file=sys.stderr)
+        say(f"{summary['failure']}")
         return 1
     return 0
 

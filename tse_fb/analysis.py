@@ -21,6 +21,7 @@ import numpy as np
 
 from . import kinematics as kin
 from .geometry import Geometry
+from .logs import write_line
 
 Z_ELLIPSOIDS = 0.9144
 """Height of the paper's Fig. 9 plane (914.40 mm)."""
@@ -416,8 +417,7 @@ def main(args) -> int:
     geom = Geometry.from_toml(args.robot) if args.robot else Geometry.reference()
     for name in ("z_samples", "ellipsoid_grid", "rays"):
         if getattr(args, name) < 2:
-            print(f"tse-fb analyze: --{name.replace('_', '-')} must be at least 2, got {getattr(args, name)}",
-                  file=sys.stderr)
+            write_line(f"tse-fb analyze: --{name.replace('_', '-')} must be at least 2, got {getattr(args, name)}")
             return 2
     files = run(geom, Path(args.out), args.z_samples, args.ellipsoid_grid, args.rays, args.heights)
     print(files["summary.md"].read_text())

@@ -12,6 +12,7 @@ import importlib
 import sys
 
 from .config import ConfigError
+from .logs import write_line
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -45,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(module.main(args) or 0)
     except (ConfigError, FileNotFoundError) as exc:
-        print(f"tse-fb {args.command}: {exc}", file=sys.stderr)
+        write_line(f"tse-fb {args.command}: {exc}")
         return 2
     except KeyboardInterrupt:
         return 130

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import signal
-import sys
 import threading
 import time
 from pathlib import Path
@@ -20,6 +19,7 @@ from pathlib import Path
 from mcap.writer import CompressionType, Writer
 
 from .config import field
+from .logs import write_line
 from .messages import MESSAGE_TYPES, now_ns, schema_bytes
 from .sysconfig import SystemConfig
 from .transport import Keys, open_session
@@ -124,5 +124,5 @@ def main(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     t0 = time.monotonic()
     n = record(config, out, stop)
-    print(f"recorder: {n} messages in {time.monotonic() - t0:.1f} s -> {out}", file=sys.stderr)
+    write_line(f"recorder: {n} messages in {time.monotonic() - t0:.1f} s -> {out}")
     return 0
