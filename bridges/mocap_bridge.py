@@ -7,8 +7,9 @@ registered one), built from its own table ``[mocap.<kind>]``; ``[mocap]`` holds
 what every source shares. Per frame it:
 
 1. counts missing frames (gaps in the frame numbers) and drops stale ones
-   (a number at most 16 back: a late or repeated datagram; further back means
-   Motive restarted, and counting starts again);
+   (a number at most 16 back: a late or repeated datagram; further back, or more
+   than ``MAX_GAP_FRAMES`` ahead, means Motive restarted or the number is garbage,
+   and counting starts again);
 2. maps the markers to the base frame, ``p_base = R p_mocap + t``
    (``[mocap.mocap2base]``, Motive Y up -> base z up by default);
 3. publishes ``<prefix>/mocap/markers`` (:class:`tse_fb.messages.MarkerFrame`):
@@ -57,6 +58,8 @@ from .mocap_source import MocapSource, SourceFrame, import_modules, lookup, sour
 
 STALE_WINDOW = 16             # a frame number at most this far back is a late or repeated datagram;
                               # further back means Motive restarted (or a replay looped)
+MAX_GAP_FRAMES = 10_000       # a jump forward of more than 10 s at 1000 Hz (Motive's fastest cameras) is a
+                              # restart or a garbage frame number, not frames missed
 
 
 def _source_ok(v: str) -> str | None:
@@ -300,7 +303,11 @@ class MocapBridge:
         fn = sf.frame_number
         last = self.last_frame_number
         if last is not None:
-            if fn > last + 1:
+            if fn > last + 1 + MAX_GAP_FRAMES:
+                self.restarts += 1
+                self.log(f"frame number jumped {last} -> {fn} (more than {MAX_GAP_FRAMES} ahead): "
+                         f"a restart or a garbage number, not counted as missing frames")
+            elif fn > last + 1:
                 self.missing += fn - last - 1
             elif fn <= last:
                 if last - fn < STALE_WINDOW:

@@ -23,8 +23,14 @@ them (USB cameras such as the Flex 3 send zeros), ``arrival - fixed_delay_s``.
 Arrival is the kernel's receive timestamp (SO_TIMESTAMPNS) where available.
 Frames are read by :func:`bridges.natnet.parse_frame_lean` (NatNet 4.1+ skips
 the sections it does not need by their byte counts, ~5x faster than a full
-parse). Datagrams from any address but Motive's are refused. Every refused
+parse). Datagrams are taken only from Motive's two sockets, as NatNet uses them: frames from
+its data port (``data_port``, or the one its server info names), everything else from its
+command port; any other source (address, port) is refused as "wrong source". Every refused
 datagram is counted by kind, never raised.
+
+A unicast config against a multicast Motive gets no frames: the client says so once, naming
+``[mocap.natnet] multicast = true``, when the server info says Motive streams multicast, or
+after ``HINT_AFTER_RECONNECTS`` connections without a frame.
 """
 from __future__ import annotations
 
@@ -45,6 +51,8 @@ from .mocap_source import MocapSource, SourceFrame, register
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 _TIMESPEC = struct.Struct("qq")
 _ZERO = (0.0, 0.0, 0.0)
+HINT_AFTER_RECONNECTS = 3     # connections without a frame before the multicast hint
+WRONG_SOURCES_KEPT = 16       # distinct wrong (address, port) sources listed in server_info
 
 
 def _version_or_empty(v: str) -> str | None:
@@ -135,6 +143,8 @@ class NatNetSource(MocapSource):
         self._server = (cfg.server, cfg.command_port)
         self._models_changed = False
         self._bitstream_asked = False
+        self.wrong_sources: dict[str, int] = {}      # "address:port" -> datagrams refused (the first few sources)
+        self._hinted = False
         if cfg.marker_ids:
             self._set_apex_ids(tuple(cfg.marker_ids))
         elif cfg.rigid_body_id > 0:
@@ -282,14 +292,44 @@ class NatNetSource(MocapSource):
             if now - self._last_frame_s > c.reconnect_s and now - self._last_connect_s > c.reconnect_s:
                 self.counts["reconnects"] += 1
                 self.log(f"no frame for {now - self._last_frame_s:.1f} s, connecting again")
+                self._reconnects_without_frame += 1
+                if self._reconnects_without_frame >= HINT_AFTER_RECONNECTS:
+                    self._hint_multicast(f"{self._reconnects_without_frame} connections without a frame")
                 self._connect()
 
+    _reconnects_without_frame = 0
+
+    def _data_port(self) -> int:
+        """Motive's data port: the one its server info names, else the configured one."""
+        return self.info.data_port if self.info is not None and self.info.data_port else self.cfg.data_port
+
+    def _hint_multicast(self, why: str):
+        if self._hinted or self.cfg.multicast:
+            return
+        self._hinted = True
+        group = self.info.multicast_group if self.info is not None and self.info.multicast else None
+        where = f" to {group}:{self._data_port()}" if group else ""
+        self.log(f"{why}: Motive may stream multicast{where}, which a unicast client never receives; "
+                 f"if so, set [mocap.natnet] multicast = true (and multicast_group, data_port)")
+
+    def _wrong_source(self, data: bytes, addr, expected: str):
+        key = f"{addr[0]}:{addr[1]}"
+        if key in self.wrong_sources or len(self.wrong_sources) < WRONG_SOURCES_KEPT:
+            self.wrong_sources[key] = self.wrong_sources.get(key, 0) + 1
+        self.refuse("wrong source", f"{len(data)} bytes from {key}, not Motive's {expected}")
+
     def _handle(self, data: bytes, addr, received_ns: int, emit):
-        if addr[0] != self.cfg.server:
-            self.refuse("foreign", f"{len(data)} bytes from {addr[0]}:{addr[1]}, not Motive at {self.cfg.server}")
+        c = self.cfg
+        is_frame = len(data) >= 4 and data[0] == nn.NAT_FRAMEOFDATA and data[1] == 0
+        if is_frame:   # NatNet: frames come from Motive's data socket, in unicast and multicast alike
+            if addr[0] != c.server or addr[1] != self._data_port():
+                self._wrong_source(data, addr, f"data port {c.server}:{self._data_port()}")
+                return
+        elif addr[0] != c.server or addr[1] != c.command_port:   # replies come from its command socket
+            self._wrong_source(data, addr, f"command port {c.server}:{c.command_port}")
             return
         try:
-            if len(data) >= 4 and data[0] == nn.NAT_FRAMEOFDATA and data[1] == 0:
+            if is_frame:
                 if self.version is None:
                     self.refuse("before server info", "a frame arrived before the server info")
                     return
@@ -342,6 +382,11 @@ class NatNetSource(MocapSource):
             self.log(f"connected to {info.app_name} {info.app_version} at {self.cfg.server}:{self.cfg.command_port}, "
                      f"NatNet {v.major}.{v.minor}, clock {info.clock_frequency_hz} Hz, "
                      f"{'multicast ' + str(info.multicast_group) if info.multicast else 'unicast'}")
+        if info.multicast and not self.cfg.multicast:
+            self._hint_multicast("the server info says so")
+        elif info.multicast is False and self.cfg.multicast and first:
+            self.log("the server info says Motive streams unicast, but [mocap.natnet] multicast = true: "
+                     "set multicast = false, or switch Motive's transmission type to multicast")
         if (self.wanted is not None and (self.wanted.major, self.wanted.minor) != (v.major, v.minor)
                 and v.major >= 4 and not self.cfg.multicast):
             self._send(nn.pack_request(f"Bitstream,{self.wanted.major}.{self.wanted.minor}"))
@@ -350,6 +395,7 @@ class NatNetSource(MocapSource):
 
     def _on_frame(self, f: nn.LeanFrame, received_ns: int, emit):
         self._last_frame_s = time.monotonic()
+        self._reconnects_without_frame = 0
         changed = bool(f.params & nn.FRAME_MODELS_CHANGED)
         if changed and not self._models_changed_seen:
             self._models_changed = True      # ask again for the definitions (rate limited in run)
@@ -410,6 +456,7 @@ class NatNetSource(MocapSource):
                 "natnet_version": f"{self.version.major}.{self.version.minor}" if self.version else None,
                 "apex_marker_ids": list(self.apex_ids) if self.apex_ids else None,
                 "transit_s": self.transit_s, "transit_measured": self.transit_measured,
+                "wrong_sources": dict(self.wrong_sources),
                 "local_address": list(self.local_address) if self.cmd_sock else None}
 
     def model(self) -> dict:

@@ -233,13 +233,10 @@ def test_truncated_oversized_and_garbage_packets_are_counted_not_crashing(rig):
             nn.parse_packet(b, nn.Version(4, 1))
         expected[e.value.kind] = expected.get(e.value.kind, 0) + 5
     target = r.bridge.source.local_address
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        for _ in range(5):
-            for b in bad:
-                s.sendto(b, target)
-    finally:
-        s.close()
+    for _ in range(5):   # from Motive's own sockets: frames from its data port, the rest from its command port
+        for b in bad:
+            is_frame = len(b) >= 4 and b[0] == nn.NAT_FRAMEOFDATA and b[1] == 0
+            (r.sim.data_sock if is_frame else r.sim.cmd_sock).sendto(b, target)
     before = len(r.frames)
     r.wait_frames(before + 30)                                       # frames keep flowing
     stats = r.bridge.stats()
