@@ -58,6 +58,19 @@ class DriveError(RuntimeError):
     """A drive did not answer or refused its configuration (names the node and the object)."""
 
 
+class BusOpenError(DriveError):
+    """The CAN adapter could not be opened (names the interface, the channel and the cause)."""
+
+
+class _Collect(logging.Handler):
+    def __init__(self):
+        super().__init__(logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record):
+        self.messages.append(record.getMessage())
+
+
 @dataclasses.dataclass(frozen=True)
 class CanBusConfig:
     """Which CAN adapter: any python-can interface."""
@@ -72,11 +85,31 @@ class CanBusConfig:
             kwargs["receive_own_messages"] = False
         else:
             kwargs["bitrate"] = self.bitrate
+        # python-can warns through logging when an adapter's library is missing (e.g. "Kvaser canlib is
+        # unavailable") and then fails with an internal NameError: fold both into one line
+        can_log = logging.getLogger("can")
+        collect, propagate = _Collect(), can_log.propagate
+        can_log.addHandler(collect)
+        can_log.propagate = False
         try:
             return can.Bus(**kwargs)
-        except Exception as exc:  # adapters fail in many ways (python-can's kvaser: NameError without canlib)
-            raise DriveError(f"cannot open CAN interface {self.interface!r} channel {self.channel!r}: "
-                             f"{type(exc).__name__}: {exc}") from None
+        except Exception as exc:  # noqa: BLE001 - adapters fail in many ways
+            raise BusOpenError(self._why(exc, collect.messages)) from None
+        finally:
+            can_log.removeHandler(collect)
+            can_log.propagate = propagate
+
+    def _why(self, exc: Exception, warnings: list[str]) -> str:
+        what = f"cannot open CAN interface {self.interface!r} channel {self.channel!r}"
+        cause = f"{type(exc).__name__}: {exc}"
+        if self.interface not in can.interfaces.VALID_INTERFACES:
+            return (f"{what}: python-can has no such interface (known: "
+                    f"{', '.join(sorted(can.interfaces.VALID_INTERFACES))})")
+        said = "; ".join(dict.fromkeys(w.strip().rstrip(".") for w in warnings if w.strip()))
+        if isinstance(exc, (NameError, ImportError, AttributeError, can.CanInterfaceNotImplementedError)):
+            return (f"{what}: its driver library is not installed on this PC"
+                    f"{' (' + said + ')' if said else ''}; python-can said {cause}")
+        return f"{what}: {cause}{' (' + said + ')' if said else ''}"
 
 
 class Units:
@@ -558,4 +591,4 @@ class DriveMaster:
             log.warning("drive shutdown incomplete: %s", exc)
 
 
-__all__ = ["DriveMaster", "DriveError", "CanBusConfig", "MasterSettings", "Units", "Goal", "DriveReading"]
+__all__ = ["BusOpenError", "DriveMaster", "DriveError", "CanBusConfig", "MasterSettings", "Units", "Goal", "DriveReading"]

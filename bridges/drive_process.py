@@ -34,7 +34,7 @@ from tse_fb.sysconfig import SystemConfig
 from tse_fb.transport import Keys, Publisher, RefusalCounter, open_session, subscribe
 
 from . import cia402
-from .canopen_master import CanBusConfig, DriveError, DriveMaster, Goal, MasterSettings
+from .canopen_master import BusOpenError, CanBusConfig, DriveError, DriveMaster, Goal, MasterSettings
 from .cia402 import State
 from .safety import SLIDES, CommandGuard, GuardConfig, SetpointGenerator
 from .stop_logic import Action, Event, StopLogic, Transition
@@ -397,6 +397,10 @@ class DriveProcess:
         period = self.cfg.sync_period_s
         try:
             self._open()
+        except BusOpenError as exc:   # no adapter, no driver, a wrong interface name: the config's fault
+            say(f"{exc}")
+            self.close()
+            return 2
         except DriveError as exc:
             say(f"{exc}")
             self.close()
@@ -485,7 +489,7 @@ class DriveProcess:
             counts = np.array([r.position_counts for r in master.snapshot()], dtype=float)
         except DriveError as exc:
             say(f"{exc}")
-            return 1
+            return 2 if isinstance(exc, BusOpenError) else 1
         finally:
             self.close()
         q_ref = kinematics.inverse(np.asarray(self.cfg.zero_pose), self.geom)
