@@ -297,13 +297,20 @@ def run(config: SystemConfig, controller: Controller, stop: threading.Event) -> 
         ]
         t_start = time.monotonic()
         warned = False
-        while not stop.wait(0.05):
-            if (not warned and controller.plan_state == "waiting"
-                    and time.monotonic() - t_start > controller.cfg.ready_timeout_s):
-                warned = True
-                say(f"not ready after {controller.cfg.ready_timeout_s:.0f} s: {controller.stop_reason}")
-        for s in subs:
-            s.undeclare()
+        try:
+            while not stop.wait(0.05):
+                if (not warned and controller.plan_state == "waiting"
+                        and time.monotonic() - t_start > controller.cfg.ready_timeout_s):
+                    warned = True
+                    say(f"not ready after {controller.cfg.ready_timeout_s:.0f} s: {controller.stop_reason}")
+        finally:
+            # in order: no more commands, no more callbacks, publishers closed (a callback still
+            # running puts into nothing), and only then the session
+            controller.command_sink = None
+            for s in subs:
+                s.undeclare()
+            for p in (pub_cmd, pub_est, pub_stat):
+                p.close()
     return controller
 
 

@@ -95,20 +95,39 @@ class Keys:
 
 
 class Publisher:
-    """Publishes one message type on its key, stamping ``publish_ns``."""
+    """Publishes one message type on its key, stamping ``publish_ns``.
+
+    After :meth:`close` a ``put`` (from a callback still running at shutdown) is ignored, not an error.
+    """
 
     def __init__(self, session: zenoh.Session, keys: Keys, cls: type[Message]):
         self.cls = cls
         self._pub = session.declare_publisher(keys(cls.key))
+        self.closed = False
 
     def put(self, msg: Message) -> Message:
         import msgspec
         msg = msgspec.structs.replace(msg, publish_ns=now_ns())
-        self._pub.put(encode(msg))
+        if self.closed:
+            return msg
+        try:
+            self._pub.put(encode(msg))
+        except zenoh.ZError:
+            if not self.closed:      # closed meanwhile by another thread: shutting down, nothing to say
+                raise
         return msg
 
-    def undeclare(self):
-        self._pub.undeclare()
+    def close(self):
+        """Stop publishing; idempotent."""
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            self._pub.undeclare()
+        except zenoh.ZError:         # the session went first
+            pass
+
+    undeclare = close
 
 
 class RefusalCounter:
