@@ -18,6 +18,10 @@ what every source shares. Per frame it:
    ``latency_s`` (capture -> publish), ``missing_frames`` (cumulative since start),
    ``source``.
 
+When frames queue in the socket, the source publishes the newest and counts the older as
+skipped ("stale backlog"); those, the kernel's drops and frames later than ``LATE_S`` are
+reported under ``backpressure`` in ``mocap/stats`` and on the ``--print`` line.
+
 This is done on the receiving thread itself, no queue in between, so a frame's
 UDP arrival to its zenoh publication stays well under a millisecond
 (``benchmarks/bench_mocap.py``). The zenoh publisher is express, real-time
@@ -58,6 +62,8 @@ from .mocap_source import MocapSource, SourceFrame, import_modules, lookup, sour
 
 STALE_WINDOW = 16             # a frame number at most this far back is a late or repeated datagram;
                               # further back means Motive restarted (or a replay looped)
+LATE_S = 0.005                # arrival -> publish beyond this (a frame period at 200 Hz) is a late frame:
+                              # the bridge is behind (backpressure)
 MAX_GAP_FRAMES = 10_000       # a jump forward of more than 10 s at 1000 Hz (Motive's fastest cameras) is a
                               # restart or a garbage frame number, not frames missed
 
@@ -217,6 +223,8 @@ class MocapBridge:
         self.stale = 0
         self.restarts = 0
         self.publish_errors = 0
+        self._skipped_seen = 0
+        self.late = 0                                     # frames published more than LATE_S after arrival
         self.last_frame_number: int | None = None
         self.last: MarkerFrame | None = None
         self.valid_counts = [0, 0, 0]
@@ -302,13 +310,15 @@ class MocapBridge:
     def _emit(self, sf: SourceFrame):
         fn = sf.frame_number
         last = self.last_frame_number
+        skipped = self.source.counts.get("stale backlog", 0)     # received but skipped: not missing
+        new_skipped, self._skipped_seen = skipped - self._skipped_seen, skipped
         if last is not None:
             if fn > last + 1 + MAX_GAP_FRAMES:
                 self.restarts += 1
                 self.log(f"frame number jumped {last} -> {fn} (more than {MAX_GAP_FRAMES} ahead): "
                          f"a restart or a garbage number, not counted as missing frames")
             elif fn > last + 1:
-                self.missing += fn - last - 1
+                self.missing += max(0, fn - last - 1 - new_skipped)
             elif fn <= last:
                 if last - fn < STALE_WINDOW:
                     self.stale += 1
@@ -334,6 +344,8 @@ class MocapBridge:
                 self.log(f"cannot publish frame {fn}: {exc}")
             return
         self.put_done_hist.add(time.time_ns() - sf.received_ns)
+        if pub_ns - sf.received_ns > LATE_S * 1e9:
+            self.late += 1
         self.frames += 1
         self.last = msg
         v = sf.valid
@@ -363,6 +375,7 @@ class MocapBridge:
             "stale_frames": self.stale,
             "frame_restarts": self.restarts,
             "publish_errors": self.publish_errors,
+            "backpressure": self.backpressure(),
             "malformed_packets": self.malformed(),
             "counts": dict(self.source.counts),
             "last_frame_number": self.last_frame_number,
@@ -372,6 +385,13 @@ class MocapBridge:
             "latency_arrival_to_publish_s": _percentiles(list(self._lat_bridge)),
             "latency_arrival_to_put_done_since_start_s": self.put_done_hist.summary(),
         }
+
+    def backpressure(self) -> dict:
+        """Signs that the bridge falls behind: datagrams the kernel dropped (full receive buffer), frames
+        skipped because newer ones waited behind them, and frames published later than ``LATE_S``."""
+        return {"kernel_drops": getattr(self.source, "kernel_drops", 0),
+                "stale_backlog": self.source.counts.get("stale backlog", 0),
+                "late_frames": self.late, "late_bound_s": LATE_S}
 
     def malformed(self) -> int:
         """Datagrams or records refused as malformed (truncated, oversized, garbage, ...)."""
@@ -411,8 +431,11 @@ class MocapBridge:
         lat = (f"latency {cap['p50'] * 1e3:.2f} ms (p99 {cap['p99'] * 1e3:.2f}) | bridge {br['p99'] * 1e3:.3f} ms"
                if cap["p50"] is not None else "latency -")
         refused = self.malformed()
+        bp = self.backpressure()
+        behind = (f" | behind: kernel drops {bp['kernel_drops']} skipped {bp['stale_backlog']} late {bp['late_frames']}"
+                  if bp["kernel_drops"] or bp["stale_backlog"] or bp["late_frames"] else "")
         return (f"{self.source.describe()} | {self.rate_hz:6.1f} Hz | {lat} | {valid} | "
-                f"frame {self.last_frame_number} missing {self.missing} malformed {refused}")
+                f"frame {self.last_frame_number} missing {self.missing} malformed {refused}{behind}")
 
     def _print_status(self):
         line = self.status_line()

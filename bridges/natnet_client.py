@@ -28,6 +28,11 @@ its data port (``data_port``, or the one its server info names), everything else
 command port; any other source (address, port) is refused as "wrong source". Every refused
 datagram is counted by kind, never raised.
 
+Backpressure: when several frames wait in the socket (the bridge fell behind, or a burst), the
+newest is taken and the older ones are counted as "stale backlog", never published late; the
+kernel's receive-buffer drop count (SO_RXQ_OVFL, Linux) is read from each datagram as
+``kernel_drops``.
+
 A unicast config against a multicast Motive gets no frames: the client says so once, naming
 ``[mocap.natnet] multicast = true``, when the server info says Motive streams multicast, or
 after ``HINT_AFTER_RECONNECTS`` connections without a frame.
@@ -50,8 +55,12 @@ from .mocap_source import MocapSource, SourceFrame, register
 
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 _TIMESPEC = struct.Struct("qq")
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
+_U32 = struct.Struct("I")
 _ZERO = (0.0, 0.0, 0.0)
 HINT_AFTER_RECONNECTS = 3     # connections without a frame before the multicast hint
+DRAIN_MAX = 256               # datagrams read behind a frame before the newest is published (a flood
+                              # must not hold the frame back forever)
 WRONG_SOURCES_KEPT = 16       # distinct wrong (address, port) sources listed in server_info
 
 
@@ -145,6 +154,7 @@ class NatNetSource(MocapSource):
         self._bitstream_asked = False
         self.wrong_sources: dict[str, int] = {}      # "address:port" -> datagrams refused (the first few sources)
         self._hinted = False
+        self.kernel_drops = 0                        # datagrams the kernel dropped for a full receive buffer
         if cfg.marker_ids:
             self._set_apex_ids(tuple(cfg.marker_ids))
         elif cfg.rigid_body_id > 0:
@@ -158,11 +168,12 @@ class NatNetSource(MocapSource):
     def _socket(self, bind) -> socket.socket:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.cfg.recv_buffer_bytes)
-        if SO_TIMESTAMPNS is not None:
-            try:
-                s.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
-            except OSError:
-                pass
+        for opt in (SO_TIMESTAMPNS, SO_RXQ_OVFL):
+            if opt is not None:
+                try:
+                    s.setsockopt(socket.SOL_SOCKET, opt, 1)
+                except OSError:
+                    pass
         if self.cfg.multicast and bind[1]:
             s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
@@ -233,7 +244,7 @@ class NatNetSource(MocapSource):
     def run(self, emit, stop):
         c = self.cfg
         socks = [s for s in (self.cmd_sock, self.data_sock) if s is not None]
-        anc = socket.CMSG_SPACE(_TIMESPEC.size)
+        anc = socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(_U32.size)
         for s in socks:
             s.settimeout(0.05)
         now = time.monotonic()
@@ -256,18 +267,10 @@ class NatNetSource(MocapSource):
                         return
                     self.refuse("socket errors", str(exc))
                     time.sleep(0.05)
+            if data is not None and self._is_frame(data):
+                data, ancdata, flags, addr = self._newest_frame(sock, anc, (data, ancdata, flags, addr), emit)
             if data is not None:
-                received_ns = None
-                for level, kind, cdata in ancdata:
-                    if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(cdata) >= _TIMESPEC.size:
-                        sec, nsec = _TIMESPEC.unpack_from(cdata)
-                        received_ns = sec * 1_000_000_000 + nsec
-                if received_ns is None:
-                    received_ns = time.time_ns()
-                if flags & socket.MSG_TRUNC:
-                    self.refuse("oversized", f"datagram from {addr} larger than 64 KiB, truncated by the kernel")
-                else:
-                    self._handle(data, addr, received_ns, emit)
+                self._take(data, ancdata, flags, addr, emit)
             # housekeeping, cheap enough to check every wake-up
             now = time.monotonic()
             if self.info is None:
@@ -318,9 +321,62 @@ class NatNetSource(MocapSource):
             self.wrong_sources[key] = self.wrong_sources.get(key, 0) + 1
         self.refuse("wrong source", f"{len(data)} bytes from {key}, not Motive's {expected}")
 
+    @staticmethod
+    def _is_frame(data: bytes) -> bool:
+        return len(data) >= 4 and data[0] == nn.NAT_FRAMEOFDATA and data[1] == 0
+
+    def _take(self, data, ancdata, flags, addr, emit):
+        received_ns = None
+        for level, kind, cdata in ancdata:
+            if level != socket.SOL_SOCKET:
+                continue
+            if kind == SO_TIMESTAMPNS and len(cdata) >= _TIMESPEC.size:
+                sec, nsec = _TIMESPEC.unpack_from(cdata)
+                received_ns = sec * 1_000_000_000 + nsec
+            elif kind == SO_RXQ_OVFL and len(cdata) >= _U32.size:
+                drops = _U32.unpack_from(cdata)[0]      # the socket's cumulative count
+                if drops > self.kernel_drops:
+                    if self.kernel_drops == 0 or drops // 1000 > self.kernel_drops // 1000:
+                        self.log(f"the kernel dropped {drops} datagrams so far (receive buffer full: the "
+                                 f"bridge cannot keep up)")
+                    self.kernel_drops = drops
+        if received_ns is None:
+            received_ns = time.time_ns()
+        if flags & socket.MSG_TRUNC:
+            self.refuse("oversized", f"datagram from {addr} larger than 64 KiB, truncated by the kernel")
+        else:
+            self._handle(data, addr, received_ns, emit)
+
+    def _newest_frame(self, sock, anc, first, emit):
+        """Drain what waits in ``sock`` after the frame ``first``: other messages are handled, of the
+        frames only the newest is kept; the older ones are counted as "stale backlog"."""
+        newest = first
+        for _ in range(DRAIN_MAX):
+            # only what already waits: a timeout socket would wait for the next datagram, MSG_DONTWAIT or not
+            if not select.select([sock], [], [], 0)[0]:
+                return newest
+            try:
+                got = sock.recvmsg(65536, anc, socket.MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError, socket.timeout):
+                return newest
+            except OSError:
+                return newest
+            if self._is_frame(got[0]) and got[3] == newest[3]:
+                self.counts["stale backlog"] += 1
+                self._take_ancillary_only(newest[1])
+                newest = got
+            else:
+                self._take(*got, emit)
+        return newest
+
+    def _take_ancillary_only(self, ancdata):
+        for level, kind, cdata in ancdata:
+            if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(cdata) >= _U32.size:
+                self.kernel_drops = max(self.kernel_drops, _U32.unpack_from(cdata)[0])
+
     def _handle(self, data: bytes, addr, received_ns: int, emit):
         c = self.cfg
-        is_frame = len(data) >= 4 and data[0] == nn.NAT_FRAMEOFDATA and data[1] == 0
+        is_frame = self._is_frame(data)
         if is_frame:   # NatNet: frames come from Motive's data socket, in unicast and multicast alike
             if addr[0] != c.server or addr[1] != self._data_port():
                 self._wrong_source(data, addr, f"data port {c.server}:{self._data_port()}")
@@ -456,7 +512,7 @@ class NatNetSource(MocapSource):
                 "natnet_version": f"{self.version.major}.{self.version.minor}" if self.version else None,
                 "apex_marker_ids": list(self.apex_ids) if self.apex_ids else None,
                 "transit_s": self.transit_s, "transit_measured": self.transit_measured,
-                "wrong_sources": dict(self.wrong_sources),
+                "wrong_sources": dict(self.wrong_sources), "kernel_drops": self.kernel_drops,
                 "local_address": list(self.local_address) if self.cmd_sock else None}
 
     def model(self) -> dict:

@@ -211,7 +211,9 @@ def test_dropped_frames_are_counted_as_missing(rig):
     numbers = np.array([f.frame_number for f in frames])
     gaps = int((np.diff(numbers) - 1).sum())
     assert gaps > 10
-    assert frames[-1].missing_frames - frames[0].missing_frames == gaps
+    # frames queued behind newer ones (load) are skipped as stale backlog, not counted as missing
+    missing = frames[-1].missing_frames - frames[0].missing_frames
+    assert missing <= gaps <= missing + r.bridge.source.counts["stale backlog"]
     assert r.bridge.stats()["missing_frames"] >= gaps
 
 
@@ -237,6 +239,7 @@ def test_truncated_oversized_and_garbage_packets_are_counted_not_crashing(rig):
         for b in bad:
             is_frame = len(b) >= 4 and b[0] == nn.NAT_FRAMEOFDATA and b[1] == 0
             (r.sim.data_sock if is_frame else r.sim.cmd_sock).sendto(b, target)
+            time.sleep(0.01)   # one at a time: frames queued behind newer ones are skipped unparsed (stale backlog)
     before = len(r.frames)
     r.wait_frames(before + 30)                                       # frames keep flowing
     stats = r.bridge.stats()

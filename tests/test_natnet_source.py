@@ -110,6 +110,7 @@ def test_frames_only_from_motives_data_port(motive):
         stranger.bind(("127.0.0.1", 0))
         try:
             m.data.sendto(frame(100), target)                  # Motive's data port: taken
+            r.wait(lambda: len(r.frames) == 1)                 # (else 101 behind it makes it stale backlog)
             stranger.sendto(frame(200), target)                # Motive's address, another port: refused
             stranger_key = f"127.0.0.1:{stranger.getsockname()[1]}"
             m.cmd.sendto(frame(300), target)                   # frames never come from the command port
@@ -210,3 +211,31 @@ def test_a_frame_whose_declared_lengths_disagree_with_the_packet_is_refused(vers
                 continue
             assert got.frame_number == want.frame_number and len(got.labeled_markers) == 3
     assert refused > 100
+
+
+def test_a_burst_publishes_the_newest_frames_and_reports_the_backlog():
+    """10,000 real frames in 0.2 s (issue 10: 0.55 s arrival -> publish p99 before): the bridge skips
+    the frames queued behind newer ones, counts them, and stays current."""
+    import importlib.util
+    from tests.conftest import REPO
+    spec = importlib.util.spec_from_file_location("bench_mocap_burst", REPO / "benchmarks" / "bench_mocap_burst.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out = bench.burst(10_000, 0.2)
+    bp = out["backpressure"]
+    assert out["last_frame_number"] == 10_000                      # the newest pose was published
+    assert bp["stale_backlog"] > 0
+    assert out["frames_published"] + bp["stale_backlog"] + bp["kernel_drops"] >= 10_000 - 10
+    assert out["missing_frames"] <= bp["kernel_drops"] + 10         # skipped frames are not missing ones
+    assert out["arrival_to_publish_p99_s"] < 0.1, out              # was 0.26 s here (0.55 s in the issue)
+
+
+def test_the_print_line_shows_backpressure():
+    bridge = MocapBridge(MocapConfig(), None, log=lambda m: None)
+    assert "behind" not in bridge.status_line()
+    bridge.source.counts["stale backlog"] += 7
+    bridge.late = 2
+    line = bridge.status_line()
+    assert "behind: kernel drops 0 skipped 7 late 2" in line, line
+    assert bridge.stats()["backpressure"] == {"kernel_drops": 0, "stale_backlog": 7, "late_frames": 2,
+                                              "late_bound_s": 0.005}
