@@ -8,7 +8,6 @@ backpressure counts. :func:`burst` is the helper the tests use.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import socket
 import threading

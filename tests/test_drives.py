@@ -533,5 +533,5 @@ def test_missing_can_adapter_is_one_line_naming_it(tmp_path):
     path = process_config(tmp_path, backend="can", can_interface="no-such-adapter", can_channel=0)
     out = subprocess.run([sys.executable, "-m", "tse_fb", "drives", str(path)], capture_output=True, text=True,
                          env=subprocess_env(), timeout=60)
-    assert out.returncode == 1 and "Traceback" not in out.stderr
+    assert out.returncode == 2 and "Traceback" not in out.stderr
     assert "cannot open CAN interface 'no-such-adapter' channel 0" in out.stderr

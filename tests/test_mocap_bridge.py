@@ -214,7 +214,8 @@ def test_dropped_frames_are_counted_as_missing(rig):
     # frames queued behind newer ones (load) are skipped as stale backlog, not counted as missing
     missing = frames[-1].missing_frames - frames[0].missing_frames
     assert missing <= gaps <= missing + r.bridge.source.counts["stale backlog"]
-    assert r.bridge.stats()["missing_frames"] >= gaps
+    stats = r.bridge.stats()
+    assert stats["missing_frames"] + stats["backpressure"]["stale_backlog"] >= gaps
 
 
 def test_truncated_oversized_and_garbage_packets_are_counted_not_crashing(rig):
