@@ -27,18 +27,20 @@ import numpy as np
 from tse_fb import kinematics
 from tse_fb.config import ConfigError, field, non_negative, positive
 from tse_fb.geometry import CENTRE_POSE, Geometry
+from tse_fb.logs import logger
 from tse_fb.messages import DriveCommand, DriveState, Estop, MessageError, Truth, clip
 from tse_fb.runtime import freeze_startup_objects, realtime_priority, short_gil_handover
 from tse_fb.sysconfig import SystemConfig
 from tse_fb.transport import Keys, Publisher, RefusalCounter, open_session, subscribe
 
 from . import cia402
-from .canopen_master import CanBusConfig, DriveError, DriveMaster, Goal, MasterSettings
+from .canopen_master import BusOpenError, CanBusConfig, DriveError, DriveMaster, Goal, MasterSettings
 from .cia402 import State
 from .safety import SLIDES, CommandGuard, GuardConfig, SetpointGenerator
 from .stop_logic import Action, Event, StopLogic, Transition
 
 log = logging.getLogger("tse_fb.drives")
+say = logger("drives")
 
 Pose = tuple[float, float, float, float, float, float]
 
@@ -154,7 +156,7 @@ class DriveProcess:
         self.zenoh_cfg = config.zenoh("drives")
         self.keys = Keys(self.zenoh_cfg.prefix)
         self.stop_event = stop_event or threading.Event()
-        self.refusals = RefusalCounter(log=lambda m: print(f"drives: {m}", file=sys.stderr))
+        self.refusals = RefusalCounter(log=say)
         self.counters = Counters()
         self.guard = CommandGuard(self.geom, GuardConfig.from_drives(self.cfg))
         self._lock = threading.RLock()
@@ -245,7 +247,7 @@ class DriveProcess:
             if msg.release:
                 verdict = self.guard.release(msg.seq, msg.stamp_ns, msg.sender, t_in, msg.claim_id)
                 if verdict.accepted:
-                    print(f"drives: released by {msg.sender!r} (claim {msg.claim_id})", file=sys.stderr)
+                    say(f"released by {msg.sender!r} (claim {msg.claim_id})")
                 else:
                     self.refusals.refuse(verdict.kind, verdict.message)
                 return
@@ -261,7 +263,7 @@ class DriveProcess:
             if verdict.clamped:
                 self.counters.clamped += 1
                 if self.counters.clamped <= 5 or self.counters.clamped % 1000 == 0:
-                    print(f"drives: clamped (#{self.counters.clamped}): {verdict.message}", file=sys.stderr)
+                    say(f"clamped (#{self.counters.clamped}): {verdict.message}")
             self._target = np.asarray(msg.q_target_m, dtype=float)
             self._last_seq = msg.seq
             self._last_obeyed = time.monotonic()
@@ -325,7 +327,7 @@ class DriveProcess:
             return row
 
     def _quick_stop(self, reason: str) -> None:
-        print(f"drives: quick stop of all six: {reason}", file=sys.stderr)
+        say(f"quick stop of all six: {reason}")
         self.counters.stops += 1
         if self.master is not None:
             self.master.goal = Goal.QUICK_STOPPED
@@ -454,8 +456,12 @@ class DriveProcess:
         period = self.cfg.sync_period_s
         try:
             self._open()
+        except BusOpenError as exc:   # no adapter, no driver, a wrong interface name: the config's fault
+            say(f"{exc}")
+            self.close()
+            return 2
         except DriveError as exc:
-            print(f"drives: {exc}", file=sys.stderr)
+            say(f"{exc}")
             self.close()
             return 1
         self._units = self.master.units
@@ -468,9 +474,9 @@ class DriveProcess:
                 subs = [subscribe(session, self.keys, DriveCommand, self.on_command, self.refusals),
                         subscribe(session, self.keys, Estop, self.on_estop, self.refusals,
                                   on_malformed=self.on_malformed_estop)]
-                print(f"drives: {'simulated' if self.sim else self.cfg.can_interface} drives "
+                say(f"{'simulated' if self.sim else self.cfg.can_interface} drives "
                       f"{list(self.geom.actuators.node_ids)} ready, {self.cfg.mode.upper()}, "
-                      f"SYNC {period * 1e3:g} ms, watchdog {self.cfg.watchdog_s:g} s", file=sys.stderr)
+                      f"SYNC {period * 1e3:g} ms, watchdog {self.cfg.watchdog_s:g} s")
                 # everything allocated so far lives for the whole run: keep it out of the garbage
                 # collector's way, so that a full collection (25-50 ms measured) never stalls a cycle
                 freeze_startup_objects()
@@ -498,9 +504,8 @@ class DriveProcess:
             self.ready.clear()
             self.close()
         c = self.counters
-        print(f"drives: stopped after {c.cycles} cycles; overruns {c.overruns}, TPDO timeouts {c.tpdo_timeouts}, "
-              f"refused {self.refusals.total} {self.refusals.counts or ''}, clamped {c.clamped}, stops {c.stops}",
-              file=sys.stderr)
+        say(f"stopped after {c.cycles} cycles; overruns {c.overruns}, TPDO timeouts {c.tpdo_timeouts}, "
+              f"refused {self.refusals.total} {self.refusals.counts or ''}, clamped {c.clamped}, stops {c.stops}")
         return 0
 
     def _tune_timing(self) -> None:
@@ -512,7 +517,7 @@ class DriveProcess:
         short_gil_handover(self.cfg.gil_switch_interval_s)
         hint = "; SYNC jitter will be ms, not tenths of ms: consider mode = \"pp\"" if self.cfg.mode == "csp" else ""
         self.realtime = realtime_priority(self.cfg.realtime_priority, whole_process=True, hint=hint,
-                                          log=lambda m: print(f"drives: {m}", file=sys.stderr))
+                                          log=say)
 
     def stats(self) -> dict:
         """Timing and counts of this run (seconds), for ``--stats`` and the benchmark."""
@@ -543,8 +548,8 @@ class DriveProcess:
                 time.sleep(self.cfg.sync_period_s)
             counts = np.array([r.position_counts for r in master.snapshot()], dtype=float)
         except DriveError as exc:
-            print(f"drives: {exc}", file=sys.stderr)
-            return 1
+            say(f"{exc}")
+            return 2 if isinstance(exc, BusOpenError) else 1
         finally:
             self.close()
         q_ref = kinematics.inverse(np.asarray(self.cfg.zero_pose), self.geom)

@@ -7,8 +7,9 @@ registered one), built from its own table ``[mocap.<kind>]``; ``[mocap]`` holds
 what every source shares. Per frame it:
 
 1. counts missing frames (gaps in the frame numbers) and drops stale ones
-   (a number at most 16 back: a late or repeated datagram; further back means
-   Motive restarted, and counting starts again);
+   (a number at most 16 back: a late or repeated datagram; further back, or more
+   than ``MAX_GAP_FRAMES`` ahead, means Motive restarted or the number is garbage,
+   and counting starts again);
 2. maps the markers to the base frame, ``p_base = R p_mocap + t``
    (``[mocap.mocap2base]``, Motive Y up -> base z up by default);
 3. publishes ``<prefix>/mocap/markers`` (:class:`tse_fb.messages.MarkerFrame`):
@@ -16,6 +17,10 @@ what every source shares. Per frame it:
    this host's clock), ``received_ns`` (UDP arrival), ``publish_ns``,
    ``latency_s`` (capture -> publish), ``missing_frames`` (cumulative since start),
    ``source``.
+
+When frames queue in the socket, the source publishes the newest and counts the older as
+skipped ("stale backlog"); those, the kernel's drops and frames later than ``LATE_S`` are
+reported under ``backpressure`` in ``mocap/stats`` and on the ``--print`` line.
 
 This is done on the receiving thread itself, no queue in between, so a frame's
 UDP arrival to its zenoh publication stays well under a millisecond
@@ -50,6 +55,7 @@ import zenoh
 from tse_fb import config
 from tse_fb.config import ConfigError, field, positive
 from tse_fb.frames import MOTIVE2BASE_Y_UP, RigidTransform
+from tse_fb.logs import logger
 from tse_fb.messages import MarkerFrame, encode, now_ns
 from tse_fb.runtime import realtime_priority
 
@@ -57,6 +63,10 @@ from .mocap_source import MocapSource, SourceFrame, import_modules, lookup, sour
 
 STALE_WINDOW = 16             # a frame number at most this far back is a late or repeated datagram;
                               # further back means Motive restarted (or a replay looped)
+LATE_S = 0.005                # arrival -> publish beyond this (a frame period at 200 Hz) is a late frame:
+                              # the bridge is behind (backpressure)
+MAX_GAP_FRAMES = 10_000       # a jump forward of more than 10 s at 1000 Hz (Motive's fastest cameras) is a
+                              # restart or a garbage frame number, not frames missed
 
 
 def _source_ok(v: str) -> str | None:
@@ -210,7 +220,7 @@ class MocapBridge:
         self.cfg = cfg
         self.session = session
         self.prefix = prefix
-        self.log = log or (lambda m: print(f"mocap: {m}", file=sys.stderr, flush=True))
+        self.log = log or logger("mocap")
         self.source = make_source(cfg, Path(base_dir), self.log)
         self.status = status
         self._m2b = cfg.mocap2base.fast()
@@ -224,6 +234,8 @@ class MocapBridge:
         self.stale = 0
         self.restarts = 0
         self.publish_errors = 0
+        self._skipped_seen = 0
+        self.late = 0                                     # frames published more than LATE_S after arrival
         self.last_frame_number: int | None = None
         self.last: MarkerFrame | None = None
         self.valid_counts = [0, 0, 0]
@@ -309,9 +321,15 @@ class MocapBridge:
     def _emit(self, sf: SourceFrame):
         fn = sf.frame_number
         last = self.last_frame_number
+        skipped = self.source.counts.get("stale backlog", 0)     # received but skipped: not missing
+        new_skipped, self._skipped_seen = skipped - self._skipped_seen, skipped
         if last is not None:
-            if fn > last + 1:
-                self.missing += fn - last - 1
+            if fn > last + 1 + MAX_GAP_FRAMES:
+                self.restarts += 1
+                self.log(f"frame number jumped {last} -> {fn} (more than {MAX_GAP_FRAMES} ahead): "
+                         f"a restart or a garbage number, not counted as missing frames")
+            elif fn > last + 1:
+                self.missing += max(0, fn - last - 1 - new_skipped)
             elif fn <= last:
                 if last - fn < STALE_WINDOW:
                     self.stale += 1
@@ -337,6 +355,8 @@ class MocapBridge:
                 self.log(f"cannot publish frame {fn}: {exc}")
             return
         self.put_done_hist.add(time.time_ns() - sf.received_ns)
+        if pub_ns - sf.received_ns > LATE_S * 1e9:
+            self.late += 1
         self.frames += 1
         self.last = msg
         v = sf.valid
@@ -366,6 +386,7 @@ class MocapBridge:
             "stale_frames": self.stale,
             "frame_restarts": self.restarts,
             "publish_errors": self.publish_errors,
+            "backpressure": self.backpressure(),
             "malformed_packets": self.malformed(),
             "counts": dict(self.source.counts),
             "last_frame_number": self.last_frame_number,
@@ -375,6 +396,13 @@ class MocapBridge:
             "latency_arrival_to_publish_s": _percentiles(list(self._lat_bridge)),
             "latency_arrival_to_put_done_since_start_s": self.put_done_hist.summary(),
         }
+
+    def backpressure(self) -> dict:
+        """Signs that the bridge falls behind: datagrams the kernel dropped (full receive buffer), frames
+        skipped because newer ones waited behind them, and frames published later than ``LATE_S``."""
+        return {"kernel_drops": getattr(self.source, "kernel_drops", 0),
+                "stale_backlog": self.source.counts.get("stale backlog", 0),
+                "late_frames": self.late, "late_bound_s": LATE_S}
 
     def malformed(self) -> int:
         """Datagrams or records refused as malformed (truncated, oversized, garbage, ...)."""
@@ -414,8 +442,11 @@ class MocapBridge:
         lat = (f"latency {cap['p50'] * 1e3:.2f} ms (p99 {cap['p99'] * 1e3:.2f}) | bridge {br['p99'] * 1e3:.3f} ms"
                if cap["p50"] is not None else "latency -")
         refused = self.malformed()
+        bp = self.backpressure()
+        behind = (f" | behind: kernel drops {bp['kernel_drops']} skipped {bp['stale_backlog']} late {bp['late_frames']}"
+                  if bp["kernel_drops"] or bp["stale_backlog"] or bp["late_frames"] else "")
         return (f"{self.source.describe()} | {self.rate_hz:6.1f} Hz | {lat} | {valid} | "
-                f"frame {self.last_frame_number} missing {self.missing} malformed {refused}")
+                f"frame {self.last_frame_number} missing {self.missing} malformed {refused}{behind}")
 
     def _print_status(self):
         line = self.status_line()

@@ -18,13 +18,15 @@ import logging
 import signal
 import sys
 import threading
-import time
 
 import numpy as np
 
 from tse_fb import kinematics
 from tse_fb.geometry import CENTRE_POSE
 from tse_fb.sysconfig import SystemConfig
+from tse_fb.logs import logger
+
+say = logger("sim-drives")
 
 TICK_S = 0.002  # how often the drives look at their heartbeat consumers and free-running servos
 LOOPBACK_HOSTS = ("127.0.0.1:", "localhost:", "ws://127.0.0.1:", "ws://localhost:")
@@ -62,19 +64,19 @@ def run(system: SystemConfig, stop: threading.Event) -> int:
     try:
         bus = open_drives(system)
     except ValueError as exc:
-        print(f"sim-drives: {exc}", file=sys.stderr)
+        say(f"{exc}")
         return 2
     except Exception as exc:  # the remote server not there, ...
-        print(f"sim-drives: cannot open the bus: {type(exc).__name__}: {exc}", file=sys.stderr)
+        say(f"cannot open the bus: {type(exc).__name__}: {exc}")
         return 1
     try:
-        print(f"sim-drives: drives {list(bus.drives)} on {bus.channel} ready", file=sys.stderr)
+        say(f"drives {list(bus.drives)} on {bus.channel} ready")
         while not stop.wait(TICK_S):
             bus.run_alone()
     finally:
         bus.close()
     lost = {nid: d.communication_lost for nid, d in bus.drives.items() if d.communication_lost}
-    print(f"sim-drives: stopped; communication lost: {lost or 'never'}", file=sys.stderr)
+    say(f"stopped; communication lost: {lost or 'never'}")
     return 0
 
 

@@ -25,7 +25,6 @@ import argparse
 import dataclasses
 import secrets
 import signal
-import sys
 import threading
 import time
 from pathlib import Path
@@ -39,6 +38,7 @@ from tse_fb import kinematics
 from tse_fb.config import ConfigError, field, from_mapping, positive
 from tse_fb.feedback import OPEN_LOOP_GAINS, FeedbackLaw, Gains, ramp_towards
 from tse_fb.geometry import Geometry
+from tse_fb.logs import logger
 from tse_fb.messages import (ControlStatus, DriveCommand, DriveState, MarkerFrame, PoseEstimate, Target, now_ns)
 from tse_fb.plan import Plan, check_reachable
 from tse_fb.runtime import freeze_startup_objects, realtime
@@ -46,6 +46,7 @@ from tse_fb.sysconfig import SystemConfig
 from tse_fb.transport import Keys, Publisher, RefusalCounter, open_session, subscribe
 
 Mode = Literal["open-loop", "closed-loop"]
+say = logger("control")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,7 +80,7 @@ class Controller:
         self.targets = plan.targets() if plan is not None else None
         self.filter = PoseFilter(geom, cfg.estimator)
         self.law = FeedbackLaw(geom, self.gains)
-        self.refusals = RefusalCounter(log=lambda m: print(f"control: {m}", file=sys.stderr))
+        self.refusals = RefusalCounter(log=say)
         self.lock = threading.Lock()
         self.seq = 0
         self.q_meas: np.ndarray | None = None
@@ -315,17 +316,23 @@ def run(config: SystemConfig, controller: Controller, stop: threading.Event) -> 
         ]
         t_start = time.monotonic()
         warned = False
-        while not stop.wait(0.05):
-            if (not warned and controller.plan_state == "waiting"
-                    and time.monotonic() - t_start > controller.cfg.ready_timeout_s):
-                warned = True
-                print(f"control: not ready after {controller.cfg.ready_timeout_s:.0f} s: {controller.stop_reason}",
-                      file=sys.stderr)
-        for s in subs:
-            s.undeclare()
-        release = controller.release_command()
-        if release is not None:
-            pub_cmd.put(release)  # hand the drives over now, not after the lease
+        try:
+            while not stop.wait(0.05):
+                if (not warned and controller.plan_state == "waiting"
+                        and time.monotonic() - t_start > controller.cfg.ready_timeout_s):
+                    warned = True
+                    say(f"not ready after {controller.cfg.ready_timeout_s:.0f} s: {controller.stop_reason}")
+        finally:
+            # in order: no more commands, no more callbacks, publishers closed (a callback still
+            # running puts into nothing), and only then the session
+            controller.command_sink = None
+            for s in subs:
+                s.undeclare()
+            release = controller.release_command()
+            if release is not None:
+                pub_cmd.put(release)  # hand the drives over now, not after the lease
+            for p in (pub_cmd, pub_est, pub_stat):
+                p.close()
     return controller
 
 
@@ -340,13 +347,13 @@ def main(args: argparse.Namespace) -> int:
     config = SystemConfig(args.config)
     geom, cfg, gains, plan = load(config, args.mode, args.plan, args.gains)
     controller = Controller(geom, cfg, gains, plan)
-    realtime(cfg.realtime_priority, log=lambda m: print(f"control: {m}", file=sys.stderr))
+    realtime(cfg.realtime_priority, log=say)
     freeze_startup_objects()
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     run(config, controller, stop)
-    print(f"control: stopped; {controller.seq} commands, refusals {controller.refusals.counts}", file=sys.stderr)
+    say(f"stopped; {controller.seq} commands, refusals {controller.refusals.counts}")
     return 0
 
 

@@ -211,8 +211,11 @@ def test_dropped_frames_are_counted_as_missing(rig):
     numbers = np.array([f.frame_number for f in frames])
     gaps = int((np.diff(numbers) - 1).sum())
     assert gaps > 10
-    assert frames[-1].missing_frames - frames[0].missing_frames == gaps
-    assert r.bridge.stats()["missing_frames"] >= gaps
+    # frames queued behind newer ones (load) are skipped as stale backlog, not counted as missing
+    missing = frames[-1].missing_frames - frames[0].missing_frames
+    assert missing <= gaps <= missing + r.bridge.source.counts["stale backlog"]
+    stats = r.bridge.stats()
+    assert stats["missing_frames"] + stats["backpressure"]["stale_backlog"] >= gaps
 
 
 def test_truncated_oversized_and_garbage_packets_are_counted_not_crashing(rig):
@@ -233,13 +236,11 @@ def test_truncated_oversized_and_garbage_packets_are_counted_not_crashing(rig):
             nn.parse_packet(b, nn.Version(4, 1))
         expected[e.value.kind] = expected.get(e.value.kind, 0) + 5
     target = r.bridge.source.local_address
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        for _ in range(5):
-            for b in bad:
-                s.sendto(b, target)
-    finally:
-        s.close()
+    for _ in range(5):   # from Motive's own sockets: frames from its data port, the rest from its command port
+        for b in bad:
+            is_frame = len(b) >= 4 and b[0] == nn.NAT_FRAMEOFDATA and b[1] == 0
+            (r.sim.data_sock if is_frame else r.sim.cmd_sock).sendto(b, target)
+            time.sleep(0.01)   # one at a time: frames queued behind newer ones are skipped unparsed (stale backlog)
     before = len(r.frames)
     r.wait_frames(before + 30)                                       # frames keep flowing
     stats = r.bridge.stats()

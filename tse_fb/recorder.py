@@ -17,7 +17,6 @@ import dataclasses
 import io
 import os
 import signal
-import sys
 import threading
 import time
 from pathlib import Path
@@ -27,6 +26,7 @@ from mcap.records import DataEnd, Footer
 
 from .config import ConfigError, field
 from .log_recover import MAGIC, LogRecoveryError, log_writer, recover
+from .logs import write_line
 from .messages import MESSAGE_TYPES, now_ns, schema_bytes
 from .sysconfig import SystemConfig
 from .transport import Keys, open_session
@@ -212,7 +212,7 @@ def main(args: argparse.Namespace) -> int:
     if args.recover is not None:
         if args.config is not None:
             raise ConfigError(f"--recover takes no config (got {args.config!r})")
-        print(f"recorder: {_recovered_line(recover(args.recover, args.out))}", file=sys.stderr)
+        write_line(f"recorder: {_recovered_line(recover(args.recover, args.out))}")
         return 0
     if args.config is None:
         raise ConfigError("a system config TOML is needed to record (or --recover FILE to repair a log)")
@@ -224,5 +224,5 @@ def main(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     t0 = time.monotonic()
     n = record(config, out, stop)
-    print(f"recorder: {n} messages in {time.monotonic() - t0:.1f} s -> {out}", file=sys.stderr)
+    write_line(f"recorder: {n} messages in {time.monotonic() - t0:.1f} s -> {out}")
     return 0
