@@ -15,6 +15,7 @@ acquisition, late frames, health) is explained in docs/estimator.md.
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import threading
@@ -32,6 +33,9 @@ from .history import EncoderHistory, HistoryError
 from .models import DIM_X, ProcessNoise, marker_rows, measure, pose_map, predict_markers, transition
 
 _NAN6 = np.full(6, np.nan)
+# Noise margins of the jump check, pose-fit differences of two frames: 1 mm is > 10 sigma of a fit's position
+# from 0.3 mm markers, 0.02 rad > 5 sigma of its rotation (the markers are 0.1 m from the plate centre).
+_JUMP_MARGIN = np.array([1e-3] * 3 + [0.02] * 3)
 _ROWS_ALL = tuple(marker_rows(v) for v in
                   [(a, b, c) for a in (False, True) for b in (False, True) for c in (False, True)])
 
@@ -128,6 +132,37 @@ class EstimatorConfig:
     max_mean_nis: float = field(
         3.0, doc="status 'unhealthy' when that average exceeds this (1 when consistent; each frame counts "
                  "at most 10)", check=positive)
+    max_marker_abs_m: float = field(
+        5.0, doc="workspace box: a marker coordinate beyond +-this (base frame) is refused (m)", check=positive)
+    slide_margin_m: float = field(
+        0.01, doc="a slide (or its demand) outside [slide_min - this, slide_max + this] is refused (m)",
+        check=non_negative)
+    max_stamp_ahead_s: float = field(
+        1.0, doc="a drive-state or capture stamp later than the receiver's clock by more than this is refused (s)",
+        check=positive)
+    max_stamp_behind_s: float = field(
+        1.0, doc="... or earlier than the receiver's clock by more than this (s)", check=positive)
+    max_model_error_m: float = field(
+        0.015, doc="plausibility: a frame whose plate lies farther than this from the encoder pose forward(q) is "
+                   "refused (m); twice the simulated plant's worst model error (7 mm), the real robot's is a few mm",
+        check=positive)
+    max_model_error_rad: float = field(
+        0.1, doc="... or is rotated from it by more than this (rad); the simulated plant's worst is 0.027 rad "
+                 "(0.052 with plant_doubled_error.toml, 0.067 in estimators.sim's realistic scenario)",
+        check=positive)
+    max_side_error_m: float = field(
+        3e-3, doc="plausibility: a frame whose marker triangle's sides differ from the model's (lt, marker offsets) "
+                  "by more than this is refused (m); 1.7 mm is a 1 % error of lt = 0.1 m", check=positive)
+    jump_speed_factor: float = field(
+        1.5, doc="plausibility: a pose jump between frames beyond this times what the slides' speed limit "
+                 "(robot max_speed_m_s) allows through the Jacobian, plus the noise margins, is refused",
+        check=positive)
+    fault_window_s: float = field(
+        0.5, doc="a fault is latched when fault_after_frames implausible frames arrive within this (s)",
+        check=positive)
+    fault_after_frames: int = field(
+        10, doc="... this many implausible frames (a sustained mocap/encoder disagreement); only release_fault() "
+                "clears it", check=_at_least_1)
 
     def __post_init__(self):
         problem = filter_core.check_kind(self.kind)
@@ -193,6 +228,8 @@ class Counters:
     frames_fused: int = 0
     frames_partial: int = 0  # fused with fewer markers than were valid (leave-one-out)
     frames_rejected: int = 0  # failed the gate as a whole
+    frames_implausible: int = 0  # refused as physically impossible (triangle, encoder pose, jump)
+    faults: int = 0  # faults latched (sustained implausible frames)
     markers_rejected: int = 0  # left out of otherwise fused frames
     resets: int = 0
     initialisations: int = 0  # states taken from a full frame's pose fit (start, and after each reset)
@@ -255,6 +292,13 @@ class PoseFilter:
         self._model_pose: np.ndarray | None = None
         self._model_error = ""
         self._status = ("unhealthy", "no estimate computed yet")  # of the last estimate() call
+        self._last_plausible: tuple[int, np.ndarray] | None = None  # (capture time, pose fit) of a full frame
+        self._implausible_ns: collections.deque[int] = collections.deque()  # capture times in fault_window_s
+        self._fault = ""  # latched: why (empty when none); only release_fault() clears it
+        self._last_implausible = ""  # why the latest implausible frame was
+        self._reset_reason = ""  # why the state was last reset to acquisition by a non-finite step
+        self._slide_lo = geom.slide_min - cfg.slide_margin_m
+        self._slide_hi = geom.slide_max + cfg.slide_margin_m
         self._inputs = 0  # inputs taken (drive states and frames): an estimate is cached per (now, inputs)
         self._last_estimate: tuple[int, int, Estimate] | None = None
 
@@ -263,15 +307,18 @@ class PoseFilter:
         self.counters.refusals[category] = self.counters.refusals.get(category, 0) + 1
         self.last_refusal = f"{category}: {detail}"
 
-    def on_drive_state(self, q_m, stamp_ns: int, q_demand_m=None) -> bool:
+    def on_drive_state(self, q_m, stamp_ns: int, q_demand_m=None, now_ns: int | None = None) -> bool:
         """Record the slides' encoder positions ``q_m`` (6,) m at host time ``stamp_ns``.
 
         ``q_demand_m`` (6,) m, optional: the position demand the drives latched at that instant,
         where they will be one period later (CSP). A mocap frame captured after ``stamp_ns`` that
         arrives before the next state is then fused against the slides' motion toward it.
 
-        Returns False (and counts the reason) for a non-finite or mis-shaped q or demand,
-        or a stamp not newer than the previous one.
+        ``now_ns``: the receiver's clock; given, a stamp outside ``[now - max_stamp_behind_s,
+        now + max_stamp_ahead_s]`` is refused.
+
+        Returns False (and counts the reason) for a non-finite, mis-shaped or out-of-travel q or
+        demand, a stamp out of range or of the clock window, or a stamp not newer than the previous one.
         """
         with self._lock:
             try:
@@ -279,14 +326,23 @@ class PoseFilter:
                 stamp = int(stamp_ns)
                 demand = None if q_demand_m is None or len(q_demand_m) == 0 else (
                     np.asarray(q_demand_m, dtype=float).reshape(6))
-            except (TypeError, ValueError) as exc:
+            except (TypeError, ValueError, OverflowError) as exc:
                 self._refuse("bad drive state", f"q_m (and q_demand_m) must be 6 numbers and stamp_ns an "
                                                 f"integer ({exc})")
+                return False
+            problem = self._stamp_problem("drive state", stamp, now_ns)
+            if problem:
+                self._refuse(*problem)
                 return False
             for name, v in (("q_m", q), ("q_demand_m", demand)):
                 if v is not None and not np.isfinite(v).all():
                     bad = int(np.flatnonzero(~np.isfinite(v))[0])
                     self._refuse("non-finite drive state", f"{name}[{bad}] = {float(v[bad])!r}")
+                    return False
+                if v is not None and not ((v >= self._slide_lo) & (v <= self._slide_hi)).all():
+                    bad = int(np.flatnonzero((v < self._slide_lo) | (v > self._slide_hi))[0])
+                    self._refuse("drive state out of travel", f"{name}[{bad}] = {float(v[bad])!r} m outside "
+                                                              f"[{self._slide_lo!r}, {self._slide_hi!r}] m")
                     return False
             if self._history.count and stamp <= self._history.newest_stamp_ns:
                 self._refuse("stale drive state", f"stamp_ns {stamp} is not after the previous "
@@ -304,8 +360,13 @@ class PoseFilter:
                 self._path_fix = 0.0
             return True
 
-    def on_markers(self, markers_base_m, valid, stamp_ns: int) -> FuseResult:
+    def on_markers(self, markers_base_m, valid, stamp_ns: int, now_ns: int | None = None) -> FuseResult:
         """Fuse one mocap frame captured at ``stamp_ns`` (host clock).
+
+        A frame is refused when a value is out of bounds (workspace box, stamp outside the window of
+        ``now_ns`` when given) or when it is physically impossible (:meth:`_implausible`);
+        ``fault_after_frames`` impossible frames within ``fault_window_s`` latch a fault
+        (:attr:`fault`) that only :meth:`release_fault` clears.
 
         Parameters
         ----------
@@ -320,7 +381,7 @@ class PoseFilter:
             self.counters.frames_received += 1
             self._inputs += 1
             try:
-                return self._on_markers(markers_base_m, valid, stamp_ns)
+                return self._on_markers(markers_base_m, valid, stamp_ns, now_ns)
             except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
                 # A kinematics or linear-algebra failure must not escape into the control loop.
                 self._refuse("update failed", f"{type(exc).__name__}: {exc}")
@@ -353,13 +414,134 @@ class PoseFilter:
         self._refuse(category, detail)
         return FuseResult(False, (False,) * 3, (False,) * 3, 0.0, 0, self.last_refusal)
 
-    def _on_markers(self, markers_base_m, valid, stamp_ns) -> FuseResult:
+    def _stamp_problem(self, what: str, stamp: int, now_ns) -> tuple[str, str] | None:
+        """(category, detail) if ``stamp`` is no int64 time or lies outside the window of ``now_ns``."""
+        if not 0 <= stamp < 2 ** 63:
+            return f"{what} stamp out of range", f"stamp_ns = {stamp} is not in [0, 2^63)"
+        if now_ns is None:
+            return None
+        ahead_s = (stamp - int(now_ns)) * 1e-9
+        cfg = self.config
+        if not -cfg.max_stamp_behind_s <= ahead_s <= cfg.max_stamp_ahead_s:
+            return (f"{what} stamp outside the clock window",
+                    f"stamp_ns = {stamp} is {ahead_s:+.3f} s from the receiver's clock (allowed "
+                    f"-{cfg.max_stamp_behind_s} .. +{cfg.max_stamp_ahead_s} s)")
+        return None
+
+    def _implausible(self, z: np.ndarray, ok, rows: np.ndarray, p_model: np.ndarray, stamp: int) -> str:
+        """Why the frame is physically impossible, or "" (docs/estimator.md, plausibility).
+
+        Checked in order: the triangle of the valid markers against the model's (``max_side_error_m``);
+        the plate against the encoder pose ``p_model``, beyond any model error the config allows
+        (``max_model_error_m``/``_rad``: a pose fit of a full frame, each marker of a partial one);
+        the pose fit's jump from the last plausible full frame against what the slides' speed limit
+        allows in the time, through the inverse of the inverse Jacobian (eq 19), plus noise margins.
+        """
+        cfg = self.config
+        idx = [i for i in range(3) if ok[i]]
+        zm = np.zeros((3, 3))
+        zm[idx] = z.reshape(-1, 3)
+        mm = np.asarray(kinematics.markers(p_model, self.geom), dtype=float)
+        pairs = [(i, j) for i, j in ((0, 1), (1, 2), (2, 0)) if ok[i] and ok[j]]
+        meas = [float(np.linalg.norm(zm[i] - zm[j])) for i, j in pairs]
+        model = [float(np.linalg.norm(mm[i] - mm[j])) for i, j in pairs]
+        sides_off = sum(abs(a - b) > cfg.max_side_error_m for a, b in zip(meas, model))
+        if len(pairs) == 3 and sides_off == 3:  # one stray marker spoils two sides: that is the gate's to drop
+            return (f"the markers do not fit the plate model: sides 1-2, 2-3, 3-1 measured "
+                    f"{', '.join(f'{v * 1e3:.2f}' for v in meas)} mm, model "
+                    f"{', '.join(f'{v * 1e3:.2f}' for v in model)} mm (tolerance max_side_error_m "
+                    f"{cfg.max_side_error_m * 1e3:.2f} mm; check lt, marker_offsets_plate, marker labels)")
+        if rows.size < 9 or sides_off:
+            # No pose fit (partial frame, or one marker off the triangle): each marker against the encoders.
+            # One marker off is a stray for the gate's leave-one-out; all but one off is not the plate.
+            off = []
+            for i in idx:
+                lever = float(np.linalg.norm(mm[i] - p_model[:3]))
+                bound = cfg.max_model_error_m + lever * cfg.max_model_error_rad
+                dist = float(np.linalg.norm(zm[i] - mm[i]))
+                if dist > bound:
+                    off.append(f"marker {i + 1} {dist * 1e3:.2f} mm")
+            if len(off) >= min(2, len(idx)):
+                return (f"{', '.join(off)} from where the encoders put them (model-error bound "
+                        f"max_model_error_m + lever * max_model_error_rad)")
+            return ""
+        p_fit, _, _ = fit_pose(zm, p_model + self._core.x[:6], self.geom)
+        p_fit = np.asarray(p_fit, dtype=float)
+        if not np.isfinite(p_fit).all():
+            return "the markers give no pose (pose fit failed)"
+        d = p_fit - p_model
+        pos, rot = float(np.linalg.norm(d[:3])), float(np.linalg.norm(d[3:]))
+        if pos > cfg.max_model_error_m or rot > cfg.max_model_error_rad:
+            return (f"the plate is {pos * 1e3:.2f} mm and {math.degrees(rot):.3f} deg from the encoder pose "
+                    f"(model-error bounds max_model_error_m {cfg.max_model_error_m * 1e3:.2f} mm, "
+                    f"max_model_error_rad {math.degrees(cfg.max_model_error_rad):.3f} deg)")
+        last = self._last_plausible
+        if last is not None and stamp > last[0]:
+            dt = (stamp - last[0]) * 1e-9 + 2.0 * cfg.capture_time_sigma_s
+            J_I = np.asarray(kinematics.inverse_jacobian(p_model, self.geom), dtype=float)
+            speed = (np.abs(np.linalg.inv(J_I)).sum(axis=1)
+                     * (self.geom.actuators.max_speed_m_s * cfg.jump_speed_factor))  # each slide at the limit
+            bound = speed * dt + _JUMP_MARGIN
+            jump = np.abs(p_fit - last[1])
+            if (jump > bound).any():
+                k = int(np.argmax(jump / bound))
+                unit, scale = ("mm", 1e3) if k < 3 else ("deg", math.degrees(1.0))
+                return (f"the pose jumped {jump[k] * scale:.2f} {unit} in {(stamp - last[0]) * 1e-6:.1f} ms along "
+                        f"{'x y z roll pitch yaw'.split()[k]}; the slides can move it at most {bound[k] * scale:.2f} "
+                        f"{unit} (slide speed limit through the Jacobian, plus noise margins)")
+        self._last_plausible = (stamp, p_fit)
+        return ""
+
+    def _implausible_frame(self, stamp: int, problem: str) -> FuseResult:
+        """Refuse a physically impossible frame; latch a fault when they keep coming."""
+        cfg = self.config
+        self.counters.frames_implausible += 1
+        self._refuse("implausible frame", problem)
+        self._last_implausible = problem
+        times = self._implausible_ns
+        times.append(stamp)
+        newest = max(times)
+        while times and times[0] < newest - int(cfg.fault_window_s * 1e9):
+            times.popleft()
+        if not self._fault and len(times) >= cfg.fault_after_frames:
+            self._fault = (f"{len(times)} physically impossible mocap frames within {cfg.fault_window_s} s, "
+                           f"the last: {problem}")
+            self.counters.faults += 1
+        return FuseResult(False, (False,) * 3, (False,) * 3, 0.0, 0, f"implausible frame refused: {problem}")
+
+    def _check_finite(self, stage: str) -> bool:
+        """True if the state is finite after ``stage``; else reset to acquisition, with the reason kept."""
+        x, P = self._core.x, self._core.P
+        if np.isfinite(x).all() and np.isfinite(P).all():
+            return True
+        self._reset_reason = (f"filter state not finite after {stage} (x {int((~np.isfinite(x)).sum())}, "
+                              f"P {int((~np.isfinite(P)).sum())} non-finite entries): reset to acquisition")
+        self._refuse("non-finite state", self._reset_reason)
+        self._core.reset(np.zeros(DIM_X), self._P0)
+        self._acquiring = True
+        self.counters.resets += 1
+        return False
+
+    @property
+    def fault(self) -> str:
+        """The latched fault (why mocap and encoders disagree beyond the model's bounds), "" when none."""
+        return self._fault
+
+    def release_fault(self) -> str:
+        """The operator's release: clear a latched fault; returns the fault that was cleared ("" if none)."""
+        with self._lock:
+            was, self._fault = self._fault, ""
+            self._implausible_ns.clear()
+            self._inputs += 1
+            return was
+
+    def _on_markers(self, markers_base_m, valid, stamp_ns, now_ns=None) -> FuseResult:
         cfg = self.config
         try:
             m = np.asarray(markers_base_m, dtype=float).reshape(9)
             ok = tuple(bool(v) for v in valid)
             stamp = int(stamp_ns)
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:
             return self._refused("bad frame", f"markers_base_m must be 3x3 numbers, valid 3 bools ({exc})")
         if len(ok) != 3:
             return self._refused("bad frame", f"valid must have 3 entries, got {len(ok)}")
@@ -370,12 +552,23 @@ class PoseFilter:
         if not np.isfinite(z).all():
             i = int(rows[np.flatnonzero(~np.isfinite(z))[0]])
             return self._refused("non-finite marker", f"marker {i // 3 + 1} coordinate {i % 3} = {float(m[i])!r}")
+        if (np.abs(z) > cfg.max_marker_abs_m).any():
+            i = int(rows[np.flatnonzero(np.abs(z) > cfg.max_marker_abs_m)[0]])
+            return self._refused("marker out of workspace", f"marker {i // 3 + 1} coordinate {i % 3} = "
+                                                            f"{float(m[i])!r} m beyond +-{cfg.max_marker_abs_m} m")
+        problem = self._stamp_problem("frame", stamp, now_ns)
+        if problem:
+            return self._refused(*problem)
         if self._history.count == 0:
             return self._refused("no encoder state", "no drive state received yet")
         try:
             q_c, path_c, p_model, v_model = self._history.at(stamp, with_pose=True)
         except HistoryError as exc:
             return self._refused("capture time outside encoder history", str(exc))
+        if p_model is not None:
+            problem = self._implausible(z, ok, rows, p_model, stamp)
+            if problem:
+                return self._implausible_frame(stamp, problem)
         if self._t_frame_ns is not None and stamp <= self._t_frame_ns:
             return self._refused("out of order", f"capture time {stamp} is not after the previous frame's "
                                                  f"{self._t_frame_ns} ({(self._t_frame_ns - stamp) / 1e6:.3f} ms "
@@ -395,6 +588,7 @@ class PoseFilter:
         self._set_q((stamp - self._t_fix_ns) * 1e-9, path_c - self._path_fix, self._Q)
         transition(np.zeros(3) if self._f_fix is None else p_model[:3] - self._f_fix[:3], self._F)
         kf.predict(self._F, self._Q)
+        self._check_finite("predict")
         self._t_fix_ns = stamp
         self._path_fix = path_c
         self._f_fix = p_model
@@ -435,6 +629,8 @@ class PoseFilter:
         else:
             use = use[:rows.size]
             kf.update(meas, inn)
+        if not self._check_finite("update"):
+            return FuseResult(False, (False,) * 3, (False,) * 3, nis, int(use.size), self._reset_reason)
 
         valid_idx = [i for i in range(3) if ok[i]]
         used = list(ok)
@@ -552,6 +748,7 @@ class PoseFilter:
         self._last_dof = dof
         self._consecutive_rejected = 0
         self._acquiring = False
+        self._reset_reason = ""
 
     def _reject(self, stamp: int, ok, nis: float, dof: int) -> FuseResult:
         cfg = self.config
@@ -640,6 +837,12 @@ class PoseFilter:
         status, reason = "ok", ""
         if self._model_error:
             status, reason = "unhealthy", self._model_error
+        elif not (np.isfinite(pose).all() and np.isfinite(cov).all()):
+            status, reason = "unhealthy", "estimate not finite"
+        elif self._fault:
+            status, reason = "unhealthy", f"fault latched: {self._fault}; the latest: {self._last_implausible}"
+        elif self._reset_reason:
+            status, reason = "unhealthy", f"{self._reset_reason}; no frame fused since"
         elif (now - t_new) * 1e-9 > cfg.drive_timeout_s:
             status, reason = "unhealthy", f"newest encoder state is {(now - t_new) * 1e-9:.3f} s old"
         elif self._last_fused_ns is None:

@@ -92,7 +92,9 @@ def test_consistency_monte_carlo_on_the_filters_own_model():
     over much of the 3.3 s scenario and 20 runs give too few independent stretches for a per-frame fraction
     (one set of 20 fails at 0.875, seven others pass); the interval per frame is the narrower for it.
     """
-    cfg = EstimatorConfig()
+    # The scenario draws the model error from the prior (10 mm, 0.05 rad per axis): wider than the physical
+    # plausibility bounds of the robot, which are not what this test is about.
+    cfg = EstimatorConfig(max_model_error_m=1.0, max_model_error_rad=1.0)
     runs = 40
     nees, nis = [], []
     traj = lambda t: sim.jog_trajectory(t, JOGS, step_s=0.5, ramp_s=0.25, start_s=0.3)  # noqa: E731
@@ -252,7 +254,8 @@ def test_acquires_a_large_model_error_from_the_first_full_frame(kind):
     """Leads 10 % long: the model is 93 mm low. The first frame's pose fit sets the state; it then tracks."""
     enc = sim.EncoderErrors(lead_scale=(1.1,) * 6)
     sc = sim.geometry_error_scenario(GEOM, GEOM, enc, trajectory, DURATION_S, np.random.default_rng(11))
-    f = make(kind)
+    # A model error this large is beyond the default plausibility bound (15 mm): this robot's config says so.
+    f = PoseFilter(GEOM, EstimatorConfig(kind=kind, max_model_error_m=0.15))
     rep = sim.replay(f, sc)
     assert np.abs(rep.model_pose - rep.pose_true)[:, 2].max() > 0.09
     assert "initialised" in rep.results[0].reason and f.counters.initialisations == 1
@@ -297,19 +300,20 @@ def test_swapped_and_stray_markers_rejected_and_counted(kind):
     f = make(kind)
     rep = sim.replay(f, sc)
     r = rep.results
-    assert not r[j_swap].fused and r[j_swap].rejected == (True, True, True) and "gate" in r[j_swap].reason
+    # Swapped labels put the plate 215 deg from the encoder pose: physically impossible, refused before the gate.
+    assert not r[j_swap].fused and "implausible" in r[j_swap].reason and "deg from the encoder pose" in r[j_swap].reason
     assert r[j_stray].fused and r[j_stray].used == (True, True, False) and r[j_stray].rejected == (False, False, True)
     assert "marker 3" in r[j_stray].reason
     assert r[j_stray2].fused and r[j_stray2].used == (False, False, True) and r[j_stray2].rejected[1]
-    assert not r[j_swap2].fused
+    assert not r[j_swap2].fused and "from where the encoders put them" in r[j_swap2].reason
     c = f.counters
-    assert (c.frames_rejected, c.markers_rejected, c.frames_partial) == (2, 2, 2)
-    assert c.frames_fused == sc.capture_ns.size - 2
+    assert (c.frames_implausible, c.frames_rejected, c.markers_rejected, c.frames_partial) == (2, 0, 2, 2)
+    assert c.frames_fused == sc.capture_ns.size - 2 and not f.fault
     # The bad frames did not pull the estimate.
     late = since_start(rep) > CONVERGED_S
     assert np.abs(rep.error[late, :3]).max() < 0.4e-3
     msg = f.to_message(1, int(sc.enc_ns[-1]))
-    assert (msg.frames_rejected, msg.markers_rejected) == (2, 2)
+    assert (msg.frames_rejected, msg.markers_rejected) == (0, 2)
 
 
 def test_leave_one_out_can_be_switched_off():
@@ -444,7 +448,7 @@ def test_bad_input_is_refused_counted_and_never_raises():
 
 
 def test_kinematics_failure_is_a_refusal():
-    f = PoseFilter(GEOM)
+    f = PoseFilter(GEOM, EstimatorConfig(slide_margin_m=1.0))  # by default 0.5 m out is refused as out of travel
     q = kinematics.inverse(np.array(CENTRE_POSE), GEOM)
     t0 = 10**18
     f.on_drive_state(q, t0)
