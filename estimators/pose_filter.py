@@ -143,13 +143,18 @@ class EstimatorConfig:
     max_stamp_behind_s: float = field(
         1.0, doc="... or earlier than the receiver's clock by more than this (s)", check=positive)
     max_model_error_m: float = field(
-        0.015, doc="plausibility: a frame whose plate lies farther than this from the encoder pose forward(q) is "
-                   "refused (m); twice the simulated plant's worst model error (7 mm), the real robot's is a few mm",
-        check=positive)
+        0.025, doc="plausibility: a frame whose plate lies farther than this from the encoder pose forward(q) is "
+                   "refused (m); the simulated plant's worst model error is 7 mm (12.5 mm doubled), 1 % long "
+                   "scissors give 23 mm, the real robot's is a few mm", check=positive)
     max_model_error_rad: float = field(
         0.1, doc="... or is rotated from it by more than this (rad); the simulated plant's worst is 0.027 rad "
                  "(0.052 with plant_doubled_error.toml, 0.067 in estimators.sim's realistic scenario)",
         check=positive)
+    max_model_change_m: float = field(
+        0.01, doc="plausibility, once a frame is fused: a frame whose plate lies farther than this from the "
+                  "encoder pose plus the model error the filter has learnt is refused (m)", check=positive)
+    max_model_change_rad: float = field(
+        0.03, doc="... or is rotated from it by more than this (rad)", check=positive)
     max_side_error_m: float = field(
         3e-3, doc="plausibility: a frame whose marker triangle's sides differ from the model's (lt, marker offsets) "
                   "by more than this is refused (m); 1.7 mm is a 1 % error of lt = 0.1 m", check=positive)
@@ -475,6 +480,14 @@ class PoseFilter:
             return (f"the plate is {pos * 1e3:.2f} mm and {math.degrees(rot):.3f} deg from the encoder pose "
                     f"(model-error bounds max_model_error_m {cfg.max_model_error_m * 1e3:.2f} mm, "
                     f"max_model_error_rad {math.degrees(cfg.max_model_error_rad):.3f} deg)")
+        if not self._acquiring:
+            u = np.zeros(3) if self._f_fix is None else p_model[:3] - self._f_fix[:3]
+            d = p_fit - (p_model + pose_map(u) @ self._core.x)
+            pos, rot = float(np.linalg.norm(d[:3])), float(np.linalg.norm(d[3:]))
+            if pos > cfg.max_model_change_m or rot > cfg.max_model_change_rad:
+                return (f"the plate is {pos * 1e3:.2f} mm and {math.degrees(rot):.3f} deg from the encoder pose "
+                        f"plus the learnt model error (bounds max_model_change_m {cfg.max_model_change_m * 1e3:.2f} "
+                        f"mm, max_model_change_rad {math.degrees(cfg.max_model_change_rad):.3f} deg)")
         last = self._last_plausible
         if last is not None and stamp > last[0]:
             dt = (stamp - last[0]) * 1e-9 + 2.0 * cfg.capture_time_sigma_s
@@ -565,6 +578,7 @@ class PoseFilter:
             q_c, path_c, p_model, v_model = self._history.at(stamp, with_pose=True)
         except HistoryError as exc:
             return self._refused("capture time outside encoder history", str(exc))
+        self._check_finite("the last step")  # (a core changed from outside, e.g. restored)
         if p_model is not None:
             problem = self._implausible(z, ok, rows, p_model, stamp)
             if problem:

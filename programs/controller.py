@@ -18,6 +18,12 @@ When it commands:
 It stops commanding, and says why in ``control/status``, when the estimate is
 unhealthy, the error is beyond ``max_error_m``, or the pose leaves the
 workspace; the drive process's watchdog then stops the drives.
+
+A sustained disagreement between mocap and the encoders (the filter's latched
+fault, :attr:`estimators.pose_filter.PoseFilter.fault`) stops it for good:
+``control/status`` carries the reason in ``fault`` until the operator's
+release, the same ``estop`` message with ``release = true`` that clears the
+drives. A message that cannot be handled is refused and counted, never raised.
 """
 from __future__ import annotations
 
@@ -38,7 +44,8 @@ from tse_fb import kinematics
 from tse_fb.config import ConfigError, field, from_mapping, positive
 from tse_fb.feedback import OPEN_LOOP_GAINS, FeedbackLaw, Gains, ramp_towards
 from tse_fb.geometry import Geometry
-from tse_fb.messages import (ControlStatus, DriveCommand, DriveState, MarkerFrame, PoseEstimate, Target, now_ns)
+from tse_fb.messages import (ControlStatus, DriveCommand, DriveState, Estop, MarkerFrame, PoseEstimate, Target,
+                             now_ns)
 from tse_fb.plan import Plan, check_reachable
 from tse_fb.runtime import freeze_startup_objects, realtime
 from tse_fb.sysconfig import SystemConfig
@@ -97,30 +104,69 @@ class Controller:
         self.last_error = np.zeros(6)
         self.command_sink = None  # if set, called with each command the moment it exists
         self.drives_stopped = ""  # the drive process's present stop reason ("" while they run)
+        self.fault = ""  # latched: the filter's fault, until release()
 
-    # --- inputs ---------------------------------------------------------------
+    # --- inputs: never raise (one bad message must not stop the loop) ----------
+    def _guarded(self, kind: str, handler, msg, *args):
+        try:
+            return handler(msg, *args)
+        except Exception as exc:  # noqa: BLE001 - counted and logged, the loop goes on
+            self.refusals.refuse(f"{kind} failed", f"{kind} seq {getattr(msg, 'seq', '?')}: "
+                                                   f"{type(exc).__name__}: {exc}")
+            return None
+
     def on_drive_state(self, msg: DriveState, now: int | None = None):
         """Encoders: feed the estimator; command while mocap is silent or in open loop."""
+        return self._guarded("drive state", self._on_drive_state, msg, now)
+
+    def on_markers(self, msg: MarkerFrame, now: int | None = None):
+        """A mocap frame: fuse it at its capture time, then command (closed loop)."""
+        return self._guarded("mocap frame", self._on_markers, msg, now)
+
+    def on_target(self, msg: Target):
+        return self._guarded("target", self._on_target, msg)
+
+    def on_estop(self, msg: Estop):
+        """The operator's ``estop`` with ``release = true`` clears a latched fault (a stop needs nothing here:
+        this controller stops commanding once the drives report stopped)."""
+        if msg.release:
+            return self._guarded("estop release", lambda m: self.release(f"estop release from {m.sender!r}"), msg)
+        return None
+
+    def release(self, why: str = "operator release") -> str:
+        """Clear the latched fault; the loop starts again from the measured position. Returns the fault cleared."""
+        with self.lock:
+            was = self.fault or self.filter.fault
+            self.filter.release_fault()
+            self.fault = ""
+            self.law.q_cmd = None  # start again from where the slides stand, not from before the fault
+            if was:
+                print(f"control: fault released ({why}): {was}", file=sys.stderr)
+            return was
+
+    def _on_drive_state(self, msg: DriveState, now: int | None = None):
         now = now_ns() if now is None else now
-        self.q_meas = np.asarray(msg.q_m, float)
         self.drives_stopped = msg.stop_reason or ("" if msg.enabled else "drives not enabled")
-        self.filter.on_drive_state(self.q_meas, msg.stamp_ns, msg.q_demand_m)
+        if not self.filter.on_drive_state(msg.q_m, msg.stamp_ns, msg.q_demand_m, now_ns=now):
+            self.refusals.refuse("drive state refused", self.filter.last_refusal)
+            return None
+        self.q_meas = np.asarray(msg.q_m, float)
         if self.mode == "open-loop" or now - self.last_command_ns > 1.5 * self.cfg.command_period_s * 1e9:
             return self._cycle(now, source_stamp_ns=msg.stamp_ns, source_received_ns=0)
         return None
 
-    def on_markers(self, msg: MarkerFrame, now: int | None = None):
-        """A mocap frame: fuse it at its capture time, then command (closed loop)."""
+    def _on_markers(self, msg: MarkerFrame, now: int | None = None):
         now = now_ns() if now is None else now
         if self.q_meas is None:
             self.refusals.refuse("mocap before encoders", f"mocap frame {msg.frame_number} before any drive state")
             return None
-        self.filter.on_markers(np.asarray(msg.markers_base_m, float), np.asarray(msg.valid, bool), msg.stamp_ns)
+        self.filter.on_markers(np.asarray(msg.markers_base_m, float), np.asarray(msg.valid, bool), msg.stamp_ns,
+                               now_ns=now)
         if self.mode != "closed-loop":
             return None
         return self._cycle(now, source_stamp_ns=msg.stamp_ns, source_received_ns=msg.received_ns)
 
-    def on_target(self, msg: Target):
+    def _on_target(self, msg: Target):
         if self.plan is not None:
             self.refusals.refuse("target during plan", f"target seq {msg.seq} ignored: a plan is running")
             return
@@ -184,18 +230,26 @@ class Controller:
             reason = ""
             if self.plan is not None and self.plan_state == "waiting" and self._ready():
                 self.plan_state = "running"
-            if self.q_meas is None:
+            if self.filter.fault and not self.fault:
+                self.fault = self.filter.fault
+                print(f"control: fault latched, commanding stopped until an estop release: {self.fault}",
+                      file=sys.stderr)
+            if self.fault:
+                reason = f"fault latched ({self.fault}): not commanding until an operator release (estop release)"
+            elif self.q_meas is None:
                 reason = "waiting for drive state"
             elif self.plan is not None and self.plan_state == "waiting":
                 reason = "waiting for estimate" if self.mode == "closed-loop" else "waiting for drives"
             elif status == "unhealthy" and self.mode == "closed-loop":
                 reason = f"estimate unhealthy ({self.filter.status_reason})"
+            elif not np.isfinite(pose).all():
+                reason = f"estimate not finite ({self.filter.status_reason})"
             else:
                 if self.plan is not None:
                     self.goal = self._plan_goal(now)
                 if self.goal is None:
                     self.goal = pose.copy()
-                reason, command = self._command(now, pose)
+                reason, command = self._command(now, pose, status)
                 commanding = command is not None
             if command is not None:
                 self.seq += 1
@@ -216,10 +270,11 @@ class Controller:
                 error_pose=tuple(self.last_error.tolist()), kp=self.gains.kp, ki=self.gains.ki,
                 step_index=self.step_index, commanding=commanding, reason=reason,
                 loop_overruns=self.loop_overruns, plan_state=self.plan_state,
-                plan_time_s=0.0 if self.plan_start_ns is None else (now - self.plan_start_ns) * 1e-9)
+                plan_time_s=0.0 if self.plan_start_ns is None else (now - self.plan_start_ns) * 1e-9,
+                fault=self.fault)
         return command, est, stat
 
-    def _command(self, now: int, pose: np.ndarray):
+    def _command(self, now: int, pose: np.ndarray, status: str = "ok"):
         """The slide targets for this cycle, or (reason, None) to stop commanding."""
         if self.law.q_cmd is None:
             self.law.reset(self.q_meas, pose if self.mode == "closed-loop" else self.goal)
@@ -236,9 +291,12 @@ class Controller:
             return "", self.law.q_cmd.copy()
         if self.drives_stopped:
             # Stopped drives do not follow: integrating the error into them would wind up and
-            # jump when they resume. Hold where they stand and start again from there.
-            self.law.reset(self.q_meas, pose)
-            self.p_ref = pose.copy()
+            # jump when they resume. Hold where they stand and start again from there, re-basing
+            # the reference only on an estimate fused from mocap just now ("ok"), never on one coasting
+            # past refused frames.
+            if status == "ok":
+                self.law.reset(self.q_meas, pose)
+                self.p_ref = pose.copy()
             return f"drives stopped ({self.drives_stopped}): holding at the measured position", self.q_meas.copy()
         self.p_ref = ramp_towards(self.p_ref, self.goal, dt, self.gains)
         try:
@@ -293,6 +351,7 @@ def run(config: SystemConfig, controller: Controller, stop: threading.Event) -> 
             subscribe(session, keys, DriveState, lambda m: publish(controller.on_drive_state(m)), controller.refusals),
             subscribe(session, keys, MarkerFrame, lambda m: publish(controller.on_markers(m)), controller.refusals),
             subscribe(session, keys, Target, controller.on_target, controller.refusals),
+            subscribe(session, keys, Estop, controller.on_estop, controller.refusals),
         ]
         t_start = time.monotonic()
         warned = False

@@ -36,7 +36,7 @@ from tse_fb.config import read_toml
 from .controller import ControlConfig, Controller
 from tse_fb.feedback import Gains
 from tse_fb.geometry import CENTRE_POSE, Geometry
-from tse_fb.messages import DriveState, MarkerFrame, Truth
+from tse_fb.messages import DriveState, Estop, MarkerFrame, Truth
 from tse_fb.plan import Plan
 from tse_fb.summary import step_windows, summarize
 
@@ -50,13 +50,19 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
         noise_m: float = 0.3e-3, latency_s: float = 0.005, sync_s: float = 0.01, state_delay_s: float = 0.0005,
         command_delay_s: float = 0.0003, lead_s: float = 0.5, trace: bool = False,
         plant: PlantConfig | None = None, stamp_error_s: float = 0.0, phase_s: float | None = None,
-        demand: bool = True) -> dict:
+        demand: bool = True, forge: tuple[float, float, float, tuple[float, float, float]] | None = None,
+        release_at_s: float | None = None, keep_log: bool = False) -> dict:
     """One closed-loop run; returns the summary (and, with ``trace``, time series under ``"trace"``).
 
     ``stamp_error_s`` is added to every frame's capture stamp (a mis-calibrated mocap latency: positive means
     the frames are stamped later than they were exposed). ``phase_s``: the first exposure's time after a
     SYNC (default: drawn from the seed). ``demand``: the drive states carry the latched position demand
-    (``DriveState.q_demand_m``), as the drive process's do in CSP."""
+    (``DriveState.q_demand_m``), as the drive process's do in CSP.
+
+    ``forge = (start_s, duration_s, rate_hz, offset_base_m)``: a stranger's well-formed frames besides the
+    genuine ones, the true markers shifted by ``offset_base_m`` (3,), from ``start_s`` after the start on.
+    ``release_at_s``: the operator's estop release then. ``keep_log``: the messages under ``"log"`` and the
+    controller under ``"controller"``."""
     geom = Geometry.reference()
     rng = np.random.default_rng(seed)
     est_cfg = estimator if estimator is not None else EstimatorConfig.from_mapping(
@@ -94,6 +100,12 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
         k += 1
     for i in range(duration_ns // T + 1):
         push(T0_NS + i * T, "sync", i)
+    if forge is not None:
+        f_start, f_dur, f_rate, f_off = forge
+        for j in range(int(f_dur * f_rate)):
+            push(T0_NS + int((f_start + j / f_rate) * 1e9), "exposure", ("forged", np.asarray(f_off, float)))
+    if release_at_s is not None:
+        push(T0_NS + int(release_at_s * 1e9), "release")
 
     def outputs(res, now):
         if res is None:
@@ -137,11 +149,17 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
         elif kind == "command":
             target = payload
             gen.plan(target)
+        elif kind == "release":
+            ctl.on_estop(Estop(seq=1, stamp_ns=t, sender="operator", reason="release", release=True))
         elif kind == "exposure":
+            forged = payload[1] if isinstance(payload, tuple) else None
+            if isinstance(payload, tuple):
+                payload = payload[2] if len(payload) > 2 else None
             t_exp = t if payload is None else payload
             if not truth_hist or t_exp > truth_hist[-1][0]:
                 # the truth of this instant exists after the next SYNC: build the frame then
-                push((t_exp - T0_NS) // T * T + T + T0_NS + 1, "exposure", t_exp)
+                push((t_exp - T0_NS) // T * T + T + T0_NS + 1, "exposure",
+                     t_exp if forged is None else ("forged", forged, t_exp))
                 continue
             j = len(truth_hist) - 1
             while truth_hist[j][0] > t_exp:
@@ -149,6 +167,11 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
             (ta, ma, _), (tb, mb, _) = truth_hist[j], truth_hist[min(j + 1, len(truth_hist) - 1)]
             w = 0.0 if tb == ta else (t_exp - ta) / (tb - ta)
             m_true = ma + w * (mb - ma)
+            if forged is not None:  # a stranger's frame: no noise draw, so the genuine frames stay the seed's
+                msg = MarkerFrame(seq=0, stamp_ns=t_exp, frame_number=0, valid=(True, True, True),
+                                  markers_base_m=tuple(map(tuple, (m_true + forged).tolist())), received_ns=t)
+                push(t, "frame", msg)
+                continue
             meas = m_true + rng.normal(0.0, noise_m, (3, 3))
             frame_no += 1
             arrive = t_exp + int(latency_s * 1e9)
@@ -160,6 +183,8 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
         elif kind == "frame":
             outputs(ctl.on_markers(payload, t), t)
     summary = summarize(log, plan, geom, "closed-loop")
+    if keep_log:
+        summary["log"], summary["controller"] = log, ctl
     if trace:
         tt = np.array([x[0] for x in truth_hist])
         tp = np.array([x[2] for x in truth_hist])

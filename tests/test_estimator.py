@@ -254,7 +254,7 @@ def test_acquires_a_large_model_error_from_the_first_full_frame(kind):
     """Leads 10 % long: the model is 93 mm low. The first frame's pose fit sets the state; it then tracks."""
     enc = sim.EncoderErrors(lead_scale=(1.1,) * 6)
     sc = sim.geometry_error_scenario(GEOM, GEOM, enc, trajectory, DURATION_S, np.random.default_rng(11))
-    # A model error this large is beyond the default plausibility bound (15 mm): this robot's config says so.
+    # A model error this large is beyond the default plausibility bound (25 mm): this robot's config says so.
     f = PoseFilter(GEOM, EstimatorConfig(kind=kind, max_model_error_m=0.15))
     rep = sim.replay(f, sc)
     assert np.abs(rep.model_pose - rep.pose_true)[:, 2].max() > 0.09
