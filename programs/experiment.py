@@ -229,6 +229,9 @@ def _watch(system: SystemConfig, plan: Plan, programs: Programs, events: list[di
                     ev = pending.pop(0)
                     sim_pub.put(SimControl(seq=len(events) - len(pending), stamp_ns=now_ns(),
                                            mocap_outage_s=ev["mocap_outage_s"], sender="experiment"))
+                if s.fault:  # the controller has stopped until an operator release: the run is over
+                    time.sleep(1.0)  # the recorder sees the plate stay where it stopped
+                    return f"stopped: fault latched: {s.fault}"
                 if s.plan_time_s > plan.duration_s + 30:
                     return "plan did not finish in time"
         finally:
