@@ -668,7 +668,7 @@ class PoseFilter:
         three markers do not fit a plate (residual above the 3-dof gate).
         """
         p_fit, info_inv, ss = fit_pose(z.reshape(3, 3), p_model + self._core.x[:6], self.geom)
-        nis = ss / self._var_marker
+        nis = float(ss / self._var_marker)  # a numpy scalar would not encode in PoseEstimate
         if not (np.isfinite(p_fit).all() and nis <= self._gate[3]):
             # Say what does not fit: the measured triangle against the model's (lt, marker offsets).
             zm = z.reshape(3, 3)
