@@ -24,6 +24,7 @@ import tomllib
 import typing
 from pathlib import Path
 
+from .logs import write_line
 from .sysconfig import TABLES
 
 WIDTH = 100  # comment lines are wrapped at this column
@@ -186,14 +187,14 @@ def main(argv: list[str] | None = None) -> int:
         text = path.read_text()
         new, problems = render(text)
         for p in problems:
-            print(f"{path}: {p}", file=sys.stderr)
+            write_line(f"{path}: {p}")
         bad |= bool(problems)
         if new != text:
             if args.write:
                 path.write_text(new)
                 print(f"{path}: comments written from the field docs")
             else:
-                print(f"{path}: comments differ from the field docs (run with --write)", file=sys.stderr)
+                write_line(f"{path}: comments differ from the field docs (run with --write)")
                 bad = 1
     return 1 if bad else 0
 
