@@ -186,10 +186,11 @@ class DriveProcess:
         params = ServoParams(max_velocity_counts_s=self.cfg.sim_max_speed_m_s * cpm,
                              max_accel_counts_s2=self.cfg.sim_max_accel_m_s2 * cpm,
                              quick_stop_decel_counts_s2=self.cfg.quick_stop_decel_m_s2 * cpm)
-        self.simbus = SimDriveBus(bus.channel, self.geom.actuators.node_ids, units.q_to_counts(self.q0), params)
         path = self.system.resolve(self.cfg.plant_file) if self.cfg.plant_file else DEFAULT_PLANT_FILE
-        plant_cfg = PlantConfig.from_toml(path)
-        self.plant = Plant(self.geom, plant_cfg, self.q0)
+        # the simulated robot is its own (plant file's robot_file), standing at its centre pose
+        self.plant = Plant(PlantConfig.from_toml(path))
+        self.simbus = SimDriveBus(bus.channel, self.geom.actuators.node_ids,
+                                  self.plant.counts_from_slides(self.plant.q_motor0_m), params)
         self._units = units
 
     def _open(self) -> None:
@@ -383,7 +384,7 @@ class DriveProcess:
         with self._lock:
             self._send_setpoints()  # the RPDOs for the next SYNC
         if self.plant is not None and self.counters.cycles % self.cfg.truth_every == 0:
-            pose, q_true, markers = self.plant.update(self._units.counts_to_q(self.simbus.physical_counts()))
+            pose, q_true, markers = self.plant.update(self.plant.slides_from_counts(self.simbus.physical_counts()))
             # the simulated axes were just integrated to the next SYNC: that is the instant this truth is of
             publish_truth(Truth(seq=self.counters.cycles, stamp_ns=sync_ns + int(round(self.cfg.sync_period_s * 1e9)),
                                 pose=tuple(pose.tolist()),

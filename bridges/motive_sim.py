@@ -22,7 +22,10 @@ behaves as Motive 3.x in unicast mode:
 The true marker positions come from ``sim/truth`` (``Truth.markers_base_m``,
 base frame, published by the simulated plant), are interpolated to each
 frame's exposure time, mapped to Motive's frame by ``base2motive`` (Y up by
-default) and disturbed as configured: Gaussian noise per axis (seeded),
+default; the plant file's ``[registration]`` moves the base first, see
+:func:`true_base2motive`) and disturbed as configured: a smooth systematic
+bias (``[motive_sim.bias]``, :mod:`bridges.motive_bias`, off by default),
+Gaussian noise per axis (seeded),
 transmit latency, dropped frames, occluded markers, a stray reflection.
 ``sim/control`` (``SimControl.mocap_outage_s``) stops the frames for a while.
 """
@@ -47,6 +50,7 @@ from tse_fb.geometry import Geometry
 from tse_fb.messages import SimControl, Truth, now_ns
 
 from . import natnet as nn
+from .motive_bias import BiasConfig, MarkerBias
 
 CLOCK_HZ = 10_000_000          # Motive's high-resolution clock (ticks per second)
 CLOCK_EPOCH_S = 5000.0         # the server clock reads this long after "boot" when the sim starts
@@ -115,6 +119,7 @@ class MotiveSimConfig:
     base2motive: RigidTransform = field(
         default_factory=lambda: RigidTransform(BASE2MOTIVE_Y_UP, (0.0, 0.0, 0.0)),
         doc="the true base -> Motive transform: p_motive = R p_base + t (Y up by default)")
+    bias: BiasConfig = field(default_factory=BiasConfig, doc="smooth systematic marker bias (off by default)")
 
     def __post_init__(self):
         if self.command_port == self.data_port:
@@ -161,6 +166,7 @@ class MotiveSim:
         self.rng = np.random.default_rng(cfg.seed)
         self.b2m = cfg.base2motive
         self._R_bm = self.b2m.R
+        self.bias = MarkerBias(cfg.bias)
         # Rigid body layout: pivot at the markers' centroid; body axes = Motive axes at zero plate rotation.
         plate = markers_plate(geom)
         self._centroid_plate = plate.mean(axis=0)
@@ -432,6 +438,8 @@ class MotiveSim:
         if truth is not None:
             markers_b, R_plate = truth
             true_m = self.b2m.apply(markers_b)                     # (3, 3) Motive frame
+            if c.bias.enabled:
+                true_m = true_m + self.bias(true_m)                # what the cameras' calibration makes of it
             meas = true_m + rng.normal(0.0, c.noise_m, size=(3, 3)) if c.noise_m > 0 else true_m.copy()
             occluded = [(k + 1) in c.occluded_markers or rng.random() < c.occlusion_probability for k in range(3)]
             # the rigid body from the markers Motive saw (pivot = centroid of the body's markers)
@@ -533,6 +541,18 @@ class MotiveSim:
                 time.sleep(min(delay, 0.05))
 
 
+def true_base2motive(system, sim_cfg: MotiveSimConfig) -> RigidTransform:
+    """The simulated Motive's true base -> Motive: ``[motive_sim.base2motive]`` after the
+    ``[registration]`` of the plant file ``[drives].plant_file`` names (if it has one)."""
+    from .plant import DEFAULT_PLANT_FILE, Registration
+    plant_file = system.raw("drives").get("plant_file", "plant_default.toml")  # as DrivesConfig reads it
+    path = system.resolve(plant_file) if plant_file else DEFAULT_PLANT_FILE
+    if not path.exists():
+        return sim_cfg.base2motive  # no plant here (a test feeding sim/truth itself)
+    reg = Registration.from_toml(path)
+    return sim_cfg.base2motive.compose(reg.transform())
+
+
 def _f3(v) -> tuple[float, float, float]:
     return (float(v[0]), float(v[1]), float(v[2]))
 
@@ -549,6 +569,7 @@ def main(args) -> int:
 
     cfg = SystemConfig(args.config)
     sim_cfg = cfg.section("motive_sim", MotiveSimConfig, required=False)
+    sim_cfg = dataclasses.replace(sim_cfg, base2motive=true_base2motive(cfg, sim_cfg))
     geom = cfg.robot()
     zcfg = cfg.zenoh("motive_sim")
     stop = threading.Event()
@@ -570,4 +591,4 @@ def main(args) -> int:
     return 0
 
 
-__all__ = ["MotiveSimConfig", "MotiveSim", "CLOCK_HZ"]
+__all__ = ["MotiveSimConfig", "MotiveSim", "CLOCK_HZ", "true_base2motive"]

@@ -10,7 +10,11 @@ plant TOML, :class:`PlantConfig`):
   zeroed (the centre pose's q by default, where ``tse-fb drives --sim`` starts);
 * encoder zero offsets: true slide minus encoder slide at that reference;
 * link-length and joint-placement errors: the true L, l0 (links), lt (plate
-  ball joints) and d (base slide intersections) differ from the model's;
+  ball joints) and d (base slide intersections) differ from the reference
+  robot's, each one value for all three scissors or one per scissor; and per
+  scissor a base placement offset of its slide intersection, per slide line a
+  direction error (about z and out of the base plane), per marker a placement
+  error on the plate (:mod:`tse_fb.scissors` solves that asymmetric robot);
 * sag of the structure under the payload, growing with height:
   ``sag = sag_at_ref_m * (payload_kg / sag_ref_payload_kg) * (z / sag_ref_height_m) ** sag_exponent``,
   a drop of the plate in z; and a lateral compliance: the loaded plate falls short
@@ -18,9 +22,21 @@ plant TOML, :class:`PlantConfig`):
   different in x and y because scissor 1 lies in the x-z plane: stiff in its
   plane, soft out of it).
 
+The plant's geometry is its own reference robot (``robot_file`` in ``[plant]``,
+default ``configs/robot_reference.toml``) plus these errors, not the robot the
+programs are configured with: pointing the system config's ``robot_file`` at a
+calibration changes the model, never the simulated robot. Its encoders count
+with that reference robot's ``[robot.actuators]`` (:meth:`Plant.slides_from_counts`).
+
 The true pose is the forward kinematics (:func:`tse_fb.kinematics.forward`,
-eq 13 and 17) of the true slides on the perturbed geometry, lowered by the sag;
-the true markers are :func:`tse_fb.kinematics.markers` of that pose. The shipped
+eq 13 and 17, or :func:`tse_fb.scissors.forward` with per-scissor errors) of
+the true slides on the perturbed geometry, lowered by the sag; the true
+markers are the markers of that pose on that geometry.
+
+An optional ``[registration]`` table (:class:`Registration`) sets the simulated
+Motive's true base -> Motive apart from the configured one: the simulated
+Motive (``tse-fb motive-sim``, which finds this file through
+``[drives].plant_file``) sees the base moved by it first. The shipped
 default (``configs/plant_default.toml``) makes open-loop inverse-Jacobian jogs
 (eq 19) of 6.35 mm about the centre pose move consistently by the wrong amount,
 as the paper's Fig. 11 shows: per-axis achieved/desired ratios of about 0.95
@@ -34,9 +50,11 @@ from pathlib import Path
 
 import numpy as np
 
-from tse_fb import kinematics
+from tse_fb import kinematics, scissors
 from tse_fb.config import ConfigError, field, from_mapping, non_negative, positive, read_toml
+from tse_fb.frames import RigidTransform, matrix_from_euler_xyz
 from tse_fb.geometry import CENTRE_POSE, Geometry
+from tse_fb.scissors import ScissorGeometry
 
 log = logging.getLogger(__name__)
 
@@ -51,22 +69,59 @@ def _all_non_negative(v) -> str | None:
     return None if all(x >= 0 for x in v) else "must be >= 0 for every actuator"
 
 
+Three = tuple[float, float, float]
+Vec3x3 = tuple[Three, Three, Three]
+_ZERO3x3 = ((0.0,) * 3,) * 3
+
+
+def _per3(v) -> tuple[float, float, float]:
+    """A value for all three scissors, or one per scissor, as three values."""
+    return (float(v),) * 3 if isinstance(v, (int, float)) else tuple(float(x) for x in v)
+
+
 def _small_length(v) -> str | None:
-    return None if abs(v) < 0.05 else "must be smaller than 0.05 m in magnitude"
+    return None if all(abs(x) < 0.05 for x in _per3(v)) else "must be smaller than 0.05 m in magnitude"
+
+
+def _small_offsets(v) -> str | None:
+    return None if all(abs(x) < 0.05 for row in v for x in row) else "must each be smaller than 0.05 m in magnitude"
+
+
+def _small_angles(v) -> str | None:
+    return None if all(abs(x) < 0.05 for x in v) else "must each be smaller than 0.05 rad in magnitude"
 
 
 def _zero_offsets_ok(v) -> str | None:
     return None if all(abs(x) < 0.01 for x in v) else "must each be smaller than 0.01 m in magnitude"
 
 
+PER_SCISSOR = "one value for all three scissors or [scissor 1, 2, 3]"
+REFERENCE_ROBOT_FILE = Path(__file__).resolve().parents[1] / "configs" / "robot_reference.toml"
+
+
 @dataclasses.dataclass(frozen=True)
 class PlantConfig:
-    """``[plant]``: how the simulated robot differs from its model (SI units, q order)."""
+    """``[plant]``: the simulated robot, its reference geometry and its errors (SI units, q order)."""
 
-    L_error_m: float = field(0.0, doc="true minus model total scissor length L (m)", check=_small_length)
-    l0_error_m: float = field(0.0, doc="true minus model lowest link l0 (m)", check=_small_length)
-    lt_error_m: float = field(0.0, doc="true minus model plate-centre-to-ball-joint lt (m)", check=_small_length)
-    d_error_m: float = field(0.0, doc="true minus model base-centre-to-slide-intersection d (m)", check=_small_length)
+    robot_file: str = field("", doc="the plant's reference robot TOML ([robot]), relative to the plant file; "
+                                    "empty: configs/robot_reference.toml")
+    L_error_m: float | Three = field(0.0, doc=f"true minus reference total scissor length L (m), {PER_SCISSOR}",
+                                     check=_small_length)
+    l0_error_m: float | Three = field(0.0, doc=f"true minus reference lowest link l0 (m), {PER_SCISSOR}",
+                                      check=_small_length)
+    lt_error_m: float | Three = field(0.0, doc="true minus reference plate-centre-to-ball-joint lt (m), one value "
+                                               "or [apex 1, 2, 3]", check=_small_length)
+    d_error_m: float | Three = field(0.0, doc="true minus reference base-centre-to-slide-intersection d (m), "
+                                              f"{PER_SCISSOR}", check=_small_length)
+    base_offset_m: Vec3x3 = field(_ZERO3x3, doc="offset of each scissor's slide intersection O_i, base frame (m), "
+                                                "rows scissor 1, 2, 3", check=_small_offsets)
+    slide_yaw_error_rad: Six = field((0.0,) * 6, doc="turn of each slide line about base z (rad), q order",
+                                     check=_small_angles)
+    slide_tilt_error_rad: Six = field((0.0,) * 6, doc="tilt of each slide line up out of the base plane (rad), "
+                                                      "q order", check=_small_angles)
+    marker_offset_error_m: Vec3x3 = field(_ZERO3x3, doc="true minus reference marker offset from its ball "
+                                                        "joint, plate frame (m), rows apex 1, 2, 3",
+                                          check=_small_offsets)
     lead_error: Six = field((0.0,) * 6, doc="screw lead error per actuator: true/encoder travel - 1", check=_lead_ok)
     lead_reference_m: Six | None = field(
         None, doc="encoder slide position where the lead error is zero (default: the centre pose's q)")
@@ -87,23 +142,66 @@ class PlantConfig:
 
     @classmethod
     def from_toml(cls, path: str | Path, section: str = "plant") -> "PlantConfig":
+        """Load ``[plant]``; ``robot_file`` comes back resolved against the plant file's folder."""
         data = read_toml(path)
         if section not in data:
             raise ConfigError(f"plant file {str(path)!r} has no [{section}] table")
-        return from_mapping(cls, data[section], section)
+        cfg = from_mapping(cls, data[section], section)
+        if cfg.robot_file:
+            cfg = dataclasses.replace(cfg, robot_file=str((Path(path).parent / cfg.robot_file).resolve()))
+        return cfg
+
+    def robot(self) -> Geometry:
+        """The plant's reference robot (before its errors)."""
+        return Geometry.from_toml(self.robot_file or REFERENCE_ROBOT_FILE)
+
+    @property
+    def symmetric(self) -> bool:
+        """True when the errors keep the three scissors alike (the model's kinematics then apply)."""
+        same = all(len(set(_per3(getattr(self, f"{n}_error_m")))) == 1 for n in ("L", "l0", "lt", "d"))
+        return same and not any(x for x in (*sum(self.base_offset_m, ()), *self.slide_yaw_error_rad,
+                                            *self.slide_tilt_error_rad, *sum(self.marker_offset_error_m, ())))
 
     def true_geometry(self, model: Geometry) -> Geometry:
-        """The plant's real geometry: the model's with the link and joint errors added."""
+        """The plant's real geometry when :attr:`symmetric`: ``model`` with the link and joint errors added."""
+        if not self.symmetric:
+            raise ConfigError("plant: the errors differ per scissor; its geometry is true_scissors(), "
+                              "not one Geometry")
         for name in ("L", "l0", "lt", "d"):
-            error = getattr(self, f"{name}_error_m")
+            error = _per3(getattr(self, f"{name}_error_m"))[0]
             if getattr(model, name) + error <= 0:
                 raise ConfigError(f"plant.{name}_error_m = {error!r} makes the perturbed geometry's {name} "
                                   f"= {getattr(model, name) + error:.6g} m, not > 0")
+        e = {n: _per3(getattr(self, f"{n}_error_m"))[0] for n in ("L", "l0", "lt", "d")}
         try:
-            return dataclasses.replace(model, L=model.L + self.L_error_m, l0=model.l0 + self.l0_error_m,
-                                       lt=model.lt + self.lt_error_m, d=model.d + self.d_error_m)
+            return dataclasses.replace(model, L=model.L + e["L"], l0=model.l0 + e["l0"],
+                                       lt=model.lt + e["lt"], d=model.d + e["d"])
         except ValueError as exc:
             raise ConfigError(f"plant: the perturbed geometry is not valid: {exc}") from None
+
+    def true_scissors(self, model: Geometry) -> ScissorGeometry:
+        """The plant's real geometry, scissor by scissor (:mod:`tse_fb.scissors`)."""
+        sg = ScissorGeometry.from_geometry(model)
+        for name, nominal in (("L", model.L), ("l0", model.l0), ("lt", model.lt), ("d", model.d)):
+            for i, e in enumerate(_per3(getattr(self, f"{name}_error_m"))):
+                if nominal + e <= 0:
+                    raise ConfigError(f"plant.{name}_error_m = {getattr(self, f'{name}_error_m')!r} makes "
+                                      f"{name} of scissor {i + 1} = {nominal + e:.6g} m, not > 0")
+        L = model.L + np.asarray(_per3(self.L_error_m))
+        l0 = model.l0 + np.asarray(_per3(self.l0_error_m))
+        if np.any(l0 >= L):
+            raise ConfigError(f"plant: l0 {l0.tolist()} m must stay below L {L.tolist()} m on every scissor")
+        lt = model.lt + np.asarray(_per3(self.lt_error_m))
+        d = model.d + np.asarray(_per3(self.d_error_m))
+        u = sg.origin_m / model.d
+        origin = d[:, None] * u + np.asarray(self.base_offset_m)
+        yaw = np.asarray(self.slide_yaw_error_rad).reshape(3, 2)
+        tilt = np.asarray(self.slide_tilt_error_rad).reshape(3, 2)
+        return dataclasses.replace(
+            sg, origin_m=origin, dir_a=_turned(sg.dir_a, yaw[:, 0], tilt[:, 0]),
+            dir_b=_turned(sg.dir_b, yaw[:, 1], tilt[:, 1]), L_m=L, l0_m=l0,
+            apex_plate_m=sg.apex_plate_m * (lt / model.lt)[:, None],
+            marker_offsets_plate=sg.marker_offsets_plate + np.asarray(self.marker_offset_error_m))
 
     def deflect(self, pose) -> np.ndarray:
         """The loaded pose from the unloaded one (6,): sag in z, lateral compliance in x and y."""
@@ -130,6 +228,33 @@ class PlantConfig:
                 * (z / self.sag_ref_height_m) ** self.sag_exponent)
 
 
+def _turned(dirs, yaw_rad, tilt_rad) -> np.ndarray:
+    """Unit slide directions (3, 3) turned by yaw about base z, then tilted up out of the base plane."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    x = c * dirs[:, 0] - s * dirs[:, 1]
+    y = s * dirs[:, 0] + c * dirs[:, 1]
+    return np.stack([np.cos(tilt_rad) * x, np.cos(tilt_rad) * y, np.sin(tilt_rad)], axis=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Registration:
+    """``[registration]`` of a plant file: how the simulated Motive's true base -> Motive differs from
+    ``[motive_sim.base2motive]``. Motive sees a base point p as ``base2motive(R p + t)``."""
+
+    rotation_deg: Three = field((0.0, 0.0, 0.0), doc="rotation of the base, x-y-z Euler angles as eq 1 (deg)")
+    translation_m: Three = field((0.0, 0.0, 0.0), doc="shift of the base, base frame (m)")
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> "Registration":
+        """The file's ``[registration]``, or no offset when it has none."""
+        data = read_toml(path)
+        return from_mapping(cls, data["registration"], "registration") if "registration" in data else cls()
+
+    def transform(self) -> RigidTransform:
+        R = matrix_from_euler_xyz(np.radians(self.rotation_deg))
+        return RigidTransform(tuple(map(tuple, R.tolist())), tuple(float(x) for x in self.translation_m))
+
+
 DEFAULT_PLANT_FILE = Path(__file__).resolve().parents[1] / "configs" / "plant_default.toml"
 
 
@@ -138,21 +263,25 @@ class Plant:
 
     Parameters
     ----------
-    model : Geometry
-        The robot model the controller uses (nominal geometry).
     config : PlantConfig
-        The deviations of the real robot from ``model``.
-    q_motor0_m : array_like, shape (6,)
-        Motor-side (encoder) slide positions at start; the nuts sit in the middle of their backlash.
+        The plant's reference robot (``config.robot()``) and its deviations from it.
+    q_motor0_m : array_like, shape (6,), optional
+        Motor-side (encoder) slide positions at start, default the reference robot's centre-pose q;
+        the nuts sit in the middle of their backlash.
     """
 
-    def __init__(self, model: Geometry, config: PlantConfig, q_motor0_m):
-        self.model = model
+    def __init__(self, config: PlantConfig, q_motor0_m=None):
         self.config = config
-        self.geometry = config.true_geometry(model)
-        q0 = np.asarray(q_motor0_m, dtype=float).reshape(6)
+        self.robot = config.robot()
+        self.actuators = self.robot.actuators
+        centre_q = kinematics.inverse(np.asarray(CENTRE_POSE), self.robot)
+        # symmetric errors: the model's compiled kinematics; per-scissor ones: tse_fb.scissors
+        self.geometry: Geometry | None = config.true_geometry(self.robot) if config.symmetric else None
+        self.scissors = config.true_scissors(self.robot)
+        q0 = centre_q if q_motor0_m is None else np.asarray(q_motor0_m, dtype=float).reshape(6)
+        self.q_motor0_m = q0
         ref = config.lead_reference_m
-        self.lead_reference_m = kinematics.inverse(np.asarray(CENTRE_POSE), model) if ref is None else np.asarray(ref)
+        self.lead_reference_m = centre_q if ref is None else np.asarray(ref)
         self.lead = np.asarray(config.lead_error, dtype=float)
         self.zero_offset = np.asarray(config.zero_offset_m, dtype=float)
         self.half_backlash = 0.5 * np.asarray(config.backlash_m, dtype=float)
@@ -162,14 +291,35 @@ class Plant:
         self.last_error = ""
         self.pose = self._solve(self.true_slides(q0), np.asarray(CENTRE_POSE, dtype=float))
 
+    def slides_from_counts(self, counts) -> np.ndarray:
+        """Encoder-scale slide positions (m, (..., 6)) from motor encoder counts, by the plant robot's actuators."""
+        a = self.actuators
+        return ((np.asarray(counts, dtype=float) - np.asarray(a.zero_counts, float)) * np.asarray(a.direction, float)
+                / np.asarray(a.counts_per_m, float))
+
+    def counts_from_slides(self, q_m) -> np.ndarray:
+        """Motor encoder counts (int64) of encoder-scale slide positions (m), the inverse of slides_from_counts."""
+        a = self.actuators
+        return np.rint(np.asarray(a.zero_counts, float) + np.asarray(a.direction, float)
+                       * np.asarray(a.counts_per_m, float) * np.asarray(q_m, float)).astype(np.int64)
+
     def true_slides(self, nut_m) -> np.ndarray:
         """True slide displacements (m) from the load-side encoder-scale positions (lead and zero errors)."""
         ref = self.lead_reference_m
         return ref + (np.asarray(nut_m) - ref) * (1.0 + self.lead) + self.zero_offset
 
     def _solve(self, s_true, guess) -> np.ndarray:
-        unloaded = kinematics.forward(s_true, self.geometry, guess=guess)
+        if self.geometry is not None:
+            unloaded = kinematics.forward(s_true, self.geometry, guess=guess)
+        else:
+            unloaded = scissors.forward(s_true, self.scissors, guess=guess)
         return self.config.deflect(unloaded)
+
+    def markers(self, pose) -> np.ndarray:
+        """The true markers (..., 3, 3), base frame (m), of true poses (..., 6)."""
+        if self.geometry is not None:
+            return kinematics.markers(pose, self.geometry)
+        return scissors.markers(pose, self.scissors)
 
     def update(self, q_motor_m):
         """Advance to new motor-side slide positions; returns (pose (6,), q_true (6,), markers (3, 3)).
@@ -189,7 +339,7 @@ class Plant:
             self.last_error = str(exc)
             if self.failures <= 10:
                 log.warning("plant: true slides outside the true workspace, pose held: %s", exc)
-        return self.pose.copy(), s_true, kinematics.markers(self.pose, self.geometry)
+        return self.pose.copy(), s_true, self.markers(self.pose)
 
 
-__all__ = ["Plant", "PlantConfig", "DEFAULT_PLANT_FILE"]
+__all__ = ["Plant", "PlantConfig", "Registration", "DEFAULT_PLANT_FILE", "REFERENCE_ROBOT_FILE"]

@@ -63,7 +63,7 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
         read_toml(REPO / "configs" / "sim.toml")["control"]["estimator"], "control.estimator")
     ctl = Controller(geom, ControlConfig(estimator=est_cfg), gains or Gains(), plan)
     q0 = kinematics.inverse(np.asarray(CENTRE_POSE), geom)
-    plant = Plant(geom, plant if plant is not None else PlantConfig.from_toml(DEFAULT_PLANT_FILE), q0)
+    plant = Plant(plant if plant is not None else PlantConfig.from_toml(DEFAULT_PLANT_FILE), q0)
     gen = SetpointGenerator(q0, sync_s, geom.actuators.max_speed_m_s, 1.0)
     cpm = np.asarray(geom.actuators.counts_per_m, float)
     T = int(round(sync_s * 1e9))

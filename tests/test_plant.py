@@ -38,7 +38,7 @@ def open_loop_jogs(plant: Plant, steps=10):
 
 
 def test_perfect_plant_is_the_model():
-    plant = Plant(GEOM, PlantConfig(), Q0)
+    plant = Plant(PlantConfig(), Q0)
     q = Q0 + np.array([0.4, -0.2, 0.1, 0.3, -0.5, 0.2]) * 1e-3
     pose, q_true, markers = plant.update(q)
     assert np.allclose(q_true, q, atol=1e-15)
@@ -47,7 +47,7 @@ def test_perfect_plant_is_the_model():
 
 
 def test_default_plant_misses_open_loop_jogs_consistently():
-    plant = Plant(GEOM, PlantConfig.from_toml(DEFAULT), Q0)
+    plant = Plant(PlantConfig.from_toml(DEFAULT), Q0)
     assert np.linalg.norm(plant.pose[:3] - CENTRE[:3]) < 0.005  # near, not at, the centre
     ratios = open_loop_jogs(plant)
     mean, spread = ratios.mean(axis=1), ratios.std(axis=1)
@@ -55,13 +55,13 @@ def test_default_plant_misses_open_loop_jogs_consistently():
     assert np.all(spread < 0.015), spread                      # the same wrong amount jog after jog
     assert min(abs(mean[0] - mean[1]), abs(mean[1] - mean[2]), abs(mean[0] - mean[2])) > 0.01, mean
     # the model alone (a perfect plant) is right to within the first-order error of a 6.35 mm jog
-    perfect = open_loop_jogs(Plant(GEOM, PlantConfig(), Q0)).mean(axis=1)
+    perfect = open_loop_jogs(Plant(PlantConfig(), Q0)).mean(axis=1)
     assert np.all(np.abs(perfect - 1.0) < 0.01), perfect
 
 
 def test_backlash_is_lost_on_reversal():
     b = 20e-6
-    plant = Plant(GEOM, PlantConfig(backlash_m=(b,) * 6), Q0)
+    plant = Plant(PlantConfig(backlash_m=(b,) * 6), Q0)
     up = Q0 + 1e-3
     plant.update(up)
     _, s_up, _ = plant.update(up)
@@ -72,7 +72,7 @@ def test_backlash_is_lost_on_reversal():
 
 def test_lead_and_zero_errors_on_the_slides():
     cfg = PlantConfig(lead_error=(-0.02,) * 6, zero_offset_m=(1e-4, 0, 0, 0, 0, -1e-4))
-    plant = Plant(GEOM, cfg, Q0)
+    plant = Plant(cfg, Q0)
     _, s, _ = plant.update(Q0 + 2e-3)
     assert np.allclose(s, Q0 + 2e-3 * 0.98 + np.array(cfg.zero_offset_m))
 
@@ -84,7 +84,7 @@ def test_sag_grows_with_height_and_payload():
     assert np.all(np.diff(sag) > 0) and sag[2] == pytest.approx(0.004)
     heavy = dataclasses.replace(cfg, payload_kg=2 * cfg.sag_ref_payload_kg)
     assert heavy.sag_m(1.17316) == pytest.approx(0.008)
-    plant = Plant(GEOM, cfg, Q0)
+    plant = Plant(cfg, Q0)
     assert plant.pose[2] == pytest.approx(kinematics.forward(Q0, GEOM)[2] - 0.004, abs=1e-9)
 
 
