@@ -28,8 +28,9 @@ cannot delay a frame.
 Like natnet_zenoh it also offers, under the robot prefix: ``mocap/server_info``,
 ``mocap/model`` and ``mocap/stats`` answerable by zenoh ``get`` (JSON), a
 liveliness token ``mocap/alive``, and the statistics (rate, latencies, counts)
-published on ``mocap/stats`` every ``stats_period_s``. ``--print`` shows a live
-one-line status (rate, latency, markers valid), rewritten in place.
+published on ``mocap/stats`` every ``stats_period_s``, with the ``mocap2base`` the
+bridge applies (so a recorded log gives back the markers as Motive saw them).
+``--print`` shows a live one-line status (rate, latency, markers valid), rewritten in place.
 """
 from __future__ import annotations
 
@@ -215,6 +216,7 @@ class MocapBridge:
         self.publish_errors = 0
         self.last_frame_number: int | None = None
         self.last: MarkerFrame | None = None
+        self.source_frame = ""  # "mocap" (mocap2base applied) or "base", of the last frame
         self.valid_counts = [0, 0, 0]
         n = cfg.latency_window
         self._lat_capture = collections.deque(maxlen=n)   # capture -> publish (s)
@@ -308,6 +310,7 @@ class MocapBridge:
                 self.restarts += 1
                 self.log(f"frame numbers restarted ({last} -> {fn})")
         self.last_frame_number = fn
+        self.source_frame = sf.frame
         if sf.frame == "mocap":
             m2b = self._m2b
             markers = (m2b(sf.markers[0]), m2b(sf.markers[1]), m2b(sf.markers[2]))
@@ -363,6 +366,10 @@ class MocapBridge:
             "latency_capture_to_publish_s": _percentiles(list(self._lat_capture)),
             "latency_arrival_to_publish_s": _percentiles(list(self._lat_bridge)),
             "latency_arrival_to_put_done_since_start_s": self.put_done_hist.summary(),
+            # the transform applied to Motive-frame sources, so a log can give back what Motive saw
+            "mocap2base": {"rotation": [list(r) for r in self.cfg.mocap2base.rotation],
+                           "translation_m": list(self.cfg.mocap2base.translation_m),
+                           "applied": self.source_frame == "mocap"},
         }
 
     def malformed(self) -> int:

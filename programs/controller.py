@@ -159,14 +159,15 @@ class Controller:
                 if tgt["index"] != self.step_index:
                     self.step_index = tgt["index"]
                     if self.mode == "open-loop":
-                        self._open_loop_jog(tgt["pose"])
+                        self._open_loop_jog(tgt["pose"], tgt["absolute"])
                 return tgt["pose"]
         self.plan_state = "done"
         return self.targets[-1]["pose"]
 
-    def _open_loop_jog(self, pose_goal: np.ndarray) -> None:
-        """The paper's jog: one inverse-Jacobian step from the model's desired pose (eq 19)."""
-        if self.step_index == 0 or self.p_des is None:
+    def _open_loop_jog(self, pose_goal: np.ndarray, absolute: bool = False) -> None:
+        """The paper's jog: one inverse-Jacobian step from the model's desired pose (eq 19); an absolute
+        plan target goes to the model's exact inverse of its pose instead."""
+        if absolute or self.step_index == 0 or self.p_des is None:
             # start: the known state of the paper's experiment, q = f(p) of the model
             self.q_goal = kinematics.inverse(pose_goal, self.geom)
         else:

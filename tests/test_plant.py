@@ -121,3 +121,97 @@ def test_default_plant_file_loads_with_its_comments(tmp_path):
     shutil.copy(DEFAULT, copy)
     cfg = PlantConfig.from_toml(copy)
     assert cfg.lateral_compliance == (0.0, 0.02) and len(cfg.lead_error) == 6
+
+
+# --- the plant's own robot, per-scissor errors (issue 14 item 4) ------------------------------------
+
+def test_plant_truth_does_not_follow_the_system_robot_file(tmp_path):
+    """A config whose robot_file is another robot changes the model, not the simulated robot."""
+    from tse_fb.sysconfig import SystemConfig
+    other = Geometry.reference()
+    other = dataclasses.replace(other, L=other.L + 0.01, d=other.d - 0.002,
+                                actuators=dataclasses.replace(other.actuators, zero_counts=(100,) * 6))
+    robot = tmp_path / "calibrated.toml"
+    other.to_toml(robot)
+    data = {"robot_file": str(robot), "drives": {"plant_file": str(DEFAULT)}}
+    system = SystemConfig(tmp_path / "c.toml", data)
+    assert system.robot().L != GEOM.L
+    plant = Plant(PlantConfig.from_toml(system.resolve(data["drives"]["plant_file"])))
+    reference = Plant(PlantConfig.from_toml(DEFAULT))
+    assert plant.robot == GEOM and plant.geometry == reference.geometry
+    counts = reference.counts_from_slides(Q0 + 1e-3)
+    assert np.array_equal(plant.update(plant.slides_from_counts(counts))[0],
+                          reference.update(reference.slides_from_counts(counts))[0])
+    # the plant counts with its own robot's actuators, not the config's zero_counts
+    assert np.allclose(plant.slides_from_counts(counts), Q0 + 1e-3, atol=1e-6)
+
+
+def test_plant_robot_file_in_the_plant_toml(tmp_path):
+    robot = dataclasses.replace(GEOM, L=GEOM.L - 0.02)
+    robot.to_toml(tmp_path / "mine.toml")
+    path = write_plant(tmp_path, '[plant]\nrobot_file = "mine.toml"\nL_error_m = 0.005\n')
+    plant = Plant(PlantConfig.from_toml(path))
+    assert plant.geometry.L == pytest.approx(GEOM.L - 0.02 + 0.005)
+    with pytest.raises(ConfigError, match="does not exist"):
+        Plant(PlantConfig.from_toml(write_plant(tmp_path, '[plant]\nrobot_file = "none.toml"\n')))
+
+
+def test_single_value_keys_equal_the_same_value_per_scissor():
+    one = PlantConfig(L_error_m=-0.015, l0_error_m=0.0006, d_error_m=-0.004)
+    three = PlantConfig(L_error_m=(-0.015,) * 3, l0_error_m=(0.0006,) * 3, d_error_m=(-0.004,) * 3)
+    assert one.symmetric and three.symmetric
+    assert one.true_geometry(GEOM) == three.true_geometry(GEOM)
+
+
+def test_per_scissor_errors_move_the_truth_as_their_forward_kinematics():
+    """Each scissor's own L, l0, placement, slide directions and markers: the true pose satisfies eq 13 and 17
+    on the errored geometry, and the true markers are that geometry's markers of that pose."""
+    from tse_fb import scissors
+    cfg = PlantConfig(L_error_m=(-0.01, 0.004, 0.0), l0_error_m=(0.0, 0.0003, -0.0002), d_error_m=(0.002, 0, -0.001),
+                      base_offset_m=((0.001, -0.002, 0.0), (0.0, 0.0, 0.0005), (-0.001, 0.0, 0.0)),
+                      slide_yaw_error_rad=(0.002, 0, -0.001, 0, 0, 0.003), slide_tilt_error_rad=(0, 0.001, 0, 0, -0.002, 0),
+                      marker_offset_error_m=((0.0005, 0, 0), (0, 0, 0), (0, -0.0003, 0.0002)))
+    assert not cfg.symmetric
+    plant = Plant(cfg, Q0)
+    sg = cfg.true_scissors(GEOM)
+    assert plant.geometry is None and np.allclose(sg.L_m, GEOM.L + np.array([-0.01, 0.004, 0.0]))
+    assert np.allclose(np.linalg.norm(sg.dir_a, axis=1), 1.0) and sg.dir_a[2, 2] == pytest.approx(np.sin(-0.002))
+    assert sg.dir_b[0, 2] == pytest.approx(np.sin(0.001))  # q order: sA1, sB1, sA2, ...
+    q = Q0 + np.array([0.4, -0.2, 0.1, 0.3, -0.5, 0.2]) * 1e-3
+    pose, q_true, markers = plant.update(q)
+    assert np.abs(scissors.constraints(pose, q_true, sg)).max() < 1e-12
+    assert np.allclose(markers, scissors.markers(pose, sg), atol=1e-15)
+    # the errors move the plate by millimetres from the symmetric plant's pose
+    sym = Plant(PlantConfig(), Q0).update(q)[0]
+    assert 1e-4 < np.linalg.norm(pose[:3] - sym[:3]) < 0.05
+    # only scissor 1 longer: the plate tilts away from scissor 1 (it rises on the +x side)
+    tall = Plant(PlantConfig(L_error_m=(0.005, 0.0, 0.0)), Q0).update(Q0)[0]
+    assert tall[4] < -1e-4 and tall[2] > CENTRE[2]
+
+
+def test_scissors_model_equals_the_kinematics_for_the_symmetric_robot():
+    from tse_fb import scissors
+    sg = scissors.ScissorGeometry.from_geometry(GEOM)
+    rng = np.random.default_rng(3)
+    P = CENTRE + np.column_stack([rng.uniform(-0.02, 0.02, (50, 2)), rng.uniform(-0.2, 0.2, 50),
+                                  rng.uniform(-0.05, 0.05, (50, 3))])
+    Q = kinematics.inverse(P, GEOM)
+    assert np.abs(scissors.constraints(P, Q, sg)).max() < 1e-12
+    assert np.allclose(scissors.markers(P, sg), kinematics.markers(P, GEOM), atol=1e-15)
+    for p, q in zip(P[:5], Q[:5]):
+        assert np.allclose(scissors.forward(q, sg), p, atol=1e-11)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[plant]\nL_error_m = [0.0, 0.2, 0.0]\n", r"plant.L_error_m = \[0.0, 0.2, 0.0\] must be smaller"),
+    ("[plant]\nd_error_m = [0.0, 0.0]\n", "plant.d_error_m must have 3 elements"),
+    ("[plant]\nslide_yaw_error_rad = [0.1, 0, 0, 0, 0, 0]\n", "plant.slide_yaw_error_rad"),
+    ("[plant]\nbase_offset_m = [[0, 0, 0.06], [0, 0, 0], [0, 0, 0]]\n", "plant.base_offset_m"),
+    ("[registration]\nrotation_deg = [1, 2]\n[plant]\n", "registration.rotation_deg must have 3 elements"),
+])
+def test_per_scissor_toml_errors_name_field_and_value(tmp_path, text, message):
+    from bridges.plant import Registration
+    with pytest.raises(ConfigError, match=message):
+        path = write_plant(tmp_path, text)
+        PlantConfig.from_toml(path)
+        Registration.from_toml(path)

@@ -78,8 +78,9 @@ def _convert(tp, value, where: str):
             try:
                 return _convert(a, value, where)
             except ConfigError as exc:
-                errors.append(str(exc))
-        raise ConfigError(errors[0] if errors else f"{where} = {value!r} has the wrong type")
+                # an array is wrong as an array, not as the scalar alternative
+                errors.append((isinstance(value, (list, tuple)) != (typing.get_origin(a) is tuple), str(exc)))
+        raise ConfigError(min(errors, key=lambda e: e[0])[1] if errors else f"{where} = {value!r} has the wrong type")
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(f"{where} must be a table, got {value!r}")
