@@ -13,7 +13,9 @@ When it commands:
   encoders, the estimator's offset held);
 * open loop (the paper's scheme): on drive-state ticks only. Each jog is one
   inverse-Jacobian step from the model's pose, eq 19: q_goal += J_I(p_des) dp,
-  and the slides are ramped to q_goal at the slide speed limit.
+  and the slides are ramped to q_goal along a straight line in q, the
+  slowest at the slide speed limit; an absolute plan pose goes to the model's
+  exact inverse of it instead.
 
 It stops commanding, and says why in ``control/status``, when the estimate is
 unhealthy, the error is beyond ``max_error_m``, or the pose leaves the
@@ -231,8 +233,12 @@ class Controller:
         if self.mode == "open-loop":
             if self.q_goal is None:
                 self._open_loop_jog(self.goal)
+            # all slides along one straight line in q, the slowest at the speed limit: slides clipped one by
+            # one would leave that line and can pass through slide vectors no pose fits
+            dq = self.q_goal - self.law.q_cmd
+            big = float(np.max(np.abs(dq)))
             step = self.gains.max_slide_speed_m_s * dt
-            self.law.q_cmd = self.law.q_cmd + np.clip(self.q_goal - self.law.q_cmd, -step, step)
+            self.law.q_cmd = self.law.q_cmd + (dq * (step / big) if big > step else dq)
             self.last_error = np.asarray(self.goal) - pose
             return "", self.law.q_cmd.copy()
         if self.drives_stopped:

@@ -198,3 +198,65 @@ def test_calibration_plan_generator_is_reproducible(tmp_path):
     assert strip(out.read_text()) == strip(shipped)
     P = generate(PlanSpec(n=70, seed=2), GEOM)
     assert P.shape == (70, 6) and not np.allclose(P, generate(PlanSpec(n=70, seed=3), GEOM))
+
+
+# --- calibration_samples on a real run -----------------------------------------------------------------
+
+STATIC_PLAN = """name = "static"
+start_pose = [0.0, 0.0, 1.17316, 0.0, 0.0, 0.0]
+start_hold_s = 2.5
+[[steps]]
+position_mm = [20.0, 0.0, 1160.0]
+rpy_deg = [1.0, 0.0, 0.0]
+hold_s = 2.5
+[[steps]]
+position_mm = [0.0, -25.0, 1190.0]
+rpy_deg = [0.0, -1.0, 1.5]
+hold_s = 2.5
+[[steps]]
+position_mm = [-15.0, 10.0, 1150.0]
+hold_s = 2.5
+"""
+
+
+@pytest.fixture(scope="module")
+def static_run(tmp_path_factory):
+    from programs.experiment import run_experiment
+    d = tmp_path_factory.mktemp("static")
+    (d / "static.toml").write_text(STATIC_PLAN)
+    summary = run_experiment(d / "static.toml", "open-loop", out=d / "run", progress=False)
+    return summary, d / "run"
+
+
+def test_calibration_samples_of_a_static_run(static_run):
+    from tse_fb.calibration_log import calibration_samples
+    from tse_fb.log_reader import read_log
+    summary, run = static_run
+    assert summary["failure"] is None, summary["failure"]
+    s = calibration_samples(run)
+    assert s.n == 4 and list(s.step_index) == [0, 1, 2, 3] and not s.skipped
+    assert s.markers_motive_m.shape == s.markers_base_m.shape == s.marker_std_m.shape == (4, 3, 3)
+    assert s.q_m.shape == s.truth_pose.shape == s.truth_q_m.shape == (4, 6)
+    assert np.all(s.frame_counts >= 80) and np.all(s.hold_s > 0.8)        # ~1 s+ of 100 Hz frames per pose
+    # the bridge's transform is the configured one
+    sys_cfg = SystemConfig(run / "config.toml")
+    from bridges.mocap_bridge import load_config
+    assert s.mocap2base == load_config(sys_cfg).mocap2base
+    # Motive-frame markers map back through mocap2base to the base-frame markers logged in the window
+    log = read_log(run / "log.mcap")
+    for k in range(s.n):
+        inside = [f.markers_base_m for f in log["mocap/markers"]
+                  if s.hold_start_ns[k] <= f.stamp_ns <= s.hold_end_ns[k] and all(f.valid)]
+        assert len(inside) == s.frame_counts[k]
+        assert np.allclose(s.mocap2base.apply(s.markers_motive_m[k]), np.mean(inside, axis=0), atol=1e-12)
+        truth = [t.markers_base_m for t in log["sim/truth"] if s.hold_start_ns[k] <= t.stamp_ns <= s.hold_end_ns[k]]
+        true_motive = sys_cfg.section("motive_sim", MotiveSimConfig).base2motive.apply(np.mean(truth, axis=0))
+        # what Motive saw is the truth in Motive's frame, to the white noise averaged over the hold
+        assert np.abs(s.markers_motive_m[k] - true_motive).max() < 5 * 0.0003 / np.sqrt(s.frame_counts[k])
+    # open loop stood at the model's slides of each target (every pose was reached) ...
+    targets = Plan.from_toml(run.parent / "static.toml").targets()
+    q_goal = kinematics.inverse(np.array([t["pose"] for t in targets]), GEOM)
+    assert np.abs(s.q_m - q_goal).max() < 2e-6 and np.all(s.q_std_m < 1e-6)
+    # ... and the truth there is the default plant's, millimetres from the model's pose
+    miss = np.abs(s.truth_pose[:, :3] - np.array([t["pose"][:3] for t in targets])).max()
+    assert 2e-4 < miss < 0.01, miss
