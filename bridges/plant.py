@@ -273,7 +273,9 @@ class Plant:
     def __init__(self, config: PlantConfig, q_motor0_m=None):
         self.config = config
         self.robot = config.robot()
-        self.actuators = self.robot.actuators
+        self.actuators = a = self.robot.actuators
+        self._zero_counts = np.asarray(a.zero_counts, float)
+        self._m_per_count = np.asarray(a.direction, float) / np.asarray(a.counts_per_m, float)
         centre_q = kinematics.inverse(np.asarray(CENTRE_POSE), self.robot)
         # symmetric errors: the model's compiled kinematics; per-scissor ones: tse_fb.scissors
         self.geometry: Geometry | None = config.true_geometry(self.robot) if config.symmetric else None
@@ -293,15 +295,11 @@ class Plant:
 
     def slides_from_counts(self, counts) -> np.ndarray:
         """Encoder-scale slide positions (m, (..., 6)) from motor encoder counts, by the plant robot's actuators."""
-        a = self.actuators
-        return ((np.asarray(counts, dtype=float) - np.asarray(a.zero_counts, float)) * np.asarray(a.direction, float)
-                / np.asarray(a.counts_per_m, float))
+        return (np.asarray(counts, dtype=float) - self._zero_counts) * self._m_per_count
 
     def counts_from_slides(self, q_m) -> np.ndarray:
         """Motor encoder counts (int64) of encoder-scale slide positions (m), the inverse of slides_from_counts."""
-        a = self.actuators
-        return np.rint(np.asarray(a.zero_counts, float) + np.asarray(a.direction, float)
-                       * np.asarray(a.counts_per_m, float) * np.asarray(q_m, float)).astype(np.int64)
+        return np.rint(self._zero_counts + np.asarray(q_m, float) / self._m_per_count).astype(np.int64)
 
     def true_slides(self, nut_m) -> np.ndarray:
         """True slide displacements (m) from the load-side encoder-scale positions (lead and zero errors)."""
