@@ -13,7 +13,9 @@ When it commands:
   encoders, the estimator's offset held);
 * open loop (the paper's scheme): on drive-state ticks only. Each jog is one
   inverse-Jacobian step from the model's pose, eq 19: q_goal += J_I(p_des) dp,
-  and the slides are ramped to q_goal at the slide speed limit.
+  and the slides are ramped to q_goal along a straight line in q, the
+  slowest at the slide speed limit; an absolute plan pose goes to the model's
+  exact inverse of it instead.
 
 It stops commanding, and says why in ``control/status``, when the estimate is
 unhealthy, the error is beyond ``max_error_m``, or the pose leaves the
@@ -220,14 +222,15 @@ class Controller:
                 if tgt["index"] != self.step_index:
                     self.step_index = tgt["index"]
                     if self.mode == "open-loop":
-                        self._open_loop_jog(tgt["pose"])
+                        self._open_loop_jog(tgt["pose"], tgt["absolute"])
                 return tgt["pose"]
         self.plan_state = "done"
         return self.targets[-1]["pose"]
 
-    def _open_loop_jog(self, pose_goal: np.ndarray) -> None:
-        """The paper's jog: one inverse-Jacobian step from the model's desired pose (eq 19)."""
-        if self.step_index == 0 or self.p_des is None:
+    def _open_loop_jog(self, pose_goal: np.ndarray, absolute: bool = False) -> None:
+        """The paper's jog: one inverse-Jacobian step from the model's desired pose (eq 19); an absolute
+        plan target goes to the model's exact inverse of its pose instead."""
+        if absolute or self.step_index == 0 or self.p_des is None:
             # start: the known state of the paper's experiment, q = f(p) of the model
             self.q_goal = kinematics.inverse(pose_goal, self.geom)
         else:
@@ -304,8 +307,12 @@ class Controller:
         if self.mode == "open-loop":
             if self.q_goal is None:
                 self._open_loop_jog(self.goal)
+            # all slides along one straight line in q, the slowest at the speed limit: slides clipped one by
+            # one would leave that line and can pass through slide vectors no pose fits
+            dq = self.q_goal - self.law.q_cmd
+            big = float(np.max(np.abs(dq)))
             step = self.gains.max_slide_speed_m_s * dt
-            self.law.q_cmd = self.law.q_cmd + np.clip(self.q_goal - self.law.q_cmd, -step, step)
+            self.law.q_cmd = self.law.q_cmd + (dq * (step / big) if big > step else dq)
             self.last_error = np.asarray(self.goal) - pose
             return "", self.law.q_cmd.copy()
         if self.drives_stopped:

@@ -111,6 +111,9 @@ def _explain(message: str, value, tp, where: str) -> str:
         tp = _member(tp, key or int(index))
     got = f", got {value!r}"
     members = _members(tp)
+    if len(members) > 1 and isinstance(value, (list, tuple)):  # "one value or one per scissor": the array's
+        arrays = [m for m in members if typing.get_origin(m) in (tuple, list)]
+        members = arrays or members
     tp = members[0] if len(members) == 1 else tp  # several: msgspec's "`int | str`" says it
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin is tuple and text.startswith("Expected `array` of length"):
