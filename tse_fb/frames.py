@@ -223,10 +223,13 @@ class RigidTransform:
 # --- the plate pose from its three markers ---------------------------------------------------
 
 def markers_plate(geom: Geometry) -> np.ndarray:
-    """The three apex markers in the plate frame (3, 3), m: eq 4 at zero pose plus the marker offsets."""
+    """The three apex markers in the plate frame (3, 3), m: eq 4 at zero pose plus the marker offsets
+    (and each apex's own deviation, ``geom.scissors.apex_offset_plate_m``)."""
     s3 = math.sqrt(3.0) / 2.0
     lt = geom.lt
     apex = np.array([[lt, 0.0, 0.0], [-0.5 * lt, -s3 * lt, 0.0], [-0.5 * lt, s3 * lt, 0.0]])
+    if not geom.scissors.zero:
+        apex = apex + np.asarray(geom.scissors.apex_offset_plate_m, dtype=float)
     return apex + np.asarray(geom.marker_offsets_plate, dtype=float)
 
 

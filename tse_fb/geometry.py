@@ -4,7 +4,10 @@ Lengths in metres, angles in radians inside the code. The TOML file carries the
 two hard-stop angles in degrees (``alpha_min_deg``), the only edge unit here.
 Symbols follow the paper: L (eq 7), l0 (lowest link), lt (eq 4), and d, the
 distance from the base centre to each scissor's slide intersection O_i (the
-paper's Δγ of eq 24; see docs/kinematics.md, "Scissor frames").
+paper's Δγ of eq 24; see docs/kinematics.md, "Scissor frames"). These are
+shared by the three scissors; a measured (calibrated) robot adds each
+scissor's own deviations in ``[robot.scissors]`` (:class:`ScissorErrors`),
+all zero for the symmetric robot, so a file without that table loads as before.
 """
 from __future__ import annotations
 
@@ -42,6 +45,48 @@ class Actuators:
     max_speed_m_s: float = field(0.02, doc="slide speed limit enforced by the drive process", check=positive)
 
 
+Vec3 = tuple[float, float, float]
+Three = tuple[float, float, float]
+
+
+def _small_lengths(v) -> str | None:
+    flat = [x for row in v for x in (row if isinstance(row, tuple) else (row,))]
+    return None if all(abs(x) < 0.05 for x in flat) else "must each be smaller than 0.05 m in magnitude"
+
+
+def _small_angles(v) -> str | None:
+    return None if all(abs(x) < 0.1 for x in v) else "must each be smaller than 0.1 rad in magnitude"
+
+
+@dataclasses.dataclass(frozen=True)
+class ScissorErrors:
+    """Each scissor's deviation from the shared, symmetric geometry (SI units, scissor 1, 2, 3).
+
+    What a calibration measures: the true values of scissor i are ``L + L_m[i]``,
+    ``l0 + l0_m[i]``, its slide intersection ``O_i = d u_i + base_offset_m[i]``
+    (base frame), its slide lines turned by ``slide_yaw_rad[i]`` about z about O_i,
+    and its apex ball joint at the eq 4 point plus ``apex_offset_plate_m[i]`` (plate frame).
+    """
+
+    L_m: Three = field((0.0,) * 3, doc="total scissor length L of each scissor minus the shared L (m)",
+                       check=_small_lengths)
+    l0_m: Three = field((0.0,) * 3, doc="lowest link l0 of each scissor minus the shared l0 (m)",
+                        check=_small_lengths)
+    base_offset_m: tuple[Vec3, Vec3, Vec3] = field(
+        ((0.0, 0.0, 0.0),) * 3, doc="slide intersection O_i minus its nominal d u_i, base frame (m)",
+        check=_small_lengths)
+    slide_yaw_rad: Three = field((0.0,) * 3, doc="slide lines of each scissor turned about z at O_i (rad)",
+                                 check=_small_angles)
+    apex_offset_plate_m: tuple[Vec3, Vec3, Vec3] = field(
+        ((0.0, 0.0, 0.0),) * 3, doc="apex ball joint minus its eq 4 position, plate frame (m)",
+        check=_small_lengths)
+
+    @property
+    def zero(self) -> bool:
+        """True for the symmetric robot (every deviation zero)."""
+        return self == ScissorErrors()
+
+
 @dataclasses.dataclass(frozen=True)
 class Geometry:
     """The Triple Scissor Extender's kinematic parameters and limits (SI units)."""
@@ -59,6 +104,8 @@ class Geometry:
                                 tuple[float, float, float]] = field(
         _PLATE_MARKERS, doc="offset of each apex marker from its ball joint, plate frame (m)")
     actuators: Actuators = field(default_factory=Actuators, doc="drive and encoder mapping")
+    scissors: ScissorErrors = field(default_factory=ScissorErrors,
+                                    doc="each scissor's deviation from the shared values (a calibration's result)")
 
     def __post_init__(self):
         if not 0 < self.alpha_min < self.alpha_max < math.pi / 2:
@@ -66,8 +113,19 @@ class Geometry:
                              f"{math.degrees(self.alpha_min):.3f} .. {math.degrees(self.alpha_max):.3f} deg")
         if not self.slide_min < self.slide_max:
             raise ValueError(f"slide_min must be < slide_max, got {self.slide_min} .. {self.slide_max}")
-        if not self.l0 < self.L:
-            raise ValueError(f"l0 must be < L, got l0 = {self.l0}, L = {self.L}")
+        for i in range(3):
+            L, l0 = self.scissor_L(i), self.scissor_l0(i)
+            if not 0 < l0 < L:
+                which = "" if self.scissors.zero else f" for scissor {i + 1}"
+                raise ValueError(f"l0 must be < L{which}, got l0 = {l0}, L = {L}")
+
+    def scissor_L(self, i: int) -> float:
+        """Scissor i's (0, 1, 2) total length L (m)."""
+        return self.L + self.scissors.L_m[i]
+
+    def scissor_l0(self, i: int) -> float:
+        """Scissor i's (0, 1, 2) lowest link l0 (m)."""
+        return self.l0 + self.scissors.l0_m[i]
 
     @property
     def c(self) -> float:
@@ -107,6 +165,8 @@ class Geometry:
 
     def to_mapping(self) -> dict:
         table = to_mapping(self)
+        if self.scissors.zero:  # the symmetric robot's file stays as it was
+            del table["scissors"]
         table["alpha_min_deg"] = math.degrees(table.pop("alpha_min"))
         table["alpha_max_deg"] = math.degrees(table.pop("alpha_max"))
         return table

@@ -12,6 +12,9 @@ local frame ``O_i-xyz`` has origin ``O_i = d*u_i``, ``y_i = u_i`` (outward),
 ``x_i = (sin theta_i, -cos theta_i, 0)``, ``z_i = z``; in it the slide joints are
 ``A = sA (cos30, sin30, 0)``, ``B = sB (-cos30, sin30, 0)`` (eq 9). Each scissor
 obeys eq 13 and eq 17 between its slides and the local coordinates of its apex.
+A calibrated geometry (:class:`tse_fb.geometry.ScissorErrors`) gives each scissor
+its own L, l0, O_i, slide direction (theta_i turned) and apex on the plate; the
+kernels read all of these per scissor.
 
 All equations are implemented once, as numba kernels for one pose; the public
 functions loop over the batch inside numba. The workspace check (alpha hard
@@ -65,10 +68,14 @@ _XY = -np.cos(_TH)
 _CN = np.array([1.0, -0.5, -0.5])
 _CT = np.array([0.0, -SQ3 / 2.0, SQ3 / 2.0])
 
-# Indices into the parameter vector handed to the kernels.
-_P_L, _P_L0, _P_LT, _P_D, _P_AMIN, _P_AMAX, _P_SMIN, _P_SMAX, _P_C, _P_WMIN, _P_WMAX = range(11)
-_P_MARK = 11  # 9 marker offsets (plate frame), row per apex
-_NPRM = 20
+# Indices into the parameter vector handed to the kernels: shared limits, marker offsets,
+# then one block per scissor (its own L, l0, c, w limits, O_i, frame axes and apex on the plate).
+_P_AMIN, _P_AMAX, _P_SMIN, _P_SMAX = range(4)
+_P_MARK = 4  # 9 marker offsets (plate frame), row per apex
+_P_SC = 13
+_S_L, _S_L0, _S_C, _S_WMIN, _S_WMAX, _S_OX, _S_OY, _S_OZ, _S_UX, _S_UY, _S_XX, _S_XY, _S_AX, _S_AY, _S_AZ = range(15)
+_NS = 15
+_NPRM = _P_SC + 3 * _NS
 
 # numba's fallback 'workqueue' threading layer aborts on concurrent parallel launches: serialise them.
 _PARALLEL_LOCK = threading.Lock()
@@ -114,14 +121,28 @@ def _params(geom: Geometry) -> np.ndarray:
     if hit is not None and hit[0] is geom:
         return hit[1]
     prm = np.zeros(_NPRM)
-    prm[_P_L], prm[_P_L0], prm[_P_LT], prm[_P_D] = geom.L, geom.l0, geom.lt, geom.d
     prm[_P_AMIN], prm[_P_AMAX] = geom.alpha_min, geom.alpha_max
     prm[_P_SMIN], prm[_P_SMAX] = geom.slide_min, geom.slide_max
-    prm[_P_C] = geom.c
-    # eq 5: w = 2 l0 cos(alpha); the widest base belongs to the smallest alpha.
-    prm[_P_WMIN] = 2.0 * geom.l0 * math.cos(geom.alpha_max)
-    prm[_P_WMAX] = 2.0 * geom.l0 * math.cos(geom.alpha_min)
     prm[_P_MARK:_P_MARK + 9] = np.asarray(geom.marker_offsets_plate, dtype=float).reshape(9)
+    err = geom.scissors
+    for i in range(3):
+        b = _P_SC + _NS * i
+        L, l0 = geom.scissor_L(i), geom.scissor_l0(i)
+        prm[b + _S_L], prm[b + _S_L0] = L, l0
+        prm[b + _S_C] = (1.0 - (L / l0) ** 2) / 4.0  # eq 17, 24
+        # eq 5: w = 2 l0 cos(alpha); the widest base belongs to the smallest alpha.
+        prm[b + _S_WMIN] = 2.0 * l0 * math.cos(geom.alpha_max)
+        prm[b + _S_WMAX] = 2.0 * l0 * math.cos(geom.alpha_min)
+        o = np.array([geom.d * _UX[i], geom.d * _UY[i], 0.0]) + np.asarray(err.base_offset_m[i], dtype=float)
+        prm[b + _S_OX:b + _S_OZ + 1] = o
+        if err.slide_yaw_rad[i] == 0.0:  # the symmetric robot's axes exactly as before
+            prm[b + _S_UX], prm[b + _S_UY], prm[b + _S_XX], prm[b + _S_XY] = _UX[i], _UY[i], _XX[i], _XY[i]
+        else:
+            th = _TH[i] + err.slide_yaw_rad[i]
+            prm[b + _S_UX], prm[b + _S_UY] = math.cos(th), math.sin(th)
+            prm[b + _S_XX], prm[b + _S_XY] = math.sin(th), -math.cos(th)
+        a = np.array([geom.lt * _CN[i], geom.lt * _CT[i], 0.0]) + np.asarray(err.apex_offset_plate_m[i], dtype=float)
+        prm[b + _S_AX:b + _S_AZ + 1] = a  # eq 4 plus the scissor's own deviation
     if len(_PRM_CACHE) > 64:
         _PRM_CACHE.clear()
     _PRM_CACHE[id(geom)] = (geom, prm)
@@ -189,25 +210,26 @@ def _rot_derivs(roll, pitch, yaw, dR):
 @njit(cache=True)
 def _plate_point(p, R, prm, i, with_marker, out):
     """Base-frame position of apex i (eq 4), plus its marker offset if with_marker; out (3,)."""
-    lt = prm[_P_LT]
-    a = lt * _CN[i]
-    b = lt * _CT[i]
+    s = _P_SC + _NS * i
+    a = prm[s + _S_AX]
+    b = prm[s + _S_AY]
+    c = prm[s + _S_AZ]
     m0 = m1 = m2 = 0.0
     if with_marker:
         m0 = prm[_P_MARK + 3 * i]
         m1 = prm[_P_MARK + 3 * i + 1]
         m2 = prm[_P_MARK + 3 * i + 2]
     for k in range(3):
-        out[k] = p[k] + R[k, 0] * (a + m0) + R[k, 1] * (b + m1) + R[k, 2] * m2
+        out[k] = p[k] + R[k, 0] * (a + m0) + R[k, 1] * (b + m1) + R[k, 2] * (c + m2)
 
 
 @njit(cache=True)
 def _plate_point_jac(R, dR, prm, i, with_marker, out):
     """d(apex or marker i)/dp, out (3, 6): identity for translation, dR/dTheta P for rotation."""
-    lt = prm[_P_LT]
-    P0 = lt * _CN[i]
-    P1 = lt * _CT[i]
-    P2 = 0.0
+    s = _P_SC + _NS * i
+    P0 = prm[s + _S_AX]
+    P1 = prm[s + _S_AY]
+    P2 = prm[s + _S_AZ]
     if with_marker:
         P0 += prm[_P_MARK + 3 * i]
         P1 += prm[_P_MARK + 3 * i + 1]
@@ -222,25 +244,27 @@ def _plate_point_jac(R, dR, prm, i, with_marker, out):
 @njit(cache=True)
 def _to_local(C, prm, i):
     """Apex C (base frame) in scissor i's local frame O_i-xyz."""
-    d = prm[_P_D]
-    dx = C[0] - d * _UX[i]
-    dy = C[1] - d * _UY[i]
-    return dx * _XX[i] + dy * _XY[i], dx * _UX[i] + dy * _UY[i], C[2]
+    s = _P_SC + _NS * i
+    dx = C[0] - prm[s + _S_OX]
+    dy = C[1] - prm[s + _S_OY]
+    return (dx * prm[s + _S_XX] + dy * prm[s + _S_XY], dx * prm[s + _S_UX] + dy * prm[s + _S_UY],
+            C[2] - prm[s + _S_OZ])
 
 
 @njit(cache=True)
-def _constraints(sA, sB, x, y, z, prm):
-    """eq 13 and eq 17 as residuals G1, G2 (m^2), zero on the scissor's solution set."""
+def _constraints(sA, sB, x, y, z, prm, i):
+    """eq 13 and eq 17 of scissor i as residuals G1, G2 (m^2), zero on the scissor's solution set."""
+    s = _P_SC + _NS * i
     G1 = sA * sA - SQ3 * (sA + sB) * x - sB * sB - (sA - sB) * y
-    G2 = (prm[_P_L] ** 2 - sA * sA + sA * (SQ3 * x + y)
-          + prm[_P_C] * (sA * sA + sA * sB + sB * sB) - x * x - y * y - z * z)
+    G2 = (prm[s + _S_L] ** 2 - sA * sA + sA * (SQ3 * x + y)
+          + prm[s + _S_C] * (sA * sA + sA * sB + sB * sB) - x * x - y * y - z * z)
     return G1, G2
 
 
 @njit(cache=True)
-def _constraint_partials(sA, sB, x, y, z, prm, Gs, GX):
+def _constraint_partials(sA, sB, x, y, z, prm, i, Gs, GX):
     """Partials of (G1, G2) of eq 13, 17: Gs (2, 2) by (sA, sB), GX (2, 3) by local (x, y, z) (eq 23)."""
-    c = prm[_P_C]
+    c = prm[_P_SC + _NS * i + _S_C]
     Gs[0, 0] = 2.0 * sA - SQ3 * x - y
     Gs[0, 1] = -2.0 * sB - SQ3 * x + y
     Gs[1, 0] = -2.0 * sA + SQ3 * x + y + c * (2.0 * sA + sB)
@@ -298,20 +322,26 @@ def _scissors_inverse(Lc, m, prm, U, S):
     """Slides of m scissors from their apexes in local coordinates (rows of Lc): eq 13 and 17.
 
     Fixed branch-free Newton steps for all m at once, then each finishes alone.
-    Writes sA, sB into U[j], S[j]; a scissor without a real solution gets NaN.
+    Row j belongs to scissor j % 3. Writes sA, sB into U[j], S[j]; a scissor
+    without a real solution gets NaN.
     """
-    c = prm[_P_C]
-    L2 = prm[_P_L] * prm[_P_L]
     for j in range(m):
-        U[j] = _newton_start(Lc[j, 1], L2 - (Lc[j, 0] ** 2 + Lc[j, 1] ** 2 + Lc[j, 2] ** 2), c)
+        s = _P_SC + _NS * (j % 3)
+        L2 = prm[s + _S_L] * prm[s + _S_L]
+        U[j] = _newton_start(Lc[j, 1], L2 - (Lc[j, 0] ** 2 + Lc[j, 1] ** 2 + Lc[j, 2] ** 2), prm[s + _S_C])
     for _ in range(NEWTON_FIXED):
         for j in range(m):
-            st = _newton_step(U[j], Lc[j, 0], Lc[j, 1], L2 - (Lc[j, 0] ** 2 + Lc[j, 1] ** 2 + Lc[j, 2] ** 2), c)
+            s = _P_SC + _NS * (j % 3)
+            L2 = prm[s + _S_L] * prm[s + _S_L]
+            st = _newton_step(U[j], Lc[j, 0], Lc[j, 1], L2 - (Lc[j, 0] ** 2 + Lc[j, 1] ** 2 + Lc[j, 2] ** 2),
+                              prm[s + _S_C])
             U[j] -= st
             S[j] = st
     for j in range(m):
+        s = _P_SC + _NS * (j % 3)
+        c = prm[s + _S_C]
         x, y = Lc[j, 0], Lc[j, 1]
-        c0 = L2 - (x * x + y * y + Lc[j, 2] ** 2)
+        c0 = prm[s + _S_L] ** 2 - (x * x + y * y + Lc[j, 2] ** 2)
         n = NEWTON_FIXED
         while abs(S[j]) > NEWTON_TOL and n < INVERSE_MAX_ITER:
             S[j] = _newton_step(U[j], x, y, c0, c)
@@ -329,10 +359,10 @@ def _scissors_inverse(Lc, m, prm, U, S):
 
 
 @njit(cache=True)
-def _alpha(sA, sB, prm):
-    """Scissor angle alpha from the slides: w^2 = sA^2 + sA sB + sB^2 (eq 11), w = 2 l0 cos(alpha) (eq 5)."""
+def _alpha(sA, sB, prm, i):
+    """Scissor i's angle alpha from its slides: w^2 = sA^2 + sA sB + sB^2 (eq 11), w = 2 l0 cos(alpha) (eq 5)."""
     w = math.sqrt(sA * sA + sA * sB + sB * sB)
-    ca = w / (2.0 * prm[_P_L0])
+    ca = w / (2.0 * prm[_P_SC + _NS * i + _S_L0])
     if ca > 1.0:
         return math.nan
     return math.acos(ca)
@@ -346,8 +376,9 @@ def _check_slides(sA, sB, prm, i):
     """
     sc = i + 1
     w = math.sqrt(sA * sA + sA * sB + sB * sB)
-    if not (prm[_P_WMIN] <= w <= prm[_P_WMAX]):  # inside: alpha is within its stops
-        al = _alpha(sA, sB, prm)
+    s = _P_SC + _NS * i
+    if not (prm[s + _S_WMIN] <= w <= prm[s + _S_WMAX]):  # inside: alpha is within its stops
+        al = _alpha(sA, sB, prm, i)
         if not (al == al):
             return 10 * NO_SOLUTION + sc, w
         if al < prm[_P_AMIN] - LIMIT_TOL:
@@ -428,7 +459,7 @@ def _inverse_jacobian_pose(P, n, prm, J, Q, codes, vals, R, dR, C, Lc, U, S, Gs,
     q = Q[n]
     _rot_derivs(p[3], p[4], p[5], dR)
     for i in range(3):
-        _constraint_partials(q[2 * i], q[2 * i + 1], Lc[i, 0], Lc[i, 1], Lc[i, 2], prm, Gs, GX)
+        _constraint_partials(q[2 * i], q[2 * i + 1], Lc[i, 0], Lc[i, 1], Lc[i, 2], prm, i, Gs, GX)
         # Scissor Jacobian in local coordinates, J_S = -Gs^-1 GX (eq 23-25).
         det = Gs[0, 0] * Gs[1, 1] - Gs[0, 1] * Gs[1, 0]
         inv = ((Gs[1, 1] / det, -Gs[0, 1] / det), (-Gs[1, 0] / det, Gs[0, 0] / det))
@@ -438,8 +469,9 @@ def _inverse_jacobian_pose(P, n, prm, J, Q, codes, vals, R, dR, C, Lc, U, S, Gs,
             jb = -(inv[r][0] * GX[0, 1] + inv[r][1] * GX[1, 1])
             jc = -(inv[r][0] * GX[0, 2] + inv[r][1] * GX[1, 2])
             # Local -> base: d(local)/dC has rows x_i, u_i, z.
-            bx = ja * _XX[i] + jb * _UX[i]
-            by = ja * _XY[i] + jb * _UY[i]
+            s = _P_SC + _NS * i
+            bx = ja * prm[s + _S_XX] + jb * prm[s + _S_UX]
+            by = ja * prm[s + _S_XY] + jb * prm[s + _S_UY]
             for col in range(6):  # eq 22: J_I = J_S J_C
                 J[n, 2 * i + r, col] = bx * JC[0, col] + by * JC[1, col] + jc * JC[2, col]
 
@@ -452,7 +484,7 @@ def _forward_residual(p, qv, prm, res, R, C):
     for i in range(3):
         _plate_point(p, R, prm, i, False, C)
         x, y, z = _to_local(C, prm, i)
-        G1, G2 = _constraints(qv[2 * i], qv[2 * i + 1], x, y, z, prm)
+        G1, G2 = _constraints(qv[2 * i], qv[2 * i + 1], x, y, z, prm, i)
         res[2 * i] = G1
         res[2 * i + 1] = G2
         s += G1 * G1 + G2 * G2
@@ -513,11 +545,12 @@ def _forward_pose(qv, guess, prm, p, scratch6, A, dp, R, dR, C, Gs, GX, JC, ptry
         for i in range(3):
             _plate_point(p, R, prm, i, False, C)
             x, y, z = _to_local(C, prm, i)
-            _constraint_partials(qv[2 * i], qv[2 * i + 1], x, y, z, prm, Gs, GX)
+            _constraint_partials(qv[2 * i], qv[2 * i + 1], x, y, z, prm, i, Gs, GX)
             _plate_point_jac(R, dR, prm, i, False, JC)
             for r in range(2):
-                gx = GX[r, 0] * _XX[i] + GX[r, 1] * _UX[i]
-                gy = GX[r, 0] * _XY[i] + GX[r, 1] * _UY[i]
+                s = _P_SC + _NS * i
+                gx = GX[r, 0] * prm[s + _S_XX] + GX[r, 1] * prm[s + _S_UX]
+                gy = GX[r, 0] * prm[s + _S_XY] + GX[r, 1] * prm[s + _S_UY]
                 gz = GX[r, 2]
                 for col in range(6):
                     A[2 * i + r, col] = gx * JC[0, col] + gy * JC[1, col] + gz * JC[2, col]
@@ -667,7 +700,7 @@ def _check_q_batch(Qb, prm, codes, vals):
 def _alpha_batch(Qb, prm, out):
     for n in range(Qb.shape[0]):
         for i in range(3):
-            out[n, i] = _alpha(Qb[n, 2 * i], Qb[n, 2 * i + 1], prm)
+            out[n, i] = _alpha(Qb[n, 2 * i], Qb[n, 2 * i + 1], prm, i)
 
 
 # ---------------------------------------------------------------------------
