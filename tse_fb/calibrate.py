@@ -143,7 +143,8 @@ def _plot(cal, samples, path: Path) -> None:
         ax[1].plot(z[cal.fit_idx, 2], cal.residual_fit[:, :, k].mean(axis=1) * 1e3, ".", label=f"{name} (fit)")
         ax[2].plot(z[:, 2], cal.residual_before[:, :, k].mean(axis=1) * 1e3, ".", label=name)
     if len(cal.val_idx):
-        ax[1].plot(z[cal.val_idx, 2], cal.residual_val.mean(axis=1) * 1e3, "kx", ms=4, label="validation")
+        ax[1].plot(np.repeat(z[cal.val_idx, 2], 3), cal.residual_val.mean(axis=1).reshape(-1) * 1e3, "kx", ms=4,
+                   label="validation, x y z")
     ax[1].set(xlabel="plate height z (m)", ylabel="mean marker residual (mm)", title="after, per axis")
     ax[2].set(xlabel="plate height z (m)", ylabel="mean marker residual (mm)", title="before, per axis")
     for a in ax[1:]:

@@ -522,7 +522,7 @@ STILL_M = 2e-7
 """Slides move less than this between two drive-state samples in a static stretch (m)."""
 MIN_FRAMES = 20
 """Fewest valid mocap frames a static pose needs; fewer (occlusion) and it is dropped."""
-FRAME_OUTLIER_SIGMAS = 5.0
+FRAME_OUTLIER_SIGMAS = 8.0
 """Frames of a pose farther than this many robust sigmas from its median are left out of its average."""
 
 
@@ -612,7 +612,7 @@ def samples_from_log(path: str | Path, mocap2base, prefix: str | None = None) ->
             med = np.median(m, axis=0)
             dev = np.abs(m - med).max(axis=(1, 2))
             mad = max(1e-6, 1.4826 * float(np.median(np.abs(m - med))))
-            good = dev <= FRAME_OUTLIER_SIGMAS * 3 * mad
+            good = dev <= FRAME_OUTLIER_SIGMAS * mad
             dropped["outlier frames"] += int((~good).sum())
             m = m[good]
         if len(m) < MIN_FRAMES:
