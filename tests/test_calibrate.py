@@ -7,11 +7,11 @@ written as the recorder writes them.
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -239,8 +239,8 @@ def _write_run(run, P, latency_s=0.008, fixed_delay_s=0.003, prefix=PREFIX, occl
     finally:
         log.close()
     cfg = read_toml("configs/sim.toml")
-    cfg["robot_file"] = str((__import__("pathlib").Path("configs/robot_reference.toml")).resolve())
-    cfg["drives"]["plant_file"] = str(__import__("pathlib").Path("configs/plant_default.toml").resolve())
+    cfg["robot_file"] = str(Path("configs/robot_reference.toml").resolve())
+    cfg["drives"]["plant_file"] = str(Path("configs/plant_default.toml").resolve())
     cfg["zenoh"]["prefix"] = PREFIX
     cfg["mocap"]["natnet"]["fixed_delay_s"] = fixed_delay_s
     (run / "config.toml").write_text(dumps_toml(cfg))
@@ -346,4 +346,3 @@ def test_command_runs_as_a_program(run_dir):
     r = subprocess.run([sys.executable, "-m", "tse_fb", "calibrate", str(run), "--delay-only"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and "fixed_delay_s" in r.stdout
-    _ = dataclasses
