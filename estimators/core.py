@@ -105,6 +105,31 @@ class FilterCore(Protocol):
         """Go back to a :meth:`snapshot`."""
 
 
+class FilterpyState:
+    """The state, covariance, reset and snapshot of a core that wraps a filterpy filter ``self._kf``:
+    one home for what every filterpy-based core shares (:mod:`estimators.ekf`, :mod:`estimators.ukf`)."""
+
+    _kf: object
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._kf.x
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._kf.P
+
+    def reset(self, x: np.ndarray, P: np.ndarray) -> None:
+        self._kf.x = np.array(x, dtype=float)
+        self._kf.P = np.array(P, dtype=float)
+
+    def snapshot(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._kf.x.copy(), self._kf.P.copy()
+
+    def restore(self, snap: tuple[np.ndarray, np.ndarray]) -> None:
+        self.reset(*snap)
+
+
 def register(kind: str):
     """Class decorator: make a core class available as ``kind`` to :func:`make`."""
     def deco(cls):

@@ -12,28 +12,16 @@ from __future__ import annotations
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from .core import Innovation, Measurement, register
+from .core import FilterpyState, Innovation, Measurement, register
 
 
 @register("ekf")
-class EkfCore:
+class EkfCore(FilterpyState):
     """EKF of an ``dim_x``-state (see :class:`estimators.core.FilterCore`)."""
 
     def __init__(self, dim_x: int):
         self._kf = ExtendedKalmanFilter(dim_x=dim_x, dim_z=1)  # dim_z: R is given with every update
         self._kf.x = np.zeros(dim_x)  # 1-D state, so K @ y stays 1-D
-
-    @property
-    def x(self) -> np.ndarray:
-        return self._kf.x
-
-    @property
-    def P(self) -> np.ndarray:
-        return self._kf.P
-
-    def reset(self, x: np.ndarray, P: np.ndarray) -> None:
-        self._kf.x = np.array(x, dtype=float)
-        self._kf.P = np.array(P, dtype=float)
 
     def predict(self, F: np.ndarray, Q: np.ndarray) -> None:
         kf = self._kf
@@ -66,9 +54,3 @@ class EkfCore:
             innovation = Innovation(kf.y, kf.S, kf.SI)
         kf.P = 0.5 * (kf.P + kf.P.T)
         return innovation
-
-    def snapshot(self) -> tuple[np.ndarray, np.ndarray]:
-        return self._kf.x.copy(), self._kf.P.copy()
-
-    def restore(self, snap: tuple[np.ndarray, np.ndarray]) -> None:
-        self.reset(*snap)

@@ -22,7 +22,7 @@ import numpy as np
 import scipy.linalg
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter, unscented_transform
 
-from .core import Innovation, Measurement, register
+from .core import FilterpyState, Innovation, Measurement, register
 
 #: Sigma-point scaling. alpha = 1, kappa = 0 gives all weights >= 0 (Wm0 = 0, Wc0 = beta), so the
 #: transformed covariances stay positive semi-definite; the points lie sqrt(n) sigma out, still in the
@@ -41,24 +41,12 @@ def psd_sqrt(A: np.ndarray) -> np.ndarray:
 
 
 @register("ukf")
-class UkfCore:
+class UkfCore(FilterpyState):
     """UKF of an ``dim_x``-state (see :class:`estimators.core.FilterCore`)."""
 
     def __init__(self, dim_x: int, alpha: float = ALPHA, beta: float = BETA, kappa: float = KAPPA):
         points = MerweScaledSigmaPoints(dim_x, alpha, beta, kappa, sqrt_method=psd_sqrt)
         self._kf = UnscentedKalmanFilter(dim_x=dim_x, dim_z=1, dt=1.0, hx=None, fx=None, points=points)
-
-    @property
-    def x(self) -> np.ndarray:
-        return self._kf.x
-
-    @property
-    def P(self) -> np.ndarray:
-        return self._kf.P
-
-    def reset(self, x: np.ndarray, P: np.ndarray) -> None:
-        self._kf.x = np.array(x, dtype=float)
-        self._kf.P = np.array(P, dtype=float)
 
     def predict(self, F: np.ndarray, Q: np.ndarray) -> None:
         """filterpy's ``UnscentedKalmanFilter.predict`` with ``fx(s) = F s`` over all sigma points at once."""
@@ -87,9 +75,3 @@ class UkfCore:
         P = kf.P - K @ (innovation.S @ K.T)
         kf.P = 0.5 * (P + P.T)
         return innovation
-
-    def snapshot(self) -> tuple[np.ndarray, np.ndarray]:
-        return self._kf.x.copy(), self._kf.P.copy()
-
-    def restore(self, snap: tuple[np.ndarray, np.ndarray]) -> None:
-        self.reset(*snap)
