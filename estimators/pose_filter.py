@@ -25,7 +25,7 @@ from scipy.stats import chi2
 
 from tse_fb import kinematics
 from tse_fb.config import field, from_mapping, non_negative, positive
-from tse_fb.frames import fit_pose
+from tse_fb.frames import PlateFit, fit_pose
 from tse_fb.messages import DriveState, MarkerFrame, PoseEstimate
 
 from . import core as filter_core
@@ -261,6 +261,8 @@ class PoseFilter:
 
     def __init__(self, geom, config: EstimatorConfig | None = None):
         self.geom = geom
+        self._plate_fit = PlateFit(geom)
+        self._speed_limit_at: tuple[np.ndarray, np.ndarray] | None = None  # (pose, |J| v_max) last solved
         self.config = cfg = config if config is not None else EstimatorConfig()
         self.counters = Counters()
         self.last_refusal = ""
@@ -448,9 +450,10 @@ class PoseFilter:
         zm[idx] = z.reshape(-1, 3)
         mm = np.asarray(kinematics.markers(p_model, self.geom), dtype=float)
         pairs = [(i, j) for i, j in ((0, 1), (1, 2), (2, 0)) if ok[i] and ok[j]]
-        meas = [float(np.linalg.norm(zm[i] - zm[j])) for i, j in pairs]
-        model = [float(np.linalg.norm(mm[i] - mm[j])) for i, j in pairs]
-        sides_off = sum(abs(a - b) > cfg.max_side_error_m for a, b in zip(meas, model))
+        first, second = [i for i, _ in pairs], [j for _, j in pairs]
+        meas = np.sqrt(((zm[first] - zm[second]) ** 2).sum(axis=1))  # side lengths, one array op
+        model = np.sqrt(((mm[first] - mm[second]) ** 2).sum(axis=1))
+        sides_off = int((np.abs(meas - model) > cfg.max_side_error_m).sum())
         if len(pairs) == 3 and sides_off == 3:  # one stray marker spoils two sides: that is the gate's to drop
             return (f"the markers do not fit the plate model: sides 1-2, 2-3, 3-1 measured "
                     f"{', '.join(f'{v * 1e3:.2f}' for v in meas)} mm, model "
@@ -470,8 +473,7 @@ class PoseFilter:
                 return (f"{', '.join(off)} from where the encoders put them (model-error bound "
                         f"max_model_error_m + lever * max_model_error_rad)")
             return ""
-        p_fit, _, _ = fit_pose(zm, p_model + self._core.x[:6], self.geom)
-        p_fit = np.asarray(p_fit, dtype=float)
+        p_fit = self._plate_fit(zm)  # the least-squares pose of the three markers (closed form)
         if not np.isfinite(p_fit).all():
             return "the markers give no pose (pose fit failed)"
         d = p_fit - p_model
@@ -491,9 +493,7 @@ class PoseFilter:
         last = self._last_plausible
         if last is not None and stamp > last[0]:
             dt = (stamp - last[0]) * 1e-9 + 2.0 * cfg.capture_time_sigma_s
-            J_I = np.asarray(kinematics.inverse_jacobian(p_model, self.geom), dtype=float)
-            speed = (np.abs(np.linalg.inv(J_I)).sum(axis=1)
-                     * (self.geom.actuators.max_speed_m_s * cfg.jump_speed_factor))  # each slide at the limit
+            speed = self._pose_speed_limit(p_model) * cfg.jump_speed_factor
             bound = speed * dt + _JUMP_MARGIN
             jump = np.abs(p_fit - last[1])
             if (jump > bound).any():
@@ -504,6 +504,18 @@ class PoseFilter:
                         f"{unit} (slide speed limit through the Jacobian, plus noise margins)")
         self._last_plausible = (stamp, p_fit)
         return ""
+
+    def _pose_speed_limit(self, p_model: np.ndarray) -> np.ndarray:
+        """The fastest each pose coordinate can change with every slide at its speed limit, |J| v_max with
+        J = J_I^-1 (eq 19), per second. J changes slowly with the pose: solved again only once the pose has
+        moved 5 mm or 0.01 rad from where it was last solved (a loose plausibility bound, not the loop's)."""
+        cached = self._speed_limit_at
+        if cached is None or (np.abs(p_model[:3] - cached[0][:3]).max() > 5e-3
+                              or np.abs(p_model[3:] - cached[0][3:]).max() > 1e-2):
+            J_I = np.asarray(kinematics.inverse_jacobian(p_model, self.geom), dtype=float)
+            limit = np.abs(np.linalg.inv(J_I)).sum(axis=1) * self.geom.actuators.max_speed_m_s
+            self._speed_limit_at = cached = (np.array(p_model, dtype=float), limit)
+        return cached[1]
 
     def _implausible_frame(self, stamp: int, problem: str) -> FuseResult:
         """Refuse a physically impossible frame; latch a fault when they keep coming."""

@@ -265,8 +265,10 @@ def pose_from_markers(markers_base, geom: Geometry, method: str = "triangle") ->
         flat = np.ascontiguousarray(P.reshape(-1, 3, 3))
         A = np.concatenate([model - mc, mc[None]])  # rows 0-2: centred model, row 3: its centroid
         out = np.empty((len(flat), 6))
-        if len(flat):
-            _fit_triangles(flat, A, out)
+        if len(flat) >= _PARALLEL_MIN_BATCH:
+            _fit_triangles_par(flat, A, out)
+        elif len(flat):
+            _fit_triangles(flat, A, out, 0, len(flat))  # a few poses: no thread start-up (ms on a busy machine)
         return out.reshape(batch + (6,))
     if method == "svd":
         pc = P.mean(axis=-2)
@@ -336,8 +338,8 @@ def _cross(a0, a1, a2, b0, b1, b2):
     return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
-@numba.njit(parallel=True, cache=True)
-def _fit_triangles(P, A, out):
+@numba.njit(cache=True)
+def _fit_triangles(P, A, out, start, stop):
     """Rigid fit of a model triangle A (rows 0-2 centred, plate frame; row 3 its centroid) onto each P[k]: poses.
 
     Three points are coplanar, so the least-squares rotation (Kabsch) takes the
@@ -350,7 +352,7 @@ def _fit_triangles(P, A, out):
                         A[2, 0] - A[0, 0], A[2, 1] - A[0, 1], A[2, 2] - A[0, 2])
     nn = np.sqrt(x0 * x0 + y0 * y0 + z0 * z0)
     na0, na1, na2 = x0 / nn, y0 / nn, z0 / nn
-    for k in numba.prange(P.shape[0]):
+    for k in range(start, stop):
         c0 = (P[k, 0, 0] + P[k, 1, 0] + P[k, 2, 0]) / 3.0
         c1 = (P[k, 0, 1] + P[k, 1, 1] + P[k, 2, 1]) / 3.0
         c2 = (P[k, 0, 2] + P[k, 1, 2] + P[k, 2, 2]) / 3.0
@@ -411,6 +413,38 @@ def _fit_triangles(P, A, out):
         out[k, 2] = c2 - (R[2, 0] * A[3, 0] + R[2, 1] * A[3, 1] + R[2, 2] * A[3, 2])
 
 
-__all__ = ["BASE2MOTIVE_Y_UP", "MOTIVE2BASE_Y_UP", "Mat3", "POSE_FROM_MARKERS_METHODS", "RigidTransform",
+_PARALLEL_MIN_BATCH = 4096
+_CHUNKS = 64
+
+
+@numba.njit(parallel=True, cache=True)
+def _fit_triangles_par(P, A, out):
+    """:func:`_fit_triangles` of a large batch, in chunks on all cores."""
+    n = P.shape[0]
+    chunk = (n + _CHUNKS - 1) // _CHUNKS
+    for t in numba.prange(_CHUNKS):
+        _fit_triangles(P, A, out, min(n, t * chunk), min(n, (t + 1) * chunk))
+
+
+class PlateFit:
+    """:func:`pose_from_markers` (``"triangle"``) of one frame for one geometry, the model triangle computed
+    once: the per-frame fit of a filter, without the batch set-up (a few us instead of ~100).
+
+    ``PlateFit(geom)(markers_base)`` with markers (3, 3) (m, base frame) returns the pose (6,).
+    """
+
+    def __init__(self, geom: Geometry):
+        model = markers_plate(geom)
+        mc = model.mean(axis=0)
+        self._A = np.concatenate([model - mc, mc[None]])
+        self._out = np.empty((1, 6))
+
+    def __call__(self, markers_base) -> np.ndarray:
+        P = np.ascontiguousarray(markers_base, dtype=float).reshape(1, 3, 3)
+        _fit_triangles(P, self._A, self._out, 0, 1)
+        return self._out[0].copy()
+
+
+__all__ = ["BASE2MOTIVE_Y_UP", "MOTIVE2BASE_Y_UP", "Mat3", "POSE_FROM_MARKERS_METHODS", "PlateFit", "RigidTransform",
            "euler_xyz_from_matrix", "fit_pose", "markers_plate", "matrix_from_euler_xyz", "matrix_from_point_pairs",
            "matrix_from_quat", "pose_from_markers", "quat_from_matrix"]
