@@ -12,9 +12,13 @@ plant TOML, :class:`PlantConfig`):
 * link-length and joint-placement errors: the true L, l0 (links), lt (plate
   ball joints) and d (base slide intersections) differ from the reference
   robot's, each one value for all three scissors or one per scissor; and per
-  scissor a base placement offset of its slide intersection, per slide line a
-  direction error (about z and out of the base plane), per marker a placement
-  error on the plate (:mod:`tse_fb.scissors` solves that asymmetric robot);
+  scissor a base placement offset of its slide intersection, a turn of its slide
+  lines about z and a tilt of their plane, per marker a placement error on the
+  plate. These are exactly the deviations :class:`tse_fb.geometry.ScissorErrors`
+  describes: the plant's true robot is one :class:`~tse_fb.geometry.Geometry`
+  (:meth:`PlantConfig.true_geometry`), solved by the same kernels as the model
+  (:mod:`tse_fb.kinematics`). A slide line turned apart from its partner (the
+  angle between a scissor's A and B lines changed) is in neither;
 * sag of the structure under the payload, growing with height:
   ``sag = sag_at_ref_m * (payload_kg / sag_ref_payload_kg) * (z / sag_ref_height_m) ** sag_exponent``,
   a drop of the plate in z; and a lateral compliance: the loaded plate falls short
@@ -29,7 +33,7 @@ calibration changes the model, never the simulated robot. Its encoders count
 with that reference robot's ``[robot.actuators]`` (:meth:`Plant.slides_from_counts`).
 
 The true pose is the forward kinematics (:func:`tse_fb.kinematics.forward`,
-eq 13 and 17, or :func:`tse_fb.scissors.forward` with per-scissor errors) of
+eq 13 and 17 per scissor) of
 the true slides on the perturbed geometry, lowered by the sag; the true
 markers are the markers of that pose on that geometry.
 
@@ -50,11 +54,10 @@ from pathlib import Path
 
 import numpy as np
 
-from tse_fb import kinematics, scissors
+from tse_fb import kinematics
 from tse_fb.config import ConfigError, field, from_mapping, non_negative, positive, read_toml
 from tse_fb.frames import RigidTransform, matrix_from_euler_xyz
-from tse_fb.geometry import CENTRE_POSE, Geometry
-from tse_fb.scissors import ScissorGeometry
+from tse_fb.geometry import CENTRE_POSE, Geometry, ScissorErrors
 
 log = logging.getLogger(__name__)
 
@@ -88,7 +91,7 @@ def _small_offsets(v) -> str | None:
 
 
 def _small_angles(v) -> str | None:
-    return None if all(abs(x) < 0.05 for x in v) else "must each be smaller than 0.05 rad in magnitude"
+    return None if all(abs(x) < 0.05 for x in _per3(v)) else "must each be smaller than 0.05 rad in magnitude"
 
 
 def _zero_offsets_ok(v) -> str | None:
@@ -115,10 +118,12 @@ class PlantConfig:
                                               f"{PER_SCISSOR}", check=_small_length)
     base_offset_m: Vec3x3 = field(_ZERO3x3, doc="offset of each scissor's slide intersection O_i, base frame (m), "
                                                 "rows scissor 1, 2, 3", check=_small_offsets)
-    slide_yaw_error_rad: Six = field((0.0,) * 6, doc="turn of each slide line about base z (rad), q order",
-                                     check=_small_angles)
-    slide_tilt_error_rad: Six = field((0.0,) * 6, doc="tilt of each slide line up out of the base plane (rad), "
-                                                      "q order", check=_small_angles)
+    slide_yaw_error_rad: float | Three = field(0.0, doc="turn of each scissor's slide lines about base z at O_i "
+                                                        f"(rad), {PER_SCISSOR}", check=_small_angles)
+    slide_pitch_error_rad: float | Three = field(0.0, doc="tilt of each scissor's slide plane about its x_i, outward "
+                                                          f"side up (rad), {PER_SCISSOR}", check=_small_angles)
+    slide_roll_error_rad: float | Three = field(0.0, doc="tilt of each scissor's slide plane about its outward u_i "
+                                                         f"(rad), {PER_SCISSOR}", check=_small_angles)
     marker_offset_error_m: Vec3x3 = field(_ZERO3x3, doc="true minus reference marker offset from its ball "
                                                         "joint, plate frame (m), rows apex 1, 2, 3",
                                           check=_small_offsets)
@@ -155,53 +160,35 @@ class PlantConfig:
         """The plant's reference robot (before its errors)."""
         return Geometry.from_toml(self.robot_file or REFERENCE_ROBOT_FILE)
 
-    @property
-    def symmetric(self) -> bool:
-        """True when the errors keep the three scissors alike (the model's kinematics then apply)."""
-        same = all(len(set(_per3(getattr(self, f"{n}_error_m")))) == 1 for n in ("L", "l0", "lt", "d"))
-        return same and not any(x for x in (*sum(self.base_offset_m, ()), *self.slide_yaw_error_rad,
-                                            *self.slide_tilt_error_rad, *sum(self.marker_offset_error_m, ())))
-
     def true_geometry(self, model: Geometry) -> Geometry:
-        """The plant's real geometry when :attr:`symmetric`: ``model`` with the link and joint errors added."""
-        if not self.symmetric:
-            raise ConfigError("plant: the errors differ per scissor; its geometry is true_scissors(), "
-                              "not one Geometry")
-        for name in ("L", "l0", "lt", "d"):
-            error = _per3(getattr(self, f"{name}_error_m"))[0]
-            if getattr(model, name) + error <= 0:
-                raise ConfigError(f"plant.{name}_error_m = {error!r} makes the perturbed geometry's {name} "
-                                  f"= {getattr(model, name) + error:.6g} m, not > 0")
-        e = {n: _per3(getattr(self, f"{n}_error_m"))[0] for n in ("L", "l0", "lt", "d")}
-        try:
-            return dataclasses.replace(model, L=model.L + e["L"], l0=model.l0 + e["l0"],
-                                       lt=model.lt + e["lt"], d=model.d + e["d"])
-        except ValueError as exc:
-            raise ConfigError(f"plant: the perturbed geometry is not valid: {exc}") from None
-
-    def true_scissors(self, model: Geometry) -> ScissorGeometry:
-        """The plant's real geometry, scissor by scissor (:mod:`tse_fb.scissors`)."""
-        sg = ScissorGeometry.from_geometry(model)
+        """The plant's real robot: ``model`` with these errors as its :class:`~tse_fb.geometry.ScissorErrors`
+        (added to any the model already has) and marker offsets."""
         for name, nominal in (("L", model.L), ("l0", model.l0), ("lt", model.lt), ("d", model.d)):
             for i, e in enumerate(_per3(getattr(self, f"{name}_error_m"))):
                 if nominal + e <= 0:
-                    raise ConfigError(f"plant.{name}_error_m = {getattr(self, f'{name}_error_m')!r} makes "
-                                      f"{name} of scissor {i + 1} = {nominal + e:.6g} m, not > 0")
-        L = model.L + np.asarray(_per3(self.L_error_m))
-        l0 = model.l0 + np.asarray(_per3(self.l0_error_m))
-        if np.any(l0 >= L):
-            raise ConfigError(f"plant: l0 {l0.tolist()} m must stay below L {L.tolist()} m on every scissor")
-        lt = model.lt + np.asarray(_per3(self.lt_error_m))
-        d = model.d + np.asarray(_per3(self.d_error_m))
-        u = sg.origin_m / model.d
-        origin = d[:, None] * u + np.asarray(self.base_offset_m)
-        yaw = np.asarray(self.slide_yaw_error_rad).reshape(3, 2)
-        tilt = np.asarray(self.slide_tilt_error_rad).reshape(3, 2)
-        return dataclasses.replace(
-            sg, origin_m=origin, dir_a=_turned(sg.dir_a, yaw[:, 0], tilt[:, 0]),
-            dir_b=_turned(sg.dir_b, yaw[:, 1], tilt[:, 1]), L_m=L, l0_m=l0,
-            apex_plate_m=sg.apex_plate_m * (lt / model.lt)[:, None],
-            marker_offsets_plate=sg.marker_offsets_plate + np.asarray(self.marker_offset_error_m))
+                    raise ConfigError(f"plant.{name}_error_m = {getattr(self, f'{name}_error_m')!r} makes the "
+                                      f"perturbed geometry's {name} of scissor {i + 1} = {nominal + e:.6g} m, not > 0")
+        e0 = model.scissors
+        th = np.radians([0.0, 240.0, 120.0])  # scissor i points outward along theta_i (docs/kinematics.md)
+        u = np.stack([np.cos(th), np.sin(th), np.zeros(3)], axis=1)
+        apex_dir = np.array([[1.0, 0.0, 0.0], [-0.5, -np.sqrt(3) / 2, 0.0], [-0.5, np.sqrt(3) / 2, 0.0]])  # eq 4
+        base = np.asarray(e0.base_offset_m) + np.asarray(_per3(self.d_error_m))[:, None] * u + np.asarray(
+            self.base_offset_m)
+        apex = np.asarray(e0.apex_offset_plate_m) + np.asarray(_per3(self.lt_error_m))[:, None] * apex_dir
+
+        def plus(a, b):
+            return tuple(float(x) for x in np.asarray(a, float) + np.asarray(_per3(b)))
+        rows = lambda m: tuple(tuple(float(x) for x in r) for r in m)  # noqa: E731
+        try:
+            err = ScissorErrors(L_m=plus(e0.L_m, self.L_error_m), l0_m=plus(e0.l0_m, self.l0_error_m),
+                                base_offset_m=rows(base), slide_yaw_rad=plus(e0.slide_yaw_rad, self.slide_yaw_error_rad),
+                                slide_pitch_rad=plus(e0.slide_pitch_rad, self.slide_pitch_error_rad),
+                                slide_roll_rad=plus(e0.slide_roll_rad, self.slide_roll_error_rad),
+                                apex_offset_plate_m=rows(apex))
+            return dataclasses.replace(model, scissors=err, marker_offsets_plate=rows(
+                np.asarray(model.marker_offsets_plate) + np.asarray(self.marker_offset_error_m)))
+        except (ValueError, ConfigError) as exc:
+            raise ConfigError(f"plant: the perturbed geometry is not valid: {exc}") from None
 
     def deflect(self, pose) -> np.ndarray:
         """The loaded pose from the unloaded one (6,): sag in z, lateral compliance in x and y."""
@@ -226,14 +213,6 @@ class PlantConfig:
         z = np.maximum(np.asarray(z_m, dtype=float), 0.0)
         return (self.sag_at_ref_m * (self.payload_kg / self.sag_ref_payload_kg)
                 * (z / self.sag_ref_height_m) ** self.sag_exponent)
-
-
-def _turned(dirs, yaw_rad, tilt_rad) -> np.ndarray:
-    """Unit slide directions (3, 3) turned by yaw about base z, then tilted up out of the base plane."""
-    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
-    x = c * dirs[:, 0] - s * dirs[:, 1]
-    y = s * dirs[:, 0] + c * dirs[:, 1]
-    return np.stack([np.cos(tilt_rad) * x, np.cos(tilt_rad) * y, np.sin(tilt_rad)], axis=1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -277,9 +256,7 @@ class Plant:
         self._zero_counts = np.asarray(a.zero_counts, float)
         self._m_per_count = np.asarray(a.direction, float) / np.asarray(a.counts_per_m, float)
         centre_q = kinematics.inverse(np.asarray(CENTRE_POSE), self.robot)
-        # symmetric errors: the model's compiled kinematics; per-scissor ones: tse_fb.scissors
-        self.geometry: Geometry | None = config.true_geometry(self.robot) if config.symmetric else None
-        self.scissors = config.true_scissors(self.robot)
+        self.geometry: Geometry = config.true_geometry(self.robot)  # solved by the model's own kernels
         q0 = centre_q if q_motor0_m is None else np.asarray(q_motor0_m, dtype=float).reshape(6)
         self.q_motor0_m = q0
         ref = config.lead_reference_m
@@ -307,17 +284,12 @@ class Plant:
         return ref + (np.asarray(nut_m) - ref) * (1.0 + self.lead) + self.zero_offset
 
     def _solve(self, s_true, guess) -> np.ndarray:
-        if self.geometry is not None:
-            unloaded = kinematics.forward(s_true, self.geometry, guess=guess)
-        else:
-            unloaded = scissors.forward(s_true, self.scissors, guess=guess)
+        unloaded = kinematics.forward(s_true, self.geometry, guess=guess)
         return self.config.deflect(unloaded)
 
     def markers(self, pose) -> np.ndarray:
         """The true markers (..., 3, 3), base frame (m), of true poses (..., 6)."""
-        if self.geometry is not None:
-            return kinematics.markers(pose, self.geometry)
-        return scissors.markers(pose, self.scissors)
+        return kinematics.markers(pose, self.geometry)
 
     def update(self, q_motor_m):
         """Advance to new motor-side slide positions; returns (pose (6,), q_true (6,), markers (3, 3)).

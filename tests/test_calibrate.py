@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from tse_fb import calibration as cb
+from tse_fb.calibration_log import CalibrationSamples
 from tse_fb import kinematics
 from tse_fb.cli import main as cli_main
 from tse_fb.config import dumps_toml, read_toml
@@ -75,8 +76,12 @@ def _samples(P, x_true=None, noise=NOISE_FRAME_M, seed=2):
     reg = model0.registration(x_true)
     motive = (kinematics.markers(P, g_true) - reg.t) @ reg.R
     motive = motive + rng.normal(0, noise / np.sqrt(FRAMES), motive.shape)
-    S = cb.CalibrationSamples(motive, q_enc, np.full(len(P), FRAMES), np.full((len(P), 3), noise), M2B,
-                              truth_pose=P, source="synthetic")
+    n = len(P)
+    S = CalibrationSamples(markers_motive_m=motive, markers_base_m=motive @ M2B.R.T + M2B.t,
+                           marker_std_m=np.full((n, 3, 3), noise), frame_counts=np.full(n, FRAMES), q_m=q_enc,
+                           q_std_m=np.zeros((n, 6)), truth_pose=P, truth_q_m=q_true, step_index=np.arange(n),
+                           hold_start_ns=np.zeros(n, int), hold_end_ns=np.ones(n, int), mocap2base=M2B,
+                           source="synthetic")
     qc_fit = q_enc.mean(axis=0)
     xt = x_true.copy()
     xt[cb._ZERO] = z + k * (qc_fit - qc)  # the same robot written with the fitter's reference slides

@@ -151,7 +151,7 @@ def test_plant_robot_file_in_the_plant_toml(tmp_path):
     robot.to_toml(tmp_path / "mine.toml")
     path = write_plant(tmp_path, '[plant]\nrobot_file = "mine.toml"\nL_error_m = 0.005\n')
     plant = Plant(PlantConfig.from_toml(path))
-    assert plant.geometry.L == pytest.approx(GEOM.L - 0.02 + 0.005)
+    assert plant.geometry.scissor_L(1) == pytest.approx(GEOM.L - 0.02 + 0.005)
     with pytest.raises(ConfigError, match="does not exist"):
         Plant(PlantConfig.from_toml(write_plant(tmp_path, '[plant]\nrobot_file = "none.toml"\n')))
 
@@ -159,28 +159,61 @@ def test_plant_robot_file_in_the_plant_toml(tmp_path):
 def test_single_value_keys_equal_the_same_value_per_scissor():
     one = PlantConfig(L_error_m=-0.015, l0_error_m=0.0006, d_error_m=-0.004)
     three = PlantConfig(L_error_m=(-0.015,) * 3, l0_error_m=(0.0006,) * 3, d_error_m=(-0.004,) * 3)
-    assert one.symmetric and three.symmetric
     assert one.true_geometry(GEOM) == three.true_geometry(GEOM)
 
 
+def _constraints_by_hand(pose, q, L, l0, origin, dir_a, dir_b, apex_plate):
+    """eq 13 and 17 per scissor written without the scissor frame, from the slide lines
+    A = O + sA a, B = O + sB b: |C-A|^2 - |C-B|^2 and L^2 + c |A-B|^2 - |C-A|^2 (6,)."""
+    from tse_fb.frames import matrix_from_euler_xyz
+    R = matrix_from_euler_xyz(pose[3:])
+    out = []
+    for i in range(3):
+        C = pose[:3] + R @ apex_plate[i]
+        A, B = origin[i] + q[2 * i] * dir_a[i], origin[i] + q[2 * i + 1] * dir_b[i]
+        c = (1 - (L[i] / l0[i]) ** 2) / 4
+        out += [np.sum((C - A) ** 2) - np.sum((C - B) ** 2), L[i] ** 2 + c * np.sum((A - B) ** 2) - np.sum((C - A) ** 2)]
+    return np.array(out)
+
+
 def test_per_scissor_errors_move_the_truth_as_their_forward_kinematics():
-    """Each scissor's own L, l0, placement, slide directions and markers: the true pose satisfies eq 13 and 17
-    on the errored geometry, and the true markers are that geometry's markers of that pose."""
-    from tse_fb import scissors
+    """Each scissor's own L, l0, placement, slide yaw and tilt, and markers: the plant's true robot is one
+    Geometry with [robot.scissors] errors, and its true pose satisfies eq 13 and 17 written independently
+    (slide lines as base-frame lines, the slide plane turned by the stated angles)."""
+    from tse_fb.frames import matrix_from_euler_xyz
+    yaw, pitch, roll = (0.002, 0.0, -0.001), (0.0, 0.001, -0.002), (0.0015, 0.0, 0.0)
     cfg = PlantConfig(L_error_m=(-0.01, 0.004, 0.0), l0_error_m=(0.0, 0.0003, -0.0002), d_error_m=(0.002, 0, -0.001),
+                      lt_error_m=(0.0, 0.0004, 0.0),
                       base_offset_m=((0.001, -0.002, 0.0), (0.0, 0.0, 0.0005), (-0.001, 0.0, 0.0)),
-                      slide_yaw_error_rad=(0.002, 0, -0.001, 0, 0, 0.003), slide_tilt_error_rad=(0, 0.001, 0, 0, -0.002, 0),
+                      slide_yaw_error_rad=yaw, slide_pitch_error_rad=pitch, slide_roll_error_rad=roll,
                       marker_offset_error_m=((0.0005, 0, 0), (0, 0, 0), (0, -0.0003, 0.0002)))
-    assert not cfg.symmetric
     plant = Plant(cfg, Q0)
-    sg = cfg.true_scissors(GEOM)
-    assert plant.geometry is None and np.allclose(sg.L_m, GEOM.L + np.array([-0.01, 0.004, 0.0]))
-    assert np.allclose(np.linalg.norm(sg.dir_a, axis=1), 1.0) and sg.dir_a[2, 2] == pytest.approx(np.sin(-0.002))
-    assert sg.dir_b[0, 2] == pytest.approx(np.sin(0.001))  # q order: sA1, sB1, sA2, ...
+    g = plant.geometry
+    assert [g.scissor_L(i) for i in range(3)] == pytest.approx(GEOM.L + np.array([-0.01, 0.004, 0.0]))
+    # the same robot by hand: slide lines at +-30 deg from the outward u_i, turned by yaw about z, the
+    # plane turned by pitch about x_i and roll about u_i (rotation matrices built independently)
+    th = np.radians([0.0, 240.0, 120.0])
+    origin, dir_a, dir_b, apex = [], [], [], []
+    for i in range(3):
+        Rz = matrix_from_euler_xyz((0.0, 0.0, th[i] + yaw[i] - np.pi / 2))  # local x_i, y_i = u_i, z
+        local = Rz @ _rot_about(np.array([1.0, 0, 0]), pitch[i]) @ _rot_about(np.array([0, 1.0, 0]), roll[i])
+        dir_a.append(local @ [np.cos(np.pi / 6), 0.5, 0.0])
+        dir_b.append(local @ [-np.cos(np.pi / 6), 0.5, 0.0])
+        u = np.array([np.cos(th[i]), np.sin(th[i]), 0.0])
+        origin.append((GEOM.d + cfg.d_error_m[i]) * u + np.asarray(cfg.base_offset_m[i]))
+        apex.append((GEOM.lt + cfg.lt_error_m[i]) * np.array([np.cos(th[i]), np.sin(th[i]), 0.0]))
+    L = GEOM.L + np.asarray(cfg.L_error_m)
+    l0 = GEOM.l0 + np.asarray(cfg.l0_error_m)
     q = Q0 + np.array([0.4, -0.2, 0.1, 0.3, -0.5, 0.2]) * 1e-3
     pose, q_true, markers = plant.update(q)
-    assert np.abs(scissors.constraints(pose, q_true, sg)).max() < 1e-12
-    assert np.allclose(markers, scissors.markers(pose, sg), atol=1e-15)
+    r = _constraints_by_hand(pose, q_true, L, l0, origin, dir_a, dir_b, apex)
+    assert np.abs(r).max() < 1e-11, r
+    R = matrix_from_euler_xyz(pose[3:])
+    mk = np.asarray(GEOM.marker_offsets_plate) + np.asarray(cfg.marker_offset_error_m)
+    assert np.allclose(markers, [pose[:3] + R @ (apex[i] + mk[i]) for i in range(3)], atol=1e-15)
+    # the tilt matters: without it the same slides give another pose
+    flat = Plant(dataclasses.replace(cfg, slide_pitch_error_rad=0.0, slide_roll_error_rad=0.0), Q0).update(q)[0]
+    assert np.linalg.norm(flat[:3] - pose[:3]) > 1e-5
     # the errors move the plate by millimetres from the symmetric plant's pose
     sym = Plant(PlantConfig(), Q0).update(q)[0]
     assert 1e-4 < np.linalg.norm(pose[:3] - sym[:3]) < 0.05
@@ -189,23 +222,17 @@ def test_per_scissor_errors_move_the_truth_as_their_forward_kinematics():
     assert tall[4] < -1e-4 and tall[2] > CENTRE[2]
 
 
-def test_scissors_model_equals_the_kinematics_for_the_symmetric_robot():
-    from tse_fb import scissors
-    sg = scissors.ScissorGeometry.from_geometry(GEOM)
-    rng = np.random.default_rng(3)
-    P = CENTRE + np.column_stack([rng.uniform(-0.02, 0.02, (50, 2)), rng.uniform(-0.2, 0.2, 50),
-                                  rng.uniform(-0.05, 0.05, (50, 3))])
-    Q = kinematics.inverse(P, GEOM)
-    assert np.abs(scissors.constraints(P, Q, sg)).max() < 1e-12
-    assert np.allclose(scissors.markers(P, sg), kinematics.markers(P, GEOM), atol=1e-15)
-    for p, q in zip(P[:5], Q[:5]):
-        assert np.allclose(scissors.forward(q, sg), p, atol=1e-11)
+def _rot_about(axis, angle):
+    """Rodrigues rotation matrix about a unit axis."""
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
 
 
 @pytest.mark.parametrize("text, message", [
     ("[plant]\nL_error_m = [0.0, 0.2, 0.0]\n", r"plant.L_error_m = \[0.0, 0.2, 0.0\] must be smaller"),
     ("[plant]\nd_error_m = [0.0, 0.0]\n", "plant.d_error_m must have 3 elements"),
-    ("[plant]\nslide_yaw_error_rad = [0.1, 0, 0, 0, 0, 0]\n", "plant.slide_yaw_error_rad"),
+    ("[plant]\nslide_yaw_error_rad = [0.1, 0, 0]\n", "plant.slide_yaw_error_rad"),
+    ("[plant]\nslide_pitch_error_rad = [0, 0, 0, 0, 0, 0]\n", "plant.slide_pitch_error_rad"),
     ("[plant]\nbase_offset_m = [[0, 0, 0.06], [0, 0, 0], [0, 0, 0]]\n", "plant.base_offset_m"),
     ("[registration]\nrotation_deg = [1, 2]\n[plant]\n", "registration.rotation_deg must have 3 elements"),
 ])

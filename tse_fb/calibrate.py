@@ -54,11 +54,12 @@ def _inputs(args):
 
 def main(args) -> int:
     from . import calibration as cb
+    from .calibration_log import calibration_samples, log_path
     from .mocap_delay import delay_from_log
 
     t_start = time.perf_counter()
     run, run_dir, cfg, geom, m2b, prefix = _inputs(args)
-    cb.log_path(run)
+    log_path(run)
     delay, delay_why = None, ""
     try:
         delay = delay_from_log(run, geom, prefix)
@@ -70,7 +71,7 @@ def main(args) -> int:
         print(delay.text())
         return 0
 
-    samples = cb.samples_from_log(run, m2b, prefix)
+    samples = calibration_samples(run, prefix=prefix, unrecorded_mocap2base=m2b)
     cal = cb.fit(samples, geom)
     out = Path(args.out) if args.out else run_dir / "calibration"
     out.mkdir(parents=True, exist_ok=True)
@@ -98,7 +99,8 @@ def main(args) -> int:
 
     summ = cb.summary(cal)
     summ["source"] = samples.source
-    summ["left_out"] = samples.dropped
+    summ["left_out"] = samples.left_out
+    summ["skipped_steps"] = [list(s) for s in samples.skipped]
     summ["delay"] = ({"tau_s": delay.tau_s, "used_delay_s": delay.used_delay_s, "fixed_stamps": delay.fixed_stamps,
                       "config_key": delay.key, "config_value_s": delay.value_s, "frames": delay.frames}
                      if delay else {"none": delay_why})
@@ -115,8 +117,8 @@ def main(args) -> int:
     if other:
         print("held at nominal (the poses do not determine them): " + "; ".join(f"{k}: {v}" for k, v in other.items()),
               file=sys.stderr)
-    if samples.dropped:
-        print("left out: " + ", ".join(f"{v} {k}" for k, v in samples.dropped.items()))
+    if samples.left_out:
+        print("left out: " + ", ".join(f"{v} {k}" for k, v in samples.left_out.items()))
     if cal.outliers:
         print(f"outlier poses (down-weighted by the robust loss): {cal.outliers}")
     print(delay.text() if delay else f"mocap delay: not estimated ({delay_why})")

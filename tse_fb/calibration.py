@@ -1,6 +1,6 @@
 """Calibration: the robot's geometry and the Motive->base registration from static poses.
 
-:func:`fit` takes :class:`CalibrationSamples` (per static pose the averaged
+:func:`fit` takes :class:`~tse_fb.calibration_log.CalibrationSamples` (per static pose the averaged
 encoder slides and the three markers as Motive saw them) and fits, jointly by
 robust nonlinear least squares, the registration (6), each scissor's L, l0,
 slide intersection, slide yaw and apex (:class:`tse_fb.geometry.ScissorErrors`),
@@ -29,6 +29,7 @@ import numpy as np
 from . import kinematics
 from .config import ConfigError
 from .frames import RigidTransform, pose_from_markers
+from .calibration_log import CalibrationSamples
 from .geometry import Actuators, Geometry, ScissorErrors
 
 MIN_POSES = 12
@@ -56,33 +57,6 @@ NOISE_FLOOR_M = 5e-6
 
 class CalibrationError(ConfigError):
     """Input that cannot give a calibration (too few poses, too little excitation, unreadable)."""
-
-
-@dataclasses.dataclass
-class CalibrationSamples:
-    """Static poses of a calibration run, averaged per pose.
-
-    markers_motive_m : (n, 3, 3) apex markers 1-3 in Motive's frame (m), averaged over the pose's frames.
-    q_m : (n, 6) encoder slides (sA1 .. sB3, m), averaged.
-    frames : (n,) number of mocap frames averaged per pose.
-    marker_std_m : (n, 3) standard deviation of each marker over those frames (m, per coordinate).
-    mocap2base : the registration the bridge applied when the log was recorded.
-    truth_pose : (n, 6) the simulation's true pose (m, rad), or None.
-    dropped : poses left out before this (occluded markers, too few frames), with why.
-    """
-
-    markers_motive_m: np.ndarray
-    q_m: np.ndarray
-    frames: np.ndarray
-    marker_std_m: np.ndarray
-    mocap2base: RigidTransform
-    truth_pose: np.ndarray | None = None
-    dropped: dict[str, int] = dataclasses.field(default_factory=dict)
-    source: str = ""
-
-    @property
-    def n(self) -> int:
-        return len(self.q_m)
 
 
 # --- the parameter vector ------------------------------------------------------------------------
@@ -164,7 +138,9 @@ class Model:
         sc = np.asarray(x[_SC], dtype=float).reshape(3, 9).tolist()  # plain floats, as TOML writes them
         col = lambda j: tuple(r[j] for r in sc)  # noqa: E731
         err = ScissorErrors(L_m=col(0), l0_m=col(1), base_offset_m=tuple(tuple(r[2:5]) for r in sc),
-                            slide_yaw_rad=col(5), apex_offset_plate_m=tuple(tuple(r[6:9]) for r in sc))
+                            slide_yaw_rad=col(5), apex_offset_plate_m=tuple(tuple(r[6:9]) for r in sc),
+                            slide_pitch_rad=self.geom.scissors.slide_pitch_rad,  # not fitted: held at nominal
+                            slide_roll_rad=self.geom.scissors.slide_roll_rad)
         mk = np.asarray(x[_MK], dtype=float).reshape(3, 3).tolist()
         kw = dict(scissors=err, marker_offsets_plate=tuple(map(tuple, mk)))
         if actuators:
@@ -320,7 +296,7 @@ def _fit(samples, geom, free, validation_every):
                                f"workspace: {exc}") from None
     before = _residuals(model, x, idx, samples, guess).reshape(n, 3, 3)
 
-    noise = max(NOISE_FLOOR_M, float(np.median(samples.marker_std_m / np.sqrt(samples.frames[:, None]))))
+    noise = max(NOISE_FLOOR_M, float(np.median(samples.marker_std_m / np.sqrt(samples.frame_counts[:, None, None]))))
 
     def fun_all(xf, rows):
         r = _residuals(model, xf, rows, samples, guess)
@@ -426,9 +402,9 @@ def _fit(samples, geom, free, validation_every):
 
 
 def _dropped_text(samples) -> str:
-    if not samples.dropped:
+    if not samples.left_out:
         return ""
-    return " (left out before: " + ", ".join(f"{v} {k}" for k, v in samples.dropped.items()) + ")"
+    return " (left out before: " + ", ".join(f"{v} {k}" for k, v in samples.left_out.items()) + ")"
 
 
 def _regauge(model: Model, x: np.ndarray) -> np.ndarray:
@@ -510,126 +486,3 @@ def write_geometry(cal: Calibration, path: str | Path) -> Geometry:
     if back != g:
         raise CalibrationError(f"{str(path)!r} does not load back as the calibrated geometry")
     return back
-
-
-# --- reading a run ---------------------------------------------------------------------------------
-
-HOLD_MIN_S = 0.5
-"""A static pose is a stretch of at least this long with every slide still (s)."""
-SETTLE_S = 0.2
-"""Left out at the start of each static stretch (s): the structure and the filter settle."""
-STILL_M = 2e-7
-"""Slides move less than this between two drive-state samples in a static stretch (m)."""
-MIN_FRAMES = 20
-"""Fewest valid mocap frames a static pose needs; fewer (occlusion) and it is dropped."""
-FRAME_OUTLIER_SIGMAS = 8.0
-"""Frames of a pose farther than this many robust sigmas from its median are left out of its average."""
-
-
-def _specs():
-    from .log_columns import Field
-    return {
-        "mocap/markers": (Field("markers_base_m", count=9), Field("valid", "bool", 3), Field("received_ns", "int"),
-                          Field("stamp_ns", "int")),
-        "drives/state": (Field("q_m", count=6), Field("enabled", "bool"), Field("stamp_ns", "int")),
-        "sim/truth": (Field("pose", count=6), Field("stamp_ns", "int")),
-    }
-
-
-def log_path(path: str | Path) -> Path:
-    path = Path(path)
-    log = path / "log.mcap" if path.is_dir() else path
-    if not log.exists():
-        raise CalibrationError(f"no log at {str(log)!r}")
-    if log.stat().st_size == 0:
-        raise CalibrationError(f"log {str(log)!r} is empty (0 bytes)")
-    return log
-
-
-def read_run_columns(path: str | Path, prefix: str | None = None) -> dict:
-    """mocap/markers, drives/state and sim/truth of a log as columns; unreadable or foreign logs refused by name."""
-    from .log_columns import read_columns
-    from .log_reader import _guess_prefix, iter_log
-    log = log_path(path)
-    try:
-        data = read_columns(log, _specs(), prefix=prefix)
-    except Exception as exc:  # noqa: BLE001 (any reader failure is a bad file to the user)
-        raise CalibrationError(f"log {str(log)!r} cannot be read ({type(exc).__name__}: {exc}); a log cut short "
-                               f"can be mended with `tse-fb record --recover`") from None
-    if len(data["mocap/markers"]) == 0 or len(data["drives/state"]) == 0:
-        found = None
-        try:
-            for rec in iter_log(log):
-                found = _guess_prefix(rec.topic)
-                if found:
-                    break
-        except Exception:  # noqa: BLE001
-            pass
-        if found and prefix and found != prefix:
-            raise CalibrationError(f"log {str(log)!r} is of robot prefix {found!r}, not the config's {prefix!r}")
-        raise CalibrationError(f"log {str(log)!r} has {len(data['mocap/markers'])} mocap frames and "
-                               f"{len(data['drives/state'])} drive states under prefix {prefix or found!r}: "
-                               f"nothing to calibrate from")
-    return data
-
-
-def _segments(t_ns: np.ndarray, q: np.ndarray, enabled: np.ndarray) -> list[tuple[int, int]]:
-    """(start, stop) stamps (ns) of the static stretches of the slides."""
-    still = np.concatenate([[False], np.abs(np.diff(q, axis=0)).max(axis=1) < STILL_M]) & (enabled > 0)
-    out = []
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], still.astype(int), [0]])))
-    for a, b in zip(edges[::2], edges[1::2]):
-        t0, t1 = int(t_ns[a]) + int(SETTLE_S * 1e9), int(t_ns[b - 1])
-        if t1 - t0 >= (HOLD_MIN_S - SETTLE_S) * 1e9:
-            out.append((t0, t1))
-    return out
-
-
-def samples_from_log(path: str | Path, mocap2base, prefix: str | None = None) -> CalibrationSamples:
-    """The static poses of a run, averaged (a stand-in for the run reader of the calibration plan).
-
-    Static poses are found from the encoders (every slide still for HOLD_MIN_S); frames with an
-    invalid (occluded) marker are left out, and a pose with fewer than MIN_FRAMES is dropped and counted.
-    """
-    data = read_run_columns(path, prefix)
-    fr, ds, tr = data["mocap/markers"], data["drives/state"], data["sim/truth"]
-    o = np.argsort(ds["stamp_ns"], kind="stable")
-    t_q, q, en = ds["stamp_ns"][o], ds["q_m"][o], ds["enabled"][o]
-    segs = _segments(t_q, q, en)
-    fo = np.argsort(fr["stamp_ns"], kind="stable")
-    t_m = fr["stamp_ns"][fo]
-    mk = fr["markers_base_m"][fo].reshape(-1, 3, 3)
-    valid = fr["valid"][fo].astype(bool).all(axis=1)
-    inv = mocap2base.inverse()
-    rows = {"m": [], "q": [], "n": [], "std": [], "truth": []}
-    dropped = {"poses with too few valid frames (occluded markers)": 0, "outlier frames": 0,
-               "frames with an occluded marker": 0}
-    for t0, t1 in segs:
-        sel = (t_m >= t0) & (t_m <= t1)
-        dropped["frames with an occluded marker"] += int((sel & ~valid).sum())
-        m = mk[sel & valid]
-        if len(m) >= MIN_FRAMES:
-            med = np.median(m, axis=0)
-            dev = np.abs(m - med).max(axis=(1, 2))
-            mad = max(1e-6, 1.4826 * float(np.median(np.abs(m - med))))
-            good = dev <= FRAME_OUTLIER_SIGMAS * mad
-            dropped["outlier frames"] += int((~good).sum())
-            m = m[good]
-        if len(m) < MIN_FRAMES:
-            dropped["poses with too few valid frames (occluded markers)"] += 1
-            continue
-        qs = (t_q >= t0) & (t_q <= t1)
-        rows["m"].append(inv.apply(m.mean(axis=0)))
-        rows["q"].append(q[qs].mean(axis=0))
-        rows["n"].append(len(m))
-        rows["std"].append(np.sqrt(np.mean(m.std(axis=0) ** 2, axis=1)))
-        if len(tr):
-            ts = (tr["stamp_ns"] >= t0) & (tr["stamp_ns"] <= t1)
-            rows["truth"].append(tr["pose"][ts].mean(axis=0) if ts.any() else np.full(6, np.nan))
-    n = len(rows["q"])
-    shape = {"m": (0, 3, 3), "q": (0, 6), "std": (0, 3)}
-    arr = {k: np.array(v) if n else np.zeros(shape.get(k, (0,))) for k, v in rows.items()}
-    return CalibrationSamples(markers_motive_m=arr["m"], q_m=arr["q"], frames=arr["n"].astype(int),
-                              marker_std_m=arr["std"], mocap2base=mocap2base,
-                              truth_pose=arr["truth"] if len(tr) and n else None,
-                              dropped={k: v for k, v in dropped.items() if v}, source=str(log_path(path)))

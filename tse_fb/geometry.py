@@ -64,8 +64,10 @@ class ScissorErrors:
 
     What a calibration measures: the true values of scissor i are ``L + L_m[i]``,
     ``l0 + l0_m[i]``, its slide intersection ``O_i = d u_i + base_offset_m[i]``
-    (base frame), its slide lines turned by ``slide_yaw_rad[i]`` about z about O_i,
-    and its apex ball joint at the eq 4 point plus ``apex_offset_plate_m[i]`` (plate frame).
+    (base frame), its slide lines turned by ``slide_yaw_rad[i]`` about z about O_i, their
+    plane tilted by ``slide_pitch_rad[i]`` about the scissor's x_i (outward side up) and by
+    ``slide_roll_rad[i]`` about its outward u_i, and its apex ball joint at the eq 4 point plus
+    ``apex_offset_plate_m[i]`` (plate frame).
     """
 
     L_m: Three = field((0.0,) * 3, doc="total scissor length L of each scissor minus the shared L (m)",
@@ -77,6 +79,10 @@ class ScissorErrors:
         check=_small_lengths)
     slide_yaw_rad: Three = field((0.0,) * 3, doc="slide lines of each scissor turned about z at O_i (rad)",
                                  check=_small_angles)
+    slide_pitch_rad: Three = field((0.0,) * 3, doc="slide plane of each scissor tilted about its x_i, outward "
+                                                   "side up (rad)", check=_small_angles)
+    slide_roll_rad: Three = field((0.0,) * 3, doc="slide plane of each scissor tilted about its outward u_i (rad)",
+                                  check=_small_angles)
     apex_offset_plate_m: tuple[Vec3, Vec3, Vec3] = field(
         ((0.0, 0.0, 0.0),) * 3, doc="apex ball joint minus its eq 4 position, plate frame (m)",
         check=_small_lengths)

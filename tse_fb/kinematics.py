@@ -13,8 +13,9 @@ local frame ``O_i-xyz`` has origin ``O_i = d*u_i``, ``y_i = u_i`` (outward),
 ``A = sA (cos30, sin30, 0)``, ``B = sB (-cos30, sin30, 0)`` (eq 9). Each scissor
 obeys eq 13 and eq 17 between its slides and the local coordinates of its apex.
 A calibrated geometry (:class:`tse_fb.geometry.ScissorErrors`) gives each scissor
-its own L, l0, O_i, slide direction (theta_i turned) and apex on the plate; the
-kernels read all of these per scissor.
+its own L, l0, O_i, slide frame (theta_i turned, the slide plane tilted) and apex on
+the plate; the kernels read all of these per scissor. The simulated plant's true
+robot is such a geometry too (bridges/plant.py), so plant and model share these kernels.
 
 All equations are implemented once, as numba kernels for one pose; the public
 functions loop over the batch inside numba. The workspace check (alpha hard
@@ -73,8 +74,10 @@ _CT = np.array([0.0, -SQ3 / 2.0, SQ3 / 2.0])
 _P_AMIN, _P_AMAX, _P_SMIN, _P_SMAX = range(4)
 _P_MARK = 4  # 9 marker offsets (plate frame), row per apex
 _P_SC = 13
-_S_L, _S_L0, _S_C, _S_WMIN, _S_WMAX, _S_OX, _S_OY, _S_OZ, _S_UX, _S_UY, _S_XX, _S_XY, _S_AX, _S_AY, _S_AZ = range(15)
-_NS = 15
+# the scissor frame's axes in the base frame: rows x_i, u_i (= y_i) and z_i (z unless the slide plane is tilted)
+(_S_L, _S_L0, _S_C, _S_WMIN, _S_WMAX, _S_OX, _S_OY, _S_OZ, _S_XX, _S_XY, _S_XZ, _S_UX, _S_UY, _S_UZ,
+ _S_ZX, _S_ZY, _S_ZZ, _S_AX, _S_AY, _S_AZ) = range(20)
+_NS = 20
 _NPRM = _P_SC + 3 * _NS
 
 # numba's fallback 'workqueue' threading layer aborts on concurrent parallel launches: serialise them.
@@ -135,18 +138,32 @@ def _params(geom: Geometry) -> np.ndarray:
         prm[b + _S_WMAX] = 2.0 * l0 * math.cos(geom.alpha_min)
         o = np.array([geom.d * _UX[i], geom.d * _UY[i], 0.0]) + np.asarray(err.base_offset_m[i], dtype=float)
         prm[b + _S_OX:b + _S_OZ + 1] = o
-        if err.slide_yaw_rad[i] == 0.0:  # the symmetric robot's axes exactly as before
-            prm[b + _S_UX], prm[b + _S_UY], prm[b + _S_XX], prm[b + _S_XY] = _UX[i], _UY[i], _XX[i], _XY[i]
-        else:
-            th = _TH[i] + err.slide_yaw_rad[i]
-            prm[b + _S_UX], prm[b + _S_UY] = math.cos(th), math.sin(th)
-            prm[b + _S_XX], prm[b + _S_XY] = math.sin(th), -math.cos(th)
+        prm[b + _S_XX:b + _S_ZZ + 1] = _scissor_axes(i, err.slide_yaw_rad[i], err.slide_pitch_rad[i],
+                                                     err.slide_roll_rad[i]).reshape(9)
         a = np.array([geom.lt * _CN[i], geom.lt * _CT[i], 0.0]) + np.asarray(err.apex_offset_plate_m[i], dtype=float)
         prm[b + _S_AX:b + _S_AZ + 1] = a  # eq 4 plus the scissor's own deviation
     if len(_PRM_CACHE) > 64:
         _PRM_CACHE.clear()
     _PRM_CACHE[id(geom)] = (geom, prm)
     return prm
+
+
+def _scissor_axes(i: int, yaw: float, pitch: float, roll: float) -> np.ndarray:
+    """Rows x_i, u_i, z_i (3, 3) of scissor i's frame in the base frame.
+
+    theta_i turned by ``yaw`` about z, then the slide plane turned by ``pitch`` about x_i
+    (its outward side up) and by ``roll`` about u_i (:class:`tse_fb.geometry.ScissorErrors`).
+    """
+    if yaw == 0.0 and pitch == 0.0 and roll == 0.0:  # the symmetric robot's axes exactly as before
+        return np.array([[_XX[i], _XY[i], 0.0], [_UX[i], _UY[i], 0.0], [0.0, 0.0, 1.0]])
+    th = _TH[i] + yaw
+    x = np.array([math.sin(th), -math.cos(th), 0.0])
+    u = np.array([math.cos(th), math.sin(th), 0.0])
+    z = np.array([0.0, 0.0, 1.0])
+    cp, sp, cr, sr = math.cos(pitch), math.sin(pitch), math.cos(roll), math.sin(roll)
+    u, z = cp * u + sp * z, cp * z - sp * u          # about x (right-handed x, u, z)
+    x, z = cr * x - sr * z, cr * z + sr * x          # about the new u
+    return np.array([x, u, z])
 
 
 # ---------------------------------------------------------------------------
@@ -247,8 +264,10 @@ def _to_local(C, prm, i):
     s = _P_SC + _NS * i
     dx = C[0] - prm[s + _S_OX]
     dy = C[1] - prm[s + _S_OY]
-    return (dx * prm[s + _S_XX] + dy * prm[s + _S_XY], dx * prm[s + _S_UX] + dy * prm[s + _S_UY],
-            C[2] - prm[s + _S_OZ])
+    dz = C[2] - prm[s + _S_OZ]
+    return (dx * prm[s + _S_XX] + dy * prm[s + _S_XY] + dz * prm[s + _S_XZ],
+            dx * prm[s + _S_UX] + dy * prm[s + _S_UY] + dz * prm[s + _S_UZ],
+            dx * prm[s + _S_ZX] + dy * prm[s + _S_ZY] + dz * prm[s + _S_ZZ])
 
 
 @njit(cache=True)
@@ -468,12 +487,13 @@ def _inverse_jacobian_pose(P, n, prm, J, Q, codes, vals, R, dR, C, Lc, U, S, Gs,
             ja = -(inv[r][0] * GX[0, 0] + inv[r][1] * GX[1, 0])
             jb = -(inv[r][0] * GX[0, 1] + inv[r][1] * GX[1, 1])
             jc = -(inv[r][0] * GX[0, 2] + inv[r][1] * GX[1, 2])
-            # Local -> base: d(local)/dC has rows x_i, u_i, z.
+            # Local -> base: d(local)/dC has rows x_i, u_i, z_i.
             s = _P_SC + _NS * i
-            bx = ja * prm[s + _S_XX] + jb * prm[s + _S_UX]
-            by = ja * prm[s + _S_XY] + jb * prm[s + _S_UY]
+            bx = ja * prm[s + _S_XX] + jb * prm[s + _S_UX] + jc * prm[s + _S_ZX]
+            by = ja * prm[s + _S_XY] + jb * prm[s + _S_UY] + jc * prm[s + _S_ZY]
+            bz = ja * prm[s + _S_XZ] + jb * prm[s + _S_UZ] + jc * prm[s + _S_ZZ]
             for col in range(6):  # eq 22: J_I = J_S J_C
-                J[n, 2 * i + r, col] = bx * JC[0, col] + by * JC[1, col] + jc * JC[2, col]
+                J[n, 2 * i + r, col] = bx * JC[0, col] + by * JC[1, col] + bz * JC[2, col]
 
 
 @njit(cache=True)
@@ -549,9 +569,9 @@ def _forward_pose(qv, guess, prm, p, scratch6, A, dp, R, dR, C, Gs, GX, JC, ptry
             _plate_point_jac(R, dR, prm, i, False, JC)
             for r in range(2):
                 s = _P_SC + _NS * i
-                gx = GX[r, 0] * prm[s + _S_XX] + GX[r, 1] * prm[s + _S_UX]
-                gy = GX[r, 0] * prm[s + _S_XY] + GX[r, 1] * prm[s + _S_UY]
-                gz = GX[r, 2]
+                gx = GX[r, 0] * prm[s + _S_XX] + GX[r, 1] * prm[s + _S_UX] + GX[r, 2] * prm[s + _S_ZX]
+                gy = GX[r, 0] * prm[s + _S_XY] + GX[r, 1] * prm[s + _S_UY] + GX[r, 2] * prm[s + _S_ZY]
+                gz = GX[r, 0] * prm[s + _S_XZ] + GX[r, 1] * prm[s + _S_UZ] + GX[r, 2] * prm[s + _S_ZZ]
                 for col in range(6):
                     A[2 * i + r, col] = gx * JC[0, col] + gy * JC[1, col] + gz * JC[2, col]
         for j in range(6):

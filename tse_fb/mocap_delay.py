@@ -115,7 +115,7 @@ def estimate_delay(t_mocap_ns, markers_base, t_q_ns, q, geom: Geometry, received
 
 def delay_from_log(path: str | Path, geom: Geometry, prefix: str | None = None) -> DelayEstimate:
     """:func:`estimate_delay` on a run's ``mocap/markers`` and ``drives/state``."""
-    from .calibration import read_run_columns
+    from .calibration_log import read_run_columns
     data = read_run_columns(path, prefix)
     fr, ds = data["mocap/markers"], data["drives/state"]
     valid = fr["valid"].astype(bool).all(axis=1)
