@@ -14,8 +14,9 @@ The sim config is configs/sim.toml with three changes, stated here:
 - cameras without exposure stamps (camera_timestamps = false, capture_time = "fixed") with a true
   mid-exposure -> transmit latency of 8 ms, and the config's fixed_delay_s left at 0: the delay must
   come from the calibration (its reported value goes into the calibrated config, the lab's step);
-- the estimator's plausibility bounds 50 mm and 0.15 rad instead of 25 mm and 0.1 rad: the uncalibrated,
-  misregistered robot's mocap pose is tens of mm and several degrees from its encoder pose at the
+- the estimator's plausibility bounds (max_model_error_m/_rad, max_model_change_m/_rad) 0.2 m and
+  0.2 rad instead of 25 mm / 0.1 rad and 10 mm / 0.03 rad: the uncalibrated,
+  misregistered robot's true pose is up to 117 mm and 6.1 deg from its encoder pose at the
   plan's lowest, widest poses (the shipped bounds fit a calibrated robot);
 - for the "bias on" pass, [motive_sim.bias] enabled (seed 1, 0.1 mm across / 0.3 mm along the line
   of sight, as configs/sim.toml describes it).
@@ -95,8 +96,10 @@ def sim_config(out: Path, bias: bool) -> Path:
     ms["bias"]["enabled"] = bias
     # the plausibility bound on mocap vs encoder pose: an uncalibrated robot, misregistered, is 31 mm off
     # at the plan's widest poses (the shipped 25 mm fits a calibrated one)
-    data["control"]["estimator"]["max_model_error_m"] = 0.05
-    data["control"]["estimator"]["max_model_error_rad"] = 0.15
+    data["control"]["estimator"]["max_model_error_m"] = 0.2
+    data["control"]["estimator"]["max_model_error_rad"] = 0.2
+    data["control"]["estimator"]["max_model_change_m"] = 0.2   # the model error changes that much across the plan
+    data["control"]["estimator"]["max_model_change_rad"] = 0.2
     data["mocap"]["natnet"]["capture_time"] = "fixed"
     data["mocap"]["natnet"]["fixed_delay_s"] = 0.0
     path = out / f"sim_bias_{'on' if bias else 'off'}.toml"
