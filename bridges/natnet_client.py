@@ -351,6 +351,7 @@ class NatNetSource(MocapSource):
         """Drain what waits in ``sock`` after the frame ``first``: other messages are handled, of the
         frames only the newest is kept; the older ones are counted as "stale backlog"."""
         newest = first
+        motive = (self.cfg.server, self._data_port())  # only Motive's own frames are a backlog; others are refused
         for _ in range(DRAIN_MAX):
             # only what already waits: a timeout socket would wait for the next datagram, MSG_DONTWAIT or not
             if not select.select([sock], [], [], 0)[0]:
@@ -361,7 +362,7 @@ class NatNetSource(MocapSource):
                 return newest
             except OSError:
                 return newest
-            if self._is_frame(got[0]) and got[3] == newest[3]:
+            if self._is_frame(got[0]) and tuple(got[3][:2]) == tuple(newest[3][:2]) == motive:
                 self.counts["stale backlog"] += 1
                 self._take_ancillary_only(newest[1])
                 newest = got

@@ -129,6 +129,28 @@ def test_frames_only_from_motives_data_port(motive):
         r.close()
 
 
+def test_a_burst_of_forged_frames_is_counted_as_wrong_source_not_backlog(motive):
+    """Forged frames queued behind one another are refused as 'wrong source', every one: a stranger's
+    flood is not Motive's backlog (it was counted as 'stale backlog' when drained)."""
+    m = motive()
+    r = Running(m)
+    stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        r.wait(lambda: r.source.info is not None)
+        stranger.bind(("127.0.0.1", 0))
+        for k in range(300):  # faster than the bridge reads: they queue in the socket
+            stranger.sendto(frame(10_000 + k), r.source.local_address)
+        m.data.sendto(frame(1), r.source.local_address)
+        r.wait(lambda: r.source.counts["wrong source"] + r.source.kernel_drops >= 300 and r.frames)
+        time.sleep(0.05)
+    finally:
+        stranger.close()
+        r.close()
+    assert [f.frame_number for f in r.frames] == [1]
+    assert r.source.counts["stale backlog"] == 0
+    assert r.source.counts["wrong source"] + r.source.kernel_drops == 300
+
+
 def test_unicast_config_against_multicast_motive_says_so_once(motive):
     m = motive(multicast=True)
     r = Running(m, reconnect_s=0.2)
