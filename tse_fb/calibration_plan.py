@@ -24,6 +24,9 @@ import numpy as np
 
 from . import kinematics
 from .geometry import CENTRE_POSE, Geometry
+from .logs import logger
+
+say = logger("calibration_plan")
 
 DEFAULT_ROBOT = Path(__file__).resolve().parents[1] / "configs" / "robot_reference.toml"
 
@@ -133,7 +136,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", help="plan TOML to write (default: stdout)")
     a = ap.parse_args(argv)
     if not 1 <= a.n <= 1000 or a.levels < 1 or not 0 < a.reach <= 1:
-        print(f"calibration_plan: --n {a.n}, --levels {a.levels} or --reach {a.reach} out of range", file=sys.stderr)
+        say(f"--n {a.n}, --levels {a.levels} or --reach {a.reach} out of range")
         return 2
     spec = PlanSpec(n=a.n, seed=a.seed, z_min_m=a.z_min_mm * 1e-3, z_max_m=a.z_max_mm * 1e-3, levels=a.levels,
                     reach=a.reach, max_tilt_rad=math.radians(a.max_tilt_deg), max_yaw_rad=math.radians(a.max_yaw_deg),
@@ -143,7 +146,7 @@ def main(argv=None) -> int:
     try:
         poses = generate(spec, geom)
     except (ValueError, kinematics.WorkspaceError) as exc:
-        print(f"calibration_plan: {exc}", file=sys.stderr)
+        say(f"{exc}")
         return 1
     start = np.array([0.0, 0.0, poses[0, 2], 0.0, 0.0, 0.0])
     holds = hold_times(poses, start, geom, spec)
@@ -159,7 +162,7 @@ def main(argv=None) -> int:
     text = to_toml(poses, holds, start, start_hold, header)
     if a.out:
         Path(a.out).write_text(text)
-        print(f"wrote {a.out}: {len(poses)} poses, {total / 60:.1f} min", file=sys.stderr)
+        say(f"wrote {a.out}: {len(poses)} poses, {total / 60:.1f} min")
     else:
         sys.stdout.write(text)
     return 0
