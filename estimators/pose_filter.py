@@ -263,6 +263,7 @@ class PoseFilter:
         self.geom = geom
         self._plate_fit = PlateFit(geom)
         self._speed_limit_at: tuple[np.ndarray, np.ndarray] | None = None  # (pose, |J| v_max) last solved
+        self._disagreement = ""  # why the frame being fused disagrees with the learnt model error ("" if not)
         self.config = cfg = config if config is not None else EstimatorConfig()
         self.counters = Counters()
         self.last_refusal = ""
@@ -487,9 +488,13 @@ class PoseFilter:
             d = p_fit - (p_model + pose_map(u) @ self._core.x)
             pos, rot = float(np.linalg.norm(d[:3])), float(np.linalg.norm(d[3:]))
             if pos > cfg.max_model_change_m or rot > cfg.max_model_change_rad:
-                return (f"the plate is {pos * 1e3:.2f} mm and {math.degrees(rot):.3f} deg from the encoder pose "
-                        f"plus the learnt model error (bounds max_model_change_m {cfg.max_model_change_m * 1e3:.2f} "
-                        f"mm, max_model_change_rad {math.degrees(cfg.max_model_change_rad):.3f} deg)")
+                # Possible (inside the model-error bounds above) but not what the filter has learnt: refused like
+                # a gate rejection, so that a filter that lags a model error changing over a long move resets and
+                # reacquires (within the bounds above) instead of latching a fault.
+                self._disagreement = (
+                    f"the plate is {pos * 1e3:.2f} mm and {math.degrees(rot):.3f} deg from the encoder pose plus "
+                    f"the learnt model error (bounds max_model_change_m {cfg.max_model_change_m * 1e3:.2f} mm, "
+                    f"max_model_change_rad {math.degrees(cfg.max_model_change_rad):.3f} deg)")
         last = self._last_plausible
         if last is not None and stamp > last[0]:
             dt = (stamp - last[0]) * 1e-9 + 2.0 * cfg.capture_time_sigma_s
@@ -592,9 +597,12 @@ class PoseFilter:
             return self._refused("capture time outside encoder history", str(exc))
         self._check_finite("the last step")  # (a core changed from outside, e.g. restored)
         if p_model is not None:
+            self._disagreement = ""
             problem = self._implausible(z, ok, rows, p_model, stamp)
             if problem:
                 return self._implausible_frame(stamp, problem)
+            if self._disagreement:
+                return self._reject(stamp, ok, float("nan"), rows.size, self._disagreement)
         if self._t_frame_ns is not None and stamp <= self._t_frame_ns:
             return self._refused("out of order", f"capture time {stamp} is not after the previous frame's "
                                                  f"{self._t_frame_ns} ({(self._t_frame_ns - stamp) / 1e6:.3f} ms "
@@ -776,12 +784,16 @@ class PoseFilter:
         self._acquiring = False
         self._reset_reason = ""
 
-    def _reject(self, stamp: int, ok, nis: float, dof: int) -> FuseResult:
+    def _reject(self, stamp: int, ok, nis: float, dof: int, why: str = "") -> FuseResult:
+        """A frame the filter does not fuse: by the gate (``nis``), or ``why`` it disagrees with what it learnt."""
         cfg = self.config
         self.counters.frames_rejected += 1
         self._consecutive_rejected += 1
-        self._watch_nis(nis, dof)
-        reason = f"frame rejected by the gate: NIS {nis:.1f} > {self._gate[dof]:.1f} ({dof} dof)"
+        if why:
+            reason = f"frame rejected: {why}"
+        else:
+            self._watch_nis(nis, dof)
+            reason = f"frame rejected by the gate: NIS {nis:.1f} > {self._gate[dof]:.1f} ({dof} dof)"
         since = (stamp - (self._last_fused_ns if self._last_fused_ns is not None else self._history.oldest_stamp_ns))
         if self._consecutive_rejected >= cfg.reset_after_frames and since * 1e-9 >= cfg.reset_after_s:
             # Every frame for a while disagrees: stop trusting the estimate, widen to the prior, reacquire.
