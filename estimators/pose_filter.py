@@ -262,7 +262,6 @@ class PoseFilter:
     def __init__(self, geom, config: EstimatorConfig | None = None):
         self.geom = geom
         self._plate_fit = PlateFit(geom)
-        self._speed_limit_at: tuple[np.ndarray, np.ndarray] | None = None  # (pose, |J| v_max) last solved
         self._disagreement = ""  # why the frame being fused disagrees with the learnt model error ("" if not)
         self.config = cfg = config if config is not None else EstimatorConfig()
         self.counters = Counters()
@@ -512,15 +511,10 @@ class PoseFilter:
 
     def _pose_speed_limit(self, p_model: np.ndarray) -> np.ndarray:
         """The fastest each pose coordinate can change with every slide at its speed limit, |J| v_max with
-        J = J_I^-1 (eq 19), per second. J changes slowly with the pose: solved again only once the pose has
-        moved 5 mm or 0.01 rad from where it was last solved (a loose plausibility bound, not the loop's)."""
-        cached = self._speed_limit_at
-        if cached is None or (np.abs(p_model[:3] - cached[0][:3]).max() > 5e-3
-                              or np.abs(p_model[3:] - cached[0][3:]).max() > 1e-2):
-            J_I = np.asarray(kinematics.inverse_jacobian(p_model, self.geom), dtype=float)
-            limit = np.abs(np.linalg.inv(J_I)).sum(axis=1) * self.geom.actuators.max_speed_m_s
-            self._speed_limit_at = cached = (np.array(p_model, dtype=float), limit)
-        return cached[1]
+        J = J_I^-1 (eq 19), per second, at the encoder pose (solved every frame: near the bottom of the
+        range the gear ratios change fast with the pose)."""
+        J_I = np.asarray(kinematics.inverse_jacobian(p_model, self.geom), dtype=float)
+        return np.abs(np.linalg.inv(J_I)).sum(axis=1) * self.geom.actuators.max_speed_m_s
 
     def _implausible_frame(self, stamp: int, problem: str) -> FuseResult:
         """Refuse a physically impossible frame; latch a fault when they keep coming."""
