@@ -21,6 +21,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "motive-sim": ("bridges.motive_sim", "a simulated OptiTrack Motive speaking NatNet over UDP"),
     "mocap": ("bridges.mocap_bridge", "the mocap bridge: NatNet (or replay) onto zenoh"),
     "control": ("programs.controller", "the controller: state estimation and the feedback law"),
+    "router": ("tse_fb.router", "the lab's zenoh router: mutual TLS, access control by program"),
+    "certs": ("tse_fb.certs", "make a lab CA and one TLS certificate per program"),
     "record": ("tse_fb.recorder", "record every message under the robot prefix into an MCAP file"),
     "experiment": ("programs.experiment", "run a positioning experiment (open or closed loop)"),
     "tune": ("tse_fb.tune", "identify the loop from a run's log and design gains"),

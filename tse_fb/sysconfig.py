@@ -26,7 +26,7 @@ from .transport import ZenohConfig
 
 T = TypeVar("T")
 
-PROGRAMS = ("drives", "motive_sim", "mocap", "control", "recorder")
+PROGRAMS = ("drives", "motive_sim", "mocap", "control", "recorder")  # each with its own zenoh session
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +51,7 @@ TABLES = {
     "mocap.*": "bridges.mocap_bridge:MocapConfig.table_class",
     "control": "programs.controller:ControlConfig",
     "recorder": "tse_fb.recorder:RecorderConfig",
+    "router": "tse_fb.router:RouterConfig",
 }
 
 
@@ -84,8 +85,18 @@ class SystemConfig:
         own = self.data.get(program, {}).get("zenoh", {})
         if not isinstance(own, dict):
             raise ConfigError(f"{program}.zenoh must be a table, got {own!r}")
-        table.update(own)
-        return from_mapping(ZenohConfig, table, f"{program}.zenoh")
+        for k, v in own.items():  # a sub-table ([<program>.zenoh.tls]) merges key by key
+            table[k] = {**table[k], **v} if isinstance(v, dict) and isinstance(table.get(k), dict) else v
+        cfg = from_mapping(ZenohConfig, table, f"{program}.zenoh")
+        if cfg.tls.enabled:
+            tls = cfg.tls.resolved(lambda name: str(self.resolve(name)))
+            for key in ("root_ca_certificate", "certificate", "private_key"):
+                path = getattr(tls, key)
+                if path and not Path(path).is_file():
+                    raise ConfigError(f"{program}.zenoh.tls.{key} = {getattr(cfg.tls, key)!r}: no such file {path!r} "
+                                      f"(make them with `tse-fb certs DIR`)")
+            cfg = dataclasses.replace(cfg, tls=tls)
+        return cfg
 
     def section(self, program: str, cls: type[T], required: bool = True) -> T:
         """``[<program>]`` without its zenoh sub-table, as dataclass ``cls``."""

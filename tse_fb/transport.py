@@ -5,8 +5,10 @@ Two shapes of network:
 * ``peer`` on loopback with multicast scouting off (tests, the simulation, and
   one-machine labs): each program listens on its own 127.0.0.1 port and connects
   to the others' ports; nothing leaves the host.
-* a lab network: ``client`` sessions to a zenoh router, or peers that find each
-  other by multicast scouting. Only a lab config turns scouting on.
+* a lab network: ``client`` sessions to a zenoh router (``tse-fb router``,
+  :mod:`tse_fb.router`) over mutual TLS, one certificate per program from a lab CA
+  (``tse-fb certs``, :mod:`tse_fb.certs`); the router's access control
+  (:mod:`tse_fb.access`) says which program may put and read which key.
 """
 from __future__ import annotations
 
@@ -29,6 +31,40 @@ def _prefix_ok(v: str) -> str | None:
 
 
 @dataclasses.dataclass(frozen=True)
+class TlsConfig:
+    """``[zenoh.tls]``: TLS on every link; with ``enable_mtls`` each side shows a certificate of the lab CA."""
+
+    root_ca_certificate: str = field("", doc="the lab CA's certificate (PEM), relative to the config file; empty: plain TCP (loopback simulation only)")
+    certificate: str = field("", doc="this program's certificate (PEM; its common name is the program's role in the router's access control)")
+    private_key: str = field("", doc="this program's private key (PEM)")
+    enable_mtls: bool = field(True, doc="mutual TLS: a listener refuses a peer without a certificate of the lab CA")
+    verify_name_on_connect: bool = field(True, doc="check that the router's certificate names the address connected to (its SANs)")
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.root_ca_certificate)
+
+    def resolved(self, resolve: Callable[[str], str]) -> "TlsConfig":
+        """The same with its file names passed through ``resolve`` (relative to the config file)."""
+        return dataclasses.replace(self, **{k: resolve(getattr(self, k)) if getattr(self, k) else ""
+                                            for k in ("root_ca_certificate", "certificate", "private_key")})
+
+    def insert(self, conf: zenoh.Config) -> None:
+        """Put the TLS keys into a zenoh config (``transport/link/tls``)."""
+        tls = {"root_ca_certificate": self.root_ca_certificate, "enable_mtls": self.enable_mtls,
+               "verify_name_on_connect": self.verify_name_on_connect}
+        if self.certificate:
+            tls.update(listen_certificate=self.certificate, listen_private_key=self.private_key,
+                       connect_certificate=self.certificate, connect_private_key=self.private_key)
+        for k, v in tls.items():
+            conf.insert_json5(f"transport/link/tls/{k}", json.dumps(v))
+
+
+def _clock_period_ok(v) -> str | None:
+    return None if v == 0 or v >= 0.05 else "must be 0 (off) or >= 0.05 s"
+
+
+@dataclasses.dataclass(frozen=True)
 class ZenohConfig:
     """``[zenoh]``: how a program joins the zenoh network."""
 
@@ -37,6 +73,11 @@ class ZenohConfig:
     connect: tuple[str, ...] = field((), doc="endpoints to connect to (other programs or a router)")
     multicast_scouting: bool = field(False, doc="find peers by UDP multicast (lab networks only, never in tests)")
     prefix: str = field(DEFAULT_PREFIX, doc="robot key prefix; several robots share a network by prefix", check=_prefix_ok)
+    clock_period_s: float = field(0.0, doc="measure this program's clock offset to the programs it hears from this often "
+                                  "(s; tse_fb.clock); 0: off (every program on one host)", check=_clock_period_ok)
+    clock_samples: int = field(8, doc="echo round trips per offset measurement; the one with the shortest round trip "
+                               "counts", check=lambda v: None if 1 <= v <= 1000 else "must be 1..1000")
+    tls: TlsConfig = field(default_factory=TlsConfig, doc="TLS and mutual TLS (tls/ endpoints); every key optional")
 
     def to_zenoh(self, listen: tuple[str, ...] | None = None) -> zenoh.Config:
         """The zenoh.Config; ``listen`` overrides the configured listen endpoints."""
@@ -47,6 +88,14 @@ class ZenohConfig:
             conf.insert_json5("scouting/gossip/enabled", "false")
         conf.insert_json5("listen/endpoints", json.dumps(list(self.listen if listen is None else listen)))
         conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        if self.mode == "client":
+            # a client whose router is away (restarted, a link cut) keeps trying to reach it
+            conf.insert_json5("connect/timeout_ms", "-1")
+            conf.insert_json5("connect/exit_on_failure", "false")
+            conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 500,
+                                                           "period_increase_factor": 2}))
+        if self.tls.enabled:
+            self.tls.insert(conf)
         return conf
 
 
@@ -150,5 +199,5 @@ def subscribe(session: zenoh.Session, keys: Keys, cls: type[Message],
     return session.declare_subscriber(keys(cls.key), on_sample)
 
 
-__all__ = ["ZenohConfig", "loopback_config", "open_session", "Keys", "Publisher", "subscribe",
+__all__ = ["ZenohConfig", "TlsConfig", "loopback_config", "open_session", "Keys", "Publisher", "subscribe",
            "RefusalCounter", "MESSAGE_TYPES", "DEFAULT_PREFIX"]
