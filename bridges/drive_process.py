@@ -25,6 +25,7 @@ from typing import Literal
 import numpy as np
 
 from tse_fb import kinematics
+from tse_fb.clock import NoClock, clock_for
 from tse_fb.config import ConfigError, field, non_negative, positive
 from tse_fb.geometry import CENTRE_POSE, Geometry
 from tse_fb.messages import DriveCommand, DriveState, Estop, MessageError, Truth, clip
@@ -163,6 +164,7 @@ class DriveProcess:
         self._last_obeyed = 0.0           # monotonic time of the last obeyed command
         self.last_obeyed_ns = 0           # the same, host wall clock (ns)
         self.stop = StopLogic()           # running, stopped, latched, ... (bridges.stop_logic)
+        self.clock = NoClock()            # the controller's clock against ours (tse_fb.clock), once measured
         self._reset_end_cycle: int | None = None  # the cycle at which the fault-reset window ends
         self._last_release: dict[str, int] = {}   # estop release: the last obeyed seq per sender
         self.ready = threading.Event()    # set once the drives are configured and the cycle runs
@@ -243,7 +245,8 @@ class DriveProcess:
         t_in = time.time_ns()
         with self._lock:
             if msg.release:
-                verdict = self.guard.release(msg.seq, msg.stamp_ns, msg.sender, t_in, msg.claim_id)
+                verdict = self.guard.release(msg.seq, self.clock.to_local("control", msg.stamp_ns), msg.sender, t_in,
+                                             msg.claim_id)
                 if verdict.accepted:
                     print(f"drives: released by {msg.sender!r} (claim {msg.claim_id})", file=sys.stderr)
                 else:
@@ -254,7 +257,9 @@ class DriveProcess:
                 self.refusals.refuse("stopped", f"command seq {msg.seq} from {msg.sender!r} refused: "
                                                 + row.note.format(reason=self.stop.reason))
                 return
-            verdict = self.guard.check(msg.seq, msg.stamp_ns, msg.sender, msg.q_target_m, t_in, msg.claim_id)
+            # the command is stamped on the controller's clock (only it may put drives/command: tse_fb.access)
+            stamp_ns = self.clock.to_local("control", msg.stamp_ns)
+            verdict = self.guard.check(msg.seq, stamp_ns, msg.sender, msg.q_target_m, t_in, msg.claim_id)
             if not verdict.accepted:
                 self.refusals.refuse(verdict.kind, verdict.message)
                 return
@@ -465,6 +470,8 @@ class DriveProcess:
             with open_session(self.zenoh_cfg) as session:
                 pub_state = Publisher(session, self.keys, DriveState)
                 pub_truth = Publisher(session, self.keys, Truth) if self.sim else None
+                self.clock = clock_for(session, self.zenoh_cfg, "drives",
+                                       log=lambda m: print(f"drives: {m}", file=sys.stderr))
                 subs = [subscribe(session, self.keys, DriveCommand, self.on_command, self.refusals),
                         subscribe(session, self.keys, Estop, self.on_estop, self.refusals,
                                   on_malformed=self.on_malformed_estop)]
@@ -492,6 +499,7 @@ class DriveProcess:
                 self.ready.clear()
                 for s in subs:
                     s.undeclare()
+                self.clock.close()
                 with self._lock:
                     self.close()
         finally:

@@ -455,12 +455,15 @@ def main(args) -> int:
         bridge = MocapBridge(mcfg, session, zcfg.prefix, base_dir=base_dir, status=args.print)
         signal.signal(signal.SIGTERM, lambda *_: bridge.stop())
         bridge.start()
+        from tse_fb.clock import clock_for
+        clock = clock_for(session, zcfg, "mocap")  # answers the others' clock echoes
         freeze_startup_objects()   # no full garbage collection through the start-up objects mid-frame
         try:
             bridge.wait()
         except KeyboardInterrupt:
             pass
         finally:
+            clock.close()
             bridge.close()
     finally:
         session.close()

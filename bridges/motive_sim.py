@@ -151,7 +151,9 @@ class MotiveSim:
     """
 
     def __init__(self, cfg: MotiveSimConfig, geom: Geometry, session=None, prefix: str = "tse/tse1",
-                 log=None):
+                 log=None, clock=None):
+        from tse_fb.clock import NoClock
+        self.clock = clock or NoClock()  # sim/truth is stamped on the drive host's clock
         self.cfg = cfg
         self.geom = geom
         self.session = session
@@ -208,7 +210,7 @@ class MotiveSim:
                     if self.counts["malformed truth"] <= 5:
                         self.log(f"refused sim/truth: {exc}")
                     return
-                self.set_truth(t.markers_base_m, t.pose, t.stamp_ns)
+                self.set_truth(t.markers_base_m, t.pose, self.clock.to_local("drives", t.stamp_ns))
 
             def on_control(sample):
                 try:
@@ -556,7 +558,9 @@ def main(args) -> int:
     sys.setswitchinterval(SWITCH_INTERVAL_S)  # the frame thread must not wait 5 ms behind the truth callbacks
     session = open_session(zcfg)
     try:
-        sim = MotiveSim(sim_cfg, geom, session, zcfg.prefix).start()
+        from tse_fb.clock import clock_for
+        clock = clock_for(session, zcfg, "motive_sim")
+        sim = MotiveSim(sim_cfg, geom, session, zcfg.prefix, clock=clock).start()
         freeze_startup_objects()
         try:
             while not stop.wait(0.5):
@@ -565,6 +569,7 @@ def main(args) -> int:
             pass
         finally:
             sim.close()
+            clock.close()
     finally:
         session.close()
     return 0

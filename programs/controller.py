@@ -36,6 +36,7 @@ import numpy as np
 from estimators.pose_filter import EstimatorConfig, PoseFilter
 
 from tse_fb import kinematics
+from tse_fb.clock import NoClock, clock_for
 from tse_fb.config import ConfigError, field, from_mapping, positive
 from tse_fb.feedback import OPEN_LOOP_GAINS, FeedbackLaw, Gains, ramp_towards
 from tse_fb.geometry import Geometry
@@ -97,6 +98,7 @@ class Controller:
         self.q_goal: np.ndarray | None = None
         self.last_error = np.zeros(6)
         self.command_sink = None  # if set, called with each command the moment it exists
+        self.clock = NoClock()    # other hosts' stamps onto this clock (tse_fb.clock)
         self.drives_stopped = ""  # the drive process's present stop reason ("" while they run)
         self.claim_id = secrets.token_hex(8)  # this run's claim on the drives (64 random bits)
         self.drives_claimed = ""  # who else holds the drives, from drives/state ("" if free or ours)
@@ -109,9 +111,10 @@ class Controller:
         self.drives_stopped = msg.stop_reason or ("" if msg.enabled else "drives not enabled")
         self.drives_claimed = (f"{msg.claimed_by!r} (claim {msg.claim_id})"
                                if msg.claim_id and msg.claim_id != self.claim_id else "")
-        self.filter.on_drive_state(self.q_meas, msg.stamp_ns, msg.q_demand_m)
+        stamp_ns = self.clock.to_local("drives", msg.stamp_ns)  # the drive host's clock onto ours
+        self.filter.on_drive_state(self.q_meas, stamp_ns, msg.q_demand_m)
         if self.mode == "open-loop" or now - self.last_command_ns > 1.5 * self.cfg.command_period_s * 1e9:
-            return self._cycle(now, source_stamp_ns=msg.stamp_ns, source_received_ns=0)
+            return self._cycle(now, source_stamp_ns=stamp_ns, source_received_ns=0)
         return None
 
     def on_markers(self, msg: MarkerFrame, now: int | None = None):
@@ -120,10 +123,11 @@ class Controller:
         if self.q_meas is None:
             self.refusals.refuse("mocap before encoders", f"mocap frame {msg.frame_number} before any drive state")
             return None
-        self.filter.on_markers(np.asarray(msg.markers_base_m, float), np.asarray(msg.valid, bool), msg.stamp_ns)
+        stamp_ns = self.clock.to_local("mocap", msg.stamp_ns)  # the mocap host's clock onto ours
+        self.filter.on_markers(np.asarray(msg.markers_base_m, float), np.asarray(msg.valid, bool), stamp_ns)
         if self.mode != "closed-loop":
             return None
-        return self._cycle(now, source_stamp_ns=msg.stamp_ns, source_received_ns=msg.received_ns)
+        return self._cycle(now, source_stamp_ns=stamp_ns, source_received_ns=self.clock.to_local("mocap", msg.received_ns))
 
     def on_target(self, msg: Target):
         if self.plan is not None:
@@ -299,6 +303,7 @@ def run(config: SystemConfig, controller: Controller, stop: threading.Event) -> 
         pub_stat = Publisher(session, keys, ControlStatus)
 
         controller.command_sink = pub_cmd.put
+        controller.clock = clock_for(session, zcfg, "control", log=lambda m: print(f"control: {m}", file=sys.stderr))
 
         def publish(result):
             if result is None:
@@ -323,6 +328,7 @@ def run(config: SystemConfig, controller: Controller, stop: threading.Event) -> 
                       file=sys.stderr)
         for s in subs:
             s.undeclare()
+        controller.clock.close()
         release = controller.release_command()
         if release is not None:
             pub_cmd.put(release)  # hand the drives over now, not after the lease

@@ -248,9 +248,20 @@ class SimControl(Message, frozen=True):
     sender: Text = ""
 
 
+class ClockStatus(Message, frozen=True):
+    """``clock/status``: one program's clock offsets to the others (tse_fb.clock): remote minus own clock."""
+
+    key: ClassVar[str] = "clock/status"
+    finite_fields: ClassVar[tuple[str, ...]] = ("offset_s", "uncertainty_s")
+    role: Text = ""
+    peers: tuple[Text, ...] = ()
+    offset_s: tuple[float, ...] = ()       # peer's clock minus this program's clock (s)
+    uncertainty_s: tuple[float, ...] = ()  # half the shortest echo round trip (s)
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
     t.key: t for t in (MarkerFrame, DriveState, DriveCommand, PoseEstimate, ControlStatus, Estop, Target, Truth,
-                       SimControl)
+                       SimControl, ClockStatus)
 }
 """Key suffix (under the robot prefix) -> message type."""
 for _t in MESSAGE_TYPES.values():

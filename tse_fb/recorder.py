@@ -25,6 +25,8 @@ from pathlib import Path
 from mcap.data_stream import RecordBuilder
 from mcap.records import DataEnd, Footer
 
+from .access import owner
+from .clock import clock_for
 from .config import ConfigError, field
 from .log_recover import MAGIC, LogRecoveryError, log_writer, recover
 from .messages import MESSAGE_TYPES, now_ns, schema_bytes
@@ -169,8 +171,14 @@ def record(config: SystemConfig, out: str | Path, stop: threading.Event, metadat
     keys = Keys(zcfg.prefix)
     try:
         with open_session(zcfg) as session:
+            clock = clock_for(session, zcfg, "recorder")
+
             def on_sample(sample):
-                log.write(str(sample.key_expr), sample.payload.to_bytes(), now_ns())
+                key = str(sample.key_expr)
+                data = sample.payload.to_bytes()
+                role = owner(keys.suffix(key))
+                offset = clock.offset_ns(role) if role else 0
+                log.write(key, align(data, offset) if offset else data, now_ns())
 
             sub = session.declare_subscriber(keys.all, on_sample)
             if ready is not None:
@@ -178,9 +186,26 @@ def record(config: SystemConfig, out: str | Path, stop: threading.Event, metadat
             while not stop.wait(0.1):
                 pass
             sub.undeclare()
+            clock.close()
     finally:
         log.close()
     return log.count
+
+
+def align(data: bytes, offset_ns: int) -> bytes:
+    """A message from a host whose clock is ``offset_ns`` ahead of ours, with every absolute time
+    (the ``*_ns`` fields) on our clock: the log holds one clock. Not JSON: as it came."""
+    import msgspec
+    try:
+        msg = msgspec.json.decode(data)
+    except msgspec.DecodeError:
+        return data
+    if not isinstance(msg, dict):
+        return data
+    for k, v in msg.items():
+        if k.endswith("_ns") and type(v) is int and v > 0:
+            msg[k] = v - offset_ns
+    return msgspec.json.encode(msg)
 
 
 def recover_unclean(path: str | Path, exit_code: int | None) -> str | None:
