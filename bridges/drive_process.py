@@ -457,17 +457,22 @@ class DriveProcess:
     def run(self) -> int:
         """Open everything, run the cycle until ``stop_event``, then stop the drives; returns the exit status."""
         period = self.cfg.sync_period_s
+        # the session first: once the drives are armed the cycle must run, and opening a session
+        # can take a second (a TLS handshake with a router on another PC); the drives' heartbeats
+        # would run out meanwhile
+        session = open_session(self.zenoh_cfg)
         try:
             self._open()
         except DriveError as exc:
             print(f"drives: {exc}", file=sys.stderr)
             self.close()
+            session.close()
             return 1
         self._units = self.master.units
         self.generator = SetpointGenerator(self.master.positions_m(), period,
                                            self.geom.actuators.max_speed_m_s, self.cfg.max_accel_m_s2)
         try:
-            with open_session(self.zenoh_cfg) as session:
+            with session:
                 pub_state = Publisher(session, self.keys, DriveState)
                 pub_truth = Publisher(session, self.keys, Truth) if self.sim else None
                 self.clock = clock_for(session, self.zenoh_cfg, "drives",

@@ -27,6 +27,7 @@ def test_round_trip_every_type():
         m.Target(seq=1, stamp_ns=2, pose=(0, 0, 1.17, 0, 0, 0)),
         m.Truth(seq=1, stamp_ns=2, pose=(0,) * 6, q_true_m=(0.03,) * 6, markers_base_m=((0.0,) * 3,) * 3),
         m.SimControl(seq=1, stamp_ns=2, mocap_outage_s=2.0),
+        m.ClockStatus(seq=1, stamp_ns=2, role="drives", peers=("control",), offset_s=(2.5,), uncertainty_s=(1e-4,)),
     ]
     assert {type(s) for s in samples} == set(m.MESSAGE_TYPES.values())
     for s in samples:
