@@ -89,7 +89,7 @@ class NetLab:
         env = {"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "PYTHONUNBUFFERED": "1",
                "PYTHONPATH": str(REPO), "HOME": os.environ.get("HOME", "/root"),
                "LD_PRELOAD": FAKETIME_LIB, "FAKETIME": f"{CLOCK_OFFSET_S[host]:+.3f}",
-               "FAKETIME_DONT_FAKE_MONOTONIC": "1", "FAKETIME_NO_CACHE": "1"}
+               "FAKETIME_DONT_FAKE_MONOTONIC": "1"}
         env["PYTHONPATH"] = f"{REPO / 'tests' / 'faketime_shim'}{os.pathsep}{REPO}"  # time.sleep by select
         py = [sys.executable] + ([argv[0]] + argv[1:] if argv[0].endswith(".py") else ["-m", "tse_fb", *argv])
         out = open(log_dir / f"{name}.log", "w")
