@@ -25,6 +25,7 @@ from typing import Literal
 import numpy as np
 
 from tse_fb import kinematics
+from tse_fb.clock import NoClock, clock_for
 from tse_fb.config import ConfigError, field, non_negative, positive
 from tse_fb.geometry import CENTRE_POSE, Geometry
 from tse_fb.logs import logger
@@ -165,6 +166,7 @@ class DriveProcess:
         self._last_obeyed = 0.0           # monotonic time of the last obeyed command
         self.last_obeyed_ns = 0           # the same, host wall clock (ns)
         self.stop = StopLogic()           # running, stopped, latched, ... (bridges.stop_logic)
+        self.clock = NoClock()            # the controller's clock against ours (tse_fb.clock), once measured
         self._reset_end_cycle: int | None = None  # the cycle at which the fault-reset window ends
         self._last_release: dict[str, int] = {}   # estop release: the last obeyed seq per sender
         self.ready = threading.Event()    # set once the drives are configured and the cycle runs
@@ -246,7 +248,8 @@ class DriveProcess:
         t_in = time.time_ns()
         with self._lock:
             if msg.release:
-                verdict = self.guard.release(msg.seq, msg.stamp_ns, msg.sender, t_in, msg.claim_id)
+                verdict = self.guard.release(msg.seq, self.clock.to_local("control", msg.stamp_ns), msg.sender, t_in,
+                                             msg.claim_id)
                 if verdict.accepted:
                     say(f"released by {msg.sender!r} (claim {msg.claim_id})")
                 else:
@@ -257,7 +260,9 @@ class DriveProcess:
                 self.refusals.refuse("stopped", f"command seq {msg.seq} from {msg.sender!r} refused: "
                                                 + row.note.format(reason=self.stop.reason))
                 return
-            verdict = self.guard.check(msg.seq, msg.stamp_ns, msg.sender, msg.q_target_m, t_in, msg.claim_id)
+            # the command is stamped on the controller's clock (only it may put drives/command: tse_fb.access)
+            stamp_ns = self.clock.to_local("control", msg.stamp_ns)
+            verdict = self.guard.check(msg.seq, stamp_ns, msg.sender, msg.q_target_m, t_in, msg.claim_id)
             if not verdict.accepted:
                 self.refusals.refuse(verdict.kind, verdict.message)
                 return
@@ -455,6 +460,10 @@ class DriveProcess:
     def run(self) -> int:
         """Open everything, run the cycle until ``stop_event``, then stop the drives; returns the exit status."""
         period = self.cfg.sync_period_s
+        # the session first: once the drives are armed the cycle must run, and opening a session
+        # can take a second (a TLS handshake with a router on another PC); the drives' heartbeats
+        # would run out meanwhile
+        session = open_session(self.zenoh_cfg)
         try:
             self._open()
         except BusOpenError as exc:   # no adapter, no driver, a wrong interface name: the config's fault
@@ -464,14 +473,17 @@ class DriveProcess:
         except DriveError as exc:
             say(f"{exc}")
             self.close()
+            session.close()
             return 1
         self._units = self.master.units
         self.generator = SetpointGenerator(self.master.positions_m(), period,
                                            self.geom.actuators.max_speed_m_s, self.cfg.max_accel_m_s2)
         try:
-            with open_session(self.zenoh_cfg) as session:
+            with session:
                 pub_state = Publisher(session, self.keys, DriveState)
                 pub_truth = Publisher(session, self.keys, Truth) if self.sim else None
+                self.clock = clock_for(session, self.zenoh_cfg, "drives",
+                                       log=say)
                 subs = [subscribe(session, self.keys, DriveCommand, self.on_command, self.refusals),
                         subscribe(session, self.keys, Estop, self.on_estop, self.refusals,
                                   on_malformed=self.on_malformed_estop)]
@@ -499,6 +511,7 @@ class DriveProcess:
                 self.ready.clear()
                 for s in subs:
                     s.undeclare()
+                self.clock.close()
                 with self._lock:
                     self.close()
         finally:

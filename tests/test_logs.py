@@ -1,4 +1,5 @@
 """Log lines from concurrent threads stay whole (issue 10, item 7)."""
+import ast
 import re
 import sys
 import threading
@@ -61,7 +62,13 @@ def test_no_program_prints_to_stderr_directly():
         for path in (ROOT / folder).rglob("*.py"):
             if path.name == "logs.py":
                 continue
-            for n, line in enumerate(path.read_text().splitlines(), 1):
-                if re.search(r"print\(.*file=sys\.stderr", line) or "sys.stderr.write(" in line:
+            text = path.read_text()
+            for node in ast.walk(ast.parse(text)):  # a call over several lines counts too
+                if isinstance(node, ast.Call) and any(
+                        k.arg == "file" and ast.unparse(k.value) == "sys.stderr" for k in node.keywords) and (
+                        isinstance(node.func, ast.Name) and node.func.id == "print"):
+                    offenders.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+            for n, line in enumerate(text.splitlines(), 1):
+                if "sys.stderr.write(" in line:
                     offenders.append(f"{path.relative_to(ROOT)}:{n}")
     assert not offenders, offenders

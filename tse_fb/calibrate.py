@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 
-import sys
 import time
 from pathlib import Path
 
@@ -21,6 +20,7 @@ from .config import ConfigError, dumps_toml, from_mapping, read_toml
 from .frames import RigidTransform
 from .geometry import Geometry
 from .sysconfig import SystemConfig, write_config
+from .logs import write_line
 
 # paths in a system config, made absolute when the calibrated config is written elsewhere
 _PATH_KEYS = (("drives", "plant_file"), ("control", "gains_file"), ("control", "plan_file"))
@@ -115,8 +115,8 @@ def main(args) -> int:
           f"validation {cal.val_rms_m * 1e3:.4f} mm (max {cal.val_max_m * 1e3:.4f}); condition {cal.condition:.3g}")
     other = {k: v for k, v in cal.held.items() if v != "gauge"}
     if other:
-        print("held at nominal (the poses do not determine them): " + "; ".join(f"{k}: {v}" for k, v in other.items()),
-              file=sys.stderr)
+        write_line("calibrate: held at nominal (the poses do not determine them): "
+                   + "; ".join(f"{k}: {v}" for k, v in other.items()))
     if samples.left_out:
         print("left out: " + ", ".join(f"{v} {k}" for k, v in samples.left_out.items()))
     if cal.outliers:
