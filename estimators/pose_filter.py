@@ -910,8 +910,8 @@ class PoseFilter:
         c = self.counters
         return PoseEstimate(seq=int(seq), stamp_ns=est.stamp_ns, pose=tuple(est.pose.tolist()),
                             cov_pose=tuple(est.cov_pose.ravel().tolist()), status=est.status,
-                            nis=self._last_nis, frames_fused=c.frames_fused, frames_rejected=c.frames_rejected,
-                            source_stamp_ns=est.source_stamp_ns, reason=est.reason, nis_dof=self._last_dof,
+                            nis=float(self._last_nis), frames_fused=c.frames_fused, frames_rejected=c.frames_rejected,
+                            source_stamp_ns=est.source_stamp_ns, reason=est.reason, nis_dof=int(self._last_dof),
                             markers_rejected=c.markers_rejected)
 
     # ------------------------------------------------------------------ introspection
