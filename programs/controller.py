@@ -21,6 +21,16 @@ It stops commanding, and says why in ``control/status``, when the estimate is
 unhealthy, the error is beyond ``max_error_m``, or the pose leaves the
 workspace; the drive process's watchdog then stops the drives.
 
+A plan runs on its own clock (``plan_time_s``), which runs only while the
+controller commands: each step waits until its target is reached and settled
+(:mod:`tse_fb.plan`), and fails the run (``plan_state = "failed"``) when not
+settled within its timeout. An unhealthy estimate *pauses* the plan
+(``plan_state = "paused"``, the reason in ``reason``): the clock stops, so no
+step's time passes unseen, and when the estimate is healthy again the same step
+goes on from the measured position. A pause longer than the plan's
+``max_pause_s`` fails the run. A path step's reference follows the path
+(:mod:`tse_fb.paths`), its increments fed forward through J_I (eq 19).
+
 A sustained disagreement between mocap and the encoders (the filter's latched
 fault, :attr:`estimators.pose_filter.PoseFilter.fault`) stops it for good:
 ``control/status`` carries the reason in ``fault`` until the operator's
@@ -95,6 +105,15 @@ class Controller:
         self.q_meas: np.ndarray | None = None
         self.plan_start_ns: int | None = None
         self.plan_state = "waiting" if plan is not None else ""
+        self.plan_clock_s = 0.0  # the plan's own clock: runs only while running (not paused)
+        self.plan_last_ns: int | None = None  # when the plan clock last advanced
+        self.plan_k = 0  # index into targets of the present step
+        self.step_start_s = 0.0  # plan clock at the present step's start
+        self.step_timeout_s = 0.0
+        self.settled_since: float | None = None  # plan clock since when the target is within tolerance
+        self.plan_failure = ""  # why the plan failed ("" unless plan_state == "failed")
+        self.pause_since_ns: int | None = None
+        self.pauses: list[dict] = []  # {step, plan_time_s, duration_s, reason}
         self.goal = None  # pose the reference heads for (target message or plan step)
         self.p_ref: np.ndarray | None = None
         self.step_index = -1
@@ -211,21 +230,101 @@ class Controller:
             return self.filter.frames_fused >= self.cfg.ready_frames
         return True
 
-    def _plan_goal(self, now: int):
-        """Advance the plan; returns the goal pose for this moment, or None when done."""
+    def _plan_goal(self, now: int, pose: np.ndarray):
+        """Advance the plan on its clock; returns the goal pose for this moment.
+
+        A step ends once its target is reached and settled (and not before its least hold), then its
+        dwell; it fails the plan when its timeout passes first."""
+        from tse_fb.plan import step_timeout_s
         if self.plan_start_ns is None:
             self.plan_start_ns = now
             self.plan_state = "running"
-        t = (now - self.plan_start_ns) * 1e-9
-        for tgt in self.targets:
-            if t < tgt["end_s"]:
-                if tgt["index"] != self.step_index:
-                    self.step_index = tgt["index"]
-                    if self.mode == "open-loop":
-                        self._open_loop_jog(tgt["pose"], tgt["absolute"])
+        if self.plan_last_ns is not None:
+            self.plan_clock_s += max(now - self.plan_last_ns, 0) * 1e-9
+        self.plan_last_ns = now
+        t = self.plan_clock_s
+        plan = self.plan
+        while True:
+            tgt = self.targets[self.plan_k]
+            if tgt["index"] != self.step_index:
+                self.step_index = tgt["index"]
+                self.step_start_s = t
+                self.settled_since = None
+                self.step_timeout_s = step_timeout_s(tgt, pose, self.gains.ref_speed_m_s,
+                                                     self.gains.ref_rot_speed_rad_s)
+                if self.mode == "open-loop":
+                    self._open_loop_jog(tgt["pose"], tgt["absolute"])
+            if self.plan_state == "done":
                 return tgt["pose"]
-        self.plan_state = "done"
-        return self.targets[-1]["pose"]
+            elapsed = t - self.step_start_s
+            path = tgt["path"]
+            if self.mode == "open-loop":
+                # the paper's scheme knows no pose error: reached when the slides' ramp is done
+                at = (self.law.q_cmd is not None and self.q_goal is not None
+                      and float(np.max(np.abs(self.q_goal - self.law.q_cmd))) < 1e-9)
+            else:
+                e = np.asarray(tgt["pose"]) - pose
+                at = (np.linalg.norm(e[:3]) <= plan.settle_tol_mm * 1e-3
+                      and np.linalg.norm(e[3:]) <= plan.settle_tol_mrad * 1e-3)
+            at = at and (path is None or elapsed >= path.duration_s)
+            if not at:
+                self.settled_since = None
+            elif self.settled_since is None:
+                self.settled_since = t
+            settled_at = None if self.settled_since is None else self.settled_since + plan.settle_s
+            if settled_at is not None and t >= settled_at + tgt["dwell_s"] and elapsed >= tgt["hold_s"]:
+                if self.plan_k + 1 < len(self.targets):
+                    self.plan_k += 1
+                    continue
+                self.plan_state = "done"
+                return tgt["pose"]
+            if elapsed > self.step_timeout_s:
+                e = np.asarray(tgt["pose"]) - pose
+                self._fail(f"step {tgt['index']} not settled within its timeout {self.step_timeout_s:.1f} s "
+                           f"(error {np.linalg.norm(e[:3]) * 1e3:.3f} mm, {np.linalg.norm(e[3:]) * 1e3:.3f} mrad; "
+                           f"tolerance {plan.settle_tol_mm} mm, {plan.settle_tol_mrad} mrad)")
+            return tgt["pose"]
+
+    def _path_reference(self):
+        """The reference pose on the present step's path at this plan time, or None off a path."""
+        if self.plan is None or self.plan_state != "running":
+            return None
+        tgt = self.targets[self.plan_k]
+        if tgt["path"] is None:
+            return None
+        return tgt["path"].pose_at(self.plan_clock_s - self.step_start_s)
+
+    def _fail(self, why: str) -> None:
+        if self.plan_state != "failed":
+            self.plan_state = "failed"
+            self.plan_failure = why
+            say(f"plan failed: {why}")
+
+    def _pause(self, now: int, why: str) -> str:
+        """The estimate cannot be trusted: hold the plan's clock; fail after ``max_pause_s``. Returns the reason."""
+        if self.plan is None or self.plan_state not in ("running", "paused"):
+            return why
+        if self.plan_state == "running":
+            self.plan_state = "paused"
+            self.pause_since_ns = now
+            self.plan_last_ns = None
+            self.pauses.append({"step": self.step_index, "plan_time_s": self.plan_clock_s, "duration_s": 0.0,
+                                "reason": why})
+            say(f"plan paused at step {self.step_index}: {why}")
+        paused = (now - self.pause_since_ns) * 1e-9
+        self.pauses[-1]["duration_s"] = paused
+        if paused > self.plan.max_pause_s:
+            self._fail(f"paused at step {self.step_index} for {paused:.1f} s > max_pause_s "
+                       f"{self.plan.max_pause_s:g} s: {self.pauses[-1]['reason']}")
+            return f"plan failed: {self.plan_failure}"
+        return f"plan paused ({paused:.1f} s): {why}"
+
+    def _resume(self, now: int) -> None:
+        """The estimate is healthy again: the same step goes on from where the slides stand."""
+        say(f"plan resumed at step {self.step_index} after {(now - self.pause_since_ns) * 1e-9:.2f} s")
+        self.plan_state = "running"
+        self.pause_since_ns = None
+        self.law.q_cmd = None  # start again from the measured slides and the estimate
 
     def _open_loop_jog(self, pose_goal: np.ndarray, absolute: bool = False) -> None:
         """The paper's jog: one inverse-Jacobian step from the model's desired pose (eq 19); an absolute
@@ -253,6 +352,8 @@ class Controller:
                 say(f"fault latched, commanding stopped until an estop release: {self.fault}")
             if self.fault:
                 reason = f"fault latched ({self.fault}): not commanding until an operator release (estop release)"
+            elif self.plan_state == "failed":
+                reason = f"plan failed: {self.plan_failure}"
             elif self.q_meas is None:
                 reason = "waiting for drive state"
             elif self.plan is not None and self.plan_state == "waiting":
@@ -263,15 +364,20 @@ class Controller:
                 reason = f"drives claimed by {self.drives_claimed}: not commanding"
                 self.law.q_cmd = None
             elif status == "unhealthy" and self.mode == "closed-loop":
-                reason = f"estimate unhealthy ({self.filter.status_reason})"
+                reason = self._pause(now, f"estimate unhealthy ({self.filter.status_reason})")
             elif not np.isfinite(pose).all():
-                reason = f"estimate not finite ({self.filter.status_reason})"
+                reason = self._pause(now, f"estimate not finite ({self.filter.status_reason})")
             else:
+                if self.plan_state == "paused":
+                    self._resume(now)
                 if self.plan is not None:
-                    self.goal = self._plan_goal(now)
+                    self.goal = self._plan_goal(now, pose)
                 if self.goal is None:
                     self.goal = pose.copy()
-                reason, command = self._command(now, pose, status)
+                if self.plan_state == "failed":
+                    reason = f"plan failed: {self.plan_failure}"
+                else:
+                    reason, command = self._command(now, pose, status)
                 commanding = command is not None
             if command is not None:
                 self.seq += 1
@@ -292,7 +398,7 @@ class Controller:
                 error_pose=tuple(self.last_error.tolist()), kp=self.gains.kp, ki=self.gains.ki,
                 step_index=self.step_index, commanding=commanding, reason=reason,
                 loop_overruns=self.loop_overruns, plan_state=self.plan_state,
-                plan_time_s=0.0 if self.plan_start_ns is None else (now - self.plan_start_ns) * 1e-9,
+                plan_time_s=self.plan_clock_s,
                 fault=self.fault)
         return command, est, stat
 
@@ -324,7 +430,10 @@ class Controller:
                 self.law.reset(self.q_meas, pose)
                 self.p_ref = pose.copy()
             return f"drives stopped ({self.drives_stopped}): holding at the measured position", self.q_meas.copy()
-        self.p_ref = ramp_towards(self.p_ref, self.goal, dt, self.gains)
+        on_path = self._path_reference()
+        # on a path the reference is the path's pose now: its increment is the path's velocity times dt,
+        # fed forward through J_I (eq 19); between point targets, a straight ramp at the reference speeds
+        self.p_ref = on_path if on_path is not None else ramp_towards(self.p_ref, self.goal, dt, self.gains)
         try:
             q_cmd, e = self.law.step(self.p_ref, pose, dt)
         except kinematics.WorkspaceError as exc:
@@ -350,7 +459,7 @@ def load(config: SystemConfig, mode: str | None, plan_path: str | None, gains_pa
     plan_path = plan_path or (str(config.resolve(cfg.plan_file)) if cfg.plan_file else None)
     plan = Plan.from_toml(plan_path) if plan_path else None
     if plan is not None:
-        check_reachable(plan, geom)
+        check_reachable(plan, geom, gains)
     return geom, cfg, gains, plan
 
 

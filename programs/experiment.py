@@ -123,11 +123,9 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
     base = Path(config_path or DEFAULT_CONFIG)
     system = SystemConfig(base)
     geom = system.robot()
-    check_reachable(plan, geom)
-    # refuse bad files here, with their names, rather than as a child program's early death
-    if gains:
-        from tse_fb.feedback import Gains
-        Gains.from_toml(gains)
+    # refuse bad files and plans here, with their names, before anything starts or moves
+    from tse_fb.feedback import Gains
+    check_reachable(plan, geom, Gains.from_toml(gains) if gains else None)
     if plant:
         from bridges.plant import PlantConfig
         PlantConfig.from_toml(plant)
@@ -165,7 +163,9 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
     summary = summarize(log, plan, geom, mode, events)
     summary["run_dir"] = str(run_dir)
     summary["exit_codes"] = codes
-    summary["failure"] = failure
+    # a run that did not complete as planned (a failed or paused plan, or one that never reached its end)
+    # is a failure, whatever the programs did
+    summary["failure"] = failure or summary["not_as_planned"] or None
     summary["mocap_rate_hz"] = float(system.data.get("control", {}).get("mocap_rate_hz", 100.0))
     write_summary(summary, run_dir / "summary.json")
     try:
@@ -204,7 +204,7 @@ def _watch(system: SystemConfig, plan: Plan, programs: Programs, events: list[di
         except MessageError:
             return
         latest["status"] = s
-        if s.plan_state == "done":
+        if s.plan_state in ("done", "failed"):
             done.set()
 
     bar = None
@@ -238,7 +238,7 @@ def _watch(system: SystemConfig, plan: Plan, programs: Programs, events: list[di
                 if s.fault:  # the controller has stopped until an operator release: the run is over
                     time.sleep(1.0)  # the recorder sees the plate stay where it stopped
                     return f"stopped: fault latched: {s.fault}"
-                if s.plan_time_s > plan.duration_s + 30:
+                if s.plan_time_s > plan.max_duration_s(1e-3, 1e-3) + 30:  # the controller times steps out first
                     return "plan did not finish in time"
         finally:
             sub.undeclare()
@@ -284,8 +284,15 @@ def format_table(summaries: list[dict]) -> str:
     for a in "xyz":
         rows.append((f"achieved/desired {a}", lambda s, a=a: _fmt(s["ratio_achieved_over_desired"][a], 1, 4)))
         rows.append((f"  spread (std) {a}", lambda s, a=a: _fmt(s["ratio_std"][a], 1, 4)))
+    for a in ("roll", "pitch", "yaw"):
+        rows.append((f"achieved/desired {a}", lambda s, a=a: _fmt(s["ratio_achieved_over_desired"].get(a), 1, 4)))
     rows += [
         ("RMS final error (mm)", lambda s: _fmt(s["rms_final_error_truth_m"], 1e3, 4)),
+        ("RMS final rotation error (mrad)", lambda s: _fmt(s.get("rms_final_error_truth_rad"), 1e3, 4)),
+        ("path tracking RMS / max (mm)", lambda s: "{} / {}".format(
+            _fmt(s.get("path_tracking_truth_m", {}).get("rms"), 1e3, 4),
+            _fmt(s.get("path_tracking_truth_m", {}).get("max"), 1e3, 4))),
+        ("completed as planned", lambda s: "yes" if s.get("plan_completed") else "no"),
         ("steps settled (0.1 mm)", lambda s: f"{s['steps_settled']}/{len(s['steps'])}"),
         ("slowest settle (s)", lambda s: _fmt(s["max_settle_s"], 1, 3)),
         ("mocap->command p50 (ms)", lambda s: _fmt(s["latency_mocap_to_command_s"]["p50"], 1e3, 3)),

@@ -51,7 +51,8 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
         command_delay_s: float = 0.0003, lead_s: float = 0.5, trace: bool = False,
         plant: PlantConfig | None = None, stamp_error_s: float = 0.0, phase_s: float | None = None,
         demand: bool = True, forge: tuple[float, float, float, tuple[float, float, float]] | None = None,
-        release_at_s: float | None = None, keep_log: bool = False) -> dict:
+        release_at_s: float | None = None, keep_log: bool = False, max_s: float | None = None,
+        outage: tuple[float, float] | None = None) -> dict:
     """One closed-loop run; returns the summary (and, with ``trace``, time series under ``"trace"``).
 
     ``stamp_error_s`` is added to every frame's capture stamp (a mis-calibrated mocap latency: positive means
@@ -62,7 +63,8 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
     ``forge = (start_s, duration_s, rate_hz, offset_base_m)``: a stranger's well-formed frames besides the
     genuine ones, the true markers shifted by ``offset_base_m`` (3,), from ``start_s`` after the start on.
     ``release_at_s``: the operator's estop release then. ``keep_log``: the messages under ``"log"`` and the
-    controller under ``"controller"``."""
+    controller under ``"controller"``. ``max_s``: stop the simulation then at the latest (s).
+    ``outage = (start_s, duration_s)``: no genuine frame is exposed then (s after the start)."""
     geom = Geometry.reference()
     rng = np.random.default_rng(seed)
     est_cfg = estimator if estimator is not None else EstimatorConfig.from_mapping(
@@ -73,7 +75,12 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
     gen = SetpointGenerator(q0, sync_s, geom.actuators.max_speed_m_s, 1.0)
     cpm = np.asarray(geom.actuators.counts_per_m, float)
     T = int(round(sync_s * 1e9))
-    duration_ns = int((plan.duration_s + lead_s + 1.0) * 1e9)
+    g = ctl.gains
+    # the plan waits for each target: run until it is done or failed (and 1 s more), at most its timeouts
+    duration_ns = int((plan.max_duration_s(g.ref_speed_m_s, g.ref_rot_speed_rad_s) + lead_s + 1.0) * 1e9)
+    if max_s is not None:
+        duration_ns = min(duration_ns, int(max_s * 1e9))
+    end_ns = None
 
     log = {k: [] for k in ("control/status", "sim/truth", "mocap/markers", "drives/command", "estimate")}
     tr = {k: [] for k in ("t", "est", "truth_at_est", "status")}
@@ -132,6 +139,10 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
     frame_no = 0
     while events:
         t, _, kind, payload = heapq.heappop(events)
+        if end_ns is None and ctl.plan_state in ("done", "failed"):
+            end_ns = t + int(1e9)
+        if end_ns is not None and t > end_ns:
+            break
         if kind == "sync":
             gen.commit()
             s_prev, s_now = s_now, gen.q.copy()
@@ -173,6 +184,8 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
                 push(t, "frame", msg)
                 continue
             meas = m_true + rng.normal(0.0, noise_m, (3, 3))
+            if outage is not None and 0.0 <= (t_exp - T0_NS) * 1e-9 - outage[0] < outage[1]:
+                continue  # the noise is drawn either way: the frames after the outage stay the seed's
             frame_no += 1
             arrive = t_exp + int(latency_s * 1e9)
             msg = MarkerFrame(seq=frame_no, stamp_ns=t_exp + int(round(stamp_error_s * 1e9)), frame_number=frame_no,

@@ -137,7 +137,7 @@ def test_load_reads_gains_and_plan_and_refuses_an_unreachable_plan(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "far"\nstart_pose = [0, 0, 1.17316, 0, 0, 0]\n[[steps]]\njog_mm = [0, 0, 900]\n')
     from tse_fb.config import ConfigError
-    with pytest.raises(ConfigError, match=r"plan 'far' step 1 target .* is unreachable"):
+    with pytest.raises(ConfigError, match=r"plan 'far' step 1 (target|move at [0-9.]+ s of [0-9.]+ s along it): .* is unreachable"):
         load(cfg, None, str(bad), None)
 
 

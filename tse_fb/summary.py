@@ -15,6 +15,8 @@ from .messages import ControlStatus, DriveCommand, MarkerFrame, PoseEstimate, Tr
 from .plan import Plan
 
 SETTLE_TOL_M = 1e-4  # "enter and stay within 0.1 mm"
+SETTLE_TOL_RAD = 5e-4  # rotation: within 0.5 mrad (the three-marker noise floor is a few tenths)
+MOVED_M, MOVED_RAD = 1e-6, 1e-6  # an axis moved in a step when its desired increment exceeds these
 
 
 def _series(msgs, attr):
@@ -31,16 +33,16 @@ def _at(t_query, t, v):
 
 def step_windows(status: list[ControlStatus]) -> list[tuple[int, int, int]]:
     """(step_index, start_ns, end_ns) of each plan step, from control/status."""
-    running = [s for s in status if s.plan_state in ("running", "done")]
+    running = [s for s in status if s.plan_state in ("running", "paused", "done", "failed")]
     out = []
     cur, start = None, None
     for s in running:
-        idx = s.step_index if s.plan_state == "running" else -2
+        idx = s.step_index if s.plan_state in ("running", "paused") else -2
         if idx != cur:
             if cur is not None and cur >= 0:
                 out.append((cur, start, s.stamp_ns))
             cur, start = idx, s.stamp_ns
-        if s.plan_state == "done":
+        if s.plan_state in ("done", "failed"):
             break
     if cur is not None and cur >= 0 and running:
         out.append((cur, start, running[-1].stamp_ns))
@@ -57,15 +59,29 @@ def summarize(log: dict, plan: Plan, geom: Geometry, mode: str, events: list[dic
     targets = {t["index"]: t for t in plan.targets()}
     windows = step_windows(status)
 
-    t_truth = p_truth = None
+    t_truth = p_truth = r_truth = None
     if truth:
         t_truth, poses = _series(truth, "pose")
-        p_truth = poses[:, :3]
+        p_truth, r_truth = poses[:, :3], poses[:, 3:]
     t_moc = p_moc = None
     good = [f for f in frames if all(f.valid)]
     if good:
         t_moc = np.array([f.stamp_ns for f in good], dtype=np.int64)
         p_moc = pose_from_markers(np.array([f.markers_base_m for f in good], float), geom, method="svd")[:, :3]
+
+    def settle_time(t0, t1, values, goal, tol):
+        """Time from the step's start until the truth entered the tolerance and stayed, or None."""
+        if t_truth is None:
+            return None
+        sel = (t_truth >= t0) & (t_truth <= t1)
+        if not sel.any():
+            return None
+        inside = np.linalg.norm(values[sel] - goal, axis=1) <= tol
+        if not inside[-1]:
+            return None
+        outside = np.nonzero(~inside)[0]
+        first = 0 if len(outside) == 0 else outside[-1] + 1
+        return float((t_truth[sel][first] - t0) * 1e-9)
 
     def end_value(t, p, t_end, span_ns=50_000_000):
         """Mean over the last 50 ms of the step (averages mocap noise)."""
@@ -75,47 +91,74 @@ def summarize(log: dict, plan: Plan, geom: Geometry, mode: str, events: list[dic
         return p[sel].mean(axis=0) if sel.any() else _at(t_end, t, p)
 
     steps = []
-    prev_truth = prev_moc = None
+    prev_truth = prev_rot = prev_moc = None
     start_info = None
     for idx, t0, t1 in windows:
         tgt = targets.get(idx)
         if tgt is None:
             continue
-        goal = tgt["pose"][:3]
+        goal, goal_rot = tgt["pose"][:3], tgt["pose"][3:]
         tr_end = end_value(t_truth, p_truth, t1)
+        rot_end = end_value(t_truth, r_truth, t1)
         mo_end = end_value(t_moc, p_moc, t1)
         err = None if tr_end is None else float(np.linalg.norm(tr_end - goal))
-        settle = None
-        if t_truth is not None:
-            sel = (t_truth >= t0) & (t_truth <= t1)
-            if sel.any():
-                inside = np.linalg.norm(p_truth[sel] - goal, axis=1) <= SETTLE_TOL_M
-                if inside[-1]:
-                    outside = np.nonzero(~inside)[0]
-                    first = 0 if len(outside) == 0 else outside[-1] + 1
-                    settle = float((t_truth[sel][first] - t0) * 1e-9)
+        err_rot = None if rot_end is None else float(np.linalg.norm(rot_end - goal_rot))
+        settle = settle_time(t0, t1, p_truth, goal, SETTLE_TOL_M)
+        settle_rot = settle_time(t0, t1, r_truth, goal_rot, SETTLE_TOL_RAD)
         if idx == 0:
-            start_info = {"target_m": goal.tolist(), "final_error_truth_m": err, "settle_s": settle}
+            start_info = {"target_m": goal.tolist(), "target_rad": goal_rot.tolist(), "final_error_truth_m": err,
+                          "final_error_truth_rad": err_rot, "settle_s": settle, "settle_rot_s": settle_rot,
+                          "duration_s": float((t1 - t0) * 1e-9)}
         else:
-            steps.append({
+            step = {
                 "index": idx,
+                "kind": tgt["path"].kind if tgt["path"] is not None else ("pose" if tgt["absolute"] else "jog"),
                 "desired_m": tgt["desired"][:3].tolist(),
+                "desired_rad": tgt["desired"][3:].tolist(),
                 "achieved_truth_m": None if tr_end is None or prev_truth is None else (tr_end - prev_truth).tolist(),
+                "achieved_truth_rad": None if rot_end is None or prev_rot is None else (rot_end - prev_rot).tolist(),
                 "achieved_mocap_m": None if mo_end is None or prev_moc is None else (mo_end - prev_moc).tolist(),
                 "final_error_truth_m": err,
+                "final_error_truth_rad": err_rot,
+                "final_error_truth_axes": None if tr_end is None else np.concatenate(
+                    [tr_end - goal, rot_end - goal_rot]).tolist(),
                 "settle_s": settle,
+                "settle_rot_s": settle_rot,
                 "duration_s": float((t1 - t0) * 1e-9),
-            })
-        prev_truth, prev_moc = tr_end, mo_end
+            }
+            if tgt["path"] is not None:
+                step["tracking"] = path_tracking(tgt["path"], t0, t1, t_truth, p_truth)
+            steps.append(step)
+        prev_truth, prev_rot, prev_moc = tr_end, rot_end, mo_end
 
     errs = [s["final_error_truth_m"] for s in steps if s["final_error_truth_m"] is not None]
-    ratios, ratio_std = {}, {}
-    for a, name in enumerate("xyz"):
-        key = "achieved_truth_m" if truth else "achieved_mocap_m"
-        r = [s[key][a] / s["desired_m"][a] for s in steps
-             if s[key] is not None and abs(s["desired_m"][a]) > 1e-9]
+    errs_rot = [s["final_error_truth_rad"] for s in steps if s["final_error_truth_rad"] is not None]
+    ratios, ratio_std, ratio_n = {}, {}, {}
+    for a, name in enumerate(("x", "y", "z", "roll", "pitch", "yaw")):
+        if a < 3:
+            key, dkey, j, moved = ("achieved_truth_m" if truth else "achieved_mocap_m"), "desired_m", a, MOVED_M
+        else:
+            key, dkey, j, moved = "achieved_truth_rad", "desired_rad", a - 3, MOVED_RAD
+        # only steps where this axis moved, and only point steps whose start was reached (the previous
+        # step ended settled): the ratio of one axis is not diluted by the others' moves
+        r = [s[key][j] / s[dkey][j] for s in steps
+             if s.get(key) is not None and abs(s[dkey][j]) > moved and s["kind"] in ("jog", "pose", "line")]
         ratios[name] = float(np.mean(r)) if r else None
         ratio_std[name] = float(np.std(r)) if r else None
+        ratio_n[name] = len(r)
+    failed = [s for s in status if s.plan_state == "failed"]
+    pauses = pause_report(status)
+    done = any(s.plan_state == "done" for s in status)
+    if failed:
+        not_as_planned = failed[0].reason
+    elif not done:
+        not_as_planned = "the plan did not reach its end"
+    elif pauses:
+        not_as_planned = (f"the plan paused {len(pauses)} time(s) on an unhealthy estimate "
+                          f"(first at step {pauses[0]['step']}: {pauses[0]['reason']})")
+    else:
+        not_as_planned = ""
+    tracking = [s["tracking"] for s in steps if "tracking" in s and s["tracking"]]
 
     lat = np.array([(c.publish_ns - c.source_received_ns) * 1e-9 for c in commands if c.source_received_ns > 0])
     last_est = estimates[-1] if estimates else None
@@ -126,10 +169,21 @@ def summarize(log: dict, plan: Plan, geom: Geometry, mode: str, events: list[dic
         "start": start_info,
         "steps": steps,
         "rms_final_error_truth_m": float(np.sqrt(np.mean(np.square(errs)))) if errs else None,
+        "max_final_error_truth_m": float(max(errs)) if errs else None,
+        "rms_final_error_truth_rad": float(np.sqrt(np.mean(np.square(errs_rot)))) if errs_rot else None,
+        "max_final_error_truth_rad": float(max(errs_rot)) if errs_rot else None,
         "max_settle_s": (max(settles) if settles and all(s is not None for s in settles) else None),
+        "max_settle_rot_s": (max(s["settle_rot_s"] for s in steps)
+                             if steps and all(s["settle_rot_s"] is not None for s in steps) else None),
         "steps_settled": sum(s is not None for s in settles),
+        "steps_settled_rot": sum(s["settle_rot_s"] is not None for s in steps),
         "ratio_achieved_over_desired": ratios,
         "ratio_std": ratio_std,
+        "ratio_steps": ratio_n,
+        "path_tracking_truth_m": {
+            "rms": float(np.sqrt(np.mean([t["rms_m"] ** 2 for t in tracking]))) if tracking else None,
+            "max": float(max(t["max_m"] for t in tracking)) if tracking else None,
+        },
         "latency_mocap_to_command_s": {
             "p50": float(np.percentile(lat, 50)) if len(lat) else None,
             "p99": float(np.percentile(lat, 99)) if len(lat) else None,
@@ -143,10 +197,55 @@ def summarize(log: dict, plan: Plan, geom: Geometry, mode: str, events: list[dic
             "missing": int(frames[-1].missing_frames) if frames else 0,
         },
         "commands": len(commands),
-        "plan_completed": any(s.plan_state == "done" for s in status),
+        "plan_completed": done and not not_as_planned,  # reached its end with no pause and no failure
+        "plan_reached_end": done,
+        "not_as_planned": not_as_planned,
+        "pauses": pauses,
         "outages": outage_report(events or [], status, estimates, truth),
     }
     return summary
+
+
+def pause_report(status: list[ControlStatus]) -> list[dict]:
+    """Each stretch of ``plan_state == "paused"``: step, plan time, how long (s) and why."""
+    out, cur = [], None
+    for s in status:
+        if s.plan_state == "paused":
+            if cur is None:
+                cur = {"step": s.step_index, "plan_time_s": s.plan_time_s, "start_ns": s.stamp_ns,
+                       "reason": s.reason.split("): ", 1)[-1] if s.reason.startswith("plan paused") else s.reason}
+            cur["end_ns"] = s.stamp_ns
+        elif cur is not None:
+            cur["end_ns"] = s.stamp_ns
+            out.append(cur)
+            cur = None
+    if cur is not None:
+        out.append(cur)
+    return [{"step": c["step"], "plan_time_s": c["plan_time_s"], "duration_s": (c["end_ns"] - c["start_ns"]) * 1e-9,
+             "reason": c["reason"]} for c in out]
+
+
+def path_tracking(path, t0: int, t1: int, t_truth, p_truth) -> dict | None:
+    """Tracking error of the plate centre (truth) on a path step: against the path's reference at the same
+    time, split along and across the path's tangent; RMS and max over the path's travel (m)."""
+    if t_truth is None:
+        return None
+    t_end = t0 + int(path.duration_s * 1e9)
+    sel = (t_truth >= t0) & (t_truth <= min(t_end, t1))
+    if sel.sum() < 2:
+        return None
+    ts = (t_truth[sel] - t0) * 1e-9
+    s_ref = np.array([path.s_at(t)[0] for t in ts])
+    ref = path.pose_at_s(s_ref)[:, :3]
+    tan = np.array([path.tangent_at_s(x) for x in s_ref])
+    e = p_truth[sel] - ref
+    along = np.einsum("ij,ij->i", e, tan)
+    across = np.linalg.norm(e - along[:, None] * tan, axis=1)
+    norm = np.linalg.norm(e, axis=1)
+    rms = lambda v: float(np.sqrt(np.mean(np.square(v))))  # noqa: E731
+    return {"rms_m": rms(norm), "max_m": float(norm.max()), "along_rms_m": rms(along),
+            "along_max_m": float(np.abs(along).max()), "across_rms_m": rms(across), "across_max_m": float(across.max()),
+            "length_m": path.length_m, "duration_s": path.duration_s}
 
 
 def outage_report(events: list[dict], status, estimates, truth) -> list[dict]:
