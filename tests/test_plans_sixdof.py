@@ -139,3 +139,26 @@ def test_path_steps_are_checked(tmp_path, text, match):
     f.write_text(f'name = "p"\nstart_pose = [0, 0, 1.17316, 0, 0, 0]\n[[steps]]\n{text}\n')
     with pytest.raises(ConfigError, match=match):
         Plan.from_toml(f)
+
+
+def test_iso9283_figures_follow_the_standards_definitions():
+    from tse_fb.iso9283 import cube_poses, path_figures, pose_figures
+    P = cube_poses((0.0, 0.0, 1.35), 0.16)
+    assert np.allclose(P[0, :3], (0, 0, 1.35)) and np.allclose(P[1, :3] - P[0, :3], [-0.064, -0.064, -0.064])
+    rng = np.random.default_rng(0)
+    att = P[None] + np.array([1e-4, 0, 0, 1e-3, 0, 0]) + rng.normal(0, 1e-5, (30, 5, 6))
+    f = pose_figures(P, att)
+    assert f["AP_max_m"] == pytest.approx(1e-4, abs=1e-5) and f["AP_rad"][0][0] == pytest.approx(1e-3, abs=1e-5)
+    l = np.linalg.norm(att[:, 0, :3] - att[:, 0, :3].mean(0), axis=1)
+    assert f["RP_m"][0] == pytest.approx(l.mean() + 3 * l.std(ddof=1))
+    line = np.linspace([0, 0, 1.0], [0.1, 0, 1.0], 50)
+    g = path_figures(line, line[None] + np.array([[[0, 2e-4, 0]], [[0, 4e-4, 0]]]))
+    assert g["AT_m"] == pytest.approx(3e-4) and g["RT_m"] == pytest.approx(1e-4 + 3 * 0.0)
+
+
+def test_the_report_draws_translation_and_rotation(tmp_path):
+    from tse_fb.report import plot_run
+    p = plan(Step(path="line", jog_mm=(5.0, 0.0, 0.0), speed_mm_s=10.0), Step(jog_deg=(0.0, 0.5, 0.0)))
+    s = run(p, 100.0, 1, keep_log=True)
+    out = plot_run(s["log"], p, GEOM, "t", tmp_path / "report.png")
+    assert out.stat().st_size > 20_000

@@ -74,6 +74,7 @@ class Step:
         None, doc="with position_mm: the target's roll, pitch, yaw (deg, eq 1); default zeros")
     hold_s: float | None = field(None, doc="least time from this step's start to the next (s); the plan's hold_s if absent", check=lambda v: None if v is None or v > 0 else "must be > 0")
     dwell_s: float = field(0.0, doc="time held at the target after it settled (s)", check=non_negative)
+    label: str = field("", doc="a name for the target (e.g. ISO 9283 pose P1..P5): its visits are grouped by it")
     timeout_s: float | None = field(None, doc="the step fails the run if not settled by then (s); default: the plan's", check=lambda v: None if v is None or v > 0 else "must be > 0")
     path: Literal["", "line", "arc", "spline"] = field("", doc="a continuous path to the target: line, arc (helix with rise_mm) or spline; empty: a point-to-point move")
     speed_mm_s: float | None = field(None, doc="a path's speed along it (mm/s)", check=lambda v: None if v is None or v > 0 else "must be > 0")

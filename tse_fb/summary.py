@@ -92,6 +92,7 @@ def summarize(log: dict, plan: Plan, geom: Geometry, mode: str, events: list[dic
 
     steps = []
     prev_truth = prev_rot = prev_moc = None
+    path_runs: dict = {}
     start_info = None
     for idx, t0, t1 in windows:
         tgt = targets.get(idx)
@@ -128,6 +129,13 @@ def summarize(log: dict, plan: Plan, geom: Geometry, mode: str, events: list[dic
             }
             if tgt["path"] is not None:
                 step["tracking"] = path_tracking(tgt["path"], t0, t1, t_truth, p_truth)
+                label = plan.steps[idx - 1].label
+                if label and t_truth is not None:
+                    # the attained path at 100 points evenly spaced in time along it (ISO 9283 AT, RT)
+                    tp = np.linspace(0.0, tgt["path"].duration_s, 100)
+                    at = np.column_stack([np.interp(t0 + tp * 1e9, t_truth, p_truth[:, k]) for k in range(3)])
+                    ref = tgt["path"].pose_at_s(np.array([tgt["path"].s_at(x)[0] for x in tp]))[:, :3]
+                    path_runs.setdefault(label, []).append((ref, at))
             steps.append(step)
         prev_truth, prev_rot, prev_moc = tr_end, rot_end, mo_end
 
@@ -201,9 +209,22 @@ def summarize(log: dict, plan: Plan, geom: Geometry, mode: str, events: list[dic
         "plan_reached_end": done,
         "not_as_planned": not_as_planned,
         "pauses": pauses,
+        "iso9283": iso_figures(steps, plan, path_runs),
         "outages": outage_report(events or [], status, estimates, truth),
     }
     return summary
+
+
+def iso_figures(steps: list[dict], plan: Plan, path_runs: dict) -> dict | None:
+    """ISO 9283 AP, RP (labelled poses) and AT, RT (labelled paths) of the run, or None without labels."""
+    from .iso9283 import from_summary_steps, path_figures
+    out = {}
+    poses = from_summary_steps(steps, plan)
+    if poses:
+        out["poses"] = poses
+    for label, runs in path_runs.items():
+        out[f"path_{label}"] = path_figures(runs[0][0], np.array([a for _, a in runs]))
+    return out or None
 
 
 def pause_report(status: list[ControlStatus]) -> list[dict]:
