@@ -139,7 +139,9 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
     frame_no = 0
     while events:
         t, _, kind, payload = heapq.heappop(events)
-        if end_ns is None and ctl.plan_state in ("done", "failed"):
+        # a latched fault with no release to come ends the run too (the real runner stops then)
+        faulted = ctl.fault and (release_at_s is None or t > T0_NS + release_at_s * 1e9)
+        if end_ns is None and (ctl.plan_state in ("done", "failed") or faulted):
             end_ns = t + int(1e9)
         if end_ns is not None and t > end_ns:
             break
