@@ -94,15 +94,23 @@ def main() -> int:
     rows = []
     print("| target | plant | value | bound | |\n|---|---|---|---|---|")
     for pname, plant in plants.items():
-        s = run(ws, 100.0, 1, plant=plant)
-        et = max(x["final_error_truth_m"] for x in s["steps"])
-        er = max(x["final_error_truth_rad"] for x in s["steps"])
-        rows.append(row("workspace: max final error", pname, f"{et * 1e3:.3f} mm, {er * 1e3:.3f} mrad",
-                        "0.1 mm, 0.5 mrad", et <= 1e-4 and er <= 5e-4))
+        s = run(ws, 100.0, 1, plant=plant, keep_log=True)
+        done = [x for x in s["steps"] if x["final_error_truth_m"] is not None]
+        stat = s["log"]["control/status"][-1] if s["log"]["control/status"] else None
+        if stat is not None and stat.fault:
+            rows.append(row("workspace: stopped by a latched fault", pname,
+                            f"at step {stat.step_index} of {len(ws.steps)}: {stat.fault[:120]}", "none", False))
+        if done:
+            et = max(x["final_error_truth_m"] for x in done)
+            er = max(x["final_error_truth_rad"] for x in done)
+            rows.append(row(f"workspace: max final error ({len(done)} steps)", pname,
+                            f"{et * 1e3:.3f} mm, {er * 1e3:.3f} mrad", "0.1 mm, 0.5 mrad", et <= 1e-4 and er <= 5e-4))
         rows.append(row("workspace: unhealthy pauses / completed", pname,
                         f"{len(s['pauses'])} / {s['plan_completed']}", "0 / True",
                         not s["pauses"] and s["plan_completed"]))
         s = run(iso, 100.0, 1, plant=plant)
+        rows.append(row("ISO 9283 plan completed", pname, f"{s['plan_completed']} {s['not_as_planned'][:100]}",
+                        "True", s["plan_completed"]))
         f = (s["iso9283"] or {}).get("poses")
         if f:
             rows.append(row("ISO 9283 AP / RP (position)", pname,
