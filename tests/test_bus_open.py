@@ -6,21 +6,34 @@ import sys
 
 import pytest
 
+from tse_fb.config import read_toml
+from tse_fb.sysconfig import write_config
+
 from bridges.canopen_master import BusOpenError, CanBusConfig
 from tests.conftest import REPO, subprocess_env
 
 
 def lab_config(tmp_path, interface):
+    """configs/lab.toml with the given CAN interface; its network made loopback-only and plain (no router,
+    no TLS): the test is about the CAN adapter, and the drive process opens its zenoh session first."""
     for f in (REPO / "configs").glob("*.toml"):
         shutil.copy(f, tmp_path / f.name)
-    text = (REPO / "configs" / "lab.toml").read_text()
-    # loopback only: the bus fails first, but never let a session scout the LAN
-    text = text.replace("multicast_scouting = true", 'multicast_scouting = false\nlisten = ["tcp/127.0.0.1:0"]')
-    text = text.replace('can_interface = "kvaser"', f'can_interface = "{interface}"')
-    assert f'can_interface = "{interface}"' in text and "multicast_scouting = false" in text
-    path = tmp_path / f"lab_{interface}.toml"
-    path.write_text(text)
-    return path
+    data = read_toml(REPO / "configs" / "lab.toml")
+
+    def loopback(table):
+        for key, value in list(table.items()):
+            if not isinstance(value, dict):
+                continue
+            if key == "zenoh":  # the shared [zenoh] and every [<program>.zenoh]
+                value.pop("tls", None)
+                value.update(mode="peer", connect=[], listen=["tcp/127.0.0.1:0"], multicast_scouting=False)
+            else:
+                loopback(value)
+
+    loopback(data)
+    assert data["drives"]["can_interface"] == "kvaser"
+    data["drives"]["can_interface"] = interface
+    return write_config(data, tmp_path / f"lab_{interface}.toml")
 
 
 @pytest.mark.parametrize("interface, says", [("kvaser", "driver library is not installed"),

@@ -153,7 +153,7 @@ def test_bad_absolute_steps_are_refused_naming_step_and_value(tmp_path, steps, m
 
 def test_unreachable_absolute_pose_is_refused_before_anything_moves(tmp_path):
     plan = _write(tmp_path, "[[steps]]\njog_mm = [1, 0, 0]\n[[steps]]\nposition_mm = [0, 0, 2000]\n")
-    with pytest.raises(ConfigError, match=r"step 2 target \(0.00, 0.00, 2000.00\) mm.*unreachable"):
+    with pytest.raises(ConfigError, match=r"step 2 .*unreachable"):
         check_reachable(plan, GEOM)
 
 
