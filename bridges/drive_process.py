@@ -111,7 +111,7 @@ class DrivesConfig:
                                 check=lambda v: None if 1 <= v <= 127 else "must be 1..127")
     master_heartbeat_s: float = field(0.05, doc="heartbeat period of the drive process; a drive that misses 3 "
                                       "(0x1016) quick-stops on its own (0x6007 = 3); 0: off", check=_heartbeat_ok)
-    drive_heartbeat_s: float = field(0.02, doc="heartbeat period of each drive (0x1017); 3 missed is a drive "
+    drive_heartbeat_s: float = field(0.05, doc="heartbeat period of each drive (0x1017); 3 missed is a drive "
                                      "fault; 0: off", check=_heartbeat_ok)
 
 
