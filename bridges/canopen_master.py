@@ -306,12 +306,16 @@ class DriveMaster:
             self._configure(nid)
         for nid in self.node_ids:
             self.nodes[nid].nmt.state = "OPERATIONAL"
-        self.heartbeat_seen.clear()  # watched from now on (the boot-up and pre-operational ones are past)
+        self.watch_heartbeats()  # the boot-up and pre-operational ones are past
+        log.info("drives %s operational, mode %s, SYNC %.1f ms", list(self.node_ids),
+                 "CSP" if self.mode == cia402.MODE_CSP else "PP", self.settings.sync_period_s * 1e3)
+
+    def watch_heartbeats(self) -> None:
+        """Watch the drives' heartbeats from now on (a drive is lost 3 periods after now or its last one)."""
+        self.heartbeat_seen.clear()
         self.heartbeat_state.clear()
         self._heartbeat_operational.clear()
         self._heartbeat_since = time.monotonic()
-        log.info("drives %s operational, mode %s, SYNC %.1f ms", list(self.node_ids),
-                 "CSP" if self.mode == cia402.MODE_CSP else "PP", self.settings.sync_period_s * 1e3)
 
     def _reset_communication(self) -> None:
         booted: set[int] = set()

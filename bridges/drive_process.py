@@ -496,6 +496,9 @@ class DriveProcess:
                 # real-time only now: start-up (imports, EDS, SDO set-up) must not hog a CPU at SCHED_FIFO
                 self._tune_timing()
                 self.ready.set()
+                # drive heartbeats are watched from the first SYNC: until the cycle runs nothing serves
+                # simulated drives, and start-up above can take longer than 3 heartbeat periods
+                self.master.watch_heartbeats()
                 next_t = time.monotonic()
                 while not self.stop_event.is_set():
                     sync_ns = time.time_ns()
