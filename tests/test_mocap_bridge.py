@@ -236,6 +236,7 @@ def test_truncated_oversized_and_garbage_packets_are_counted_not_crashing(rig):
             nn.parse_packet(b, nn.Version(4, 1))
         expected[e.value.kind] = expected.get(e.value.kind, 0) + 5
     target = r.bridge.source.local_address
+    skipped_before = r.bridge.source.counts["stale backlog"]
     for _ in range(5):   # from Motive's own sockets: frames from its data port, the rest from its command port
         for b in bad:
             is_frame = len(b) >= 4 and b[0] == nn.NAT_FRAMEOFDATA and b[1] == 0
@@ -245,9 +246,16 @@ def test_truncated_oversized_and_garbage_packets_are_counted_not_crashing(rig):
     r.wait_frames(before + 30)                                       # frames keep flowing
     stats = r.bridge.stats()
     counts = stats["counts"]
-    assert {k: counts[k] for k in expected} == expected
+    # A bad frame that meets a real one of the stream in the same drain is skipped unparsed as stale
+    # backlog (the bridge parses only the newest frame): each bad packet is counted once, as its kind
+    # or as skipped, never lost and never twice.
+    skipped = r.bridge.source.counts["stale backlog"] - skipped_before
+    assert all(counts[k] <= n for k, n in expected.items()), (counts, expected)
+    unparsed = sum(expected.values()) - sum(counts[k] for k in expected)
+    assert unparsed <= skipped, (counts, expected, skipped)
+    assert unparsed <= 10         # at 100 Hz and one packet per 10 ms, a skip is the exception
     assert expected["truncated"] >= 10 and expected["oversized"] >= 10 and expected["garbage"] >= 5
-    assert stats["malformed_packets"] == 30
+    assert stats["malformed_packets"] == 30 - unparsed
     assert stats["missing_frames"] == 0
 
 
