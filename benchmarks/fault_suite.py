@@ -47,12 +47,12 @@ from bridges.cia402 import State  # noqa: E402
 from bridges.drive_process import DriveProcess  # noqa: E402
 from bridges.sim_drive import ServoParams, SimDriveBus  # noqa: E402
 from tse_fb import messages as m  # noqa: E402
-from tse_fb.messages import ControlStatus, DriveState, MarkerFrame, PoseEstimate, Truth, decode, encode, now_ns  # noqa: E402
+from tse_fb.messages import DriveState, PoseEstimate, Truth, now_ns  # noqa: E402
 from tse_fb.sysconfig import SystemConfig, loopback_mesh, write_config  # noqa: E402
 from tse_fb.transport import Keys, Publisher, loopback_config, open_session  # noqa: E402
 
 from conftest import free_port_block, subprocess_env  # noqa: E402
-from test_drives import GEOM, PERIOD, Q0, Peer, hold, process_config  # noqa: E402
+from test_drives import PERIOD, Q0, Peer, hold, process_config  # noqa: E402
 
 ESTOP_BOUND_S = PERIOD + 0.005   # one SYNC period plus 5 ms
 PLATE_BOUND_M = 0.5e-3
@@ -136,65 +136,18 @@ def forged_frames_loopsim(tmp):
 
 @case(slow=True)
 def forged_frames_over_zenoh(tmp):
-    """As tests/test_plausibility_e2e.py: the experiment runner's processes, a stranger's session forging."""
-    import zenoh
-    from programs.experiment import run_experiment
-    result = {}
-    runner = threading.Thread(target=lambda: result.update(run_experiment(
-        REPO / "experiments" / "paper_jog.toml", "closed-loop", out=tmp, progress=False)), daemon=True)
-    runner.start()
-    cfg_path = tmp / "config.toml"
-    deadline = time.monotonic() + 30
-    while not cfg_path.exists() and time.monotonic() < deadline:
-        time.sleep(0.1)
-    time.sleep(0.5)
-    system = SystemConfig(cfg_path)
-    keys = Keys(system.zenoh("control").prefix)
-    peers = [e for name in ("control", "drives", "mocap") for e in system.zenoh(name).listen]
-    conf = zenoh.Config.from_json5(json.dumps({
-        "mode": "peer", "connect": {"endpoints": peers}, "listen": {"endpoints": []},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}))
-    latest, truth, status = {}, [], []
-    k = 0
-    with zenoh.open(conf) as session:
-        subs = [session.declare_subscriber(keys(MarkerFrame.key), lambda s: latest.update(
-                    frame=decode(s.payload.to_bytes(), MarkerFrame))),
-                session.declare_subscriber(keys(Truth.key), lambda s: truth.append(
-                    (time.monotonic(), decode(s.payload.to_bytes(), Truth)))),
-                session.declare_subscriber(keys(ControlStatus.key), lambda s: status.append(
-                    (time.monotonic(), decode(s.payload.to_bytes(), ControlStatus))))]
-        try:
-            while time.monotonic() < deadline + 30 and not (
-                    status and status[-1][1].plan_state == "running" and status[-1][1].plan_time_s > 2.0):
-                time.sleep(0.05)
-            if not (status and status[-1][1].plan_state == "running"):
-                raise RuntimeError("the plan did not start")
-            t_forge = time.monotonic()
-            pub = session.declare_publisher(keys(MarkerFrame.key))
-            while time.monotonic() - t_forge < 3.0 and runner.is_alive():
-                mk = np.asarray(latest["frame"].markers_base_m) + (0.03, 0.0, 0.0)
-                t = now_ns()
-                pub.put(encode(MarkerFrame(seq=10**6 + k, stamp_ns=t - 5_000_000, frame_number=10**6 + k,
-                                           markers_base_m=tuple(map(tuple, mk.tolist())), valid=(True,) * 3,
-                                           received_ns=t)))
-                k += 1
-                time.sleep(1 / 250)
-        finally:
-            runner.join(90)  # the runner stops its processes in its own finally
-            for s in subs:
-                s.undeclare()
-    latched = [t for t, s in status if s.fault]
-    t_latch = latched[0] - t_forge if latched else float("nan")
-    p0 = np.asarray([tr for t, tr in truth if t <= t_forge][-1].pose[:3])
-    motion = plate_motion([tr for t, tr in truth if t > t_forge], p0)
-    failure = result.get("failure", "")
-    ok = (not runner.is_alive() and motion <= PLATE_BOUND_M and bool(latched)
-          and failure.startswith("stopped: fault latched") and not status[-1][1].commanding)
-    return [Row("forged frames over zenoh on mocap/markers, 30 mm off, 250 Hz x 3 s (drives + controller + "
-                "motive-sim + bridge + recorder processes)",
+    """tests/test_plausibility_e2e.py's scenario: the experiment runner's processes, a stranger's session forging."""
+    from test_plausibility_e2e import FORGED_RATE_HZ, forge_during_paper_jog
+    got = forge_during_paper_jog(tmp)
+    latched = any(s.fault for _, s in got.status)
+    motion, failure = got.plate_motion_m(), got.result.get("failure", "")
+    ok = (not got.runner_alive and motion <= PLATE_BOUND_M and latched
+          and failure.startswith("stopped: fault latched") and not got.status[-1][1].commanding)
+    return [Row(f"forged frames over zenoh on mocap/markers, 30 mm off, {FORGED_RATE_HZ:.0f} Hz x 3 s (drives + "
+                "controller + motive-sim + bridge + recorder processes)",
                 "plate <= 0.5 mm, ends stopped with a latched reason",
-                f"{k} forged; plate {motion * 1e3:.3f} mm; latched {t_latch * 1e3:.0f} ms after the first; "
-                f"run ended '{clip(failure, 70)}'", ok)]
+                f"{got.forged} forged; plate {motion * 1e3:.3f} mm; latched {got.latch_delay_s() * 1e3:.0f} ms after "
+                f"the first; run ended '{clip(failure, 70)}'", ok)]
 
 
 @case()

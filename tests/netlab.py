@@ -4,7 +4,9 @@ benchmarks/bench_hosts.py).
 One switch namespace holds a bridge; each host namespace has one veth pair to it with a
 10.213.0.x/24 address on the host end only, no default route, ``tc netem`` delay on the
 host end, and its own wall clock (libfaketime). Nothing is added to the root namespace;
-:meth:`NetLab.down` removes everything.
+:meth:`NetLab.down` removes everything. On a kernel without ``sch_netem`` the same delay is made
+in user space: every cross-host link is a connection to the router, so tests/delay_link.py takes
+the router's address on the control host and delays what it forwards in both directions.
 """
 from __future__ import annotations
 
@@ -20,7 +22,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 HOSTS = {"control": "10.213.0.1", "mocap": "10.213.0.2", "drives": "10.213.0.3", "stranger": "10.213.0.4"}
 CLOCK_OFFSET_S = {"control": 0.0, "mocap": +2.5, "drives": -1.3, "stranger": 0.0}
-NETEM = ("delay", "1ms", "0.2ms")
+DELAY_MS, JITTER_MS = 1.0, 0.2
+NETEM = ("delay", f"{DELAY_MS:g}ms", f"{JITTER_MS:g}ms")
 ROUTER_PORT = 7447
 FAKETIME_LIB = next((p for p in ("/usr/lib/x86_64-linux-gnu/faketime/libfaketime.so.1",
                                  "/usr/lib/aarch64-linux-gnu/faketime/libfaketime.so.1",
@@ -41,14 +44,7 @@ def why_not() -> str | None:
     r = subprocess.run(["ip", "netns", "add", probe], capture_output=True, text=True)
     if r.returncode != 0:
         return f"cannot make a network namespace: {r.stderr.strip()}"
-    try:
-        # the proof's links carry a netem delay (1 ms +- 0.2 ms): without sch_netem its conditions cannot be made
-        r = subprocess.run(["ip", "netns", "exec", probe, "tc", "qdisc", "add", "dev", "lo", "root", "netem",
-                            "delay", "1ms"], capture_output=True, text=True)
-        if r.returncode != 0:
-            return f"this kernel has no tc netem (sch_netem) for the links' delay: {r.stderr.strip()}"
-    finally:
-        subprocess.run(["ip", "netns", "del", probe], capture_output=True)
+    subprocess.run(["ip", "netns", "del", probe], capture_output=True)
     return None
 
 
@@ -65,6 +61,7 @@ class NetLab:
         self.switch = f"tse{self.tag}-sw"
         self.procs: list[tuple[str, subprocess.Popen, object]] = []
         self.netem = f"{' '.join(NETEM)} on each host's link"
+        self.netem_applied = True
 
     def ns(self, host: str) -> str:
         return f"tse{self.tag}-{host}"
@@ -83,8 +80,10 @@ class NetLab:
             _ip("link", "set", "lo", "up", ns=ns)
             r = subprocess.run(["ip", "netns", "exec", ns, "tc", "qdisc", "add", "dev", "eth0", "root", "netem",
                                 *NETEM], capture_output=True, text=True)
-            if r.returncode != 0:  # a kernel without sch_netem: the links are then only as slow as veth
-                self.netem = f"not applied: tc netem {' '.join(NETEM)}: {r.stderr.strip()}"
+            if r.returncode != 0:  # a kernel without sch_netem: the delay is made by tests/delay_link.py
+                self.netem_applied = False
+                self.netem = (f"tc netem unavailable ({r.stderr.strip()}); {DELAY_MS} ms +- {JITTER_MS} ms "
+                              f"each way on every link to the router, by tests/delay_link.py")
         return self
 
     def link(self, host: str, up: bool) -> None:
@@ -149,7 +148,7 @@ class NetLab:
         self.down()
 
 
-def lab_config(run_dir: Path) -> Path:
+def lab_config(run_dir: Path, router_listen: str = f"tls/{HOSTS['control']}:{ROUTER_PORT}") -> Path:
     """configs/sim.toml turned into a lab of three hosts: clients of the router on "control"
     over mutual TLS, clock offsets measured every second, certificates in run_dir/certs."""
     from tse_fb.access import ROLES
@@ -167,7 +166,7 @@ def lab_config(run_dir: Path) -> Path:
                      "connect": [f"tls/{HOSTS['control']}:{ROUTER_PORT}"], "clock_period_s": 1.0,
                      "tls": {"root_ca_certificate": str(certs / "ca.pem")}}
     data["router"] = {"access_control": True,
-                      "zenoh": {"listen": [f"tls/{HOSTS['control']}:{ROUTER_PORT}"], "connect": [],
+                      "zenoh": {"listen": [router_listen], "connect": [],
                                 "tls": {"certificate": str(certs / "router.pem"),
                                         "private_key": str(certs / "router.key")}}}
     for role in ROLES:
@@ -214,12 +213,20 @@ def run_lab(run_dir: Path, plan: str = "paper_jog.toml", faults: bool = False, s
     """One closed-loop run of ``plan`` across the hosts; with ``faults`` the control host's link is cut
     for 1 s mid-jog, and later the router is killed and restarted after 1 s. Returns what it saw."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    cfg = lab_config(run_dir)
     out: dict = {"faults": []}
     lab = NetLab()
     with lab:
         out["netem"] = lab.netem
-        log(f"bench_hosts: netem {lab.netem}")
+        log(f"bench_hosts: link delay: {lab.netem}")
+        if lab.netem_applied:
+            cfg = lab_config(run_dir)
+        else:   # the router behind the delaying relay, which takes its address on the control host
+            cfg = lab_config(run_dir, router_listen=f"tls/127.0.0.1:{ROUTER_PORT + 1}")
+            lab.start("control", "delay_link", [str(REPO / "tests" / "delay_link.py"),
+                                                f"{HOSTS['control']}:{ROUTER_PORT}", f"127.0.0.1:{ROUTER_PORT + 1}",
+                                                "--delay-ms", str(DELAY_MS), "--jitter-ms", str(JITTER_MS),
+                                                "--undelayed", HOSTS["control"]],
+                      run_dir)
         lab.start("control", "router", ["router", str(cfg)], run_dir)
         time.sleep(1.0)
         lab.start("drives", "drives", ["drives", str(cfg), "--sim", "--stats", str(run_dir / "drives_stats.json")],
