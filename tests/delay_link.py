@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import os
 import random
 import signal
 import socket
@@ -119,11 +120,18 @@ def main(argv=None) -> int:
     p.add_argument("--delay-ms", type=float, default=1.0)
     p.add_argument("--jitter-ms", type=float, default=0.2)
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--realtime", type=int, default=0, metavar="PRIORITY",
+                   help="SCHED_FIFO priority of the relay's threads: a wire is never late for want of a CPU")
     p.add_argument("--undelayed", action="append", default=[], metavar="HOST",
                    help="clients from this address are forwarded without delay (the relay's own host)")
     args = p.parse_args(argv)
     listen, upstream = _addr(args.listen), _addr(args.upstream)
     rng = random.Random(args.seed)
+    if args.realtime > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.realtime))   # its threads inherit it
+        except (PermissionError, OSError) as exc:
+            print(f"delay_link: SCHED_FIFO {args.realtime} not granted ({exc})", flush=True)
     server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     server.bind(listen)

@@ -165,7 +165,7 @@ def lab_config(run_dir: Path, router_listen: str = f"tls/{HOSTS['control']}:{ROU
     data["zenoh"] = {"prefix": "tse/tse1", "mode": "client", "multicast_scouting": False,
                      "connect": [f"tls/{HOSTS['control']}:{ROUTER_PORT}"], "clock_period_s": 1.0,
                      "tls": {"root_ca_certificate": str(certs / "ca.pem")}}
-    data["router"] = {"access_control": True,
+    data["router"] = {"access_control": True, "realtime_priority": 15,   # as configs/lab.toml
                       "zenoh": {"listen": [router_listen], "connect": [],
                                 "tls": {"certificate": str(certs / "router.pem"),
                                         "private_key": str(certs / "router.key")}}}
@@ -225,7 +225,7 @@ def run_lab(run_dir: Path, plan: str = "paper_jog.toml", faults: bool = False, s
             lab.start("control", "delay_link", [str(REPO / "tests" / "delay_link.py"),
                                                 f"{HOSTS['control']}:{ROUTER_PORT}", f"127.0.0.1:{ROUTER_PORT + 1}",
                                                 "--delay-ms", str(DELAY_MS), "--jitter-ms", str(JITTER_MS),
-                                                "--undelayed", HOSTS["control"]],
+                                                "--undelayed", HOSTS["control"], "--realtime", "30"],
                       run_dir)
         lab.start("control", "router", ["router", str(cfg)], run_dir)
         time.sleep(1.0)

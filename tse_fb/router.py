@@ -19,6 +19,7 @@ from .config import ConfigError, field
 from .sysconfig import SystemConfig
 from .transport import ZenohConfig
 from .logs import write_line
+from .runtime import realtime_priority
 
 
 @dataclasses.dataclass(frozen=True)
@@ -27,6 +28,8 @@ class RouterConfig:
 
     access_control: bool = field(True, doc="apply tse_fb.access: each program (by its certificate's common name) "
                                  "puts and reads only its own keys; everything else denied")
+    realtime_priority: int = field(0, doc="SCHED_FIFO priority (1-99) of the router's threads: every message of the "
+                                   "loop passes through it (needs root or CAP_SYS_NICE; else normal); 0: off")
 
 
 def router_zenoh(config: SystemConfig) -> ZenohConfig:
@@ -70,11 +73,14 @@ def main(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
+    rcfg = config.section("router", RouterConfig, required=False)
+    # before the session opens: zenoh's runtime threads, started by it, inherit the policy
+    realtime_priority(rcfg.realtime_priority, log=write_line, hint=" for the router")
     session, zcfg = open_router(config)
     with session:
         write_line(f"router: listening on {list(zcfg.listen)}, prefix {zcfg.prefix}, "
               f"{'mutual TLS' if zcfg.tls.enable_mtls and zcfg.tls.enabled else 'TLS' if zcfg.tls.enabled else 'plain TCP'}"
-                   f", access control {'on' if config.section('router', RouterConfig, required=False).access_control else 'off'}")
+                   f", access control {'on' if rcfg.access_control else 'off'}")
         while not stop.wait(0.2):
             pass
     write_line("router: stopped")
