@@ -12,10 +12,25 @@ When it commands:
   command), and on drive-state ticks while mocap is silent (coasting on the
   encoders, the estimator's offset held);
 * open loop (the paper's scheme): on drive-state ticks only. Each jog is one
-  inverse-Jacobian step from the model's pose, eq 19: q_goal += J_I(p_des) dp,
-  and the slides are ramped to q_goal along a straight line in q, the
-  slowest at the slide speed limit; an absolute plan pose goes to the model's
-  exact inverse of it instead.
+  inverse-Jacobian step, eq 19: q_goal += J_I(p) dp, with J_I taken at the
+  jog's midpoint p = p_des + dp/2 (``jog_jacobian = "midpoint"``: exact to
+  second order, so that jogs out and back return where they started) or, as
+  the paper wrote it, at the model's desired pose before the jog
+  (``"start"``: each 6.35 mm jog then also moves the plate by the Jacobian's
+  change, 0.17 mm down in z for an x jog at the centre pose, and 24 jogs drift
+  3 mm even on an exact model); an absolute plan pose goes to the model's
+  exact inverse of it instead. The slides are ramped to q_goal along a
+  straight line in q, the slowest at the slide speed limit, and every move
+  ends the same way (``approach_m``): the ramp stops ``approach_m`` short of
+  q_goal on every slide (lower q), waits there until the encoders stand
+  still, and then travels the last ``approach_m`` in +q. Each ballscrew nut
+  then sits at the same end of its backlash at every pose, whichever way
+  the slide came from: without it a reversal moves the plate by the backlash
+  (4 um of slide is 0.13 mm of z near full extension, where z is geared
+  about 33:1) and the static poses of a calibration scatter by as much.
+  The open loop does not use the mocap, so the estimator's fault
+  (mocap and encoders disagree, as they do on a robot not yet calibrated)
+  is reported in ``reason`` and does not stop it.
 
 It stops commanding, and says why in ``control/status``, when the estimate is
 unhealthy, the error is beyond ``max_error_m``, or the pose leaves the
@@ -66,6 +81,12 @@ from tse_fb.sysconfig import SystemConfig
 from tse_fb.transport import Keys, Publisher, RefusalCounter, open_session, subscribe
 
 Mode = Literal["open-loop", "closed-loop"]
+APPROACH_STILL_M = 1e-6
+"""Open loop: encoders within this of the approach's start count as standing there (m)."""
+APPROACH_STILL_STATES = 3
+"""... for this many drive states in a row before the approach's last travel starts."""
+APPROACH_WAIT_S = 0.5
+"""... or this long at most after the ramp reached it."""
 say = logger("control")
 
 
@@ -84,6 +105,13 @@ class ControlConfig:
     realtime_priority: int = field(0, doc="SCHED_FIFO priority (1-99) of the controller's threads (needs root or CAP_SYS_NICE; else normal); 0: off",
                                    check=lambda v: None if 0 <= v <= 99 else "must be 0..99")
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig, doc="pose filter (estimators.pose_filter.EstimatorConfig); every key optional")
+    jog_jacobian: Literal["midpoint", "start"] = field(
+        "midpoint", doc="open loop: eq 19's J_I at the jog's midpoint (exact to second order) or at its start "
+                        "(the paper's literal scheme, which drifts by the Jacobian's change)")
+    approach_m: float = field(2e-5, doc="open loop: every move ends from a stop with this travel of every slide in "
+                                        "+q, so that each nut's backlash is taken up the same way at every pose "
+                                        "(more than the ballscrews' backlash); 0: off",
+                              check=lambda v: None if 0 <= v <= 0.005 else "must be 0..0.005 m")
 
 
 class Controller:
@@ -125,6 +153,9 @@ class Controller:
         # open loop: the model's desired pose and the slide goal of the present jog
         self.p_des: np.ndarray | None = None
         self.q_goal: np.ndarray | None = None
+        self.q_pre: np.ndarray | None = None  # the approach's start: q_goal less approach_m (None: approaching)
+        self.pre_since_ns: int | None = None  # when the ramp reached q_pre
+        self.pre_still = 0                    # drive states in a row standing at q_pre
         self.last_error = np.zeros(6)
         self.command_sink = None  # if set, called with each command the moment it exists
         self.clock = NoClock()    # other hosts' stamps onto this clock (tse_fb.clock)
@@ -338,8 +369,36 @@ class Controller:
             self.q_goal = kinematics.inverse(pose_goal, self.geom)
         else:
             dp = pose_goal - self.p_des
-            self.q_goal = self.q_goal + kinematics.inverse_jacobian(self.p_des, self.geom) @ dp
+            at = self.p_des + 0.5 * dp if self.cfg.jog_jacobian == "midpoint" else self.p_des
+            self.q_goal = self.q_goal + kinematics.inverse_jacobian(at, self.geom) @ dp
         self.p_des = np.array(pose_goal, float)
+        self._start_approach()
+
+    def _start_approach(self) -> None:
+        """The move to q_goal ends from a stop approach_m below it on every slide (within the slide limits)."""
+        a = self.cfg.approach_m
+        if a <= 0 or self.q_goal is None:
+            self.q_pre = None
+            return
+        self.q_pre = np.minimum(self.q_goal, np.maximum(self.q_goal - a, self.geom.slide_min))
+        self.pre_since_ns, self.pre_still = None, 0
+
+    def _ramp_target(self, now: int) -> np.ndarray:
+        """Open loop: where the slides ramp to now (q_pre until the drives stand there, then q_goal)."""
+        if self.q_pre is None:
+            return self.q_goal
+        if float(np.max(np.abs(self.q_pre - self.law.q_cmd))) >= 1e-9:
+            return self.q_pre
+        if self.pre_since_ns is None:
+            self.pre_since_ns = now
+        # still at q_pre: encoders within APPROACH_STILL_M for APPROACH_STILL_STATES states (a servo's
+        # overshoot and return is over), or APPROACH_WAIT_S at most (a drive that settles a little off)
+        still = self.q_meas is not None and float(np.max(np.abs(self.q_meas - self.q_pre))) <= APPROACH_STILL_M
+        self.pre_still = self.pre_still + 1 if still else 0
+        if self.pre_still >= APPROACH_STILL_STATES or (now - self.pre_since_ns) * 1e-9 >= APPROACH_WAIT_S:
+            self.q_pre = None
+            return self.q_goal
+        return self.q_pre
 
     def _cycle(self, now: int, source_stamp_ns: int, source_received_ns: int):
         """One control update; returns (command or None, estimate msg, status msg)."""
@@ -351,7 +410,8 @@ class Controller:
             reason = ""
             if self.plan is not None and self.plan_state == "waiting" and self._ready():
                 self.plan_state = "running"
-            if self.filter.fault and not self.fault:
+            open_fault = self.mode == "open-loop" and bool(self.filter.fault)
+            if self.filter.fault and not self.fault and not open_fault:
                 self.fault = self.filter.fault
                 say(f"fault latched, commanding stopped until an estop release: {self.fault}")
             if self.fault:
@@ -382,6 +442,9 @@ class Controller:
                     reason = f"plan failed: {self.plan_failure}"
                 else:
                     reason, command = self._command(now, pose, status)
+                    if open_fault and not reason:
+                        reason = (f"open loop, mocap not used: the estimator's fault does not stop it "
+                                  f"({self.filter.fault})")
                 commanding = command is not None
             if command is not None:
                 self.seq += 1
@@ -419,7 +482,7 @@ class Controller:
                 self._open_loop_jog(self.goal)
             # all slides along one straight line in q, the slowest at the speed limit: slides clipped one by
             # one would leave that line and can pass through slide vectors no pose fits
-            dq = self.q_goal - self.law.q_cmd
+            dq = self._ramp_target(now) - self.law.q_cmd
             big = float(np.max(np.abs(dq)))
             step = self.gains.max_slide_speed_m_s * dt
             self.law.q_cmd = self.law.q_cmd + (dq * (step / big) if big > step else dq)

@@ -78,15 +78,19 @@ def test_closed_loop_reaches_the_target_despite_the_model_error():
     assert {s.step_index for s in sim.statuses} >= {0, 1}
 
 
-def test_open_loop_is_the_papers_jog_and_keeps_the_error():
-    c = _controller("open-loop")
+@pytest.mark.parametrize("at", ["midpoint", "start"])
+def test_open_loop_is_the_papers_jog_and_keeps_the_error(at):
+    plan = Plan(name="t", start_pose=CENTRE_POSE, start_hold_s=1.0, hold_s=1.0, steps=(Step(jog_mm=(0, 0, 6.35)),))
+    c = Controller(NOMINAL, ControlConfig(mode="open-loop", jog_jacobian=at), Gains(), plan)
     sim = LoopSim(c).run(2.5)
     q0 = kinematics.inverse(np.array(CENTRE_POSE), NOMINAL)
-    dq = kinematics.inverse_jacobian(np.array(CENTRE_POSE), NOMINAL) @ np.array([0.00635, 0, 0, 0, 0, 0])
+    dp = np.array([0, 0, 0.00635, 0, 0, 0])
+    dq = kinematics.inverse_jacobian(np.array(CENTRE_POSE) + (0.5 * dp if at == "midpoint" else 0.0), NOMINAL) @ dp
     assert np.allclose(sim.q, q0 + dq, atol=1e-12)  # eq 19, one Jacobian for the whole jog
+    assert sim.c.plan_state == "done"
     start = kinematics.forward(q0, TRUE)
-    achieved = sim.p_true[0] - start[0]
-    assert abs(achieved / 0.00635 - 1) > 0.005  # the longer scissors make the jog miss
+    achieved = sim.p_true[2] - start[2]
+    assert achieved / 0.00635 - 1 < -0.01  # the longer scissors gear z differently: the jog falls short
 
 
 def test_unreachable_target_is_refused_and_nothing_moves():
@@ -157,3 +161,55 @@ def test_stopped_drives_are_held_not_wound_up():
             assert "drives stopped (watchdog" in stat.reason
     sim.run(1.0)  # drives resume: a smooth approach, no jump
     assert abs(sim.p_true[0] - 0.004) < 1e-4
+
+
+def test_open_loop_midpoint_jogs_out_and_back_return_and_the_papers_drift():
+    """Eq 19 at the jog's start drifts by the Jacobian's change (down in z for x jogs); at its midpoint the
+    same jogs out and back end where they started, on the model."""
+    c = {}
+    for at in ("midpoint", "start"):
+        c[at] = Controller(NOMINAL, ControlConfig(mode="open-loop", jog_jacobian=at), Gains(), PLAN)
+        c[at].step_index = 0
+        c[at]._open_loop_jog(np.array(CENTRE_POSE))
+        for k, sign in enumerate((1, 1, -1, -1)):
+            c[at].step_index = k + 1
+            c[at]._open_loop_jog(c[at].p_des + [0.00635 * sign, 0, 0, 0, 0, 0])
+    for at, tol in (("midpoint", 2e-6), ("start", None)):
+        end = kinematics.forward(c[at].q_goal, NOMINAL, guess=np.array(CENTRE_POSE))
+        err = end[:3] - np.asarray(CENTRE_POSE)[:3]
+        if tol:
+            assert np.linalg.norm(err) < tol, err
+        else:
+            assert err[2] < -3e-4, err  # four 6.35 mm x jogs: ~0.17 mm down each
+
+
+def _approach_run(approach_m, backlash_m=4e-6):
+    """Open-loop jogs +z, +z, -z, -z on the model's own robot with backlash in every nut (drives that follow in
+    one cycle); returns the true z moves (m)."""
+    plan = Plan(name="z", start_pose=CENTRE_POSE, start_hold_s=1.0, hold_s=0.6,
+                steps=tuple(Step(jog_mm=(0, 0, 6.35 * s)) for s in (1, 1, -1, -1)))
+    c = Controller(NOMINAL, ControlConfig(mode="open-loop", approach_m=approach_m), Gains(), plan)
+    from bridges.plant import Plant, PlantConfig
+    sim = LoopSim(c)
+    plant = Plant(PlantConfig(backlash_m=(backlash_m,) * 6), q_motor0_m=sim.q)
+    ends, last = [], None
+    for _ in range(400):
+        sim.run(0.01)
+        sim.p_true = plant.update(sim.q)[0]
+        if c.step_index != last and last is not None:
+            ends.append(prev_z)
+        last, prev_z = c.step_index, sim.p_true[2]
+        if c.plan_state == "done":
+            break
+    ends.append(sim.p_true[2])
+    assert c.plan_state == "done"
+    return np.diff(ends)
+
+
+def test_open_loop_approach_takes_up_the_backlash_the_same_way():
+    """A reversal moves the plate short by the backlash times z's gearing (0.13 mm for 4 um at the centre
+    pose); with every move ending by the same +q approach, every jog moves the same."""
+    without = _approach_run(0.0)
+    assert abs(without[2] - without[1] * -1) > 5e-5, without      # the reversal falls short
+    with_ = _approach_run(2e-5)
+    assert np.allclose(np.abs(with_), 0.00635, atol=5e-6), with_
