@@ -14,10 +14,12 @@ The sim config is configs/sim.toml with three changes, stated here:
 - cameras without exposure stamps (camera_timestamps = false, capture_time = "fixed") with a true
   mid-exposure -> transmit latency of 8 ms, and the config's fixed_delay_s left at 0: the delay must
   come from the calibration (its reported value goes into the calibrated config, the lab's step);
-- the estimator's plausibility bounds (max_model_error_m/_rad, max_model_change_m/_rad) 0.2 m and
-  0.2 rad instead of 25 mm / 0.1 rad and 10 mm / 0.03 rad: the uncalibrated,
-  misregistered robot's true pose is up to 117 mm and 6.1 deg from its encoder pose at the
-  plan's lowest, widest poses (the shipped bounds fit a calibrated robot);
+- for the paper_jog runs with the uncalibrated files only, the estimator's plausibility bounds
+  (max_model_error_m/_rad, max_model_change_m/_rad) 0.2 m and 0.2 rad instead of 25 mm / 0.1 rad
+  and 10 mm / 0.03 rad, so that the uncalibrated closed loop runs at all (the shipped bounds fit a
+  calibrated robot). The calibration run keeps the shipped bounds: it runs open loop, which does not
+  use the mocap, so the estimator's fault over the uncalibrated robot's large model error is reported
+  and does not stop it; the calibrated config (made from the calibration run's) has them too;
 - for the "bias on" pass, [motive_sim.bias] enabled (seed 1, 0.1 mm across / 0.3 mm along the line
   of sight, as configs/sim.toml describes it).
 
@@ -80,7 +82,7 @@ def experiment(*argv: str, out: Path, attempts: int = 3) -> dict:
     return s
 
 
-def sim_config(out: Path, bias: bool) -> Path:
+def sim_config(out: Path, bias: bool, wide_bounds: bool = False) -> Path:
     """configs/sim.toml with the proof's changes (module doc), its paths absolute."""
     src = REPO / "configs" / "sim.toml"
     data = read_toml(src)
@@ -94,15 +96,13 @@ def sim_config(out: Path, bias: bool) -> Path:
     ms["latency_s"] = LATENCY_S
     ms["camera_timestamps"] = False
     ms["bias"]["enabled"] = bias
-    # the plausibility bound on mocap vs encoder pose: an uncalibrated robot, misregistered, is 31 mm off
-    # at the plan's widest poses (the shipped 25 mm fits a calibrated one)
-    data["control"]["estimator"]["max_model_error_m"] = 0.2
-    data["control"]["estimator"]["max_model_error_rad"] = 0.2
-    data["control"]["estimator"]["max_model_change_m"] = 0.2   # the model error changes that much across the plan
-    data["control"]["estimator"]["max_model_change_rad"] = 0.2
+    if wide_bounds:  # the uncalibrated closed loop: mocap and encoders disagree beyond the shipped bounds
+        est = data["control"]["estimator"]
+        est["max_model_error_m"] = est["max_model_error_rad"] = 0.2
+        est["max_model_change_m"] = est["max_model_change_rad"] = 0.2
     data["mocap"]["natnet"]["capture_time"] = "fixed"
     data["mocap"]["natnet"]["fixed_delay_s"] = 0.0
-    path = out / f"sim_bias_{'on' if bias else 'off'}.toml"
+    path = out / f"sim_bias_{'on' if bias else 'off'}{'_wide' if wide_bounds else ''}.toml"
     path.write_text(dumps_toml(data))
     return path
 
@@ -217,7 +217,7 @@ def one_pass(out: Path, bias: bool) -> dict:
     calcfg_path.write_text(dumps_toml(calcfg))
     res["holdout_rms_mm"], res["holdout_max_mm"], res["holdout_n"] = holdout_error_mm(out / "calrun", cal_dir)
     plan = str(REPO / "experiments" / "paper_jog.toml")
-    for files, path in (("uncalibrated", cfg), ("calibrated", calcfg_path)):
+    for files, path in (("uncalibrated", sim_config(out, bias, wide_bounds=True)), ("calibrated", calcfg_path)):
         for mode in ("open-loop", "closed-loop"):
             s = experiment(plan, "--mode", mode, "--config", str(path), "--plant", str(PLANT),
                            out=out / f"jog_{files}_{mode}")
