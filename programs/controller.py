@@ -23,7 +23,8 @@ When it commands:
   straight line in q, the slowest at the slide speed limit, and every move
   ends the same way (``approach_m``): the ramp stops ``approach_m`` short of
   q_goal on every slide (lower q), waits there until the encoders stand
-  still, and then travels the last ``approach_m`` in +q. Each ballscrew nut
+  still, and then travels the last ``approach_m`` in +q at ``approach_speed_m_s``
+  (slow, so that the servo stops without overshooting). Each ballscrew nut
   then sits at the same end of its backlash at every pose, whichever way
   the slide came from: without it a reversal moves the plate by the backlash
   (4 um of slide is 0.13 mm of z near full extension, where z is geared
@@ -112,6 +113,9 @@ class ControlConfig:
                                         "+q, so that each nut's backlash is taken up the same way at every pose "
                                         "(more than the ballscrews' backlash); 0: off",
                               check=lambda v: None if 0 <= v <= 0.005 else "must be 0..0.005 m")
+    approach_speed_m_s: float = field(2e-4, doc="open loop: slide speed of that last travel (slow: a servo that "
+                                                "overshoots the goal would move the nut off its end again)",
+                                      check=positive)
 
 
 class Controller:
@@ -156,6 +160,7 @@ class Controller:
         self.q_pre: np.ndarray | None = None  # the approach's start: q_goal less approach_m (None: approaching)
         self.pre_since_ns: int | None = None  # when the ramp reached q_pre
         self.pre_still = 0                    # drive states in a row standing at q_pre
+        self.approaching = False              # on the approach's last travel (at approach_speed_m_s)
         self.last_error = np.zeros(6)
         self.command_sink = None  # if set, called with each command the moment it exists
         self.clock = NoClock()    # other hosts' stamps onto this clock (tse_fb.clock)
@@ -381,7 +386,7 @@ class Controller:
             self.q_pre = None
             return
         self.q_pre = np.minimum(self.q_goal, np.maximum(self.q_goal - a, self.geom.slide_min))
-        self.pre_since_ns, self.pre_still = None, 0
+        self.pre_since_ns, self.pre_still, self.approaching = None, 0, False
 
     def _ramp_target(self, now: int) -> np.ndarray:
         """Open loop: where the slides ramp to now (q_pre until the drives stand there, then q_goal)."""
@@ -396,7 +401,7 @@ class Controller:
         still = self.q_meas is not None and float(np.max(np.abs(self.q_meas - self.q_pre))) <= APPROACH_STILL_M
         self.pre_still = self.pre_still + 1 if still else 0
         if self.pre_still >= APPROACH_STILL_STATES or (now - self.pre_since_ns) * 1e-9 >= APPROACH_WAIT_S:
-            self.q_pre = None
+            self.q_pre, self.approaching = None, True
             return self.q_goal
         return self.q_pre
 
@@ -484,7 +489,7 @@ class Controller:
             # one would leave that line and can pass through slide vectors no pose fits
             dq = self._ramp_target(now) - self.law.q_cmd
             big = float(np.max(np.abs(dq)))
-            step = self.gains.max_slide_speed_m_s * dt
+            step = (self.cfg.approach_speed_m_s if self.approaching else self.gains.max_slide_speed_m_s) * dt
             self.law.q_cmd = self.law.q_cmd + (dq * (step / big) if big > step else dq)
             self.last_error = np.asarray(self.goal) - pose
             return "", self.law.q_cmd.copy()

@@ -193,8 +193,11 @@ PREFIX = "tse/tse1"
 
 
 def _write_run(run, P, latency_s=0.008, fixed_delay_s=0.003, prefix=PREFIX, occlude_pose=None, hold_s=1.0,
-               move_s=0.5, rate_hz=100.0, seed=4):
-    """A calibration run's log (static poses P joined by smooth moves) and its config.toml."""
+               move_s=0.5, rate_hz=100.0, seed=4, glitch_every=None):
+    """A calibration run's log (static poses P joined by smooth moves) and its config.toml.
+
+    ``occlude_pose``: a pose index (or "all") whose frames lack marker 2; ``glitch_every``: every so many-th
+    frame has marker 1 5 mm off (a stray reflection for one frame)."""
     from tse_fb.recorder import McapLog
     rng = np.random.default_rng(seed)
     run.mkdir(parents=True, exist_ok=True)
@@ -235,8 +238,10 @@ def _write_run(run, P, latency_s=0.008, fixed_delay_s=0.003, prefix=PREFIX, occl
                     cia402_state=("operation enabled",) * 6, fault_codes=(0,) * 6, enabled=True)), t_ns + 200_000)
             else:
                 valid = (True, True, True)
-                if occlude_pose is not None and i_e[n] == occlude_pose:
+                if occlude_pose is not None and (occlude_pose == "all" or i_e[n] == occlude_pose):
                     valid = (True, False, True)
+                if glitch_every and n % glitch_every == 0:
+                    base_cfg[n, 0] += 0.005
                 log.write(f"{prefix}/mocap/markers", encode(MarkerFrame(
                     seq=n, stamp_ns=t_ns - int(fixed_delay_s * 1e9), publish_ns=t_ns + 100_000, frame_number=n,
                     markers_base_m=tuple(map(tuple, base_cfg[n].tolist())), valid=valid,
@@ -344,6 +349,37 @@ def test_bad_inputs_exit_2_with_a_message(tmp_path, run_dir, capsys):
     assert code == 2 and "at least 12" in out.err and not (few / "calibration").exists()
     code, out = _cli(tmp_path / "nothing", capsys=capsys)
     assert code == 2 and "config" in out.err
+
+
+def test_too_little_excitation_exits_2_naming_the_registration_and_writes_nothing(tmp_path, capsys):
+    run = tmp_path / "alike"
+    P = np.repeat(_poses(1, seed=3), 16, axis=0)
+    P[:, 0] += np.arange(16) * 5e-4  # one height, one orientation: only half-millimetre steps in x
+    _write_run(run, P)
+    code, out = _cli(run, capsys=capsys)
+    assert code == 2 and "do not determine the registration" in out.err and "registration." in out.err
+    assert "Traceback" not in out.err and not (run / "calibration").exists()
+
+
+def test_every_pose_occluded_exits_2_saying_so(tmp_path, capsys):
+    run = tmp_path / "occ_all"
+    _write_run(run, _poses(14, seed=3), occlude_pose="all")
+    code, out = _cli(run, capsys=capsys)
+    assert code == 2 and "all three markers valid" in out.err and "Traceback" not in out.err
+    assert not (run / "calibration").exists()
+
+
+def test_outlier_frames_are_left_out_and_reported(tmp_path, capsys):
+    run = tmp_path / "glitch"
+    reg_true = _write_run(run, _poses(25, seed=13), glitch_every=17)
+    code, out = _cli(run, capsys=capsys)
+    assert code == 0, out.err
+    cal = json.loads((run / "calibration" / "calibration.json").read_text())
+    n_glitch = cal["left_out"]["outlier frames"]
+    assert n_glitch >= 50, cal["left_out"]   # every 17th of the ~65 averaged frames per pose
+    assert "outlier frames" in out.out
+    m2b = read_toml(run / "calibration" / "mocap2base.toml")["mocap"]["mocap2base"]
+    assert np.linalg.norm(np.asarray(m2b["translation_m"]) - reg_true.t) < 2e-4  # the 5 mm glitches did not pull
 
 
 def test_command_runs_as_a_program(run_dir):

@@ -338,7 +338,9 @@ def _fit(samples, geom, free, validation_every):
     # fit, then the SVD of the column-scaled Jacobian at the solution (where the residuals are small, so an
     # exact symmetry shows as a zero singular value); hold one parameter per weak direction and fit again
     nfev = 0
-    while True:
+    condition = math.inf
+    while isfree.any() and not any(nm.startswith("registration.") for nm in held):
+        # a held registration parameter ends it (refused below): the poses do not span the workspace
         x, J, k_ev = solve(x, isfree)
         nfev += k_ev
         fi = np.flatnonzero(isfree)
