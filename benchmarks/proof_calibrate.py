@@ -13,7 +13,11 @@ The sim config is configs/sim.toml with three changes, stated here:
   (issue 14); with 0.3 mm the registration's z translation has a sigma of ~0.3 mm over this plan;
 - cameras without exposure stamps (camera_timestamps = false, capture_time = "fixed") with a true
   mid-exposure -> transmit latency of 8 ms, and the config's fixed_delay_s left at 0: the delay must
-  come from the calibration (its reported value goes into the calibrated config, the lab's step);
+  come from the calibration (its reported value goes into the calibrated config, the lab's step).
+  Without exposure stamps a frame's age is its arrival time less the fixed delay, and on this busy
+  machine the simulated cameras' frames arrive late by a varying amount (0.4-2 ms on average per run,
+  measured from the frame numbers, which the simulation exposes at an exact rate): the delay is
+  checked against that true mean age and reported against the 8 ms too;
 - for the paper_jog runs with the uncalibrated files only, the estimator's plausibility bounds
   (max_model_error_m/_rad, max_model_change_m/_rad) 0.2 m and 0.2 rad instead of 25 mm / 0.1 rad
   and 10 mm / 0.03 rad, so that the uncalibrated closed loop runs at all (the shipped bounds fit a
@@ -167,6 +171,20 @@ def bias_at_targets_mm(cfg_path: Path, jog_run: Path) -> float:
     return float(np.sqrt(np.mean(np.square(out))))
 
 
+def frame_lateness_ms(run: Path, rate_hz: float) -> dict:
+    """How late the frames of a run arrived beyond their earliest (ms): the simulated cameras expose every
+    1 / rate_hz exactly, so received - frame_number / rate_hz is the transmit time plus the lateness of a
+    frame (the sender or receiver scheduled late on a busy machine), measured from its 0.5 % quantile."""
+    from tse_fb.log_columns import Field, read_columns
+    fr = read_columns(run / "log.mcap", {"mocap/markers": (Field("frame_number", "int"),
+                                                           Field("received_ns", "int"))})["mocap/markers"]
+    k = np.asarray(fr["frame_number"], np.int64)
+    r = np.asarray(fr["received_ns"], np.int64)
+    x = (r - r[0] - np.round(k * 1e9 / rate_hz).astype(np.int64)) * 1e-6
+    late = x - np.percentile(x, 0.5)
+    return {"mean": float(late.mean()), "median": float(np.median(late)), "p99": float(np.percentile(late, 99))}
+
+
 def jog_row(s: dict) -> dict:
     st = s["steps"]
     settle = [x["settle_s"] for x in st]
@@ -210,6 +228,11 @@ def one_pass(out: Path, bias: bool) -> dict:
     d = cal["delay"]
     res["delay_config_value_ms"] = d.get("config_value_s", float("nan")) * 1e3
     res["delay_err_ms"] = res["delay_config_value_ms"] - LATENCY_S * 1e3
+    # the frames' true mean age on arrival: the 8 ms latency plus how late they came on this machine
+    late = frame_lateness_ms(out / "calrun", read_toml(cfg)["motive_sim"].get("rate_hz", 100.0))
+    res["frame_lateness_ms"] = late
+    res["delay_true_mean_ms"] = LATENCY_S * 1e3 + late["mean"]
+    res["delay_err_vs_true_mean_ms"] = res["delay_config_value_ms"] - res["delay_true_mean_ms"]
     # the lab's step: the reported fixed_delay_s into the calibrated config
     calcfg = read_toml(cal_dir / "config.toml")
     calcfg["mocap"]["natnet"]["fixed_delay_s"] = d["config_value_s"]
@@ -245,8 +268,10 @@ def verdicts(r: dict) -> list[tuple[str, str, bool]]:
          r["m2b_rot_err_deg"] <= T["m2b_deg"]),
         ("mocap2base translation error", f"{r['m2b_trans_err_mm']:.3f} mm (shipped {r['m2b_shipped_trans_err_mm']:.3f})",
          r["m2b_trans_err_mm"] <= T["m2b_mm"]),
-        ("delay (fixed_delay_s) vs the true 8 ms", f"{r['delay_config_value_ms']:.2f} ms ({r['delay_err_ms']:+.2f})",
-         abs(r["delay_err_ms"]) <= T["delay_ms"]),
+        ("delay (fixed_delay_s) vs the frames' true mean age (8 ms latency + mean lateness "
+         f"{r['frame_lateness_ms']['mean']:.2f} ms)",
+         f"{r['delay_config_value_ms']:.2f} ms ({r['delay_err_vs_true_mean_ms']:+.2f}; vs 8 ms {r['delay_err_ms']:+.2f})",
+         abs(r["delay_err_vs_true_mean_ms"]) <= T["delay_ms"]),
         ("closed-loop settle (mean, slowest), calibrated vs uncalibrated",
          f"{cl['mean_settle_s']}, {cl['max_settle_s']} s vs {clu['mean_settle_s']}, {clu['max_settle_s']} s "
          f"({cl['settled']}/{cl['jogs']} vs {clu['settled']}/{clu['jogs']} settled)",

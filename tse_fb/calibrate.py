@@ -60,19 +60,21 @@ def main(args) -> int:
     t_start = time.perf_counter()
     run, run_dir, cfg, geom, m2b, prefix = _inputs(args)
     log_path(run)
-    delay, delay_why = None, ""
-    try:
-        delay = delay_from_log(run, geom, prefix)
-    except ConfigError as exc:
-        if args.delay_only:
-            raise
-        delay_why = str(exc)
     if args.delay_only:
-        print(delay.text())
+        print(delay_from_log(run, geom, prefix).text())
         return 0
 
     samples = calibration_samples(run, prefix=prefix, unrecorded_mocap2base=m2b)
     cal = cb.fit(samples, geom)
+    # the delay on the calibrated model: the logged markers re-registered, the slides through the fitted
+    # lead and zero (samples.mocap2base is the transform the bridge applied)
+    delay, delay_why = None, ""
+    try:
+        delay = delay_from_log(run, cal.geometry, prefix,
+                               remap=_compose(cal.registration, samples.mocap2base.inverse()),
+                               slides=lambda q: _calibrated_slides(q, geom.actuators, cal.geometry.actuators))
+    except ConfigError as exc:
+        delay_why = str(exc)
     out = Path(args.out) if args.out else run_dir / "calibration"
     out.mkdir(parents=True, exist_ok=True)
     g = cb.write_geometry(cal, out / "robot.toml")
@@ -124,6 +126,18 @@ def main(args) -> int:
     print(delay.text() if delay else f"mocap delay: not estimated ({delay_why})")
     print(f"wrote {out}/robot.toml, mocap2base.toml, config.toml, calibration.json, report.png")
     return 0
+
+
+def _compose(a: RigidTransform, b: RigidTransform) -> RigidTransform:
+    """``a`` after ``b``."""
+    return RigidTransform(tuple(map(tuple, (a.R @ b.R).tolist())), tuple((a.R @ b.t + a.t).tolist()))
+
+
+def _calibrated_slides(q, nominal, calibrated) -> np.ndarray:
+    """Slides (m) that the drives report with ``nominal`` actuators, read with the ``calibrated`` ones."""
+    counts = np.asarray(nominal.zero_counts) + q * np.asarray(nominal.direction) * np.asarray(nominal.counts_per_m)
+    return (counts - np.asarray(calibrated.zero_counts)) * np.asarray(calibrated.direction) / np.asarray(
+        calibrated.counts_per_m)
 
 
 def _plot(cal, samples, path: Path) -> None:

@@ -113,11 +113,21 @@ def estimate_delay(t_mocap_ns, markers_base, t_q_ns, q, geom: Geometry, received
                          rms_m=float(np.sqrt(res.fun / max(1, X_m.size))))
 
 
-def delay_from_log(path: str | Path, geom: Geometry, prefix: str | None = None) -> DelayEstimate:
-    """:func:`estimate_delay` on a run's ``mocap/markers`` and ``drives/state``."""
+def delay_from_log(path: str | Path, geom: Geometry, prefix: str | None = None, remap=None,
+                   slides=None) -> DelayEstimate:
+    """:func:`estimate_delay` on a run's ``mocap/markers`` and ``drives/state``.
+
+    ``remap`` (a RigidTransform, base frame as logged -> base frame of ``geom``) and ``slides`` (a function of
+    the logged slides (k, 6) -> ``geom``'s slides) put the log onto a calibrated model: across a whole
+    workspace an uncalibrated model's error is far from affine, and the free affine map then trades it
+    against the shift (1.4 ms off on a 120-pose calibration run)."""
     from .calibration_log import read_run_columns
     data = read_run_columns(path, prefix)
     fr, ds = data["mocap/markers"], data["drives/state"]
     valid = fr["valid"].astype(bool).all(axis=1)
-    return estimate_delay(fr["stamp_ns"][valid], fr["markers_base_m"][valid].reshape(-1, 3, 3), ds["stamp_ns"],
-                          ds["q_m"], geom, received_ns=fr["received_ns"][valid])
+    markers = fr["markers_base_m"][valid].reshape(-1, 3, 3)
+    if remap is not None:
+        markers = remap.apply(markers)
+    q = ds["q_m"] if slides is None else slides(np.asarray(ds["q_m"], float))
+    return estimate_delay(fr["stamp_ns"][valid], markers, ds["stamp_ns"], q, geom,
+                          received_ns=fr["received_ns"][valid])
