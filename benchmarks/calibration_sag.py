@@ -1,6 +1,6 @@
 """What a plate sag that the calibration does not model leaves behind: the fit on a sagging robot.
 
-    .venv/bin/python benchmarks/calibration_sag.py [--sag-mm 0,0.05,0.1,0.3] [--exponent 1]
+    .venv/bin/python benchmarks/calibration_sag.py [--sag-mm 0,0.05,0.1,0.3] [--exponent 1] [--plan PLAN.toml]
 
 The calibration's model (tse_fb/calibration.py) has no sag term, and the robot file has none for the
 controller either. This measures what happens when the real robot sags: the plant of
@@ -74,6 +74,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sag-mm", default="0,0.05,0.1,0.3", help="sag at the reference height and payload (mm)")
     ap.add_argument("--exponent", type=float, default=1.0)
+    ap.add_argument("--plan", default=str(REPO / "experiments" / "calibrate.toml"), help="the poses (a plan TOML)")
     ap.add_argument("--out", default="benchmarks/results/calibration_sag.json")
     args = ap.parse_args()
     system = SystemConfig(REPO / "configs" / "sim.toml")
@@ -87,7 +88,7 @@ def main() -> int:
     off = RigidTransform(tuple(map(tuple, (Rz @ Rx).tolist())), (0.002, -0.001, 0.0015))
     m2b_true = RigidTransform(tuple(map(tuple, (off.R @ m2b_cfg.R).tolist())),
                               tuple((off.R @ m2b_cfg.t + off.t).tolist()))
-    poses = np.array([t["pose"] for t in Plan.from_toml(REPO / "experiments" / "calibrate.toml").targets()])
+    poses = np.array([t["pose"] for t in Plan.from_toml(args.plan).targets()])
     base = PlantConfig.from_toml(REPO / "configs" / "plant_calibration.toml")
     base = dataclasses.replace(base, backlash_m=(0.0,) * 6)
     rows = []
