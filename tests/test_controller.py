@@ -213,3 +213,21 @@ def test_open_loop_approach_takes_up_the_backlash_the_same_way():
     assert abs(without[2] - without[1] * -1) > 5e-5, without      # the reversal falls short
     with_ = _approach_run(2e-5)
     assert np.allclose(np.abs(with_), 0.00635, atol=5e-6), with_
+
+
+@pytest.mark.parametrize("mode", ["open-loop", "closed-loop"])
+def test_the_estimators_fault_stops_the_closed_loop_only(mode):
+    """A robot 23 mm from its model (1 % long scissors) with a 5 mm plausibility bound: the filter latches its
+    fault. The closed loop stops for it; the open loop, which does not use the mocap, says so and goes on."""
+    from estimators.pose_filter import EstimatorConfig
+    cfg = ControlConfig(mode=mode, ready_frames=5, estimator=EstimatorConfig(max_model_error_m=0.005))
+    c = Controller(NOMINAL, cfg, Gains(), PLAN)
+    sim = LoopSim(c).run(3.0)
+    assert c.filter.fault, "the filter should latch on a 23 mm model error with a 5 mm bound"
+    if mode == "open-loop":
+        assert not c.fault and c.plan_state == "done"
+        assert any(s.commanding and "does not stop it" in s.reason for s in sim.statuses)
+        assert not any(s.fault for s in sim.statuses)
+    else:
+        assert c.fault and c.plan_state != "done"
+        assert not sim.statuses[-1].commanding and sim.statuses[-1].fault
