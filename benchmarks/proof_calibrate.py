@@ -16,8 +16,10 @@ The sim config is configs/sim.toml with three changes, stated here:
   come from the calibration (its reported value goes into the calibrated config, the lab's step).
   Without exposure stamps a frame's age is its arrival time less the fixed delay, and on this busy
   machine the simulated cameras' frames arrive late by a varying amount (0.4-2 ms on average per run,
-  measured from the frame numbers, which the simulation exposes at an exact rate): the delay is
-  checked against that true mean age and reported against the 8 ms too;
+  measured from the frame numbers, which the simulation exposes at an exact rate), and the simulated
+  Motive's markers can trail its truth stream a little more. The delay is checked against the frames'
+  true age: the shift that aligns the recorded markers with the plant's true motion (sim/truth, true
+  geometry, true registration), and reported against the 8 ms and against 8 ms + the mean lateness;
 - for the paper_jog runs with the uncalibrated files only, the estimator's plausibility bounds
   (max_model_error_m/_rad, max_model_change_m/_rad) 0.2 m and 0.2 rad instead of 25 mm / 0.1 rad
   and 10 mm / 0.03 rad, so that the uncalibrated closed loop runs at all (the shipped bounds fit a
@@ -185,6 +187,33 @@ def frame_lateness_ms(run: Path, rate_hz: float) -> dict:
     return {"mean": float(late.mean()), "median": float(np.median(late)), "p99": float(np.percentile(late, 99))}
 
 
+def frame_age_vs_truth_ms(run: Path) -> float:
+    """The frames' true age on arrival (ms): the shift that aligns the recorded markers, put back into the
+    true base frame (the bridge's mocap2base undone, then the simulated Motive's true base -> Motive), with
+    the plant's true pose from its true slides (sim/truth), on the plant's true geometry; the same
+    alignment as tse_fb.mocap_delay, with the truth in place of the calibrated model and the encoders."""
+    from bridges.motive_sim import MotiveSimConfig, true_base2motive
+    from bridges.plant import Plant, PlantConfig
+    from tse_fb.frames import RigidTransform
+    from tse_fb.log_columns import Field, read_columns
+    from tse_fb.mocap_delay import estimate_delay
+    from tse_fb.sysconfig import SystemConfig
+    system = SystemConfig(run / "config.toml")
+    b2m = true_base2motive(system, system.section("motive_sim", MotiveSimConfig))
+    m = system.data["mocap"]["mocap2base"]
+    m2b = RigidTransform(tuple(map(tuple, m["rotation"])), tuple(m["translation_m"]))
+    d = read_columns(run / "log.mcap", {
+        "sim/truth": (Field("q_true_m", count=6), Field("stamp_ns", "int")),
+        "mocap/markers": (Field("markers_base_m", count=9), Field("valid", "bool", 3), Field("received_ns", "int"),
+                          Field("stamp_ns", "int"))})
+    tr, fr = d["sim/truth"], d["mocap/markers"]
+    v = fr["valid"].astype(bool).all(axis=1)
+    mk = b2m.inverse().apply(m2b.inverse().apply(fr["markers_base_m"][v].reshape(-1, 3, 3)))
+    e = estimate_delay(fr["stamp_ns"][v], mk, tr["stamp_ns"], np.asarray(tr["q_true_m"], float),
+                       Plant(PlantConfig.from_toml(PLANT)).geometry, received_ns=fr["received_ns"][v])
+    return e.value_s * 1e3
+
+
 def jog_row(s: dict) -> dict:
     st = s["steps"]
     settle = [x["settle_s"] for x in st]
@@ -231,8 +260,9 @@ def one_pass(out: Path, bias: bool) -> dict:
     # the frames' true mean age on arrival: the 8 ms latency plus how late they came on this machine
     late = frame_lateness_ms(out / "calrun", read_toml(cfg)["motive_sim"].get("rate_hz", 100.0))
     res["frame_lateness_ms"] = late
-    res["delay_true_mean_ms"] = LATENCY_S * 1e3 + late["mean"]
-    res["delay_err_vs_true_mean_ms"] = res["delay_config_value_ms"] - res["delay_true_mean_ms"]
+    res["delay_latency_plus_lateness_ms"] = LATENCY_S * 1e3 + late["mean"]
+    res["delay_true_age_ms"] = frame_age_vs_truth_ms(out / "calrun")
+    res["delay_err_vs_true_age_ms"] = res["delay_config_value_ms"] - res["delay_true_age_ms"]
     # the lab's step: the reported fixed_delay_s into the calibrated config
     calcfg = read_toml(cal_dir / "config.toml")
     calcfg["mocap"]["natnet"]["fixed_delay_s"] = d["config_value_s"]
@@ -268,10 +298,11 @@ def verdicts(r: dict) -> list[tuple[str, str, bool]]:
          r["m2b_rot_err_deg"] <= T["m2b_deg"]),
         ("mocap2base translation error", f"{r['m2b_trans_err_mm']:.3f} mm (shipped {r['m2b_shipped_trans_err_mm']:.3f})",
          r["m2b_trans_err_mm"] <= T["m2b_mm"]),
-        ("delay (fixed_delay_s) vs the frames' true mean age (8 ms latency + mean lateness "
-         f"{r['frame_lateness_ms']['mean']:.2f} ms)",
-         f"{r['delay_config_value_ms']:.2f} ms ({r['delay_err_vs_true_mean_ms']:+.2f}; vs 8 ms {r['delay_err_ms']:+.2f})",
-         abs(r["delay_err_vs_true_mean_ms"]) <= T["delay_ms"]),
+        (f"delay (fixed_delay_s) vs the frames' true age {r['delay_true_age_ms']:.2f} ms (aligned on the truth; "
+         f"8 ms latency + mean late arrival {r['frame_lateness_ms']['mean']:.2f} ms = "
+         f"{r['delay_latency_plus_lateness_ms']:.2f})",
+         f"{r['delay_config_value_ms']:.2f} ms ({r['delay_err_vs_true_age_ms']:+.2f}; vs 8 ms {r['delay_err_ms']:+.2f})",
+         abs(r["delay_err_vs_true_age_ms"]) <= T["delay_ms"]),
         ("closed-loop settle (mean, slowest), calibrated vs uncalibrated",
          f"{cl['mean_settle_s']}, {cl['max_settle_s']} s vs {clu['mean_settle_s']}, {clu['max_settle_s']} s "
          f"({cl['settled']}/{cl['jogs']} vs {clu['settled']}/{clu['jogs']} settled)",
