@@ -13,11 +13,19 @@ The sim config is configs/sim.toml with three changes, stated here:
   (issue 14); with 0.3 mm the registration's z translation has a sigma of ~0.3 mm over this plan;
 - cameras without exposure stamps (camera_timestamps = false, capture_time = "fixed") with a true
   mid-exposure -> transmit latency of 8 ms, and the config's fixed_delay_s left at 0: the delay must
-  come from the calibration (its reported value goes into the calibrated config, the lab's step);
-- the estimator's plausibility bounds (max_model_error_m/_rad, max_model_change_m/_rad) 0.2 m and
-  0.2 rad instead of 25 mm / 0.1 rad and 10 mm / 0.03 rad: the uncalibrated,
-  misregistered robot's true pose is up to 117 mm and 6.1 deg from its encoder pose at the
-  plan's lowest, widest poses (the shipped bounds fit a calibrated robot);
+  come from the calibration (its reported value goes into the calibrated config, the lab's step).
+  Without exposure stamps a frame's age is its arrival time less the fixed delay, and on this busy
+  machine the simulated cameras' frames arrive late by a varying amount (0.4-2 ms on average per run,
+  measured from the frame numbers, which the simulation exposes at an exact rate), and the simulated
+  Motive's markers can trail its truth stream a little more. The delay is checked against the frames'
+  true age: the shift that aligns the recorded markers with the plant's true motion (sim/truth, true
+  geometry, true registration), and reported against the 8 ms and against 8 ms + the mean lateness;
+- for the paper_jog runs with the uncalibrated files only, the estimator's plausibility bounds
+  (max_model_error_m/_rad, max_model_change_m/_rad) 0.2 m and 0.2 rad instead of 25 mm / 0.1 rad
+  and 10 mm / 0.03 rad, so that the uncalibrated closed loop runs at all (the shipped bounds fit a
+  calibrated robot). The calibration run keeps the shipped bounds: it runs open loop, which does not
+  use the mocap, so the estimator's fault over the uncalibrated robot's large model error is reported
+  and does not stop it; the calibrated config (made from the calibration run's) has them too;
 - for the "bias on" pass, [motive_sim.bias] enabled (seed 1, 0.1 mm across / 0.3 mm along the line
   of sight, as configs/sim.toml describes it).
 
@@ -80,7 +88,7 @@ def experiment(*argv: str, out: Path, attempts: int = 3) -> dict:
     return s
 
 
-def sim_config(out: Path, bias: bool) -> Path:
+def sim_config(out: Path, bias: bool, wide_bounds: bool = False) -> Path:
     """configs/sim.toml with the proof's changes (module doc), its paths absolute."""
     src = REPO / "configs" / "sim.toml"
     data = read_toml(src)
@@ -94,15 +102,13 @@ def sim_config(out: Path, bias: bool) -> Path:
     ms["latency_s"] = LATENCY_S
     ms["camera_timestamps"] = False
     ms["bias"]["enabled"] = bias
-    # the plausibility bound on mocap vs encoder pose: an uncalibrated robot, misregistered, is 31 mm off
-    # at the plan's widest poses (the shipped 25 mm fits a calibrated one)
-    data["control"]["estimator"]["max_model_error_m"] = 0.2
-    data["control"]["estimator"]["max_model_error_rad"] = 0.2
-    data["control"]["estimator"]["max_model_change_m"] = 0.2   # the model error changes that much across the plan
-    data["control"]["estimator"]["max_model_change_rad"] = 0.2
+    if wide_bounds:  # the uncalibrated closed loop: mocap and encoders disagree beyond the shipped bounds
+        est = data["control"]["estimator"]
+        est["max_model_error_m"] = est["max_model_error_rad"] = 0.2
+        est["max_model_change_m"] = est["max_model_change_rad"] = 0.2
     data["mocap"]["natnet"]["capture_time"] = "fixed"
     data["mocap"]["natnet"]["fixed_delay_s"] = 0.0
-    path = out / f"sim_bias_{'on' if bias else 'off'}.toml"
+    path = out / f"sim_bias_{'on' if bias else 'off'}{'_wide' if wide_bounds else ''}.toml"
     path.write_text(dumps_toml(data))
     return path
 
@@ -167,6 +173,47 @@ def bias_at_targets_mm(cfg_path: Path, jog_run: Path) -> float:
     return float(np.sqrt(np.mean(np.square(out))))
 
 
+def frame_lateness_ms(run: Path, rate_hz: float) -> dict:
+    """How late the frames of a run arrived beyond their earliest (ms): the simulated cameras expose every
+    1 / rate_hz exactly, so received - frame_number / rate_hz is the transmit time plus the lateness of a
+    frame (the sender or receiver scheduled late on a busy machine), measured from its 0.5 % quantile."""
+    from tse_fb.log_columns import Field, read_columns
+    fr = read_columns(run / "log.mcap", {"mocap/markers": (Field("frame_number", "int"),
+                                                           Field("received_ns", "int"))})["mocap/markers"]
+    k = np.asarray(fr["frame_number"], np.int64)
+    r = np.asarray(fr["received_ns"], np.int64)
+    x = (r - r[0] - np.round(k * 1e9 / rate_hz).astype(np.int64)) * 1e-6
+    late = x - np.percentile(x, 0.5)
+    return {"mean": float(late.mean()), "median": float(np.median(late)), "p99": float(np.percentile(late, 99))}
+
+
+def frame_age_vs_truth_ms(run: Path) -> float:
+    """The frames' true age on arrival (ms): the shift that aligns the recorded markers, put back into the
+    true base frame (the bridge's mocap2base undone, then the simulated Motive's true base -> Motive), with
+    the plant's true pose from its true slides (sim/truth), on the plant's true geometry; the same
+    alignment as tse_fb.mocap_delay, with the truth in place of the calibrated model and the encoders."""
+    from bridges.motive_sim import MotiveSimConfig, true_base2motive
+    from bridges.plant import Plant, PlantConfig
+    from tse_fb.frames import RigidTransform
+    from tse_fb.log_columns import Field, read_columns
+    from tse_fb.mocap_delay import estimate_delay
+    from tse_fb.sysconfig import SystemConfig
+    system = SystemConfig(run / "config.toml")
+    b2m = true_base2motive(system, system.section("motive_sim", MotiveSimConfig))
+    m = system.data["mocap"]["mocap2base"]
+    m2b = RigidTransform(tuple(map(tuple, m["rotation"])), tuple(m["translation_m"]))
+    d = read_columns(run / "log.mcap", {
+        "sim/truth": (Field("q_true_m", count=6), Field("stamp_ns", "int")),
+        "mocap/markers": (Field("markers_base_m", count=9), Field("valid", "bool", 3), Field("received_ns", "int"),
+                          Field("stamp_ns", "int"))})
+    tr, fr = d["sim/truth"], d["mocap/markers"]
+    v = fr["valid"].astype(bool).all(axis=1)
+    mk = b2m.inverse().apply(m2b.inverse().apply(fr["markers_base_m"][v].reshape(-1, 3, 3)))
+    e = estimate_delay(fr["stamp_ns"][v], mk, tr["stamp_ns"], np.asarray(tr["q_true_m"], float),
+                       Plant(PlantConfig.from_toml(PLANT)).geometry, received_ns=fr["received_ns"][v])
+    return e.value_s * 1e3
+
+
 def jog_row(s: dict) -> dict:
     st = s["steps"]
     settle = [x["settle_s"] for x in st]
@@ -210,6 +257,12 @@ def one_pass(out: Path, bias: bool) -> dict:
     d = cal["delay"]
     res["delay_config_value_ms"] = d.get("config_value_s", float("nan")) * 1e3
     res["delay_err_ms"] = res["delay_config_value_ms"] - LATENCY_S * 1e3
+    # the frames' true mean age on arrival: the 8 ms latency plus how late they came on this machine
+    late = frame_lateness_ms(out / "calrun", read_toml(cfg)["motive_sim"].get("rate_hz", 100.0))
+    res["frame_lateness_ms"] = late
+    res["delay_latency_plus_lateness_ms"] = LATENCY_S * 1e3 + late["mean"]
+    res["delay_true_age_ms"] = frame_age_vs_truth_ms(out / "calrun")
+    res["delay_err_vs_true_age_ms"] = res["delay_config_value_ms"] - res["delay_true_age_ms"]
     # the lab's step: the reported fixed_delay_s into the calibrated config
     calcfg = read_toml(cal_dir / "config.toml")
     calcfg["mocap"]["natnet"]["fixed_delay_s"] = d["config_value_s"]
@@ -217,7 +270,7 @@ def one_pass(out: Path, bias: bool) -> dict:
     calcfg_path.write_text(dumps_toml(calcfg))
     res["holdout_rms_mm"], res["holdout_max_mm"], res["holdout_n"] = holdout_error_mm(out / "calrun", cal_dir)
     plan = str(REPO / "experiments" / "paper_jog.toml")
-    for files, path in (("uncalibrated", cfg), ("calibrated", calcfg_path)):
+    for files, path in (("uncalibrated", sim_config(out, bias, wide_bounds=True)), ("calibrated", calcfg_path)):
         for mode in ("open-loop", "closed-loop"):
             s = experiment(plan, "--mode", mode, "--config", str(path), "--plant", str(PLANT),
                            out=out / f"jog_{files}_{mode}")
@@ -245,8 +298,11 @@ def verdicts(r: dict) -> list[tuple[str, str, bool]]:
          r["m2b_rot_err_deg"] <= T["m2b_deg"]),
         ("mocap2base translation error", f"{r['m2b_trans_err_mm']:.3f} mm (shipped {r['m2b_shipped_trans_err_mm']:.3f})",
          r["m2b_trans_err_mm"] <= T["m2b_mm"]),
-        ("delay (fixed_delay_s) vs the true 8 ms", f"{r['delay_config_value_ms']:.2f} ms ({r['delay_err_ms']:+.2f})",
-         abs(r["delay_err_ms"]) <= T["delay_ms"]),
+        (f"delay (fixed_delay_s) vs the frames' true age {r['delay_true_age_ms']:.2f} ms (aligned on the truth; "
+         f"8 ms latency + mean late arrival {r['frame_lateness_ms']['mean']:.2f} ms = "
+         f"{r['delay_latency_plus_lateness_ms']:.2f})",
+         f"{r['delay_config_value_ms']:.2f} ms ({r['delay_err_vs_true_age_ms']:+.2f}; vs 8 ms {r['delay_err_ms']:+.2f})",
+         abs(r["delay_err_vs_true_age_ms"]) <= T["delay_ms"]),
         ("closed-loop settle (mean, slowest), calibrated vs uncalibrated",
          f"{cl['mean_settle_s']}, {cl['max_settle_s']} s vs {clu['mean_settle_s']}, {clu['max_settle_s']} s "
          f"({cl['settled']}/{cl['jogs']} vs {clu['settled']}/{clu['jogs']} settled)",
