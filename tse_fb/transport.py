@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import threading
 from typing import Callable, Literal
 
 import zenoh
@@ -146,35 +147,41 @@ class Keys:
 class Publisher:
     """Publishes one message type on its key, stamping ``publish_ns``.
 
-    After :meth:`close` a ``put`` (from a callback still running at shutdown) is ignored, not an error.
+    A put and :meth:`close` never overlap (a lock: zenoh refuses to undeclare a publisher that a
+    callback thread is putting on, "Already borrowed"). After :meth:`close`, or once the session
+    has closed under it (shutdown), a ``put`` from a callback still running is ignored, not an error.
     """
 
     def __init__(self, session: zenoh.Session, keys: Keys, cls: type[Message]):
         self.cls = cls
         self._pub = session.declare_publisher(keys(cls.key))
+        self._lock = threading.Lock()
         self.closed = False
 
     def put(self, msg: Message) -> Message:
         import msgspec
         msg = msgspec.structs.replace(msg, publish_ns=now_ns())
-        if self.closed:
-            return msg
-        try:
-            self._pub.put(encode(msg))
-        except zenoh.ZError:
-            if not self.closed:      # closed meanwhile by another thread: shutting down, nothing to say
-                raise
+        with self._lock:
+            if self.closed:
+                return msg
+            try:
+                self._pub.put(encode(msg))
+            except zenoh.ZError as exc:
+                if "closed" not in str(exc):
+                    raise
+                self.closed = True   # the session is closing: this program is shutting down
         return msg
 
     def close(self):
-        """Stop publishing; idempotent."""
-        if self.closed:
-            return
-        self.closed = True
-        try:
-            self._pub.undeclare()
-        except zenoh.ZError:         # the session went first
-            pass
+        """Stop publishing; idempotent; waits for a put in progress."""
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+            try:
+                self._pub.undeclare()
+            except zenoh.ZError:     # the session went first
+                pass
 
     undeclare = close
 
