@@ -37,8 +37,11 @@ def test_a_stranger_cannot_connect_or_command(clean):
     assert got is not None, clean["logs"].get("stranger")
     assert got["no_certificate"].startswith("refused")
     assert got["mocap_certificate"] == "connected"     # a valid certificate of another role connects...
-    assert "stranger" not in clean["logs"]["drives"]   # ...but its drives/command never reaches the drives
-    assert clean["drives_stats"]["stops"] == 0
+    drives_log = clean["logs"]["drives"]
+    assert "stranger" not in drives_log                 # ...but its drives/command never reaches the drives
+    # no stop while the controller held the drives: the one watchdog stop is the hold after its release
+    released = drives_log.find("released by 'controller'")
+    assert released > 0 and "quick stop" not in drives_log[:released], drives_log[-3000:]
 
 
 def test_link_cut_and_router_restart_quick_stop_and_resume(tmp_path):
@@ -50,5 +53,6 @@ def test_link_cut_and_router_restart_quick_stop_and_resume(tmp_path):
     assert wd["max"] <= WATCHDOG_S + SYNC_S, wd
     # the stops are watchdog stops: the next obeyed command resumes, no release needed (bridges.stop_logic)
     assert "send an estop release" not in got["logs"]["drives"]
-    assert got["experiment_exit"] == 0 and s["plan_state"] if "plan_state" in s else got["experiment_exit"] == 0
+    # the run goes on to the plan's end; if a fault paused it, it says so (and exits 1), nothing worse
+    assert got["experiment_exit"] == 0 or (s["failure"] or "").startswith("the plan paused"), s.get("failure")
     assert _settled(s, within_s=3.0) >= len(s["steps"]) - 2  # the two jogs hit by a fault may settle late
