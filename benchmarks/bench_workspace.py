@@ -27,20 +27,35 @@ from tse_fb.plan import Plan, Step  # noqa: E402
 GEOM = Geometry.reference()
 
 
-def largest(pose, axis, sign, hi):
+def reach_check(plant: PlantConfig | None = None):
+    """Whether a true pose is reachable: by the nominal model (the plan's own check) and, given a simulated robot,
+    by it too (its true slides inside its travel and alpha stops, the load's deflection undone)."""
+    if plant is None:
+        return lambda p: bool(kinematics.reachable(p, GEOM))
+    truth = plant.true_geometry(plant.robot())
+    return lambda p: bool(kinematics.reachable(p, GEOM)) and bool(kinematics.reachable(plant.undeflect(p), truth))
+
+
+def largest(pose, axis, sign, hi, ok=None):
     """The largest reachable offset along one pose axis from ``pose`` (bisection), times 0.9."""
+    ok = ok or reach_check()
     lo = 0.0
     for _ in range(30):
         mid = 0.5 * (lo + hi)
         p = np.array(pose, float)
         p[axis] += sign * mid
-        lo, hi = (mid, hi) if kinematics.reachable(p, GEOM) else (lo, mid)
+        lo, hi = (mid, hi) if ok(p) else (lo, mid)
     return 0.9 * lo
 
 
-def workspace_text() -> str:
+def workspace_text(plant: PlantConfig | None = None, name: str = "") -> str:
+    """The whole-workspace plan; given a simulated robot, at 0.9 of what both it and the model reach (a robot
+    with model errors reaches less than the model near the edges: 0.4 to 0.7 of it at 0.4 m on the shipped
+    plants, whose true slides run out of travel first)."""
+    ok = reach_check(plant)
     lines = ["# whole-workspace plan: heights 0.4-1.55 m; at each, x and y offsets at 0.9 of the reachable range",
-             "# and roll, pitch, yaw of up to 5 deg (0.9 of the reachable, if less). Made by:",
+             "# and roll, pitch, yaw of up to 5 deg (0.9 of the reachable, if less)"
+             + (f", reachable by the simulated robot {name}" if plant is not None else "") + ". Made by:",
              "# python benchmarks/bench_workspace.py --write-plan",
              'name = "workspace"', "start_pose = [0.0, 0.0, 0.4, 0.0, 0.0, 0.0]", "start_hold_s = 0.5",
              "hold_s = 0.3", ""]
@@ -50,16 +65,16 @@ def workspace_text() -> str:
         for axis in (0, 1):
             for sign in (1, -1):
                 p = list(c)
-                p[axis] = sign * largest(c, axis, sign, 0.3)
+                p[axis] = sign * largest(c, axis, sign, 0.3, ok)
                 poses.append(p)
         for axis in (3, 4, 5):
             p = list(c)
-            p[axis] = min(np.radians(5.0), largest(c, axis, 1, np.radians(10.0)))
+            p[axis] = min(np.radians(5.0), largest(c, axis, 1, np.radians(10.0), ok))
             poses.append(p)
         t = list(c)  # combined tilt
         for axis in (3, 4, 5):
-            t[axis] = 0.5 * min(np.radians(5.0), largest(c, axis, 1, np.radians(10.0)))
-        if kinematics.reachable(np.array(t), GEOM):
+            t[axis] = 0.5 * min(np.radians(5.0), largest(c, axis, 1, np.radians(10.0), ok))
+        if ok(np.array(t)):
             poses.append(t)
         poses.append(c)
         for p in poses:

@@ -26,6 +26,7 @@ from scipy.stats import chi2
 from tse_fb import kinematics
 from tse_fb.config import field, from_mapping, non_negative, positive
 from tse_fb.frames import PlateFit, fit_pose
+from tse_fb.geometry import CENTRE_POSE
 from tse_fb.messages import DriveState, MarkerFrame, PoseEstimate
 
 from . import core as filter_core
@@ -143,12 +144,27 @@ class EstimatorConfig:
     max_stamp_behind_s: float = field(
         1.0, doc="... or earlier than the receiver's clock by more than this (s)", check=positive)
     max_model_error_m: float = field(
-        0.025, doc="plausibility: a frame whose plate lies farther than this from the encoder pose forward(q) is "
-                   "refused (m); the simulated plant's worst model error is 7 mm (12.5 mm doubled), 1 % long "
-                   "scissors give 23 mm, the real robot's is a few mm", check=positive)
+        0.025, doc="plausibility: the model error (mocap pose minus the encoder pose forward(q)) allowed at zero_pose, "
+                   "before any frame has confirmed it (m, each axis); away from zero_pose it widens with the slide "
+                   "travel (model_error_per_travel)", check=positive)
     max_model_error_rad: float = field(
-        0.1, doc="... or is rotated from it by more than this (rad); the simulated plant's worst is 0.027 rad "
-                 "(0.052 with plant_doubled_error.toml, 0.067 in estimators.sim's realistic scenario)",
+        0.1, doc="... and of rotation (rad, each axis)", check=positive)
+    zero_pose: tuple[float, float, float, float, float, float] = field(
+        CENTRE_POSE, doc="the pose at which the drives were zeroed ([drives] zero_pose; m, rad): where the nominal "
+                         "model is right to within max_model_error_m/_rad",
+        check=lambda v: None if len(v) == 6 else "must be 6 numbers")
+    model_error_per_travel: float = field(
+        0.5, doc="plausibility: the model error may change by at most this fraction of the pose change the slide "
+                 "travel can make (|J| |dq|, J the Jacobian of eq 19, each axis), since it was last confirmed; a lead "
+                 "error e gives e, link errors near the bottom of the range more: the simulated plants need 0.21 "
+                 "(plant_default.toml) and 0.35 (plant_doubled_error.toml)", check=non_negative)
+    confirm_tolerance_m: float = field(
+        0.01, doc="plausibility: a fused full frame confirms the model error to within this (m, each axis): the "
+                  "band of allowed model errors shrinks to the frame's plus and minus this, and then only widens "
+                  "with slide travel; a forged stream cannot drag the estimate farther while the plate stands",
+        check=positive)
+    confirm_tolerance_rad: float = field(
+        0.03, doc="... and of rotation (rad, each axis; 12 sigma of a pose fit's rotation from 0.3 mm markers)",
         check=positive)
     max_model_change_m: float = field(
         0.01, doc="plausibility, once a frame is fused: a frame whose plate lies farther than this from the "
@@ -260,7 +276,14 @@ class PoseFilter:
     """
 
     def __init__(self, geom, config: EstimatorConfig | None = None):
-        self.geom = geom
+        # The model's forward kinematics without its alpha hard stops (halfway to 0 and to 90 deg), its slide travel
+        # widened by slide_margin_m: those are the real robot's limits, checked on commands; an uncalibrated model
+        # reads the encoders of a real scissor inside its stops as beyond them near the bottom of the range (7 deg
+        # off at 0.4 m on the doubled plant), and a lead error puts the encoders' travel off the model's.
+        m = config.slide_margin_m if config is not None else EstimatorConfig().slide_margin_m
+        self.geom = dataclasses.replace(geom, alpha_min=0.5 * geom.alpha_min,
+                                        alpha_max=0.5 * (geom.alpha_max + 0.5 * math.pi),
+                                        slide_min=geom.slide_min - m, slide_max=geom.slide_max + m)
         self._plate_fit = PlateFit(geom)
         self._disagreement = ""  # why the frame being fused disagrees with the learnt model error ("" if not)
         self.config = cfg = config if config is not None else EstimatorConfig()
@@ -304,8 +327,18 @@ class PoseFilter:
         self._fault = ""  # latched: why (empty when none); only release_fault() clears it
         self._last_implausible = ""  # why the latest implausible frame was
         self._reset_reason = ""  # why the state was last reset to acquisition by a non-finite step
-        self._slide_lo = geom.slide_min - cfg.slide_margin_m
-        self._slide_hi = geom.slide_max + cfg.slide_margin_m
+        self._slide_lo = self.geom.slide_min
+        self._slide_hi = self.geom.slide_max
+        # The band of model errors the slide travel allows (docs/estimator.md, plausibility): per axis lo..hi,
+        # and the slides and model pose where it was last widened. It starts at zero_pose.
+        self._band_prior = np.array([cfg.max_model_error_m] * 3 + [cfg.max_model_error_rad] * 3)
+        self._band_tol = np.array([cfg.confirm_tolerance_m] * 3 + [cfg.confirm_tolerance_rad] * 3)
+        try:
+            self._q_zero = np.asarray(kinematics.inverse(np.asarray(cfg.zero_pose, dtype=float), geom), dtype=float)
+        except ValueError as exc:
+            raise ValueError(f"estimator zero_pose = {list(cfg.zero_pose)} is not reachable: {exc}") from None
+        self._frame_d: np.ndarray | None = None  # this frame's pose fit minus the encoder pose (full frames)
+        self._reset_band()
         self._inputs = 0  # inputs taken (drive states and frames): an estimate is cached per (now, inputs)
         self._last_estimate: tuple[int, int, Estimate] | None = None
 
@@ -435,13 +468,14 @@ class PoseFilter:
                     f"-{cfg.max_stamp_behind_s} .. +{cfg.max_stamp_ahead_s} s)")
         return None
 
-    def _implausible(self, z: np.ndarray, ok, rows: np.ndarray, p_model: np.ndarray, stamp: int) -> str:
+    def _implausible(self, z: np.ndarray, ok, rows: np.ndarray, p_model: np.ndarray, q_c: np.ndarray,
+                     stamp: int) -> str:
         """Why the frame is physically impossible, or "" (docs/estimator.md, plausibility).
 
         Checked in order: the triangle of the valid markers against the model's (``max_side_error_m``);
-        the plate against the encoder pose ``p_model``, beyond any model error the config allows
-        (``max_model_error_m``/``_rad``: a pose fit of a full frame, each marker of a partial one);
-        the pose fit's jump from the last plausible full frame against what the slides' speed limit
+        the plate against the encoder pose ``p_model`` plus the band of model errors the slide travel since
+        the last confirmation allows (:meth:`_widen_band`; a pose fit of a full frame, each marker of a
+        partial one); the pose fit's jump from the last plausible full frame against what the slides' speed limit
         allows in the time, through the inverse of the inverse Jacobian (eq 19), plus noise margins.
         """
         cfg = self.config
@@ -459,29 +493,40 @@ class PoseFilter:
                     f"{', '.join(f'{v * 1e3:.2f}' for v in meas)} mm, model "
                     f"{', '.join(f'{v * 1e3:.2f}' for v in model)} mm (tolerance max_side_error_m "
                     f"{cfg.max_side_error_m * 1e3:.2f} mm; check lt, marker_offsets_plate, marker labels)")
+        abs_j = self._abs_jacobian(p_model)
+        self._widen_band(q_c, p_model, abs_j)
+        lo, hi = self._band_lo, self._band_hi
         if rows.size < 9 or sides_off:
-            # No pose fit (partial frame, or one marker off the triangle): each marker against the encoders.
-            # One marker off is a stray for the gate's leave-one-out; all but one off is not the plate.
+            # No pose fit (partial frame, or one marker off the triangle): each marker against where the encoders
+            # and the middle of the band put it. One marker off is a stray for the gate's leave-one-out; all but
+            # one off is not the plate.
+            half = 0.5 * (hi - lo)
+            mc = np.asarray(kinematics.markers(p_model + 0.5 * (lo + hi), self.geom), dtype=float)
             off = []
             for i in idx:
-                lever = float(np.linalg.norm(mm[i] - p_model[:3]))
-                bound = cfg.max_model_error_m + lever * cfg.max_model_error_rad
-                dist = float(np.linalg.norm(zm[i] - mm[i]))
+                lever = float(np.linalg.norm(mc[i] - p_model[:3]))
+                bound = float(np.linalg.norm(half[:3])) + lever * float(np.linalg.norm(half[3:]))
+                dist = float(np.linalg.norm(zm[i] - mc[i]))
                 if dist > bound:
-                    off.append(f"marker {i + 1} {dist * 1e3:.2f} mm")
+                    off.append(f"marker {i + 1} {dist * 1e3:.2f} mm (allowed {bound * 1e3:.2f} mm)")
             if len(off) >= min(2, len(idx)):
-                return (f"{', '.join(off)} from where the encoders put them (model-error bound "
-                        f"max_model_error_m + lever * max_model_error_rad)")
+                return (f"{', '.join(off)} from where the encoder pose plus the model error the slide travel allows "
+                        f"put them (confirm_tolerance_m/_rad, model_error_per_travel)")
             return ""
         p_fit = self._plate_fit(zm)  # the least-squares pose of the three markers (closed form)
         if not np.isfinite(p_fit).all():
             return "the markers give no pose (pose fit failed)"
         d = p_fit - p_model
-        pos, rot = float(np.linalg.norm(d[:3])), float(np.linalg.norm(d[3:]))
-        if pos > cfg.max_model_error_m or rot > cfg.max_model_error_rad:
-            return (f"the plate is {pos * 1e3:.2f} mm and {math.degrees(rot):.3f} deg from the encoder pose "
-                    f"(model-error bounds max_model_error_m {cfg.max_model_error_m * 1e3:.2f} mm, "
-                    f"max_model_error_rad {math.degrees(cfg.max_model_error_rad):.3f} deg)")
+        out = np.maximum(lo - d, d - hi)  # > 0 outside the band
+        if (out > 0.0).any():
+            k = int(np.argmax(out / self._band_tol))
+            pos, rot = float(np.linalg.norm(d[:3])), float(np.linalg.norm(d[3:]))
+            unit, scale = ("mm", 1e3) if k < 3 else ("deg", math.degrees(1.0))
+            return (f"the plate is {pos * 1e3:.2f} mm and {math.degrees(rot):.3f} deg from the encoder pose, "
+                    f"{'x y z roll pitch yaw'.split()[k]} error {d[k] * scale:.2f} {unit} outside the "
+                    f"{lo[k] * scale:.2f} .. {hi[k] * scale:.2f} {unit} the slide travel allows since it was "
+                    f"confirmed (confirm_tolerance_m/_rad, model_error_per_travel {cfg.model_error_per_travel:g})")
+        self._frame_d = d
         if not self._acquiring:
             u = np.zeros(3) if self._f_fix is None else p_model[:3] - self._f_fix[:3]
             d = p_fit - (p_model + pose_map(u) @ self._core.x)
@@ -497,7 +542,7 @@ class PoseFilter:
         last = self._last_plausible
         if last is not None and stamp > last[0]:
             dt = (stamp - last[0]) * 1e-9 + 2.0 * cfg.capture_time_sigma_s
-            speed = self._pose_speed_limit(p_model) * cfg.jump_speed_factor
+            speed = abs_j.sum(axis=1) * (self.geom.actuators.max_speed_m_s * cfg.jump_speed_factor)
             bound = speed * dt + _JUMP_MARGIN
             jump = np.abs(p_fit - last[1])
             if (jump > bound).any():
@@ -509,12 +554,61 @@ class PoseFilter:
         self._last_plausible = (stamp, p_fit)
         return ""
 
-    def _pose_speed_limit(self, p_model: np.ndarray) -> np.ndarray:
-        """The fastest each pose coordinate can change with every slide at its speed limit, |J| v_max with
-        J = J_I^-1 (eq 19), per second, at the encoder pose (solved every frame: near the bottom of the
-        range the gear ratios change fast with the pose)."""
+    def _abs_jacobian(self, p_model: np.ndarray) -> np.ndarray:
+        """|J| (6, 6), J = J_I^-1 (eq 19) at the encoder pose: row k times |dq| is the most pose coordinate k can
+        change for slide moves dq (solved every frame: near the bottom of the range the gear ratios change fast)."""
         J_I = np.asarray(kinematics.inverse_jacobian(p_model, self.geom), dtype=float)
-        return np.abs(np.linalg.inv(J_I)).sum(axis=1) * self.geom.actuators.max_speed_m_s
+        return np.abs(np.linalg.inv(J_I))
+
+    def _reset_band(self) -> None:
+        """The band before any confirmation: max_model_error_m/_rad about zero at zero_pose."""
+        self._band_lo, self._band_hi = -self._band_prior.copy(), self._band_prior.copy()
+        self._band_q = self._q_zero.copy()
+        self._band_pose = np.asarray(self.config.zero_pose, dtype=float)
+
+    def _widen_band(self, q: np.ndarray, p_model: np.ndarray, abs_j: np.ndarray) -> None:
+        """Widen the band by model_error_per_travel x |J| |dq| for the slide travel dq since it was last widened.
+
+        Frames come every few ms, so dq is small and |J| at the frame's pose serves. Over a long way (the first
+        frame, far from zero_pose; after an outage during a move) |J| is integrated along the straight slide path,
+        in steps of 2 mm of the slide that moved most: near the bottom of the range the gear ratios change fast.
+        """
+        frac = self.config.model_error_per_travel
+        dq = np.abs(q - self._band_q)
+        if frac > 0.0 and dq.max() > 0.0:
+            n = int(min(200, math.ceil(dq.max() / 2e-3)))
+            inc = abs_j @ dq
+            if n > 1:
+                total, guess = np.zeros(6), self._band_pose
+                try:
+                    for k in range(n):
+                        qk = self._band_q + ((k + 0.5) / n) * (q - self._band_q)
+                        guess = np.asarray(kinematics.forward(qk, self.geom, guess=guess), dtype=float)
+                        total += self._abs_jacobian(guess) @ (dq / n)
+                    inc = np.maximum(inc, total)
+                except (ValueError, np.linalg.LinAlgError):  # a path through a singularity: the end's |J| only
+                    pass
+            self._band_lo = self._band_lo - frac * inc
+            self._band_hi = self._band_hi + frac * inc
+        self._band_q = q.copy()
+        self._band_pose = p_model
+
+    def _confirm_band(self) -> None:
+        """A fused full frame confirms the model error: the band shrinks to within confirm_tolerance of it.
+
+        Intersected with the band as it was (never re-centred): while the slides stand the band only shrinks, so
+        frames that creep away from the genuine ones leave it after confirm_tolerance at most."""
+        d, self._frame_d = self._frame_d, None
+        if d is None:
+            return
+        self._band_lo = np.maximum(self._band_lo, d - self._band_tol)
+        self._band_hi = np.maximum(self._band_lo, np.minimum(self._band_hi, d + self._band_tol))
+
+    @property
+    def model_error_band(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) (6,) m, rad: the model errors (pose fit minus forward(q)) a frame may show and be plausible."""
+        with self._lock:
+            return self._band_lo.copy(), self._band_hi.copy()
 
     def _implausible_frame(self, stamp: int, problem: str) -> FuseResult:
         """Refuse a physically impossible frame; latch a fault when they keep coming."""
@@ -556,6 +650,8 @@ class PoseFilter:
         with self._lock:
             was, self._fault = self._fault, ""
             self._implausible_ns.clear()
+            if was:
+                self._reset_band()  # the operator vouches for the data: the band starts again from zero_pose
             self._inputs += 1
             return was
 
@@ -592,7 +688,8 @@ class PoseFilter:
         self._check_finite("the last step")  # (a core changed from outside, e.g. restored)
         if p_model is not None:
             self._disagreement = ""
-            problem = self._implausible(z, ok, rows, p_model, stamp)
+            self._frame_d = None
+            problem = self._implausible(z, ok, rows, p_model, q_c, stamp)
             if problem:
                 return self._implausible_frame(stamp, problem)
             if self._disagreement:
@@ -672,6 +769,8 @@ class PoseFilter:
             self.counters.markers_rejected += 1
             reason = f"marker {bad + 1} rejected by the gate (NIS {nis_full:.1f} with it)"
         self._accept(stamp, nis, int(use.size), nis_full, rows.size)
+        if dropped < 0:
+            self._confirm_band()
         return FuseResult(True, tuple(used), tuple(rejected), nis, int(use.size), reason)
 
     def _initialise(self, z: np.ndarray, p_model: np.ndarray, stamp: int) -> FuseResult | None:
@@ -703,6 +802,7 @@ class PoseFilter:
         self._core.reset(x, P)
         self._acquiring = False
         self._accept(stamp, nis, 3)
+        self._confirm_band()
         self.counters.initialisations += 1
         return FuseResult(True, (True,) * 3, (False,) * 3, nis, 3,
                           f"state initialised from this frame's pose fit (residual NIS {nis:.1f}, 3 dof)")
