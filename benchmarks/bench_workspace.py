@@ -36,8 +36,8 @@ def reach_check(plant: PlantConfig | None = None):
     return lambda p: bool(kinematics.reachable(p, GEOM)) and bool(kinematics.reachable(plant.undeflect(p), truth))
 
 
-def largest(pose, axis, sign, hi, ok=None):
-    """The largest reachable offset along one pose axis from ``pose`` (bisection), times 0.9."""
+def largest(pose, axis, sign, hi, ok=None, frac=0.9):
+    """The largest reachable offset along one pose axis from ``pose`` (bisection), times ``frac``."""
     ok = ok or reach_check()
     lo = 0.0
     for _ in range(30):
@@ -45,10 +45,10 @@ def largest(pose, axis, sign, hi, ok=None):
         p = np.array(pose, float)
         p[axis] += sign * mid
         lo, hi = (mid, hi) if ok(p) else (lo, mid)
-    return 0.9 * lo
+    return frac * lo
 
 
-def workspace_text(plant: PlantConfig | None = None, name: str = "") -> str:
+def workspace_text(plant: PlantConfig | None = None, name: str = "", frac: float = 0.9) -> str:
     """The whole-workspace plan; given a simulated robot, at 0.9 of what both it and the model reach (a robot
     with model errors reaches less than the model near the edges: 0.4 to 0.7 of it at 0.4 m on the shipped
     plants, whose true slides run out of travel first)."""
@@ -65,15 +65,15 @@ def workspace_text(plant: PlantConfig | None = None, name: str = "") -> str:
         for axis in (0, 1):
             for sign in (1, -1):
                 p = list(c)
-                p[axis] = sign * largest(c, axis, sign, 0.3, ok)
+                p[axis] = sign * largest(c, axis, sign, 0.3, ok, frac)
                 poses.append(p)
         for axis in (3, 4, 5):
             p = list(c)
-            p[axis] = min(np.radians(5.0), largest(c, axis, 1, np.radians(10.0), ok))
+            p[axis] = min(np.radians(5.0), largest(c, axis, 1, np.radians(10.0), ok, frac))
             poses.append(p)
         t = list(c)  # combined tilt
         for axis in (3, 4, 5):
-            t[axis] = 0.5 * min(np.radians(5.0), largest(c, axis, 1, np.radians(10.0), ok))
+            t[axis] = 0.5 * min(np.radians(5.0), largest(c, axis, 1, np.radians(10.0), ok, frac))
         if ok(np.array(t)):
             poses.append(t)
         poses.append(c)

@@ -1,8 +1,8 @@
 """Process and measurement models of the pose filter (:mod:`estimators.pose_filter`).
 
-The state is ``x = (delta, G)`` (24,): ``delta`` (6,) the model error ``p_true - forward(q)``
-(m and rad, base frame), ``G`` (6, 3), row-major in ``x[6:24]``, its derivative with respect to the
-model's translation ``forward(q)[:3]``. The process ``x(t2) = F(df) x(t1) + w`` is linear
+The state is ``x = (delta, G)`` (42,): ``delta`` (6,) the model error ``p_true - forward(q)``
+(m and rad, base frame), ``G`` (6, 6), row-major in ``x[6:42]``, its derivative with respect to the
+model's pose ``forward(q)``, the rotation scaled by a lever length (:func:`gain_input`). The process ``x(t2) = F(df) x(t1) + w`` is linear
 (:func:`transition`), its noise grows with elapsed time and slide path (:func:`process_noise`); the
 measurement is the valid markers' coordinates through ``kinematics.markers`` (:func:`measure`; the
 pose filter adds a capture-time term along their motion to its noise); :func:`fit_pose` fits a pose to three markers for
@@ -16,11 +16,21 @@ import numpy as np
 
 from tse_fb import kinematics
 
-DIM_X = 24  # delta (6) + G (6 x 3)
+DIM_X = 42  # delta (6) + G (6 x 6)
 _D_IDX = np.arange(6)
-_G_ROWS = np.repeat(np.arange(6), 3)  # entry (i, 6 + 3 i + j) of F and M multiplies G[i, j] by df[j]
-_G_COLS = 6 + np.arange(18)
-_G_J = np.tile(np.arange(3), 6)  # ... and j of each
+_G_ROWS = np.repeat(np.arange(6), 6)  # entry (i, 6 + 6 i + j) of F and M multiplies G[i, j] by df[j]
+_G_COLS = 6 + np.arange(36)
+_G_J = np.tile(np.arange(6), 6)  # ... and j of each
+_G_POS = slice(6, 24)  # G's position rows in x (m/m)
+_G_ROT = slice(24, 42)  # G's rotation rows (rad/m)
+
+
+def gain_input(dp: np.ndarray, lever_m: float) -> np.ndarray:
+    """What G multiplies (6,): a change ``dp`` (6,) of the model pose, its rotation (rad) times ``lever_m`` (m),
+    so that every column of G is per metre and shares the priors and noises of its row."""
+    u = np.array(dp[:6], dtype=float)
+    u[3:] *= lever_m
+    return u
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -61,15 +71,15 @@ class ProcessNoise:
 
 
 def process_noise(dt_s: float, path_m: float, noise: ProcessNoise) -> np.ndarray:
-    """Process noise covariance Q (24, 24) over ``dt_s`` seconds and ``path_m`` metres of slide path."""
+    """Process noise covariance Q (42, 42) over ``dt_s`` seconds and ``path_m`` metres of slide path."""
     vt, vr, vgt, vgr = noise.variances(dt_s, path_m)
-    return np.diag([vt] * 3 + [vr] * 3 + [vgt] * 9 + [vgr] * 9)
+    return np.diag([vt] * 3 + [vr] * 3 + [vgt] * 18 + [vgr] * 18)
 
 
 def transition(df_m: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """State transition F (24, 24) for a model translation ``df_m`` (3,) m: ``delta += G df``.
+    """State transition F (42, 42) for a model motion ``df_m`` (6,) (:func:`gain_input`): ``delta += G df``.
 
-    ``out``, if given, is an identity-initialised (24, 24) array whose G block is overwritten.
+    ``out``, if given, is an identity-initialised (42, 42) array whose G block is overwritten.
     """
     F = np.eye(DIM_X) if out is None else out
     F[_G_ROWS, _G_COLS] = np.asarray(df_m, dtype=float)[_G_J]
@@ -77,8 +87,8 @@ def transition(df_m: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
 
 
 def pose_map(u_m: np.ndarray) -> np.ndarray:
-    """M (6, 24) with ``pose offset = M x`` at a model translation ``u_m`` (3,) m from the state's:
-    ``delta + G u``."""
+    """M (6, 42) with ``pose offset = M x`` at a model motion ``u_m`` (6,) (:func:`gain_input`) from the
+    state's: ``delta + G u``."""
     M = np.zeros((6, DIM_X))
     M[_D_IDX, _D_IDX] = 1.0
     M[_G_ROWS, _G_COLS] = np.asarray(u_m, dtype=float)[_G_J]
@@ -108,7 +118,7 @@ def measure(delta: np.ndarray, p_model: np.ndarray, geom, rows: np.ndarray) -> t
     -------
     h : (m,) array
         Predicted coordinates, base frame (m).
-    H : (m, 24) array
+    H : (m, 42) array
         d h / d x (m per m, m per rad; zero in the G columns).
     """
     p = p_model + delta
@@ -119,7 +129,7 @@ def measure(delta: np.ndarray, p_model: np.ndarray, geom, rows: np.ndarray) -> t
 
 
 def predict_markers(x: np.ndarray, p_model: np.ndarray, geom, rows: np.ndarray) -> np.ndarray:
-    """Predicted marker coordinates (..., m), base frame (m), of states ``x`` (..., 24) (batched: e.g. a UKF's
+    """Predicted marker coordinates (..., m), base frame (m), of states ``x`` (..., 42) (batched: e.g. a UKF's
     sigma points): the selected ``rows`` of ``markers(p_model + delta)``, as :func:`measure`."""
     x = np.asarray(x, dtype=float)
     m = np.asarray(kinematics.markers(p_model + x[..., :6], geom))

@@ -1,7 +1,7 @@
 """The pose filter: an extended Kalman filter fusing mocap markers with the encoder-predicted pose.
 
 It estimates the model error of the nominal kinematics and how that error changes with the model's
-translation (24 states, :mod:`estimators.models`), gates each frame with a leave-one-marker-out
+pose (42 states, :mod:`estimators.models`), gates each frame with a leave-one-marker-out
 retry, acquires from a pose fit of the first full frame, and reports its health. Feed it drive
 states and marker frames (from any threads), then ask for the estimate::
 
@@ -31,7 +31,8 @@ from tse_fb.messages import DriveState, MarkerFrame, PoseEstimate
 
 from . import core as filter_core
 from .history import EncoderHistory, HistoryError
-from .models import DIM_X, ProcessNoise, marker_rows, measure, pose_map, predict_markers, transition
+from .models import (DIM_X, ProcessNoise, gain_input, marker_rows, measure, pose_map, predict_markers,
+                     transition)
 
 _NAN6 = np.full(6, np.nan)
 # Noise margins of the jump check, pose-fit differences of two frames: 1 mm is > 10 sigma of a fit's position
@@ -63,14 +64,16 @@ class EstimatorConfig:
     marker_sigma_m: float = field(
         0.3e-3, doc="standard deviation of each marker coordinate from mocap, base frame (m)", check=positive)
     drift_m_per_sqrt_s: float = field(
-        2e-5, doc="random-walk density of the position model error in time (m/sqrt(s))", check=non_negative)
+        5e-6, doc="random-walk density of the position model error in time (m/sqrt(s)); it sets how long the filter "
+                  "averages the marker noise at rest (the estimate's sigma about (drift^2 sigma_m^2 / rate)^(1/4))",
+        check=non_negative)
     drift_rad_per_sqrt_s: float = field(
-        2e-4, doc="random-walk density of the rotation model error in time (rad/sqrt(s))", check=non_negative)
+        5e-5, doc="random-walk density of the rotation model error in time (rad/sqrt(s))", check=non_negative)
     motion_m_per_sqrt_m: float = field(
         6e-4, doc="random-walk density of the position model error per slide travel, beyond what the gain "
                   "error G predicts (m/sqrt(m of sum|dq|))", check=non_negative)
     motion_rad_per_sqrt_m: float = field(
-        1e-2, doc="random-walk density of the rotation model error per slide travel, beyond G (rad/sqrt(m))",
+        3e-2, doc="random-walk density of the rotation model error per slide travel, beyond G (rad/sqrt(m))",
         check=non_negative)
     gain_drift_per_sqrt_s: float = field(
         1e-3, doc="random walk of each position gain-error entry d delta_xyz / d f in time (1/sqrt(s))",
@@ -92,6 +95,11 @@ class EstimatorConfig:
                  "0 with zero gain noises: no gain states (a pure random walk of delta)", check=non_negative)
     initial_sigma_gain_rad_per_m: float = field(
         0.5, doc="prior standard deviation of each rotation gain-error entry d delta_rpy / d f (rad/m)",
+        check=non_negative)
+    gain_lever_m: float = field(
+        0.5, doc="the gain errors' columns for the model's rotation take it times this length (m), so they share the "
+                 "priors and noises of the translation columns: 0.5 rad/m x 0.5 m is a prior of 0.25 rad of rotation "
+                 "error per rad of tilt (the simulated plants: up to 0.2 and 0.3); 0: no rotation columns",
         check=non_negative)
     gate_probability: float = field(
         0.999, doc="chi-square probability of the NIS gate; a frame (or subset) above it is rejected",
@@ -293,7 +301,7 @@ class PoseFilter:
         self._history = EncoderHistory(cfg.history_length, int(round(cfg.max_extrapolation_s * 1e9)),
                                       cfg.backlash_m)
         self._P0 = np.diag([cfg.initial_sigma_m ** 2] * 3 + [cfg.initial_sigma_rad ** 2] * 3
-                           + [cfg.initial_sigma_gain ** 2] * 9 + [cfg.initial_sigma_gain_rad_per_m ** 2] * 9)
+                           + [cfg.initial_sigma_gain ** 2] * 18 + [cfg.initial_sigma_gain_rad_per_m ** 2] * 18)
         self._core = filter_core.make(cfg.kind, self._P0)
         self._Q = np.zeros((DIM_X, DIM_X))  # process noise and transition, rewritten in place each frame
         self._F = np.eye(DIM_X)
@@ -510,8 +518,8 @@ class PoseFilter:
                 if dist > bound:
                     off.append(f"marker {i + 1} {dist * 1e3:.2f} mm (allowed {bound * 1e3:.2f} mm)")
             if len(off) >= min(2, len(idx)):
-                return (f"{', '.join(off)} from where the encoder pose plus the model error the slide travel allows "
-                        f"put them (confirm_tolerance_m/_rad, model_error_per_travel)")
+                return (f"{', '.join(off)} from where the encoders put them, with the model errors the slide travel "
+                        f"allows (confirm_tolerance_m/_rad, model_error_per_travel)")
             return ""
         p_fit = self._plate_fit(zm)  # the least-squares pose of the three markers (closed form)
         if not np.isfinite(p_fit).all():
@@ -528,8 +536,7 @@ class PoseFilter:
                     f"confirmed (confirm_tolerance_m/_rad, model_error_per_travel {cfg.model_error_per_travel:g})")
         self._frame_d = d
         if not self._acquiring:
-            u = np.zeros(3) if self._f_fix is None else p_model[:3] - self._f_fix[:3]
-            d = p_fit - (p_model + pose_map(u) @ self._core.x)
+            d = p_fit - (p_model + pose_map(self._motion(p_model)) @ self._core.x)
             pos, rot = float(np.linalg.norm(d[:3])), float(np.linalg.norm(d[3:]))
             if pos > cfg.max_model_change_m or rot > cfg.max_model_change_rad:
                 # Possible (inside the model-error bounds above) but not what the filter has learnt: refused like
@@ -711,7 +718,7 @@ class PoseFilter:
         # Predict from the state's time to the capture time: delta moves by G times the model's translation.
         kf = self._core
         self._set_q((stamp - self._t_fix_ns) * 1e-9, path_c - self._path_fix, self._Q)
-        transition(np.zeros(3) if self._f_fix is None else p_model[:3] - self._f_fix[:3], self._F)
+        transition(self._motion(p_model), self._F)
         kf.predict(self._F, self._Q)
         self._check_finite("predict")
         self._t_fix_ns = stamp
@@ -831,21 +838,26 @@ class PoseFilter:
         d = Q.reshape(-1)[::DIM_X + 1]  # a view of the diagonal
         d[0:3] = vt
         d[3:6] = vr
-        d[6:15] = vgt
-        d[15:24] = vgr
+        d[6:24] = vgt
+        d[24:42] = vgr
 
     def _offset(self, p_model: np.ndarray, dt_s: float, path_m: float) -> tuple[np.ndarray, np.ndarray]:
         """Model error (6,) at an encoder state whose forward pose is ``p_model``, ``dt_s`` and ``path_m``
         after the state's time, and its covariance (6, 6): ``delta + G u`` with u the model's translation
         since the state's time, ``M P M' + Q_delta``."""
         x = self._core.x
-        u = np.zeros(3) if self._f_fix is None else p_model[:3] - self._f_fix[:3]
-        M = pose_map(u)
+        M = pose_map(self._motion(p_model))
         cov = M @ self._core.P @ M.T
         vt, vr, _, _ = self._noise.variances(dt_s, path_m)
         cov[0, 0] += vt; cov[1, 1] += vt; cov[2, 2] += vt  # noqa: E702
         cov[3, 3] += vr; cov[4, 4] += vr; cov[5, 5] += vr  # noqa: E702
         return M @ x, cov
+
+    def _motion(self, p_model: np.ndarray) -> np.ndarray:
+        """What G multiplies from the state's time to a model pose ``p_model`` (:func:`models.gain_input`)."""
+        if self._f_fix is None:
+            return np.zeros(6)
+        return gain_input(p_model - self._f_fix, self.config.gain_lever_m)
 
     def _hold_envelope(self, cov: np.ndarray) -> np.ndarray:
         """The covariance to report: never less (in any direction) than one reported since the last fused frame.
@@ -1031,13 +1043,14 @@ class PoseFilter:
 
     @property
     def gain(self) -> np.ndarray:
-        """The gain-error state G (6, 3): d delta / d forward(q)[:3] (m/m rows x y z, rad/m rows r p y)."""
+        """The gain-error state G (6, 6): d delta / d forward(q), rows x y z (m/m) and r p y (rad/m), columns the
+        model's x y z and its roll, pitch, yaw times gain_lever_m (:func:`models.gain_input`)."""
         with self._lock:
-            return self._core.x[6:].reshape(6, 3).copy()
+            return self._core.x[6:].reshape(6, 6).copy()
 
     @property
     def state(self) -> tuple[np.ndarray, np.ndarray]:
-        """(x (24,), P (24, 24)) copies: delta at the last frame's capture time, then G row-major."""
+        """(x (42,), P (42, 42)) copies: delta at the last frame's capture time, then G row-major."""
         with self._lock:
             return self._core.x.copy(), self._core.P.copy()
 

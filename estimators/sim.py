@@ -149,18 +149,19 @@ def random_walk_scenario(geom, config, trajectory, duration_s: float, rng: np.ra
     q = kinematics.inverse(p_model, geom)
     dpath = np.r_[0.0, np.linalg.norm(np.diff(q, axis=0), axis=1)]
     dt = np.r_[0.0, np.diff(enc_ns) * 1e-9]
-    df = np.r_[np.zeros((1, 3)), np.diff(p_model[:, :3], axis=0)]
+    df = np.r_[np.zeros((1, 6)), np.diff(p_model, axis=0)]
+    df[:, 3:] *= config.gain_lever_m  # what G multiplies (models.gain_input)
     noise = ProcessNoise.from_config(config)
     var = np.array([noise.variances(a, b) for a, b in zip(dt, dpath)])  # (N, 4)
-    sig = np.sqrt(np.repeat(var, [3, 3, 9, 9], axis=1))  # (N, 24)
+    sig = np.sqrt(np.repeat(var, [3, 3, 18, 18], axis=1))  # (N, 42)
     steps = rng.normal(size=sig.shape) * sig
     prior = np.repeat([config.initial_sigma_m, config.initial_sigma_rad, config.initial_sigma_gain,
-                       config.initial_sigma_gain_rad_per_m], [3, 3, 9, 9])
-    x = rng.normal(size=24) * prior
+                       config.initial_sigma_gain_rad_per_m], [3, 3, 18, 18])
+    x = rng.normal(size=42) * prior
     delta = np.empty((enc_ns.size, 6))
     for k in range(enc_ns.size):
         if k:
-            x[:6] += x[6:].reshape(6, 3) @ df[k]  # G of the previous sample times this sample's translation
+            x[:6] += x[6:].reshape(6, 6) @ df[k]  # G of the previous sample times this sample's motion
             x += steps[k]
         delta[k] = x[:6]
     pose_true = p_model + delta

@@ -234,7 +234,7 @@ class Controller:
             return self.filter.frames_fused >= self.cfg.ready_frames
         return True
 
-    def _plan_goal(self, now: int, pose: np.ndarray):
+    def _plan_goal(self, now: int, pose: np.ndarray, cov: np.ndarray | None = None):
         """Advance the plan on its clock; returns the goal pose for this moment.
 
         A step ends once its target is reached and settled (and not before its least hold), then its
@@ -270,6 +270,10 @@ class Controller:
                 e = np.asarray(tgt["pose"]) - pose
                 at = (np.linalg.norm(e[:3]) <= plan.settle_tol_mm * 1e-3
                       and np.linalg.norm(e[3:]) <= plan.settle_tol_mrad * 1e-3)
+                if at and cov is not None:  # and the estimate is sure of it
+                    k = plan.settle_sigma_fraction
+                    at = (float(np.linalg.eigvalsh(cov[:3, :3])[-1]) <= (k * plan.settle_tol_mm * 1e-3) ** 2
+                          and float(np.linalg.eigvalsh(cov[3:, 3:])[-1]) <= (k * plan.settle_tol_mrad * 1e-3) ** 2)
             at = at and (path is None or elapsed >= path.duration_s)
             if not at:
                 self.settled_since = None
@@ -375,7 +379,7 @@ class Controller:
                 if self.plan_state == "paused":
                     self._resume(now)
                 if self.plan is not None:
-                    self.goal = self._plan_goal(now, pose)
+                    self.goal = self._plan_goal(now, pose, cov)
                 if self.goal is None:
                     self.goal = pose.copy()
                 if self.plan_state == "failed":

@@ -134,14 +134,18 @@ def true_gain_error(pose):
 
 
 def test_gain_error_learned_from_one_jog_per_axis(run1):
-    """After +-x, +-y, +-z the 18 entries of G match the robot's true gain error, within 3 sigma."""
+    """After +-x, +-y, +-z the 18 entries of G's translation columns match the robot's true gain error, within
+    3 sigma."""
     _, f, _ = run1
     G_true = true_gain_error(np.array(CENTRE_POSE))
     assert np.abs(G_true[2]).max() > 0.01  # z moves by 1-2 % of a y or z jog more than the model says
     x, P = f.state
-    sig = np.sqrt(np.diag(P)[6:]).reshape(6, 3)
-    assert np.all(np.abs(f.gain - G_true) < 3 * sig), (f.gain - G_true) / sig
-    assert sig[:3].max() < 0.01 and sig[3:].max() < 0.1  # from priors of 0.1 m/m and 0.5 rad/m
+    sig = np.sqrt(np.diag(P)[6:]).reshape(6, 6)[:, :3]
+    assert np.all(np.abs(f.gain[:, :3] - G_true) < 3 * sig), (f.gain[:, :3] - G_true) / sig
+    # From priors of 0.1 m/m and 0.5 rad/m. The model's pose turns by a few mrad during these jogs, so G's rotation
+    # columns share what the translation jogs tell: 0.014 m/m and 0.105 rad/m with them (gain_lever_m 0.5), 0.007
+    # and 0.087 without (gain_lever_m 0), for the same estimate (tracking error alike to 0.1 um).
+    assert sig[:3].max() < 0.015 and sig[3:].max() < 0.11
 
 
 def test_gain_states_track_a_repeated_jog_better_than_a_random_walk(run1):
@@ -503,7 +507,7 @@ def test_process_noise_adds_along_the_path():
     noise = ProcessNoise.from_config(EstimatorConfig())
     q1 = process_noise(0.5, 1e-3, noise)
     q2 = process_noise(0.25, 0.4e-3, noise) + process_noise(0.25, 0.6e-3, noise)
-    assert q1.shape == (24, 24) and np.allclose(q1, q2) and np.allclose(q1, np.diag(np.diag(q1)))
+    assert q1.shape == (42, 42) and np.allclose(q1, q2) and np.allclose(q1, np.diag(np.diag(q1)))
     assert np.all(np.diag(q1) > 0)
     assert np.all(process_noise(-1.0, -1.0, noise) == 0)
 
@@ -511,10 +515,10 @@ def test_process_noise_adds_along_the_path():
 def test_transition_moves_delta_by_gain_times_translation():
     """x(t2) = F(df) x(t1): delta += G df, G unchanged; two steps compose to one over the sum."""
     rng = np.random.default_rng(0)
-    x = rng.normal(size=24)
-    df1, df2 = rng.normal(size=3) * 1e-3, rng.normal(size=3) * 1e-3
+    x = rng.normal(size=42)
+    df1, df2 = rng.normal(size=6) * 1e-3, rng.normal(size=6) * 1e-3
     y = transition(df1) @ x
-    G = x[6:].reshape(6, 3)
+    G = x[6:].reshape(6, 6)
     assert np.allclose(y[:6], x[:6] + G @ df1) and np.all(y[6:] == x[6:])
     assert np.allclose(transition(df2) @ transition(df1), transition(df1 + df2))
     assert np.allclose(pose_map(df1) @ x, y[:6])

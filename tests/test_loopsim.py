@@ -41,8 +41,10 @@ def test_every_jog_settles_within_half_a_second_at_100_hz(seed):
 def test_the_random_walk_model_does_not():
     # seed 3: the plan now waits for the start pose to settle, so the seeds' noise falls elsewhere (seed 2
     # missed on one jog before; now seeds 1 and 3 do)
-    st = settles(run(PLAN, 100.0, 3, estimator=RANDOM_WALK))
-    assert None in st or max(st) > 0.6, st
+    s = run(PLAN, 100.0, 3, estimator=RANDOM_WALK)
+    st = settles(s)
+    # since the plan waits for a certain estimate too (settle_sigma_fraction), the random walk fails it outright
+    assert not s["plan_completed"] or None in st or max(st) > 0.6, st
 
 
 def test_a_10_ms_stamp_error_is_not_learned_as_a_gain_error():
