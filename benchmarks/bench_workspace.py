@@ -1,8 +1,10 @@
 """Issue 11's targets over the whole workspace, in the one-process loop (programs.loopsim, simulated clock).
 
-``python benchmarks/bench_workspace.py [--write-plan]`` on the default plant and on
-configs/plant_doubled_error.toml: a whole-workspace plan (experiments/workspace.toml: heights 0.4-1.55 m,
-offsets at 0.9 of the reachable x-y range there, tilts up to 5 deg where reachable), the ISO 9283 plan,
+``python benchmarks/bench_workspace.py [--write-plan] [--plants NAME ...]`` on the default plant,
+configs/plant_doubled_error.toml and configs/plant_other_error.toml (errors of other kinds, as a check): a
+whole-workspace plan per plant (heights 0.4-1.55 m, offsets at 0.8 of the x-y range both the model and that
+robot reach, tilts up to 5 deg where reachable; written to benchmarks/results/workspace_<plant>.toml;
+experiments/workspace.toml is the model's, at 0.9), the ISO 9283 plan,
 a 50 mm (diameter) circle at 10 mm/s, and a 300 mm move in z. Prints one row per plant and target.
 """
 from __future__ import annotations
@@ -92,13 +94,19 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--write-plan", action="store_true", help="write experiments/workspace.toml and stop")
     ap.add_argument("--json", help="write the rows here")
+    ap.add_argument("--plants", nargs="+", default=["default", "doubled_error", "other_error"],
+                    help="which simulated robots (default: all three)")
     args = ap.parse_args()
     if args.write_plan:
         (REPO / "experiments" / "workspace.toml").write_text(workspace_text())
         return 0
-    plants = {"default": PlantConfig.from_toml(DEFAULT_PLANT_FILE),
-              "doubled_error": PlantConfig.from_toml(REPO / "configs" / "plant_doubled_error.toml")}
-    ws = Plan.from_toml(REPO / "experiments" / "workspace.toml")
+    files = {"default": DEFAULT_PLANT_FILE, "doubled_error": REPO / "configs" / "plant_doubled_error.toml",
+             "other_error": REPO / "configs" / "plant_other_error.toml"}
+    unknown = [n for n in args.plants if n not in files]
+    if unknown:
+        print(f"bench_workspace: unknown plant {unknown[0]!r} (one of {', '.join(files)})", file=sys.stderr)
+        return 2
+    plants = {n: PlantConfig.from_toml(files[n]) for n in args.plants}
     iso = Plan.from_toml(REPO / "experiments" / "iso9283.toml")
     z = 1.17316
     circle = Plan(name="circle", start_pose=(0.025, 0.0, z, 0, 0, 0), start_hold_s=0.5, hold_s=0.3,
@@ -109,17 +117,27 @@ def main() -> int:
     rows = []
     print("| target | plant | value | bound | |\n|---|---|---|---|---|")
     for pname, plant in plants.items():
+        # 0.8 of the reach: at 0.9 the loop's transients near the bottom took the true slides past their travel
+        ws_file = REPO / "benchmarks" / "results" / f"workspace_{pname}.toml"
+        ws_file.write_text(workspace_text(plant, pname, 0.8))
+        ws = Plan.from_toml(ws_file)
         s = run(ws, 100.0, 1, plant=plant, keep_log=True)
         done = [x for x in s["steps"] if x["final_error_truth_m"] is not None]
         stat = s["log"]["control/status"][-1] if s["log"]["control/status"] else None
         if stat is not None and stat.fault:
             rows.append(row("workspace: stopped by a latched fault", pname,
-                            f"at step {stat.step_index} of {len(ws.steps)}: {stat.fault[:120]}", "none", False))
+                            f"at step {stat.step_index} of {len(ws.steps)}: {stat.fault[:160]}", "none", False))
+        elif not s["plan_completed"]:
+            rows.append(row("workspace: not completed as planned", pname, s["not_as_planned"][:200], "completes",
+                            False))
         if done:
             et = max(x["final_error_truth_m"] for x in done)
             er = max(x["final_error_truth_rad"] for x in done)
-            rows.append(row(f"workspace: max final error ({len(done)} steps)", pname,
-                            f"{et * 1e3:.3f} mm, {er * 1e3:.3f} mrad", "0.1 mm, 0.5 mrad", et <= 1e-4 and er <= 5e-4))
+            n_t = sum(x["final_error_truth_m"] > 1e-4 for x in done)
+            n_r = sum(x["final_error_truth_rad"] > 5e-4 for x in done)
+            rows.append(row(f"workspace: max final error ({len(done)} of {len(ws.steps)} steps)", pname,
+                            f"{et * 1e3:.3f} mm, {er * 1e3:.3f} mrad ({n_t} steps over 0.1 mm, {n_r} over 0.5 mrad)",
+                            "0.1 mm, 0.5 mrad", et <= 1e-4 and er <= 5e-4 and len(done) == len(ws.steps)))
         rows.append(row("workspace: unhealthy pauses / completed", pname,
                         f"{len(s['pauses'])} / {s['plan_completed']}", "0 / True",
                         not s["pauses"] and s["plan_completed"]))

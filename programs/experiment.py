@@ -116,7 +116,7 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
     """Run one experiment end to end; returns the summary (also written to ``out/summary.json``)."""
     from tse_fb.log_reader import read_log
     from tse_fb.recorder import recover_unclean
-    from tse_fb.report import plot_run
+    from tse_fb.report import plot_iso9283, plot_run
     from tse_fb.summary import summarize, write_summary
 
     plan = Plan.from_toml(plan_path)
@@ -172,6 +172,11 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
         plot_run(log, plan, geom, f"{plan.name}: {mode}", run_dir / "report.png")
     except Exception as exc:  # a report is not worth losing the summary for
         say(f"report not drawn: {exc}")
+    if summary.get("iso9283"):
+        try:
+            plot_iso9283(summary["iso9283"], f"{plan.name}: {mode}", run_dir / "iso9283.png")
+        except Exception as exc:
+            say(f"iso9283.png not drawn: {exc}")
     return summary
 
 

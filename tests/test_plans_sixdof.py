@@ -162,3 +162,17 @@ def test_the_report_draws_translation_and_rotation(tmp_path):
     s = run(p, 100.0, 1, keep_log=True)
     out = plot_run(s["log"], p, GEOM, "t", tmp_path / "report.png")
     assert out.stat().st_size > 20_000
+
+
+def test_the_iso9283_figures_get_a_report_page_of_their_own(tmp_path):
+    from tse_fb.iso9283 import path_figures, pose_figures
+    from tse_fb.report import plot_iso9283
+    rng = np.random.default_rng(0)
+    cmd = np.zeros((5, 6))
+    poses = pose_figures(cmd, cmd[None] + rng.normal(0, [1e-5] * 3 + [1e-4] * 3, (30, 5, 6)))
+    poses["labels"] = ["P1", "P2", "P3", "P4", "P5"]
+    line = np.zeros((20, 3))
+    figures = {"poses": poses, "path_line": path_figures(line, line[None] + rng.normal(0, 1e-5, (3, 20, 3)))}
+    out = plot_iso9283(figures, "iso9283", tmp_path / "iso9283.png")
+    assert out.stat().st_size > 20_000
+    assert plot_iso9283({"path_line": figures["path_line"]}, "no poses", tmp_path / "b.png").stat().st_size > 5_000

@@ -70,3 +70,53 @@ def plot_run(log: dict, plan: Plan, geom: Geometry, title: str, path: str | Path
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_iso9283(figures: dict, title: str, path: str | Path) -> Path:
+    """PNG of a run's ISO 9283 figures (``summary["iso9283"]``): pose accuracy AP and repeatability RP per pose,
+    position (mm) and orientation (mrad, per axis a, b, c), and each path's AT and RT in a table."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    poses = figures.get("poses")
+    paths = {k[5:]: v for k, v in figures.items() if k.startswith("path_")}
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.5), gridspec_kw={"width_ratios": [1, 1.4, 0.9]})
+    if poses:
+        labels = poses["labels"]
+        x = np.arange(len(labels))
+        ax = axes[0]
+        ax.bar(x - 0.2, np.asarray(poses["AP_m"]) * 1e3, 0.4, label="AP")
+        ax.bar(x + 0.2, np.asarray(poses["RP_m"]) * 1e3, 0.4, label="RP")
+        ax.set_xticks(x, labels)
+        ax.set_ylabel("position (mm)")
+        ax.set_title(f"pose accuracy and repeatability, {poses['cycles']} cycles")
+        ax.legend()
+        ax = axes[1]
+        ap, rp = np.asarray(poses["AP_rad"]) * 1e3, np.asarray(poses["RP_rad"]) * 1e3
+        for k, name in enumerate("abc"):
+            ax.bar(x + (k - 1) * 0.13 - 0.07, np.abs(ap[:, k]), 0.13, label=f"|AP_{name}|")
+            ax.bar(x + (k - 1) * 0.13 + 0.33, rp[:, k], 0.13, label=f"RP_{name}", hatch="//", alpha=0.7)
+        ax.set_xticks(x + 0.13, labels)
+        ax.set_ylabel("orientation (mrad)")
+        ax.set_title("orientation (roll a, pitch b, yaw c)")
+        ax.legend(ncol=2, fontsize=8)
+    else:
+        for ax in axes[:2]:
+            ax.text(0.5, 0.5, "no labelled poses (P1..P5) with 2 or more cycles", ha="center", va="center")
+            ax.set_axis_off()
+    ax = axes[2]
+    ax.set_axis_off()
+    rows = [["", "AT (mm)", "RT (mm)", "cycles"]]
+    rows += [[k, f"{v['AT_m'] * 1e3:.4f}", f"{v['RT_m'] * 1e3:.4f}", str(v["cycles"])] for k, v in paths.items()]
+    if poses:
+        rows += [["AP / RP max", f"{poses['AP_max_m'] * 1e3:.4f}", f"{poses['RP_max_m'] * 1e3:.4f}", "mm"],
+                 ["", f"{poses['AP_max_rad'] * 1e3:.4f}", f"{poses['RP_max_rad'] * 1e3:.4f}", "mrad"]]
+    ax.table(cellText=rows, loc="center").scale(1.0, 1.6)
+    ax.set_title("paths (ISO 9283 AT, RT) and maxima")
+    fig.suptitle(f"{title}: ISO 9283")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

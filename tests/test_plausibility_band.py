@@ -1,0 +1,81 @@
+"""The band of plausible model errors (docs/estimator.md, plausibility): it widens with slide travel, so a long
+move on a robot whose model error grows with travel stays plausible, and shrinks to a fused frame's, so that a
+forged stream cannot drag the estimate away while the plate stands."""
+from __future__ import annotations
+
+import numpy as np
+
+from bridges.plant import DEFAULT_PLANT_FILE, Plant, PlantConfig
+from estimators.pose_filter import EstimatorConfig, PoseFilter
+from tse_fb import kinematics
+from tse_fb.geometry import CENTRE_POSE, Geometry
+
+GEOM = Geometry.reference()
+T0 = 10**18
+DT = 10_000_000  # 100 Hz, frames and drive states alike
+
+
+def feed(f, q, markers, t, rng, noise=0.3e-3):
+    f.on_drive_state(q, t)
+    return f.on_markers(np.asarray(markers) + rng.normal(0.0, noise, (3, 3)), (True, True, True), t + DT // 2)
+
+
+def test_a_forged_stream_creeping_away_while_the_plate_stands_is_stopped_at_the_confirm_tolerance():
+    """Genuine frames for 2 s, then only a stranger's, 1 mm/s further away each second (slow enough for the
+    filter's resets to re-lock onto it one step at a time, were the band re-centred on each fused frame). The
+    plate stands: the band shrank to the genuine frames' within confirm_tolerance_m and does not widen, so the
+    estimate stays within it and a fault latches once the stream leaves it."""
+    cfg = EstimatorConfig()
+    f = PoseFilter(GEOM, cfg)
+    rng = np.random.default_rng(4)
+    q = kinematics.inverse(np.asarray(CENTRE_POSE), GEOM)
+    true = np.asarray(CENTRE_POSE) + np.array([2e-3, -1e-3, 4e-3, 0.0, 0.0, 0.0])  # a model error of a few mm
+    m_true = np.asarray(kinematics.markers(true, GEOM))
+    t = T0
+    for _ in range(200):
+        feed(f, q, m_true, t, rng)
+        t += DT
+    assert f.estimate(t).status == "ok"
+    lo, hi = f.model_error_band
+    tol = np.array([cfg.confirm_tolerance_m] * 3 + [cfg.confirm_tolerance_rad] * 3)
+    err = true - np.asarray(CENTRE_POSE)
+    assert np.all(hi - lo <= 2 * tol + 1e-12) and np.all((lo < err) & (err < hi)), (lo, hi)
+    worst, latched_at = 0.0, None
+    for k in range(3000):  # 30 s: the stream reaches 30 mm
+        off = np.array([1e-3 * k * DT * 1e-9, 0.0, 0.0])
+        feed(f, q, m_true + off, t, rng)
+        t += DT
+        worst = max(worst, abs(f.estimate(t).pose[0] - true[0]))
+        if f.fault and latched_at is None:
+            latched_at = off[0]
+    # confirm_tolerance_m is 10 mm: an absolute bound of 25 mm (max_model_error_m) let it drag 25 mm
+    assert latched_at is not None and latched_at < 12e-3, latched_at
+    assert worst < 11e-3, worst
+    assert "encoder pose" in f.fault
+
+
+def test_a_long_move_whose_model_error_grows_with_travel_stays_plausible():
+    """The default simulated robot from the centre pose down to 0.6 m over 15 s: its model error grows from
+    0.3 mm to 38 mm with the travel (an absolute 25 mm bound refused it and latched a fault). Every frame is
+    plausible, no fault, the estimate healthy; at the end a frame 20 mm off the plate is still refused."""
+    f = PoseFilter(GEOM, EstimatorConfig())
+    plant = Plant(PlantConfig.from_toml(DEFAULT_PLANT_FILE), kinematics.inverse(np.asarray(CENTRE_POSE), GEOM))
+    rng = np.random.default_rng(5)
+    a, b = np.asarray(CENTRE_POSE), np.array([0.0, 0.0, 0.6, 0.0, 0.0, 0.0])
+    qa, qb = kinematics.inverse(a, GEOM), kinematics.inverse(b, GEOM)
+    t = T0
+    n = 1500
+    for k in range(n + 300):
+        q = qa + min(k / n, 1.0) * (qb - qa)
+        pose, _, markers = plant.update(q)
+        feed(f, q, markers, t, rng)
+        t += DT
+    err = np.linalg.norm(pose[:3] - kinematics.forward(q, GEOM)[:3])
+    assert err > 0.03, err  # the travel the test is about
+    c = f.counters
+    assert c.frames_implausible == 0 and c.faults == 0, f.last_refusal
+    est = f.estimate(t)
+    assert est.status == "ok", est.reason
+    assert np.linalg.norm(est.pose[:3] - pose[:3]) < 0.2e-3
+    res = feed(f, q, markers + np.array([0.02, 0.0, 0.0]), t, rng)
+    assert not res.fused and "implausible" in res.reason
