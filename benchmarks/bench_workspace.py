@@ -50,7 +50,8 @@ def largest(pose, axis, sign, hi, ok=None, frac=0.9):
     return frac * lo
 
 
-def workspace_text(plant: PlantConfig | None = None, name: str = "", frac: float = 0.9) -> str:
+def workspace_text(plant: PlantConfig | None = None, name: str = "", frac: float = 0.9,
+                   heights=(0.4, 0.7, 1.0, 1.3, 1.55)) -> str:
     """The whole-workspace plan; given a simulated robot, at 0.9 of what both it and the model reach (a robot
     with model errors reaches less than the model near the edges: 0.4 to 0.7 of it at 0.4 m on the shipped
     plants, whose true slides run out of travel first)."""
@@ -59,9 +60,9 @@ def workspace_text(plant: PlantConfig | None = None, name: str = "", frac: float
              "# and roll, pitch, yaw of up to 5 deg (0.9 of the reachable, if less)"
              + (f", reachable by the simulated robot {name}" if plant is not None else "") + ". Made by:",
              "# python benchmarks/bench_workspace.py --write-plan",
-             'name = "workspace"', "start_pose = [0.0, 0.0, 0.4, 0.0, 0.0, 0.0]", "start_hold_s = 0.5",
+             'name = "workspace"', f"start_pose = [0.0, 0.0, {heights[0]}, 0.0, 0.0, 0.0]", "start_hold_s = 0.5",
              "hold_s = 0.3", ""]
-    for z in (0.4, 0.7, 1.0, 1.3, 1.55):
+    for z in heights:
         c = [0.0, 0.0, z, 0.0, 0.0, 0.0]
         poses = [c]
         for axis in (0, 1):
@@ -88,6 +89,32 @@ def workspace_text(plant: PlantConfig | None = None, name: str = "", frac: float
 def row(name, plant_name, value, target, ok):
     print(f"| {name} | {plant_name} | {value} | {target} | {'PASS' if ok else 'FAIL'} |", flush=True)
     return {"target": name, "plant": plant_name, "value": value, "bound": target, "pass": bool(ok)}
+
+
+def workspace_rows(rows: list, ws: Plan, plant: PlantConfig, pname: str, label: str) -> bool:
+    """Run one whole-workspace plan, append its rows; True if it completed as planned."""
+    s = run(ws, 100.0, 1, plant=plant, keep_log=True)
+    done = [x for x in s["steps"] if x["final_error_truth_m"] is not None]
+    stat = s["log"]["control/status"][-1] if s["log"]["control/status"] else None
+    name = f"workspace{label}"
+    if stat is not None and stat.fault:
+        rows.append(row(f"{name}: stopped by a latched fault", pname,
+                        f"at step {stat.step_index} of {len(ws.steps)}: {stat.fault[:160]}", "none", False))
+    elif not s["plan_completed"]:
+        rows.append(row(f"{name}: not completed as planned", pname, s["not_as_planned"][:200], "completes", False))
+    if done:
+        et = max(x["final_error_truth_m"] for x in done)
+        er = max(x["final_error_truth_rad"] for x in done)
+        n_t = sum(x["final_error_truth_m"] > 1e-4 for x in done)
+        n_r = sum(x["final_error_truth_rad"] > 5e-4 for x in done)
+        slow = max((x["settle_s"] or 0.0) for x in done)
+        rows.append(row(f"{name}: max final error ({len(done)} of {len(ws.steps)} steps)", pname,
+                        f"{et * 1e3:.3f} mm, {er * 1e3:.3f} mrad ({n_t} steps over 0.1 mm, {n_r} over 0.5 mrad; "
+                        f"slowest settle {slow:.2f} s)", "0.1 mm, 0.5 mrad",
+                        et <= 1e-4 and er <= 5e-4 and len(done) == len(ws.steps)))
+    rows.append(row(f"{name}: unhealthy pauses / completed", pname, f"{len(s['pauses'])} / {s['plan_completed']}",
+                    "0 / True", not s["pauses"] and s["plan_completed"]))
+    return bool(s["plan_completed"])
 
 
 def main() -> int:
@@ -117,30 +144,15 @@ def main() -> int:
     rows = []
     print("| target | plant | value | bound | |\n|---|---|---|---|---|")
     for pname, plant in plants.items():
-        # 0.8 of the reach: at 0.9 the loop's transients near the bottom took the true slides past their travel
-        ws_file = REPO / "benchmarks" / "results" / f"workspace_{pname}.toml"
-        ws_file.write_text(workspace_text(plant, pname, 0.8))
-        ws = Plan.from_toml(ws_file)
-        s = run(ws, 100.0, 1, plant=plant, keep_log=True)
-        done = [x for x in s["steps"] if x["final_error_truth_m"] is not None]
-        stat = s["log"]["control/status"][-1] if s["log"]["control/status"] else None
-        if stat is not None and stat.fault:
-            rows.append(row("workspace: stopped by a latched fault", pname,
-                            f"at step {stat.step_index} of {len(ws.steps)}: {stat.fault[:160]}", "none", False))
-        elif not s["plan_completed"]:
-            rows.append(row("workspace: not completed as planned", pname, s["not_as_planned"][:200], "completes",
-                            False))
-        if done:
-            et = max(x["final_error_truth_m"] for x in done)
-            er = max(x["final_error_truth_rad"] for x in done)
-            n_t = sum(x["final_error_truth_m"] > 1e-4 for x in done)
-            n_r = sum(x["final_error_truth_rad"] > 5e-4 for x in done)
-            rows.append(row(f"workspace: max final error ({len(done)} of {len(ws.steps)} steps)", pname,
-                            f"{et * 1e3:.3f} mm, {er * 1e3:.3f} mrad ({n_t} steps over 0.1 mm, {n_r} over 0.5 mrad)",
-                            "0.1 mm, 0.5 mrad", et <= 1e-4 and er <= 5e-4 and len(done) == len(ws.steps)))
-        rows.append(row("workspace: unhealthy pauses / completed", pname,
-                        f"{len(s['pauses'])} / {s['plan_completed']}", "0 / True",
-                        not s["pauses"] and s["plan_completed"]))
+        # 0.8 of the reach: at 0.9 the loop's transients near the bottom took the true slides past their travel.
+        # Where the whole range fails (the uncalibrated model cannot describe the robot near the bottom), the
+        # same plan from 0.7 m up says how the rest of the workspace does.
+        for label, heights in (("", (0.4, 0.7, 1.0, 1.3, 1.55)), (" from 0.7 m", (0.7, 1.0, 1.3, 1.55))):
+            ws_file = REPO / "benchmarks" / "results" / f"workspace_{pname}{label.replace(' ', '_')}.toml"
+            ws_file.write_text(workspace_text(plant, pname, 0.8, heights))
+            ws = Plan.from_toml(ws_file)
+            if workspace_rows(rows, ws, plant, pname, label):
+                break
         s = run(iso, 100.0, 1, plant=plant)
         rows.append(row("ISO 9283 plan completed", pname, f"{s['plan_completed']} {s['not_as_planned'][:100]}",
                         "True", s["plan_completed"]))

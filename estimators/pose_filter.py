@@ -82,7 +82,8 @@ class EstimatorConfig:
         5e-3, doc="random walk of each rotation gain-error entry d delta_rpy / d f in time (rad/m/sqrt(s))",
         check=non_negative)
     gain_motion_per_sqrt_m: float = field(
-        0.03, doc="random walk of each position gain-error entry per slide travel (1/sqrt(m))", check=non_negative)
+        0.1, doc="random walk of each position gain-error entry per slide travel (1/sqrt(m)); across the workspace "
+                 "the simulated plants' gain errors change by up to 0.3 over 0.3 m of slide path", check=non_negative)
     gain_motion_rad_per_m_per_sqrt_m: float = field(
         0.15, doc="random walk of each rotation gain-error entry per slide travel (rad/m/sqrt(m))",
         check=non_negative)
