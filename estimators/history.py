@@ -51,9 +51,13 @@ class EncoderHistory:
         the last two samples) before it refuses.
     backlash_m : (6,) array_like, optional
         Dead band of each slide's nut (m, encoder scale); None or zeros: q kept as read.
+    path_deadband_m : float
+        The slide path counts a slide's motion only once it leaves a band of this width about where it
+        was last counted (a play operator per slide): the closed loop's micrometre dither about a set point
+        revisits the same positions and is no travel (m; 0: every change counts).
     """
 
-    def __init__(self, capacity: int, max_extrapolation_ns: int, backlash_m=None):
+    def __init__(self, capacity: int, max_extrapolation_ns: int, backlash_m=None, path_deadband_m: float = 0.0):
         if capacity < 2:
             raise ValueError(f"history capacity must be >= 2, got {capacity}")
         self.capacity = int(capacity)
@@ -61,6 +65,8 @@ class EncoderHistory:
         self._half_band = 0.5 * np.asarray(backlash_m if backlash_m is not None else np.zeros(6), dtype=float)
         self._play = bool(np.any(self._half_band > 0))
         self._nut: np.ndarray | None = None  # load side of each dead band (encoder scale), None before any sample
+        self._half_path_band = 0.5 * float(path_deadband_m)
+        self._path_at: np.ndarray | None = None  # where each slide's path was last counted (play operator)
         self._stamps = np.zeros(2 * self.capacity, np.int64)
         self._q = np.zeros((2 * self.capacity, 6))
         self._path = np.zeros(2 * self.capacity)
@@ -108,15 +114,24 @@ class EncoderHistory:
         self._demand_pose = None
         if self.count:
             i = self._end - 1
-            dq = q_m - self._q[i]
+            if self._half_path_band > 0.0:
+                moved = np.clip(self._path_at, q_m - self._half_path_band, q_m + self._half_path_band)
+                dq = moved - self._path_at
+                self._path_at = moved
+            else:
+                dq = q_m - self._q[i]
             path = self._path[i] + math.sqrt(float(dq @ dq))
         else:
             path = 0.0
+            self._path_at = np.array(q_m, dtype=float)
         if demand_m is None:
             self._demand = None
         else:
             self._demand = np.array(demand_m, dtype=float)
             step = self._demand - q_m
+            if self._half_path_band > 0.0:  # what the path will count once there
+                step = np.clip(self._path_at, self._demand - self._half_path_band,
+                               self._demand + self._half_path_band) - self._path_at
             self._demand_path = float(path) + math.sqrt(float(step @ step))  # the path once there
         k = self.count % self.capacity
         for j in (k, k + self.capacity):

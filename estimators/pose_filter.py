@@ -81,6 +81,11 @@ class EstimatorConfig:
     gain_drift_rad_per_m_per_sqrt_s: float = field(
         5e-3, doc="random walk of each rotation gain-error entry d delta_rpy / d f in time (rad/m/sqrt(s))",
         check=non_negative)
+    motion_deadband_m: float = field(
+        2e-5, doc="the slide path that drives the motion noises counts a slide's motion only beyond a band of this "
+                  "width about where it was last counted (m): the closed loop dithers each slide by 10-30 um about its "
+                  "set point at rest (30-70 um of path a second), which revisits the same positions, and counted as "
+                  "travel it held the estimate's rotation sigma near 0.3 mrad", check=non_negative)
     gain_motion_per_sqrt_m: float = field(
         0.1, doc="random walk of each position gain-error entry per slide travel (1/sqrt(m)); across the workspace "
                  "the simulated plants' gain errors change by up to 0.3 over 0.3 m of slide path", check=non_negative)
@@ -300,7 +305,7 @@ class PoseFilter:
         self.last_refusal = ""
         self._lock = threading.Lock()
         self._history = EncoderHistory(cfg.history_length, int(round(cfg.max_extrapolation_s * 1e9)),
-                                      cfg.backlash_m)
+                                      cfg.backlash_m, cfg.motion_deadband_m)
         self._P0 = np.diag([cfg.initial_sigma_m ** 2] * 3 + [cfg.initial_sigma_rad ** 2] * 3
                            + [cfg.initial_sigma_gain ** 2] * 18 + [cfg.initial_sigma_gain_rad_per_m ** 2] * 18)
         self._core = filter_core.make(cfg.kind, self._P0)

@@ -142,10 +142,11 @@ def test_gain_error_learned_from_one_jog_per_axis(run1):
     x, P = f.state
     sig = np.sqrt(np.diag(P)[6:]).reshape(6, 6)[:, :3]
     assert np.all(np.abs(f.gain[:, :3] - G_true) < 3 * sig), (f.gain[:, :3] - G_true) / sig
-    # From priors of 0.1 m/m and 0.5 rad/m. The model's pose turns by a few mrad during these jogs, so G's rotation
-    # columns share what the translation jogs tell: 0.014 m/m and 0.105 rad/m with them (gain_lever_m 0.5), 0.007
-    # and 0.087 without (gain_lever_m 0), for the same estimate (tracking error alike to 0.1 um).
-    assert sig[:3].max() < 0.015 and sig[3:].max() < 0.11
+    # Learnt from priors of 0.1 m/m and 0.5 rad/m. The model's pose turns by a few mrad during these jogs, so G's
+    # rotation columns share what the translation jogs tell (0.014 m/m and 0.105 rad/m with them, gain_lever_m 0.5;
+    # 0.007 and 0.087 without, for the same estimate), and G's random walk per slide path is wider than it was
+    # (gain_motion_per_sqrt_m 0.1, for the whole workspace): 0.015 m/m and 0.18 rad/m.
+    assert sig[:3].max() < 0.1 / 5 and sig[3:].max() < 0.5 / 2.5
 
 
 def test_gain_states_track_a_repeated_jog_better_than_a_random_walk(run1):

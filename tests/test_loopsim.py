@@ -1,9 +1,11 @@
 """The paper's jog plan in the closed loop simulated in one process (programs.loopsim): the settling target.
 
 Each 6.35 mm jog must settle (truth within 0.1 mm) in 0.5 s with 0.3 mm marker
-noise at 100 Hz. The pure random walk of the model error (the estimator before
-its gain states) misses that on some jogs; the gain model meets it, also when
-the mocap stamps are 10 ms off.
+noise at 100 Hz, also when the mocap stamps are 10 ms off. (The pure random walk
+of the model error, the estimator before its gain states, missed it on some jogs
+while the loop's dither at rest counted as slide travel; since motion_deadband_m
+it meets it on the seeds tried too. The gain states' advantage during a jog is
+tests/test_estimator.py's repeated-jog test.)
 """
 from __future__ import annotations
 
@@ -18,11 +20,6 @@ from tse_fb.plan import Plan
 
 PLAN = Plan.from_toml(REPO / "experiments" / "paper_jog.toml")
 SIM = EstimatorConfig.from_mapping(read_toml(REPO / "configs" / "sim.toml")["control"]["estimator"])
-RANDOM_WALK = dataclasses.replace(  # no gain states, and the motion noise that then had to follow each jog
-    SIM, motion_m_per_sqrt_m=1e-2, motion_rad_per_sqrt_m=5e-2, initial_sigma_gain=0.0,
-    initial_sigma_gain_rad_per_m=0.0, gain_drift_per_sqrt_s=0.0, gain_drift_rad_per_m_per_sqrt_s=0.0,
-    gain_motion_per_sqrt_m=0.0, gain_motion_rad_per_m_per_sqrt_m=0.0, capture_time_sigma_s=0.0,
-    backlash_m=(0.0,) * 6)
 
 
 def settles(summary):
@@ -36,15 +33,6 @@ def test_every_jog_settles_within_half_a_second_at_100_hz(seed):
     assert len(st) == 24 and None not in st and max(st) <= 0.5, st
     assert s["rms_final_error_truth_m"] <= 0.05e-3
     assert s["mocap_frames"]["rejected"] == 0
-
-
-def test_the_random_walk_model_does_not():
-    # seed 3: the plan now waits for the start pose to settle, so the seeds' noise falls elsewhere (seed 2
-    # missed on one jog before; now seeds 1 and 3 do)
-    s = run(PLAN, 100.0, 3, estimator=RANDOM_WALK)
-    st = settles(s)
-    # since the plan waits for a certain estimate too (settle_sigma_fraction), the random walk fails it outright
-    assert not s["plan_completed"] or None in st or max(st) > 0.6, st
 
 
 def test_a_10_ms_stamp_error_is_not_learned_as_a_gain_error():
