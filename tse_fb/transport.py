@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import threading
 from typing import Callable, Literal
 
 import zenoh
@@ -153,28 +154,33 @@ class Publisher:
         self.cls = cls
         self._pub = session.declare_publisher(keys(cls.key))
         self.closed = False
+        # A callback still running at shutdown may put while another thread closes: zenoh's publisher is not
+        # to be used from two threads at once (RuntimeError "Already borrowed"), so close waits for the put.
+        self._lock = threading.Lock()
 
     def put(self, msg: Message) -> Message:
         import msgspec
         msg = msgspec.structs.replace(msg, publish_ns=now_ns())
-        if self.closed:
-            return msg
-        try:
-            self._pub.put(encode(msg))
-        except zenoh.ZError:
-            if not self.closed:      # closed meanwhile by another thread: shutting down, nothing to say
-                raise
+        with self._lock:
+            if self.closed:
+                return msg
+            try:
+                self._pub.put(encode(msg))
+            except zenoh.ZError:
+                if not self.closed:      # closed meanwhile by another thread: shutting down, nothing to say
+                    raise
         return msg
 
     def close(self):
         """Stop publishing; idempotent."""
-        if self.closed:
-            return
-        self.closed = True
-        try:
-            self._pub.undeclare()
-        except zenoh.ZError:         # the session went first
-            pass
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+            try:
+                self._pub.undeclare()
+            except zenoh.ZError:         # the session went first
+                pass
 
     undeclare = close
 
