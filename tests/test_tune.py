@@ -163,7 +163,7 @@ def test_gains_file_round_trips_into_the_controller(closed_log, tmp_path):
     result = tune(closed_log.parent, out=out, gains_in=str(base_path), axes=("x", "y", "z"), plot=False)
     gains = Gains.from_toml(out / "gains.toml")
     tuned = result["axes"]
-    assert gains.kp[:3] == tuple(round(tuned[a]["tuned"]["kp"], 3) for a in "xyz")
+    assert gains.kp[:3] == tuple(round(tuned[a]["check"]["chosen"]["kp"], 3) for a in "xyz")  # the self-checked choice
     assert gains.kp[3:] == base.kp[3:] and gains.ki[3:] == base.ki[3:]  # untuned axes kept
     assert (gains.max_slide_speed_m_s, gains.ref_speed_m_s) == (0.012, 0.035)  # non-gain fields kept
     assert "tse-fb tune" in gains.note

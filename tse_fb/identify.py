@@ -92,6 +92,7 @@ class LoopData:
     steps: list[tuple[int, int, int]] = dataclasses.field(default_factory=list)
     source: str = ""
     left_out: int = 0  # frames left out: drives not enabled, or a command no pose satisfies
+    note: str = ""     # what was wrong with the log but left it usable (truncated)
 
     @property
     def n(self) -> int:
@@ -182,7 +183,49 @@ def _forward_or_nan(q: np.ndarray, geom: Geometry) -> np.ndarray:
         return np.concatenate([_forward_or_nan(q[:h], geom), _forward_or_nan(q[h:], geom)])
 
 
-def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
+def _log_prefixes(log_path: Path, limit: int = 2000) -> set[str]:
+    """The robot prefixes of the first ``limit`` records' topics (those ending in a known key suffix)."""
+    from .log_reader import _guess_prefix, iter_log
+    found = set()
+    for k, rec in enumerate(iter_log(log_path)):
+        g = _guess_prefix(rec.topic)
+        if g:
+            found.add(g)
+        if k >= limit:
+            break
+    return found
+
+
+def _check_log_file(log_path: Path, prefix: str | None) -> str:
+    """Refuse an empty log, a log of no or another robot; returns a note for a truncated one ('' if whole)."""
+    from .log_reader import _MAGIC
+    size = log_path.stat().st_size
+    if size == 0:
+        raise ConfigError(f"log {str(log_path)!r} is empty (0 bytes): the recording never wrote anything")
+    with open(log_path, "rb") as f:
+        head = f.read(len(_MAGIC))
+        f.seek(max(0, size - len(_MAGIC)))
+        tail = f.read()
+    if head != _MAGIC:
+        raise ConfigError(f"log {str(log_path)!r} is not an MCAP log (it does not start with the MCAP magic)")
+    try:
+        prefixes = _log_prefixes(log_path)
+    except Exception as exc:  # a damaged record: say what, not where in the parser
+        raise ConfigError(f"log {str(log_path)!r} cannot be read: {exc}") from None
+    if not prefixes:
+        raise ConfigError(f"log {str(log_path)!r} has no tse-fb robot topics (no <prefix>/mocap/markers, "
+                          f"drives/command, ...): not a log of this system")
+    if prefix is not None and prefix not in prefixes:
+        raise ConfigError(f"log {str(log_path)!r} is of robot prefix {', '.join(sorted(prefixes))!s}, not "
+                          f"{prefix!r} (the prefix asked for): tune the log of this robot, or pass --prefix "
+                          f"{sorted(prefixes)[0]}")
+    if len(prefixes) > 1 and prefix is None:
+        raise ConfigError(f"log {str(log_path)!r} holds several robots ({', '.join(sorted(prefixes))}): "
+                          f"choose one with --prefix")
+    return "" if tail == _MAGIC else "truncated"
+
+
+def load_run(path: str | Path, geom: Geometry | None = None, prefix: str | None = None) -> LoopData:
     """The loop signals of a run folder (``log.mcap`` inside) or of an MCAP file.
 
     Slots are mocap frames (capture time ``t_ns``). A control cycle (command,
@@ -199,13 +242,18 @@ def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
     log_path = path / "log.mcap" if path.is_dir() else path
     if not log_path.exists():
         raise ConfigError(f"no log at {str(log_path)!r}")
+    truncated = _check_log_file(log_path, prefix)
     if geom is None:
         geom = _run_geometry(log_path.parent)
-    data = read_columns(log_path, _specs())
+    data = read_columns(log_path, _specs(), prefix)
     fr = data["mocap/markers"]
+    cut = " (the log is truncated: the recording stopped early)" if truncated else ""
+    if len(fr) == 0:
+        raise ConfigError(f"log {str(log_path)!r} has no mocap frames: no feedback signal to identify the plant "
+                          f"from (a run without the mocap bridge?){cut}")
     if len(fr) < 50:
         raise ConfigError(f"log {str(log_path)!r} has {len(fr)} mocap frames; identification needs a run of some "
-                          f"seconds (at least 50 frames)")
+                          f"seconds (at least 50 frames){cut}")
     cmds = data["drives/command"]
     if len(cmds) < 2:
         raise ConfigError(f"log {str(log_path)!r} has no drive commands: nothing was commanded, nothing to identify")
@@ -284,8 +332,15 @@ def load_run(path: str | Path, geom: Geometry | None = None) -> LoopData:
         target = _fill2(_per_slot(sl, st["target_pose"][o], n))
         running = st["plan_state"][o] == text_code("running")
         steps = _step_slots(sl, np.where(running, st["step_index"][o], -1), n)
+    note = ""
+    if truncated:
+        last = max((i for i, _, _ in steps), default=-1)
+        note = (f"the log is truncated (the recording stopped early): using the {n * ts:.1f} s it holds, "
+                f"plan steps up to {last}" + (", the last one cut short" if steps else ""))
+        if steps:
+            steps = steps[:-1]  # the step the cut fell in did not finish
     return LoopData(ts=ts, t_ns=t_ns, c=c, m=m, h=h, truth=truth, target=target, mode=mode, kp=kp, ki=ki,
-                    steps=steps, source=str(log_path), left_out=left_out)
+                    steps=steps, source=str(log_path), left_out=left_out, note=note)
 
 
 def _fill2(x: np.ndarray) -> np.ndarray:

@@ -41,10 +41,11 @@ class LoopPlant:
     latency_s: float = 0.004          # mocap capture -> bridge receive
     feedback: str = "mocap"           # "mocap": p_hat = m; "smoothed": first-order filter of m (pole feedback_pole)
     feedback_pole: float = 0.0
+    backlash: tuple[float, ...] = (0.0,) * 6  # dead band between the command and the lag, pose space (m, rad)
 
 
 @numba.njit(cache=True)
-def _run_loop(goal, ts, kp, ki, ilim, vmax, wmax, closed, gain, d, a, noise, fb_pole, start_err, seed):
+def _run_loop(goal, ts, kp, ki, ilim, vmax, wmax, closed, gain, d, a, noise, fb_pole, start_err, seed, backlash):
     n = goal.shape[0]
     np.random.seed(seed)
     c = np.empty((n, 6))
@@ -61,6 +62,7 @@ def _run_loop(goal, ts, kp, ki, ilim, vmax, wmax, closed, gain, d, a, noise, fb_
     cmd = goal[0].copy()
     integ = np.zeros(6)
     hf = goal[0].copy() + start_err
+    nut = goal[0].copy()
     for k in range(n):
         # the plant: true pose from the lagged, delayed command
         for i in range(6):
@@ -95,7 +97,9 @@ def _run_loop(goal, ts, kp, ki, ilim, vmax, wmax, closed, gain, d, a, noise, fb_
         # advance: the command of this cycle enters the plant d frames later through the lag
         for j in range(d, 0, -1):
             hist[j] = hist[j - 1]
-        hist[0] = cmd
+        for i in range(6):  # the play: the nut follows the command only at the ends of the dead band
+            nut[i] = min(max(nut[i], cmd[i] - 0.5 * backlash[i]), cmd[i] + 0.5 * backlash[i])
+        hist[0] = nut
         for i in range(6):
             x[i] = a * x[i] + (1.0 - a) * hist[d - 1, i]
     return c, truth, m, h, r
@@ -130,7 +134,7 @@ def simulate(plan: Plan, rate_hz: float = 100.0, mode: str = "closed-loop", gain
         np.asarray(gains.integral_limit, float), gains.ref_speed_m_s, gains.ref_rot_speed_rad_s,
         mode == "closed-loop", np.asarray(plant.gain, float), int(plant.delay_frames), float(plant.pole),
         np.asarray(plant.noise, float), float(plant.feedback_pole if plant.feedback == "smoothed" else 0.0),
-        np.asarray(plant.start_error, float), int(seed))
+        np.asarray(plant.start_error, float), int(seed), np.asarray(plant.backlash, float))
     return {"c": c, "truth": truth, "m": m, "h": h, "r": r, "goal": goal, "step_index": idx, "ts": 1.0 / rate_hz}
 
 

@@ -26,7 +26,11 @@ import numpy as np  # noqa: E402
 
 from .config import ConfigError
 from .feedback import Gains
-from .identify import AXES, ROTATION, AxisModel, Identification, LoopData, display_unit, identify, load_run
+from .deadband import DeadBand, _jogs, identify_dead_band
+from .identify import (AXES, MIN_SNR, ROTATION, AxisModel, ExcitationError, Identification, LoopData, _Prepared,
+                       display_unit, identify, load_run)
+from .jog_sim import JogResult, SimPlant, logged_goal, simulate, variants
+from .jog_sim import jog_metrics as plan_jog_metrics
 from .loop_model import (AxisDesign, Prediction, doubled_error, fast_margins, frequency_grid, jog_metrics, jog_response,
                          noise_jitter, predict, reference_model, stable)
 from .tune_report import plot_tuning
@@ -155,6 +159,201 @@ def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed:
                       speed=speed)
 
 
+# --- the design that checks itself ------------------------------------------------
+
+SIM_OVERSHOOT_FRACTION = 0.6   # simulated overshoot at most this fraction of the allowed (room for model error)
+KP_STEPS = 14                  # candidate Kp per (Ki ratio, feed-forward), geometric up to the phase-margin limit
+CHECK_BETAS = (0.0, 0.05, 0.12, 0.2)
+
+
+@dataclasses.dataclass(frozen=True)
+class Candidate:
+    """One law for an axis and what the identified plant (and its variants) do under it on the logged jogs."""
+
+    kp: float
+    ki: float
+    ff: float
+    ref_delay_s: float
+    ref_lag_s: float
+    nominal: JogResult | None = None
+    worst_s: float = math.inf        # slowest jog over the plant's variants (unsettled: the step's hold)
+    mean_s: float = math.inf         # mean settle over the variants (unsettled counted at the hold)
+    overshoot: float = math.inf      # largest overshoot over the variants (% of the jog)
+    settled_all: bool = False        # every jog settled in every variant
+
+
+@dataclasses.dataclass(frozen=True)
+class AxisCheck:
+    """The self-check of one axis: the dead band, the current gains measured and simulated, the choice."""
+
+    axis: str
+    band: DeadBand
+    current: Candidate
+    measured: JogResult               # the logged jogs with the run's gains
+    chosen: Candidate
+    kept_current: bool
+    limited_by: str
+    why_kept: str = ""
+
+    def as_json(self) -> dict:
+        def cand(c: Candidate):
+            return {"kp": c.kp, "ki": c.ki, "ff": c.ff, "ref_delay_s": c.ref_delay_s, "ref_lag_s": c.ref_lag_s,
+                    "predicted_worst_s": _finite(c.worst_s), "predicted_mean_s": _finite(c.mean_s),
+                    "predicted_overshoot_percent": _finite(c.overshoot), "settled_all": c.settled_all,
+                    "nominal_settle_s": list(c.nominal.settle_s) if c.nominal else None}
+        b = self.band
+        return {"dead_band": b.width, "dead_band_se": _finite(b.width_se), "gain_up": b.gain_up,
+                "gain_up_se": b.gain_up_se, "gain_down": b.gain_down, "gain_down_se": b.gain_down_se,
+                "gain_by_jog_size": [list(v) for v in b.by_size], "reversals": b.reversals,
+                "current": cand(self.current), "chosen": cand(self.chosen), "kept_current": self.kept_current,
+                "limited_by": self.limited_by, "why_kept": self.why_kept,
+                "measured_settle_s": list(self.measured.settle_s), "measured_worst_s": self.measured.worst_s,
+                "measured_mean_s": self.measured.mean_s, "measured_overshoot_percent": self.measured.max_overshoot}
+
+
+def excited_axes(data: LoopData) -> tuple[tuple[str, ...], dict[str, str]]:
+    """The axes the log excites enough to identify (:func:`tse_fb.identify.identify`'s own checks), and
+    why the others were left. Raises ExcitationError naming every axis when none is."""
+    chosen, left = [], {}
+    for name in AXES:
+        try:
+            identify(data, (name,))
+            chosen.append(name)
+        except ExcitationError as exc:
+            left[name] = str(exc)
+    if not chosen:
+        raise ExcitationError("all", "no axis is excited enough to tune: " + "; ".join(
+            left.values()) + ". Use a log with jogs (experiments/paper_jog.toml, "
+            "experiments/identify.toml)")
+    return tuple(chosen), left
+
+
+def _evaluate(c: Candidate, goal, jogs, ts, plants, speed, ilim, tol) -> Candidate:
+    results = []
+    for s, p in enumerate(plants):
+        y = simulate(goal, ts, p, c.kp, c.ki, c.ff, c.ref_delay_s, c.ref_lag_s, speed, ilim, seed=s)
+        results.append(plan_jog_metrics(y, goal, jogs, ts, tol))
+    return dataclasses.replace(
+        c, nominal=results[0], worst_s=max(r.worst_s for r in results),
+        mean_s=float(np.mean([r.mean_s for r in results])), overshoot=max(r.max_overshoot for r in results),
+        settled_all=all(r.settled == len(jogs) for r in results))
+
+
+def check_axis(data: LoopData, ident: Identification, name: str, design: AxisDesign, base: Gains,
+               logged: tuple | None, pm_target: float, feedforward: bool = True,
+               max_overshoot: float = 10.0) -> AxisCheck:
+    """Choose the axis' gains by simulating the identified plant (with its dead band, and varied within
+    its uncertainty) on the logged jogs; never slower in the worst jog than the run's gains measured.
+
+    Candidates: Ki = beta Kp^2 for beta in CHECK_BETAS, Kp up to the phase-margin limit, the feed-forward
+    the inverse of the gain identified beside the dead band (or the input's), the reference model the
+    feedback path's delay and lag. The one with the least mean settle over the variants wins among those
+    that settle every jog in every variant with overshoot <= SIM_OVERSHOOT_FRACTION of ``max_overshoot``.
+    """
+    i = AXES.index(name)
+    plant, fb = ident.plant[name], ident.feedback[name]
+    rot = ROTATION[i]
+    tol = SETTLE_TOL_RAD if rot else SETTLE_TOL_M
+    speed = base.ref_rot_speed_rad_s if rot else base.ref_speed_m_s
+    ilim = base.integral_limit[i]
+    band = identify_dead_band(data, plant)
+    jogs = _jogs(data, i)
+    goal = logged_goal(data, i)
+    sim = SimPlant.from_models(plant, fb, band)
+    plants = variants(sim, band)
+    y_meas = data.truth[:, i] if data.truth is not None else data.m[:, i]
+    measured = plan_jog_metrics(y_meas, goal, jogs, data.ts, tol, smooth=1 if data.truth is not None else 5)
+    run_kp, run_ki = ((float(logged[0][i]), float(logged[1][i])) if logged is not None else (base.kp[i], base.ki[i]))
+    current = _evaluate(Candidate(run_kp, run_ki, float(base.ff_matrix[i][i]), base.ref_delay_s[i], base.ref_lag_s[i]),
+                        goal, jogs, data.ts, plants, speed, ilim, tol)
+    ref_delay, ref_lag = fb.delay_frames * fb.ts, fb.lag_s
+    ffs = [float(base.ff_matrix[i][i])]
+    if feedforward and band.gain > 0:
+        ffs.insert(0, 1.0 / band.gain)
+    w = frequency_grid(fb.ts, 1500)
+    best, fail_after = None, {}
+    for beta in CHECK_BETAS:
+        kp_max = _kp_for_margin(fb, beta, pm_target, w)
+        if kp_max <= 0:
+            continue
+        for ff in ffs:
+            prev_ok = None
+            for kp in np.geomspace(min(2.0, kp_max), kp_max, KP_STEPS):
+                ki = beta * kp * kp
+                if fast_margins(fb, kp, ki, w)[1] < 2.0:
+                    why = "gain margin"
+                else:
+                    c = _evaluate(Candidate(float(kp), float(ki), ff, ref_delay, ref_lag), goal, jogs, data.ts,
+                                  plants, speed, ilim, tol)
+                    why = ("overshoot" if c.overshoot > SIM_OVERSHOOT_FRACTION * max_overshoot
+                           else "" if c.settled_all else "dead band+noise")
+                if why:
+                    if prev_ok is not None:
+                        fail_after.setdefault(id(prev_ok), why)
+                    continue
+                prev_ok = c
+                fail_after[id(c)] = "phase margin" if kp >= kp_max * 0.999 else ""
+                key = (round(c.mean_s / data.ts), c.worst_s, -kp)
+                if best is None or key < best[0]:
+                    best = (key, c)
+    limit = (fail_after.get(id(best[1])) or "no faster above") if best else "-"
+    bar = measured.worst_s if jogs else current.worst_s
+    if best is None:
+        return AxisCheck(name, band, current, measured, current, True, "-",
+                         "no candidate settles every logged jog in every variant of the plant")
+    chosen = best[1]
+    if chosen.worst_s > bar or chosen.mean_s >= current.mean_s:
+        return AxisCheck(name, band, current, measured, current, True, limit,
+                         f"the best candidate's predicted worst jog {chosen.worst_s:.3f} s (mean {chosen.mean_s:.3f} s) "
+                         f"is no better than the current gains' (measured worst {bar:.3f} s, predicted mean "
+                         f"{current.mean_s:.3f} s)")
+    return AxisCheck(name, band, current, measured, chosen, False, limit)
+
+
+# --- plain output ---------------------------------------------------------------------
+
+def plain_table(data: LoopData, ident: Identification, checks: dict[str, AxisCheck], skipped: dict[str, str],
+                gains_path: Path) -> str:
+    """Per axis: old and new gains, predicted and logged settle and overshoot, what limited the gain; the
+    axes left and why; the command to use the gains."""
+    lines = [f"tse-fb tune: {data.source}",
+             f"{data.n * data.ts:.1f} s at {data.rate_hz:.0f} Hz, {data.mode or 'mode ?'}, feedback: "
+             f"{ident.feedback_signal}" + (f"; {data.note}" if getattr(data, "note", "") else ""), ""]
+    hdr = ["axis", "Kp old>new", "Ki old>new", "ff old>new", "worst s logged/pred", "mean s logged/pred",
+           "over % logged/pred", "limit"]
+    rows = []
+    for name, c in checks.items():
+        o, n = c.current, c.chosen
+        rows.append([name, f"{o.kp:.3g}>{n.kp:.3g}", f"{o.ki:.3g}>{n.ki:.3g}", f"{o.ff:.3f}>{n.ff:.3f}",
+                     f"{c.measured.worst_s:.2f}/{n.worst_s:.2f}", f"{c.measured.mean_s:.2f}/{n.mean_s:.2f}",
+                     f"{c.measured.max_overshoot:.1f}/{n.overshoot:.1f}",
+                     "kept (see below)" if c.kept_current else c.limited_by])
+    w = [max(len(h), *(len(r[j]) for r in rows)) for j, h in enumerate(hdr)]
+    lines.append("  ".join(h.ljust(w[j]) for j, h in enumerate(hdr)))
+    lines += ["  ".join(v.ljust(w[j]) for j, v in enumerate(r)) for r in rows]
+    lines.append("")
+    for name, c in checks.items():
+        b = c.band
+        unit, scale = display_unit(AXES.index(name))
+        se = f"{b.width_se * scale * 1e3:.0f}" if math.isfinite(b.width_se) else "?"
+        size = ", ".join(f"{s * scale:.3g} {unit}: {g:.4f}" + (f" +- {e:.4f}" if math.isfinite(e) else "") + f" ({k})"
+                         for s, g, e, k in b.by_size)
+        lines.append(f"{name}: dead band {b.width * scale * 1e3:.0f} +- {se} u{unit[1:] if unit == 'mm' else 'rad'}"
+                     f"{'' if b.identified() else ' (not told from zero)'} over {b.reversals} reversals; "
+                     f"gain up {b.gain_up:.4f} +- {b.gain_up_se:.4f}, down {b.gain_down:.4f} +- {b.gain_down_se:.4f}"
+                     + (f"; by jog size {size}" if size else ""))
+        if c.kept_current:
+            lines.append(f"   {name} keeps the current gains: {c.why_kept}")
+    for name, why in skipped.items():
+        lines.append(f"{name}: not tuned, {why}")
+    lines += ["", "worst/mean: settle into the tolerance of the logged jogs (unsettled counted at the hold); logged: "
+                  "measured with the run's gains; pred: the identified plant (dead band, gain per direction, delay, "
+                  "noise) simulated with the new gains, worst over the plant varied within 2 standard errors.",
+              "", f"use the gains:  tse-fb experiment run PLAN --gains {gains_path}   (or [control] gains_file = "
+                  f"\"{gains_path}\" in the config)"]
+    return "\n".join(lines)
+
+
 # --- the run -------------------------------------------------------------------------
 
 def _input_gains(path: Path, gains_file: str | None) -> Gains:
@@ -171,9 +370,9 @@ def _input_gains(path: Path, gains_file: str | None) -> Gains:
 
 
 def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 60.0, gains_out: str | Path | None = None,
-         gains_in: str | None = None, axes: tuple[str, ...] = AXES, jog_m: float = 6.35e-3,
+         gains_in: str | None = None, axes: tuple[str, ...] | None = None, jog_m: float = 6.35e-3,
          jog_rad: float = math.radians(1.0), plot: bool = True, data: LoopData | None = None,
-         reference_model: bool = True, feedforward: bool = True) -> dict:
+         reference_model: bool = True, feedforward: bool = True, prefix: str | None = None) -> dict:
     """Identify, design, and write gains TOML, text report and PNG. Returns the result as a dict.
 
     ``gains_in``: the gains whose non-gain fields (limits, speeds) the output
@@ -194,8 +393,11 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
     run = Path(run)
     out = Path(out) if out else (run if run.is_dir() else run.parent) / "tune"
     base = _input_gains(run, gains_in)
-    data = data if data is not None else load_run(run)
+    data = data if data is not None else load_run(run, prefix=prefix)
     lap("read_log")
+    skipped: dict[str, str] = {}
+    if axes is None:
+        axes, skipped = excited_axes(data)
     ident = identify(data, axes)
     lap("identify")
     logged = None
@@ -213,30 +415,39 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
             logged=run_gains + (base.ref_delay_s[i], base.ref_lag_s[i], float(base.ff_matrix[i][i])),
             use_reference_model=reference_model, use_feedforward=feedforward)
     lap("design")
+    checks = {name: check_axis(data, ident, name, designs[name], base, logged, phase_margin, feedforward)
+              for name in axes}
+    lap("self_check")
     kp, ki = list(base.kp), list(base.ki)
     ref_delay, ref_lag = list(base.ref_delay_s), list(base.ref_lag_s)
-    for name, d in designs.items():
+    ff_gain = {}
+    for name, chk in checks.items():
         i = AXES.index(name)
-        kp[i], ki[i] = round(d.tuned.kp, 3), round(d.tuned.ki, 3)
-        ref_delay[i], ref_lag[i] = round(d.tuned.ref_delay_s, 6), round(d.tuned.ref_lag_s, 6)
-    ff = feedforward_matrix(ident, base, axes) if feedforward else base.ff_matrix
+        c = chk.chosen
+        kp[i], ki[i] = round(c.kp, 3), round(c.ki, 3)
+        ref_delay[i], ref_lag[i] = round(c.ref_delay_s, 6), round(c.ref_lag_s, 6)
+        ff_gain[name] = c.ff
+    ff = feedforward_matrix(ident, base, axes, ff_gain)
     note = (f"tse-fb tune {data.source}: {', '.join(axes)} for {phase_margin:g} deg phase margin at "
-            f"{data.rate_hz:.0f} Hz" + ("; others kept from the input gains" if len(axes) < 6 else ""))
+            f"{data.rate_hz:.0f} Hz" + ("; others kept from the input gains" if len(axes) < 6 else "")
+            + "".join(f"; {k} kept the current gains" for k, c in checks.items() if c.kept_current))
     gains = dataclasses.replace(base, kp=tuple(kp), ki=tuple(ki), ref_delay_s=tuple(ref_delay),
                                 ref_lag_s=tuple(ref_lag), ff_matrix=ff, note=note)
-    table = report_table(ident, designs, data)
     out.mkdir(parents=True, exist_ok=True)
     gains_path = Path(gains_out) if gains_out else out / "gains.toml"
+    table = plain_table(data, ident, checks, skipped, gains_path)
+    details = report_table(ident, designs, data)
     gains_path.parent.mkdir(parents=True, exist_ok=True)
     gains.to_toml(gains_path, header="".join(f"# {line}\n" for line in table.splitlines()) + "\n")
-    (out / "tune_report.txt").write_text(table + "\n")
+    (out / "tune_report.txt").write_text(table + "\n\n" + details + "\n")
     result = {
         "source": data.source, "rate_hz": data.rate_hz, "mode": data.mode, "feedback_signal": ident.feedback_signal,
         "phase_margin_target_deg": phase_margin, "gains_file": str(gains_path),
-        "axes": {name: _axis_json(ident, designs[name]) for name in axes},
+        "axes": {name: dict(_axis_json(ident, designs[name]), check=checks[name].as_json()) for name in axes},
+        "skipped_axes": skipped,
     }
     if plot:
-        plot_tuning(data, ident, designs, out / "tune_report.png")
+        plot_tuning(data, ident, designs, out / "tune_report.png", checks)
         result["report_png"] = str(out / "tune_report.png")
         lap("report")
     result["timings_s"] = timings
@@ -245,7 +456,8 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
     return result
 
 
-def feedforward_matrix(ident: Identification, base: Gains, axes: tuple[str, ...]) -> tuple:
+def feedforward_matrix(ident: Identification, base: Gains, axes: tuple[str, ...],
+                       ff_gain: dict[str, float] | None = None) -> tuple:
     """F = G^-1: G, the gain matrix of the feedback path (row i: how axis i moves per commanded axis j),
     has the identified gain and couplings in the rows of the tuned axes and, in the others, the rows the
     input gains' F implied (G = F_in^-1)."""
@@ -254,7 +466,7 @@ def feedforward_matrix(ident: Identification, base: Gains, axes: tuple[str, ...]
         i = AXES.index(name)
         m = ident.feedback[name]
         G[i] = m.coupling
-        G[i, i] = m.gain
+        G[i, i] = m.gain if ff_gain is None else 1.0 / ff_gain[name]
     F = np.linalg.inv(G)
     F[np.abs(F) < 1e-9] = 0.0
     return tuple(tuple(round(float(v), 6) for v in row) for row in F)
@@ -377,25 +589,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--phase-margin", type=float, default=60.0, help="phase margin to design for (deg, default 60)")
     p.add_argument("--gains-out", help="gains TOML to write (default OUT/gains.toml)")
     p.add_argument("--gains", help="gains TOML whose limits and speeds to keep (default: the run's, else built-in)")
-    p.add_argument("--axes", default=",".join(AXES), help="axes to tune, comma separated (default all six)")
+    p.add_argument("--axes", default=None, help="axes to tune, comma separated (default: those the log excites)")
     p.add_argument("--no-reference-model", dest="reference_model", action="store_false",
                    help="design the plain law (error against the undelayed reference)")
     p.add_argument("--no-feedforward", dest="feedforward", action="store_false",
                    help="keep the input's feed-forward matrix (default: the inverse of the identified gains)")
+    p.add_argument("--prefix", help="robot prefix of the log to tune (default: the log's only robot)")
     p.add_argument("--no-plot", dest="plot", action="store_false", help="skip the PNG report")
 
 
 def main(args: argparse.Namespace) -> int:
-    axes = tuple(a.strip() for a in args.axes.split(",") if a.strip())
-    bad = [a for a in axes if a not in AXES]
+    axes = tuple(a.strip() for a in args.axes.split(",") if a.strip()) if args.axes else None
+    bad = [a for a in axes or () if a not in AXES]
     if bad:
         raise ConfigError(f"--axes: unknown axis {bad[0]!r} (axes are {', '.join(AXES)})")
     if not 0 < args.phase_margin < 90:
         raise ConfigError(f"--phase-margin = {args.phase_margin} must be between 0 and 90 degrees")
     result = tune(args.run, args.out, args.phase_margin, args.gains_out, args.gains, axes, plot=args.plot,
-                  reference_model=args.reference_model, feedforward=args.feedforward)
+                  reference_model=args.reference_model, feedforward=args.feedforward, prefix=args.prefix)
     print(result["table"])
-    print(f"gains: {result['gains_file']}")
+    print(f"gains: {result['gains_file']} (details: {Path(result['gains_file']).parent / 'tune_report.txt'})")
     if "report_png" in result:
         print(f"report: {result['report_png']}")
     return 0

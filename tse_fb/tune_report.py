@@ -68,7 +68,8 @@ def _model_window(data: LoopData, ident: Identification, axis: int, span_s: floa
     return t, y[sl], pred[sl], c[sl]
 
 
-def plot_tuning(data: LoopData, ident: Identification, designs: dict[str, AxisDesign], path: str | Path) -> Path:
+def plot_tuning(data: LoopData, ident: Identification, designs: dict[str, AxisDesign], path: str | Path,
+                checks: dict | None = None) -> Path:
     """Write the report PNG; returns its path."""
     import control as ct
     import matplotlib
@@ -135,6 +136,9 @@ def plot_tuning(data: LoopData, ident: Identification, designs: dict[str, AxisDe
             ax.plot(tm, np.nanmean(norm, axis=0), color="C0", lw=1.6,
                     label=f"measured ({src}, mean of {len(segs)} jogs)")
             speed_jog = float(np.median([abs(j) for j, _ in segs])) * np.sign(d.jog)
+        chk = (checks or {}).get(name)
+        if chk is not None and chk.measured.settle_s:
+            _worst_jog(ax, data, i, chk, tm)
         speed = d.speed
         if d.logged is not None:
             tl, yl = jog_response(plant, fb, d.logged.kp, d.logged.ki, speed_jog, speed, 1.0,
@@ -160,6 +164,22 @@ def plot_tuning(data: LoopData, ident: Identification, designs: dict[str, AxisDe
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
+
+
+def _worst_jog(ax, data: LoopData, i: int, chk, tm) -> None:
+    """The logged jog that settled last (measured), and the same jog simulated with the new gains."""
+    from .deadband import _jogs
+    jogs = _jogs(data, i)
+    k = chk.measured.worst_index
+    jog, k0, k1 = jogs[k]
+    n = min(len(tm), k1 - k0)
+    y = data.truth if data.truth is not None else data.m
+    base = np.nanmean(y[max(0, k0 - 5):k0, i])
+    ax.plot(tm[:n], (y[k0:k0 + n, i] - base) / jog, color="C3", lw=1.4,
+            label=f"worst logged jog (#{k + 1}), settle {_s(chk.measured.settle_s[k])}")
+    if chk.chosen.nominal is not None:
+        ax.text(0.02, 0.02, f"worst jog predicted with the new gains: {chk.chosen.worst_s:.3f} s", fontsize=7,
+                transform=ax.transAxes)
 
 
 def _s(v) -> str:
