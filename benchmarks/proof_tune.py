@@ -11,8 +11,10 @@ It prints per run, from the summary (settling on the simulation's truth): jogs s
 settle counting an unsettled jog at the hold time, the slowest, the largest overshoot along a jog, and
 against the targets: 24/24 settled within 0.5 s, >= 1.5x faster by that mean, no jog slower than under the
 defaults by more than 10 %, overshoot <= 10 %, the tuner's predicted worst jog within 20 % of the measured.
-``--reuse``: keep runs already in OUT (a summary.json there). Writes OUT/proof.json and, for the default
-plant, the tuned gains to configs/gains_tuned_sim.toml.
+``--reuse``: keep runs already in OUT (a summary.json there). Writes OUT/proof.json and, only when every
+target is met on every plant, copies the default plant's tuned gains to configs/gains_tuned_sim.toml.
+The predicted worst jog is the tuner's prediction through the real loop (tse_fb.loop_check) of the run's
+per-step settle (all translations, as the summary measures it) with the gains it wrote.
 """
 from __future__ import annotations
 
@@ -120,7 +122,10 @@ def main() -> int:
             run("tune", str(d_def), "--out", str(d_tune))
         run_once(str(d_tune / "gains.toml"), plant, d_tuned)
         tj = json.loads((d_tune / "tune.json").read_text())
-        predicted = max(a["check"]["chosen"]["predicted_worst_s"] or HOLD_S for a in tj["axes"].values())
+        loop = next(iter(tj["axes"].values()))["check"].get("loop") or {}
+        pred_steps = loop.get("run_predicted_step_settle_s") or []
+        predicted = max((HOLD_S if v is None else v) for v in pred_steps) if pred_steps else max(
+            a["check"]["chosen"]["predicted_worst_s"] or HOLD_S for a in tj["axes"].values())
         dflt, tuned = describe(f"default gains, {key}", d_def), describe(f"tuned gains, {key}", d_tuned)
         slower = [(i, a, b) for i, (a, b) in enumerate(zip(dflt["settle_s"], tuned["settle_s"]))
                   if (b if b is not None else HOLD_S) > 1.1 * (a if a is not None else HOLD_S)]
@@ -141,6 +146,15 @@ def main() -> int:
                          str(len(r["slower_than_default_10pct"])), f"{r['predicted_worst_s']:.3f}",
                          f"{t['max_counted_s']:.3f}"))
     (out / "proof.json").write_text(json.dumps(report, indent=2))
+    met = [r["within_0_5"] == r["tuned"]["jogs"] and r["speedup"] >= 1.5 and not r["slower_than_default_10pct"]
+           and r["tuned"]["overshoot_percent"] <= 10.0 and abs(r["prediction_error"]) <= 0.2 for r in report]
+    if all(met):
+        import shutil
+        shutil.copy(out / "tune_default" / "gains.toml", REPO / "configs" / "gains_tuned_sim.toml")
+        print("every target met: configs/gains_tuned_sim.toml written")
+    else:
+        print("targets missed on: " + ", ".join(r["plant"] for r, ok in zip(report, met) if not ok)
+              + " (configs/gains_tuned_sim.toml left as it was)")
     return 0
 
 

@@ -49,21 +49,24 @@ CAB = dict(qdot_m_s=(0.0,) * 6, cia402_state=("operation enabled",) * 6, fault_c
 def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None = None, gains: Gains | None = None,
         noise_m: float = 0.3e-3, latency_s: float = 0.005, sync_s: float = 0.01, state_delay_s: float = 0.0005,
         command_delay_s: float = 0.0003, lead_s: float = 0.5, trace: bool = False,
-        plant: PlantConfig | None = None, stamp_error_s: float = 0.0, phase_s: float | None = None,
+        plant=None, stamp_error_s: float = 0.0, phase_s: float | None = None,
         demand: bool = True) -> dict:
     """One closed-loop run; returns the summary (and, with ``trace``, time series under ``"trace"``).
 
     ``stamp_error_s`` is added to every frame's capture stamp (a mis-calibrated mocap latency: positive means
     the frames are stamped later than they were exposed). ``phase_s``: the first exposure's time after a
     SYNC (default: drawn from the seed). ``demand``: the drive states carry the latched position demand
-    (``DriveState.q_demand_m``), as the drive process's do in CSP."""
+    (``DriveState.q_demand_m``), as the drive process's do in CSP. ``plant``: a PlantConfig (default
+    configs/plant_default.toml), or a plant model started at the centre pose with ``update(q_motor)`` ->
+    (pose, slides, markers), as :class:`tse_fb.loop_check.IdentifiedPlant`."""
     geom = Geometry.reference()
     rng = np.random.default_rng(seed)
     est_cfg = estimator if estimator is not None else EstimatorConfig.from_mapping(
         read_toml(REPO / "configs" / "sim.toml")["control"]["estimator"], "control.estimator")
     ctl = Controller(geom, ControlConfig(estimator=est_cfg), gains or Gains(), plan)
     q0 = kinematics.inverse(np.asarray(CENTRE_POSE), geom)
-    plant = Plant(geom, plant if plant is not None else PlantConfig.from_toml(DEFAULT_PLANT_FILE), q0)
+    if not hasattr(plant, "update"):  # a PlantConfig (or None): the simulated robot; else a ready plant model
+        plant = Plant(geom, plant if plant is not None else PlantConfig.from_toml(DEFAULT_PLANT_FILE), q0)
     gen = SetpointGenerator(q0, sync_s, geom.actuators.max_speed_m_s, 1.0)
     cpm = np.asarray(geom.actuators.counts_per_m, float)
     T = int(round(sync_s * 1e9))

@@ -194,6 +194,8 @@ class AxisCheck:
     kept_current: bool
     limited_by: str
     why_kept: str = ""
+    ranked: tuple = ()                # the candidates that passed the fast check, best first
+    loop: dict | None = None          # the check through the real loop (tse_fb.loop_check)
 
     def as_json(self) -> dict:
         def cand(c: Candidate):
@@ -208,7 +210,8 @@ class AxisCheck:
                 "current": cand(self.current), "chosen": cand(self.chosen), "kept_current": self.kept_current,
                 "limited_by": self.limited_by, "why_kept": self.why_kept,
                 "measured_settle_s": list(self.measured.settle_s), "measured_worst_s": self.measured.worst_s,
-                "measured_mean_s": self.measured.mean_s, "measured_overshoot_percent": self.measured.max_overshoot}
+                "measured_mean_s": self.measured.mean_s, "measured_overshoot_percent": self.measured.max_overshoot,
+                "loop": self.loop}
 
 
 def excited_axes(data: LoopData) -> tuple[tuple[str, ...], dict[str, str]]:
@@ -271,7 +274,7 @@ def check_axis(data: LoopData, ident: Identification, name: str, design: AxisDes
     if feedforward and band.gain > 0:
         ffs.insert(0, 1.0 / band.gain)
     w = frequency_grid(fb.ts, 1500)
-    best, fail_after = None, {}
+    best, fail_after, oks, allc = None, {}, [], []
     for beta in CHECK_BETAS:
         kp_max = _kp_for_margin(fb, beta, pm_target, w)
         if kp_max <= 0:
@@ -287,6 +290,8 @@ def check_axis(data: LoopData, ident: Identification, name: str, design: AxisDes
                                   plants, speed, ilim, tol)
                     why = ("overshoot" if c.overshoot > SIM_OVERSHOOT_FRACTION * max_overshoot
                            else "" if c.settled_all else "dead band+noise")
+                if why != "gain margin":  # the real loop judges these too (the fast check's plant is simpler)
+                    allc.append(((why != "", round(c.mean_s / data.ts), c.worst_s, -kp), c))
                 if why:
                     if prev_ok is not None:
                         fail_after.setdefault(id(prev_ok), why)
@@ -294,20 +299,145 @@ def check_axis(data: LoopData, ident: Identification, name: str, design: AxisDes
                 prev_ok = c
                 fail_after[id(c)] = "phase margin" if kp >= kp_max * 0.999 else ""
                 key = (round(c.mean_s / data.ts), c.worst_s, -kp)
+                oks.append((key, c))
                 if best is None or key < best[0]:
                     best = (key, c)
     limit = (fail_after.get(id(best[1])) or "no faster above") if best else "-"
     bar = measured.worst_s if jogs else current.worst_s
+    ranked = tuple(c for _, c in sorted(allc, key=lambda kc: kc[0]))
     if best is None:
         return AxisCheck(name, band, current, measured, current, True, "-",
-                         "no candidate settles every logged jog in every variant of the plant")
+                         "no candidate settles every logged jog in every variant of the plant", ranked=ranked)
     chosen = best[1]
     if chosen.worst_s > bar or chosen.mean_s >= current.mean_s:
-        return AxisCheck(name, band, current, measured, current, True, limit,
+        return AxisCheck(name, band, current, measured, current, True, limit, ranked=ranked, why_kept=
                          f"the best candidate's predicted worst jog {chosen.worst_s:.3f} s (mean {chosen.mean_s:.3f} s) "
                          f"is no better than the current gains' (measured worst {bar:.3f} s, predicted mean "
                          f"{current.mean_s:.3f} s)")
-    return AxisCheck(name, band, current, measured, chosen, False, limit)
+    return AxisCheck(name, band, current, measured, chosen, False, limit, ranked=ranked)
+
+
+LOOP_RANKS = 2          # candidates per axis tried through the real loop, best of the fast check first
+LOOP_OVERSHOOT_FRACTION = 0.8   # overshoot through the real loop at most this fraction of the allowed
+
+
+def _with_axes(base: Gains, cands: dict[str, Candidate]) -> Gains:
+    kp, ki, rd, rl = list(base.kp), list(base.ki), list(base.ref_delay_s), list(base.ref_lag_s)
+    ff = [list(r) for r in base.ff_matrix]
+    for name, c in cands.items():
+        i = AXES.index(name)
+        kp[i], ki[i], rd[i], rl[i], ff[i][i] = c.kp, c.ki, c.ref_delay_s, c.ref_lag_s, c.ff
+    return dataclasses.replace(base, kp=tuple(kp), ki=tuple(ki), ref_delay_s=tuple(rd), ref_lag_s=tuple(rl),
+                               ff_matrix=tuple(tuple(r) for r in ff))
+
+
+def _loop_plants(ident: Identification, checks: dict[str, "AxisCheck"], k: float = 2.0):
+    """The identified plant for loopsim (nominal; the dead band left out of the axes whose logged jogs it does
+    not reproduce, see loop_verify) and its two corners within ``k`` standard errors: slow (gains low, dead
+    band wide, a frame more delay) and fast (gains high, dead band narrow)."""
+    from .loop_check import PIPELINE_S, AxisPlant
+    nom, slow, fast = {}, {}, {}
+    for name, c in checks.items():
+        i, b, pm = AXES.index(name), c.band, ident.plant[name]
+        w = b.width if math.isfinite(b.width_se) else 0.0
+        se_w = b.width_se if math.isfinite(b.width_se) else 0.0
+        scatter = max([e * math.sqrt(n) for _, _, e, n in b.by_size if math.isfinite(e)] or [0.0])
+        du, dd = max(k * b.gain_up_se, scatter), max(k * b.gain_down_se, scatter)
+        extra = max(0.0, pm.delay_s + pm.lag_s - PIPELINE_S)
+        nom[i] = AxisPlant(b.gain_up, b.gain_down, w, extra)
+        slow[i] = AxisPlant(b.gain_up - du, b.gain_down - dd, w + k * se_w, extra + pm.ts)
+        fast[i] = AxisPlant(b.gain_up + du, b.gain_down + dd, max(0.0, w - k * se_w), extra)
+    return nom, slow, fast
+
+
+def _jog_result(run, name) -> JogResult:
+    return JogResult(run.axis_settle[name], run.axis_overshoot[name], run.axis_hold[name])
+
+
+def loop_verify(run_path: Path, data: LoopData, ident: Identification, checks: dict[str, "AxisCheck"], base: Gains,
+                current_gains: Gains, max_overshoot: float = 10.0) -> dict[str, "AxisCheck"]:
+    """The fast check's best candidates through the real loop (programs.loopsim: the Controller's PoseFilter and
+    feedback law, the drives' SYNC pipeline, mocap) on the identified plant and the logged jog sequence, on the
+    plant and its two corners; an axis takes the first candidate whose predicted worst jog over the three is no
+    slower than the current gains' measured worst jog, that settles every jog in each and overshoots at most
+    LOOP_OVERSHOOT_FRACTION of ``max_overshoot``; else it keeps the current gains and says so.
+
+    The model is first checked against the log itself: the current gains through the loop, with the identified
+    dead band and without it; an axis keeps the dead band only if it reproduces the measured jogs better.
+    """
+    from .loop_check import AxisPlant, marker_noise, plan_from_log, run_estimator, run_loop
+    plan = plan_from_log(data)
+    noise = marker_noise(data)
+    est = run_estimator(run_path)
+    tol = {AXES.index(n): (SETTLE_TOL_RAD if ROTATION[AXES.index(n)] else SETTLE_TOL_M) for n in checks}
+    nom, slow, fast = _loop_plants(ident, checks)
+
+    def go(gains, axes_plant, seed=0):
+        return run_loop(plan, data.rate_hz, gains, axes_plant, noise, tol, seed=seed, estimator=est)
+
+    # which model reproduces the log: the current gains through the loop with and without the dead band
+    no_band = {i: dataclasses.replace(a, width=0.0) for i, a in nom.items()}
+    with_b, without_b = go(current_gains, nom), go(current_gains, no_band)
+    band_used = {}
+    for name, c in checks.items():
+        meas = c.measured.counted
+        err = []
+        for r in (with_b, without_b):
+            pred = _jog_result(r, name).counted
+            n = min(len(pred), len(meas))
+            err.append(float(np.sqrt(np.mean((pred[:n] - meas[:n]) ** 2))) if n else math.inf)
+        band_used[name] = err[0] <= err[1]
+        if not band_used[name]:
+            i = AXES.index(name)
+            nom[i], fast[i] = no_band[i], dataclasses.replace(fast[i], width=0.0)
+            slow[i] = dataclasses.replace(slow[i], width=max(0.0, c.band.width_se if math.isfinite(c.band.width_se)
+                                                             else 0.0) * 2.0)
+    model_err = {name: (with_b if band_used[name] else without_b) for name in checks}
+    out = dict(checks)
+    pending = {n: c for n, c in checks.items() if c.ranked}
+    tried: dict[str, list] = {n: [] for n in checks}
+    final_run = None
+    for rank in range(LOOP_RANKS):
+        trial = {n: c.ranked[min(rank, len(c.ranked) - 1)] for n, c in pending.items()}
+        if not trial:
+            break
+        gains = _with_axes(base, {**{n: out[n].current for n in checks if n not in trial}, **trial})
+        runs = [go(gains, nom), go(gains, slow, 1), go(gains, fast, 2)]
+        for name, cand in trial.items():
+            res = [_jog_result(r, name) for r in runs]
+            worst = max(r.worst_s for r in res)
+            mean = float(np.mean([r.mean_s for r in res]))
+            over = max(r.max_overshoot for r in res)
+            ok_all = all(r.settled == len(r.settle_s) for r in res)
+            c = out[name]
+            tried[name].append({"kp": cand.kp, "ki": cand.ki, "ff": cand.ff, "predicted_worst_s": worst,
+                                "predicted_mean_s": mean, "predicted_overshoot_percent": over, "settled_all": ok_all})
+            if (ok_all and worst <= c.measured.worst_s and mean < c.measured.mean_s
+                    and over <= LOOP_OVERSHOOT_FRACTION * max_overshoot):
+                out[name] = dataclasses.replace(c, kept_current=False, why_kept="", chosen=dataclasses.replace(
+                    cand, nominal=res[0], worst_s=worst, mean_s=mean, overshoot=over, settled_all=ok_all))
+                del pending[name]
+                final_run = runs[0]
+        if not pending:
+            break
+    for name, c in pending.items():
+        t = tried[name][-1]
+        out[name] = dataclasses.replace(c, chosen=c.current, kept_current=True, why_kept=(
+            f"through the real loop the best candidates' predicted worst jog is {t['predicted_worst_s']:.3f} s, mean "
+            f"{t['predicted_mean_s']:.3f} s, overshoot {t['predicted_overshoot_percent']:.1f} %"
+            f"{'' if t['settled_all'] else ', not every jog settled'}: not better than the current gains' measured "
+            f"worst {c.measured.worst_s:.3f} s, mean {c.measured.mean_s:.3f} s"))
+    final = _with_axes(base, {n: out[n].chosen for n in checks})
+    if pending or final_run is None:
+        final_run = go(final, nom)
+    for name in checks:
+        pred_cur = _jog_result(model_err[name], name)
+        out[name] = dataclasses.replace(out[name], loop={
+            "dead_band_used": band_used[name], "current_predicted_settle_s": list(pred_cur.settle_s),
+            "current_predicted_worst_s": pred_cur.worst_s, "current_predicted_mean_s": pred_cur.mean_s,
+            "tried": tried[name], "marker_noise_m": noise,
+            "run_predicted_step_settle_s": list(final_run.step_settle)})
+    return out
 
 
 # --- plain output ---------------------------------------------------------------------
@@ -418,6 +548,11 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
     checks = {name: check_axis(data, ident, name, designs[name], base, logged, phase_margin, feedforward)
               for name in axes}
     lap("self_check")
+    current_gains = base if logged is None else dataclasses.replace(
+        base, kp=tuple(float(v) for v in logged[0]), ki=tuple(float(v) for v in logged[1]))
+    if data.target is not None and data.steps:
+        checks = loop_verify(run, data, ident, checks, base, current_gains)
+    lap("loop_check")
     kp, ki = list(base.kp), list(base.ki)
     ref_delay, ref_lag = list(base.ref_delay_s), list(base.ref_lag_s)
     ff_gain = {}
