@@ -50,8 +50,6 @@ def test_axes_come_from_the_data_and_the_others_are_named(paper_log, tmp_path):
     assert max(len(line) for line in table.splitlines()[:8]) < 130  # a short table, not 215 columns
 
 
-@pytest.mark.xfail(strict=True, reason="known shortfall: z's dead band comes out 111 um for 120 um, a bias of ~8 % "
-                   "beyond its profile standard error (~2 um): the error of the fixed lag and delay is not in it")
 def test_dead_band_identified_within_its_uncertainty(paper_log):
     data = load_run(paper_log)
     ident = identify(data, ("x", "y", "z"))
@@ -66,13 +64,16 @@ def test_dead_band_identified_within_its_uncertainty(paper_log):
 
 
 def test_self_check_keeps_the_current_gains_when_nothing_is_faster(paper_log, tmp_path):
-    """At an 89.5 deg phase margin every candidate is far slower than the run's Kp 10: tune keeps it and says so."""
-    result = tune(paper_log.parent, out=tmp_path, plot=False, phase_margin=89.5, axes=("x",))
-    chk = result["axes"]["x"]["check"]
+    """z has a 120 um dead band, more than the 0.1 mm tolerance: a reversing jog is left outside it until the
+    feedback makes it up. At an 89.5 deg phase margin Kp is held below ~0.5 1/s (the loop's 20 ms delay), far
+    too slow for that against the run's Kp 10 (x's 60 um band stays inside the tolerance, so a slow Kp with an
+    exact feed-forward can be faster there: not this test's axis). Tune keeps z's gains and says why."""
+    result = tune(paper_log.parent, out=tmp_path, plot=False, phase_margin=89.5, axes=("z",))
+    chk = result["axes"]["z"]["check"]
     assert chk["kept_current"]
-    assert chk["chosen"]["kp"] == 10.0
-    assert "keeps the current gains" in result["table"]
-    assert Gains.from_toml(tmp_path / "gains.toml").kp[0] == 10.0
+    assert chk["chosen"]["kp"] == 10.0 and chk["chosen"] == chk["current"]
+    assert "z keeps the current gains:" in result["table"]
+    assert Gains.from_toml(tmp_path / "gains.toml").kp[2] == 10.0
 
 
 def test_tuned_gains_are_predicted_no_slower_than_measured(paper_log, tmp_path):

@@ -89,11 +89,14 @@ def identify_dead_band(data: LoopData, model: AxisModel, y: np.ndarray | None = 
     rss = np.array([_fit(c, y, ok, a, d, w)[0] for w in grid])
     j = int(np.argmin(rss))
     n = int(ok.sum())
-    # the residual is coloured (closed loop, model error): fewer independent samples than frames, by its
-    # lag-1 correlation rho (n_eff = n (1 - rho) / (1 + rho)); the variance per independent sample grows alike
-    r = y[ok] - _fit(c, y, ok, a, d, float(grid[j]))[2] @ _fit(c, y, ok, a, d, float(grid[j]))[1]
-    rho = float(np.clip((r[:-1] @ r[1:]) / max(r @ r, 1e-300), 0.0, 0.99))
-    sigma2 = rss[j] / max(n - 4, 1) * (1 + rho) / (1 - rho)
+    # the residual is coloured (closed loop, model error): fewer independent samples than frames. Its
+    # integrated autocorrelation time tau = 1 + 2 sum rho_k (summed while rho_k > 0, Geyer's initial positive
+    # sequence) gives n_eff = n / tau; the variance per independent sample grows alike
+    _, theta_j, X_j = _fit(c, y, ok, a, d, float(grid[j]))
+    r = y[ok] - X_j @ theta_j
+    r = r - r.mean()
+    tau = _autocorrelation_time(r)
+    sigma2 = rss[j] / max(n - 4, 1) * tau
     # profile: the widths whose residual lies within one noise variance of the best
     inside = grid[rss <= rss[j] + sigma2]
     width = float(grid[j])
@@ -103,6 +106,15 @@ def identify_dead_band(data: LoopData, model: AxisModel, y: np.ndarray | None = 
         if den > 0:
             width = float(grid[j] + 0.5 * (grid[1] - grid[0]) * (y0 - y2) / den)
     width_se = max(0.5 * float(inside.max() - inside.min()), 0.5 * float(grid[1] - grid[0]))
+    # the lag and delay were fixed at the identified ones: their error biases the width. Its spread over the
+    # neighbouring structures (the pole +-0.1; the delay is a whole number of frames the fit tells apart) goes into the standard error
+    alt = []
+    for a2, d2 in ((max(0.0, a - 0.1), d), (min(0.95, a + 0.1), d)):
+        if d2 < 0:
+            continue
+        alt.append(float(grid[int(np.argmin([_fit(c, y, ok, a2, d2, w)[0] for w in grid]))]))
+    if alt:
+        width_se = math.hypot(width_se, 0.5 * (max(alt + [width]) - min(alt + [width])))
     if j == len(grid) - 1:  # the best width at the search's edge: not a dead band the log can tell
         width_se = math.inf
     _, theta, X = _fit(c, y, ok, a, d, max(width, 0.0))
@@ -115,6 +127,19 @@ def identify_dead_band(data: LoopData, model: AxisModel, y: np.ndarray | None = 
     return DeadBand(axis=model.axis, width=max(width, 0.0), width_se=width_se, gain_up=float(theta[1]),
                     gain_up_se=float(se[1]), gain_down=float(theta[2]), gain_down_se=float(se[2]),
                     reversals=reversals, by_size=_gain_by_size(data, i, jogs, max(width, 0.0)))
+
+
+def _autocorrelation_time(r: np.ndarray, max_lag: int = 400) -> float:
+    """Integrated autocorrelation time of ``r`` (frames): 1 + 2 sum of its autocorrelations while positive."""
+    n = len(r)
+    if n < 8:
+        return 1.0
+    f = np.fft.rfft(r, 2 * n)
+    acf = np.fft.irfft(f * np.conj(f))[: min(max_lag, n - 1)]
+    acf = acf / max(acf[0], 1e-300)
+    neg = np.flatnonzero(acf[1:] <= 0)
+    stop = (neg[0] + 1) if len(neg) else len(acf)
+    return float(max(1.0, 1.0 + 2.0 * acf[1:stop].sum()))
 
 
 def _jogs(data: LoopData, i: int, min_jog: float = 1e-4) -> list[tuple[float, int, int]]:
