@@ -25,20 +25,23 @@ from typing import Literal
 import numpy as np
 
 from tse_fb import kinematics
+from tse_fb.clock import NoClock, clock_for
 from tse_fb.config import ConfigError, field, non_negative, positive
 from tse_fb.geometry import CENTRE_POSE, Geometry
+from tse_fb.logs import logger
 from tse_fb.messages import DriveCommand, DriveState, Estop, MessageError, Truth, clip
 from tse_fb.runtime import freeze_startup_objects, realtime_priority, short_gil_handover
 from tse_fb.sysconfig import SystemConfig
 from tse_fb.transport import Keys, Publisher, RefusalCounter, open_session, subscribe
 
 from . import cia402
-from .canopen_master import CanBusConfig, DriveError, DriveMaster, Goal, MasterSettings
+from .canopen_master import BusOpenError, CanBusConfig, DriveError, DriveMaster, Goal, MasterSettings
 from .cia402 import State
 from .safety import SLIDES, CommandGuard, GuardConfig, SetpointGenerator
 from .stop_logic import Action, Event, StopLogic, Transition
 
 log = logging.getLogger("tse_fb.drives")
+say = logger("drives")
 
 Pose = tuple[float, float, float, float, float, float]
 
@@ -108,7 +111,7 @@ class DrivesConfig:
                                 check=lambda v: None if 1 <= v <= 127 else "must be 1..127")
     master_heartbeat_s: float = field(0.05, doc="heartbeat period of the drive process; a drive that misses 3 "
                                       "(0x1016) quick-stops on its own (0x6007 = 3); 0: off", check=_heartbeat_ok)
-    drive_heartbeat_s: float = field(0.02, doc="heartbeat period of each drive (0x1017); 3 missed is a drive "
+    drive_heartbeat_s: float = field(0.05, doc="heartbeat period of each drive (0x1017); 3 missed is a drive "
                                      "fault; 0: off", check=_heartbeat_ok)
 
 
@@ -154,7 +157,7 @@ class DriveProcess:
         self.zenoh_cfg = config.zenoh("drives")
         self.keys = Keys(self.zenoh_cfg.prefix)
         self.stop_event = stop_event or threading.Event()
-        self.refusals = RefusalCounter(log=lambda m: print(f"drives: {m}", file=sys.stderr))
+        self.refusals = RefusalCounter(log=say)
         self.counters = Counters()
         self.guard = CommandGuard(self.geom, GuardConfig.from_drives(self.cfg))
         self._lock = threading.RLock()
@@ -163,6 +166,7 @@ class DriveProcess:
         self._last_obeyed = 0.0           # monotonic time of the last obeyed command
         self.last_obeyed_ns = 0           # the same, host wall clock (ns)
         self.stop = StopLogic()           # running, stopped, latched, ... (bridges.stop_logic)
+        self.clock = NoClock()            # the controller's clock against ours (tse_fb.clock), once measured
         self._reset_end_cycle: int | None = None  # the cycle at which the fault-reset window ends
         self._last_release: dict[str, int] = {}   # estop release: the last obeyed seq per sender
         self.ready = threading.Event()    # set once the drives are configured and the cycle runs
@@ -209,10 +213,11 @@ class DriveProcess:
         params = ServoParams(max_velocity_counts_s=self.cfg.sim_max_speed_m_s * cpm,
                              max_accel_counts_s2=self.cfg.sim_max_accel_m_s2 * cpm,
                              quick_stop_decel_counts_s2=self.cfg.quick_stop_decel_m_s2 * cpm)
-        self.simbus = SimDriveBus(bus.channel, self.geom.actuators.node_ids, units.q_to_counts(self.q0), params)
         path = self.system.resolve(self.cfg.plant_file) if self.cfg.plant_file else DEFAULT_PLANT_FILE
-        plant_cfg = PlantConfig.from_toml(path)
-        self.plant = Plant(self.geom, plant_cfg, self.q0)
+        # the simulated robot is its own (plant file's robot_file), standing at its centre pose
+        self.plant = Plant(PlantConfig.from_toml(path))
+        self.simbus = SimDriveBus(bus.channel, self.geom.actuators.node_ids,
+                                  self.plant.counts_from_slides(self.plant.q_motor0_m), params)
         self._units = units
 
     def _open(self) -> None:
@@ -243,9 +248,10 @@ class DriveProcess:
         t_in = time.time_ns()
         with self._lock:
             if msg.release:
-                verdict = self.guard.release(msg.seq, msg.stamp_ns, msg.sender, t_in, msg.claim_id)
+                verdict = self.guard.release(msg.seq, self.clock.to_local("control", msg.stamp_ns), msg.sender, t_in,
+                                             msg.claim_id)
                 if verdict.accepted:
-                    print(f"drives: released by {msg.sender!r} (claim {msg.claim_id})", file=sys.stderr)
+                    say(f"released by {msg.sender!r} (claim {msg.claim_id})")
                 else:
                     self.refusals.refuse(verdict.kind, verdict.message)
                 return
@@ -254,14 +260,16 @@ class DriveProcess:
                 self.refusals.refuse("stopped", f"command seq {msg.seq} from {msg.sender!r} refused: "
                                                 + row.note.format(reason=self.stop.reason))
                 return
-            verdict = self.guard.check(msg.seq, msg.stamp_ns, msg.sender, msg.q_target_m, t_in, msg.claim_id)
+            # the command is stamped on the controller's clock (only it may put drives/command: tse_fb.access)
+            stamp_ns = self.clock.to_local("control", msg.stamp_ns)
+            verdict = self.guard.check(msg.seq, stamp_ns, msg.sender, msg.q_target_m, t_in, msg.claim_id)
             if not verdict.accepted:
                 self.refusals.refuse(verdict.kind, verdict.message)
                 return
             if verdict.clamped:
                 self.counters.clamped += 1
                 if self.counters.clamped <= 5 or self.counters.clamped % 1000 == 0:
-                    print(f"drives: clamped (#{self.counters.clamped}): {verdict.message}", file=sys.stderr)
+                    say(f"clamped (#{self.counters.clamped}): {verdict.message}")
             self._target = np.asarray(msg.q_target_m, dtype=float)
             self._last_seq = msg.seq
             self._last_obeyed = time.monotonic()
@@ -325,7 +333,7 @@ class DriveProcess:
             return row
 
     def _quick_stop(self, reason: str) -> None:
-        print(f"drives: quick stop of all six: {reason}", file=sys.stderr)
+        say(f"quick stop of all six: {reason}")
         self.counters.stops += 1
         if self.master is not None:
             self.master.goal = Goal.QUICK_STOPPED
@@ -442,7 +450,7 @@ class DriveProcess:
         with self._lock:
             self._send_setpoints()  # the RPDOs for the next SYNC
         if self.plant is not None and self.counters.cycles % self.cfg.truth_every == 0:
-            pose, q_true, markers = self.plant.update(self._units.counts_to_q(self.simbus.physical_counts()))
+            pose, q_true, markers = self.plant.update(self.plant.slides_from_counts(self.simbus.physical_counts()))
             # the simulated axes were just integrated to the next SYNC: that is the instant this truth is of
             publish_truth(Truth(seq=self.counters.cycles, stamp_ns=sync_ns + int(round(self.cfg.sync_period_s * 1e9)),
                                 pose=tuple(pose.tolist()),
@@ -452,31 +460,45 @@ class DriveProcess:
     def run(self) -> int:
         """Open everything, run the cycle until ``stop_event``, then stop the drives; returns the exit status."""
         period = self.cfg.sync_period_s
+        # the session first: once the drives are armed the cycle must run, and opening a session
+        # can take a second (a TLS handshake with a router on another PC); the drives' heartbeats
+        # would run out meanwhile
+        session = open_session(self.zenoh_cfg)
         try:
             self._open()
-        except DriveError as exc:
-            print(f"drives: {exc}", file=sys.stderr)
+        except BusOpenError as exc:   # no adapter, no driver, a wrong interface name: the config's fault
+            say(f"{exc}")
             self.close()
+            return 2
+        except DriveError as exc:
+            say(f"{exc}")
+            self.close()
+            session.close()
             return 1
         self._units = self.master.units
         self.generator = SetpointGenerator(self.master.positions_m(), period,
                                            self.geom.actuators.max_speed_m_s, self.cfg.max_accel_m_s2)
         try:
-            with open_session(self.zenoh_cfg) as session:
+            with session:
                 pub_state = Publisher(session, self.keys, DriveState)
                 pub_truth = Publisher(session, self.keys, Truth) if self.sim else None
+                self.clock = clock_for(session, self.zenoh_cfg, "drives",
+                                       log=say)
                 subs = [subscribe(session, self.keys, DriveCommand, self.on_command, self.refusals),
                         subscribe(session, self.keys, Estop, self.on_estop, self.refusals,
                                   on_malformed=self.on_malformed_estop)]
-                print(f"drives: {'simulated' if self.sim else self.cfg.can_interface} drives "
+                say(f"{'simulated' if self.sim else self.cfg.can_interface} drives "
                       f"{list(self.geom.actuators.node_ids)} ready, {self.cfg.mode.upper()}, "
-                      f"SYNC {period * 1e3:g} ms, watchdog {self.cfg.watchdog_s:g} s", file=sys.stderr)
+                      f"SYNC {period * 1e3:g} ms, watchdog {self.cfg.watchdog_s:g} s")
                 # everything allocated so far lives for the whole run: keep it out of the garbage
                 # collector's way, so that a full collection (25-50 ms measured) never stalls a cycle
                 freeze_startup_objects()
                 # real-time only now: start-up (imports, EDS, SDO set-up) must not hog a CPU at SCHED_FIFO
                 self._tune_timing()
                 self.ready.set()
+                # drive heartbeats are watched from the first SYNC: until the cycle runs nothing serves
+                # simulated drives, and start-up above can take longer than 3 heartbeat periods
+                self.master.watch_heartbeats()
                 next_t = time.monotonic()
                 while not self.stop_event.is_set():
                     sync_ns = time.time_ns()
@@ -492,15 +514,15 @@ class DriveProcess:
                 self.ready.clear()
                 for s in subs:
                     s.undeclare()
+                self.clock.close()
                 with self._lock:
                     self.close()
         finally:
             self.ready.clear()
             self.close()
         c = self.counters
-        print(f"drives: stopped after {c.cycles} cycles; overruns {c.overruns}, TPDO timeouts {c.tpdo_timeouts}, "
-              f"refused {self.refusals.total} {self.refusals.counts or ''}, clamped {c.clamped}, stops {c.stops}",
-              file=sys.stderr)
+        say(f"stopped after {c.cycles} cycles; overruns {c.overruns}, TPDO timeouts {c.tpdo_timeouts}, "
+              f"refused {self.refusals.total} {self.refusals.counts or ''}, clamped {c.clamped}, stops {c.stops}")
         return 0
 
     def _tune_timing(self) -> None:
@@ -512,7 +534,7 @@ class DriveProcess:
         short_gil_handover(self.cfg.gil_switch_interval_s)
         hint = "; SYNC jitter will be ms, not tenths of ms: consider mode = \"pp\"" if self.cfg.mode == "csp" else ""
         self.realtime = realtime_priority(self.cfg.realtime_priority, whole_process=True, hint=hint,
-                                          log=lambda m: print(f"drives: {m}", file=sys.stderr))
+                                          log=say)
 
     def stats(self) -> dict:
         """Timing and counts of this run (seconds), for ``--stats`` and the benchmark."""
@@ -543,8 +565,8 @@ class DriveProcess:
                 time.sleep(self.cfg.sync_period_s)
             counts = np.array([r.position_counts for r in master.snapshot()], dtype=float)
         except DriveError as exc:
-            print(f"drives: {exc}", file=sys.stderr)
-            return 1
+            say(f"{exc}")
+            return 2 if isinstance(exc, BusOpenError) else 1
         finally:
             self.close()
         q_ref = kinematics.inverse(np.asarray(self.cfg.zero_pose), self.geom)

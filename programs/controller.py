@@ -13,11 +13,29 @@ When it commands:
   encoders, the estimator's offset held);
 * open loop (the paper's scheme): on drive-state ticks only. Each jog is one
   inverse-Jacobian step from the model's pose, eq 19: q_goal += J_I(p_des) dp,
-  and the slides are ramped to q_goal at the slide speed limit.
+  and the slides are ramped to q_goal along a straight line in q, the
+  slowest at the slide speed limit; an absolute plan pose goes to the model's
+  exact inverse of it instead.
 
 It stops commanding, and says why in ``control/status``, when the estimate is
 unhealthy, the error is beyond ``max_error_m``, or the pose leaves the
 workspace; the drive process's watchdog then stops the drives.
+
+A plan runs on its own clock (``plan_time_s``), which runs only while the
+controller commands: each step waits until its target is reached and settled
+(:mod:`tse_fb.plan`), and fails the run (``plan_state = "failed"``) when not
+settled within its timeout. An unhealthy estimate *pauses* the plan
+(``plan_state = "paused"``, the reason in ``reason``): the clock stops, so no
+step's time passes unseen, and when the estimate is healthy again the same step
+goes on from the measured position. A pause longer than the plan's
+``max_pause_s`` fails the run. A path step's reference follows the path
+(:mod:`tse_fb.paths`), its increments fed forward through J_I (eq 19).
+
+A sustained disagreement between mocap and the encoders (the filter's latched
+fault, :attr:`estimators.pose_filter.PoseFilter.fault`) stops it for good:
+``control/status`` carries the reason in ``fault`` until the operator's
+release, the same ``estop`` message with ``release = true`` that clears the
+drives. A message that cannot be handled is refused and counted, never raised.
 """
 from __future__ import annotations
 
@@ -25,7 +43,6 @@ import argparse
 import dataclasses
 import secrets
 import signal
-import sys
 import threading
 import time
 from pathlib import Path
@@ -36,16 +53,20 @@ import numpy as np
 from estimators.pose_filter import EstimatorConfig, PoseFilter
 
 from tse_fb import kinematics
+from tse_fb.clock import NoClock, clock_for
 from tse_fb.config import ConfigError, field, from_mapping, positive
 from tse_fb.feedback import OPEN_LOOP_GAINS, FeedbackLaw, Gains, ramp_towards
 from tse_fb.geometry import Geometry
-from tse_fb.messages import (ControlStatus, DriveCommand, DriveState, MarkerFrame, PoseEstimate, Target, now_ns)
+from tse_fb.logs import logger
+from tse_fb.messages import (ControlStatus, DriveCommand, DriveState, Estop, MarkerFrame, PoseEstimate, Target,
+                             now_ns)
 from tse_fb.plan import Plan, check_reachable
 from tse_fb.runtime import freeze_startup_objects, realtime
 from tse_fb.sysconfig import SystemConfig
 from tse_fb.transport import Keys, Publisher, RefusalCounter, open_session, subscribe
 
 Mode = Literal["open-loop", "closed-loop"]
+say = logger("control")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,12 +100,21 @@ class Controller:
         self.targets = plan.targets() if plan is not None else None
         self.filter = PoseFilter(geom, cfg.estimator)
         self.law = FeedbackLaw(geom, self.gains)
-        self.refusals = RefusalCounter(log=lambda m: print(f"control: {m}", file=sys.stderr))
+        self.refusals = RefusalCounter(log=say)
         self.lock = threading.Lock()
         self.seq = 0
         self.q_meas: np.ndarray | None = None
         self.plan_start_ns: int | None = None
         self.plan_state = "waiting" if plan is not None else ""
+        self.plan_clock_s = 0.0  # the plan's own clock: runs only while running (not paused)
+        self.plan_last_ns: int | None = None  # when the plan clock last advanced
+        self.plan_k = 0  # index into targets of the present step
+        self.step_start_s = 0.0  # plan clock at the present step's start
+        self.step_timeout_s = 0.0
+        self.settled_since: float | None = None  # plan clock since when the target is within tolerance
+        self.plan_failure = ""  # why the plan failed ("" unless plan_state == "failed")
+        self.pause_since_ns: int | None = None
+        self.pauses: list[dict] = []  # {step, plan_time_s, duration_s, reason}
         self.goal = None  # pose the reference heads for (target message or plan step)
         self.p_ref: np.ndarray | None = None
         self.step_index = -1
@@ -97,35 +127,77 @@ class Controller:
         self.q_goal: np.ndarray | None = None
         self.last_error = np.zeros(6)
         self.command_sink = None  # if set, called with each command the moment it exists
+        self.clock = NoClock()    # other hosts' stamps onto this clock (tse_fb.clock)
         self.drives_stopped = ""  # the drive process's present stop reason ("" while they run)
         self.claim_id = secrets.token_hex(8)  # this run's claim on the drives (64 random bits)
         self.drives_claimed = ""  # who else holds the drives, from drives/state ("" if free or ours)
+        self.fault = ""  # latched: the filter's fault, until release()
 
-    # --- inputs ---------------------------------------------------------------
+    # --- inputs: never raise (one bad message must not stop the loop) ----------
+    def _guarded(self, kind: str, handler, msg, *args):
+        try:
+            return handler(msg, *args)
+        except Exception as exc:  # noqa: BLE001 - counted and logged, the loop goes on
+            self.refusals.refuse(f"{kind} failed", f"{kind} seq {getattr(msg, 'seq', '?')}: "
+                                                   f"{type(exc).__name__}: {exc}")
+            return None
+
     def on_drive_state(self, msg: DriveState, now: int | None = None):
         """Encoders: feed the estimator; command while mocap is silent or in open loop."""
-        now = now_ns() if now is None else now
-        self.q_meas = np.asarray(msg.q_m, float)
-        self.drives_stopped = msg.stop_reason or ("" if msg.enabled else "drives not enabled")
-        self.drives_claimed = (f"{msg.claimed_by!r} (claim {msg.claim_id})"
-                               if msg.claim_id and msg.claim_id != self.claim_id else "")
-        self.filter.on_drive_state(self.q_meas, msg.stamp_ns, msg.q_demand_m)
-        if self.mode == "open-loop" or now - self.last_command_ns > 1.5 * self.cfg.command_period_s * 1e9:
-            return self._cycle(now, source_stamp_ns=msg.stamp_ns, source_received_ns=0)
-        return None
+        return self._guarded("drive state", self._on_drive_state, msg, now)
 
     def on_markers(self, msg: MarkerFrame, now: int | None = None):
         """A mocap frame: fuse it at its capture time, then command (closed loop)."""
+        return self._guarded("mocap frame", self._on_markers, msg, now)
+
+    def on_target(self, msg: Target):
+        return self._guarded("target", self._on_target, msg)
+
+    def on_estop(self, msg: Estop):
+        """The operator's ``estop`` with ``release = true`` clears a latched fault (a stop needs nothing here:
+        this controller stops commanding once the drives report stopped)."""
+        if msg.release:
+            return self._guarded("estop release", lambda m: self.release(f"estop release from {m.sender!r}"), msg)
+        return None
+
+    def release(self, why: str = "operator release") -> str:
+        """Clear the latched fault; the loop starts again from the measured position. Returns the fault cleared."""
+        with self.lock:
+            was = self.fault or self.filter.fault
+            self.filter.release_fault()
+            self.fault = ""
+            self.law.q_cmd = None  # start again from where the slides stand, not from before the fault
+            if was:
+                say(f"fault released ({why}): {was}")
+            return was
+
+    def _on_drive_state(self, msg: DriveState, now: int | None = None):
+        now = now_ns() if now is None else now
+        self.drives_stopped = msg.stop_reason or ("" if msg.enabled else "drives not enabled")
+        self.drives_claimed = (f"{msg.claimed_by!r} (claim {msg.claim_id})"
+                               if msg.claim_id and msg.claim_id != self.claim_id else "")
+        stamp_ns = self.clock.to_local("drives", msg.stamp_ns)  # the drive host's clock onto ours
+        if not self.filter.on_drive_state(msg.q_m, stamp_ns, msg.q_demand_m, now_ns=now):
+            self.refusals.refuse("drive state refused", self.filter.last_refusal)
+            return None
+        self.q_meas = np.asarray(msg.q_m, float)
+        if self.mode == "open-loop" or now - self.last_command_ns > 1.5 * self.cfg.command_period_s * 1e9:
+            return self._cycle(now, source_stamp_ns=stamp_ns, source_received_ns=0)
+        return None
+
+    def _on_markers(self, msg: MarkerFrame, now: int | None = None):
         now = now_ns() if now is None else now
         if self.q_meas is None:
             self.refusals.refuse("mocap before encoders", f"mocap frame {msg.frame_number} before any drive state")
             return None
-        self.filter.on_markers(np.asarray(msg.markers_base_m, float), np.asarray(msg.valid, bool), msg.stamp_ns)
+        stamp_ns = self.clock.to_local("mocap", msg.stamp_ns)  # the mocap host's clock onto ours
+        self.filter.on_markers(np.asarray(msg.markers_base_m, float), np.asarray(msg.valid, bool), stamp_ns,
+                               now_ns=now)
         if self.mode != "closed-loop":
             return None
-        return self._cycle(now, source_stamp_ns=msg.stamp_ns, source_received_ns=msg.received_ns)
+        return self._cycle(now, source_stamp_ns=stamp_ns, source_received_ns=self.clock.to_local("mocap", msg.received_ns))
 
-    def on_target(self, msg: Target):
+    def _on_target(self, msg: Target):
         if self.plan is not None:
             self.refusals.refuse("target during plan", f"target seq {msg.seq} ignored: a plan is running")
             return
@@ -162,25 +234,106 @@ class Controller:
             return self.filter.frames_fused >= self.cfg.ready_frames
         return True
 
-    def _plan_goal(self, now: int):
-        """Advance the plan; returns the goal pose for this moment, or None when done."""
+    def _plan_goal(self, now: int, pose: np.ndarray):
+        """Advance the plan on its clock; returns the goal pose for this moment.
+
+        A step ends once its target is reached and settled (and not before its least hold), then its
+        dwell; it fails the plan when its timeout passes first."""
+        from tse_fb.plan import step_timeout_s
         if self.plan_start_ns is None:
             self.plan_start_ns = now
             self.plan_state = "running"
-        t = (now - self.plan_start_ns) * 1e-9
-        for tgt in self.targets:
-            if t < tgt["end_s"]:
-                if tgt["index"] != self.step_index:
-                    self.step_index = tgt["index"]
-                    if self.mode == "open-loop":
-                        self._open_loop_jog(tgt["pose"])
+        if self.plan_last_ns is not None:
+            self.plan_clock_s += max(now - self.plan_last_ns, 0) * 1e-9
+        self.plan_last_ns = now
+        t = self.plan_clock_s
+        plan = self.plan
+        while True:
+            tgt = self.targets[self.plan_k]
+            if tgt["index"] != self.step_index:
+                self.step_index = tgt["index"]
+                self.step_start_s = t
+                self.settled_since = None
+                self.step_timeout_s = step_timeout_s(tgt, pose, self.gains.ref_speed_m_s,
+                                                     self.gains.ref_rot_speed_rad_s)
+                if self.mode == "open-loop":
+                    self._open_loop_jog(tgt["pose"], tgt["absolute"])
+            if self.plan_state == "done":
                 return tgt["pose"]
-        self.plan_state = "done"
-        return self.targets[-1]["pose"]
+            elapsed = t - self.step_start_s
+            path = tgt["path"]
+            if self.mode == "open-loop":
+                # the paper's scheme knows no pose error: reached when the slides' ramp is done
+                at = (self.law.q_cmd is not None and self.q_goal is not None
+                      and float(np.max(np.abs(self.q_goal - self.law.q_cmd))) < 1e-9)
+            else:
+                e = np.asarray(tgt["pose"]) - pose
+                at = (np.linalg.norm(e[:3]) <= plan.settle_tol_mm * 1e-3
+                      and np.linalg.norm(e[3:]) <= plan.settle_tol_mrad * 1e-3)
+            at = at and (path is None or elapsed >= path.duration_s)
+            if not at:
+                self.settled_since = None
+            elif self.settled_since is None:
+                self.settled_since = t
+            settled_at = None if self.settled_since is None else self.settled_since + plan.settle_s
+            if settled_at is not None and t >= settled_at + tgt["dwell_s"] and elapsed >= tgt["hold_s"]:
+                if self.plan_k + 1 < len(self.targets):
+                    self.plan_k += 1
+                    continue
+                self.plan_state = "done"
+                return tgt["pose"]
+            if elapsed > self.step_timeout_s:
+                e = np.asarray(tgt["pose"]) - pose
+                self._fail(f"step {tgt['index']} not settled within its timeout {self.step_timeout_s:.1f} s "
+                           f"(error {np.linalg.norm(e[:3]) * 1e3:.3f} mm, {np.linalg.norm(e[3:]) * 1e3:.3f} mrad; "
+                           f"tolerance {plan.settle_tol_mm} mm, {plan.settle_tol_mrad} mrad)")
+            return tgt["pose"]
 
-    def _open_loop_jog(self, pose_goal: np.ndarray) -> None:
-        """The paper's jog: one inverse-Jacobian step from the model's desired pose (eq 19)."""
-        if self.step_index == 0 or self.p_des is None:
+    def _path_reference(self):
+        """The reference pose on the present step's path at this plan time, or None off a path."""
+        if self.plan is None or self.plan_state != "running":
+            return None
+        tgt = self.targets[self.plan_k]
+        if tgt["path"] is None:
+            return None
+        return tgt["path"].pose_at(self.plan_clock_s - self.step_start_s)
+
+    def _fail(self, why: str) -> None:
+        if self.plan_state != "failed":
+            self.plan_state = "failed"
+            self.plan_failure = why
+            say(f"plan failed: {why}")
+
+    def _pause(self, now: int, why: str) -> str:
+        """The estimate cannot be trusted: hold the plan's clock; fail after ``max_pause_s``. Returns the reason."""
+        if self.plan is None or self.plan_state not in ("running", "paused"):
+            return why
+        if self.plan_state == "running":
+            self.plan_state = "paused"
+            self.pause_since_ns = now
+            self.plan_last_ns = None
+            self.pauses.append({"step": self.step_index, "plan_time_s": self.plan_clock_s, "duration_s": 0.0,
+                                "reason": why})
+            say(f"plan paused at step {self.step_index}: {why}")
+        paused = (now - self.pause_since_ns) * 1e-9
+        self.pauses[-1]["duration_s"] = paused
+        if paused > self.plan.max_pause_s:
+            self._fail(f"paused at step {self.step_index} for {paused:.1f} s > max_pause_s "
+                       f"{self.plan.max_pause_s:g} s: {self.pauses[-1]['reason']}")
+            return f"plan failed: {self.plan_failure}"
+        return f"plan paused ({paused:.1f} s): {why}"
+
+    def _resume(self, now: int) -> None:
+        """The estimate is healthy again: the same step goes on from where the slides stand."""
+        say(f"plan resumed at step {self.step_index} after {(now - self.pause_since_ns) * 1e-9:.2f} s")
+        self.plan_state = "running"
+        self.pause_since_ns = None
+        self.law.q_cmd = None  # start again from the measured slides and the estimate
+
+    def _open_loop_jog(self, pose_goal: np.ndarray, absolute: bool = False) -> None:
+        """The paper's jog: one inverse-Jacobian step from the model's desired pose (eq 19); an absolute
+        plan target goes to the model's exact inverse of its pose instead."""
+        if absolute or self.step_index == 0 or self.p_des is None:
             # start: the known state of the paper's experiment, q = f(p) of the model
             self.q_goal = kinematics.inverse(pose_goal, self.geom)
         else:
@@ -198,7 +351,14 @@ class Controller:
             reason = ""
             if self.plan is not None and self.plan_state == "waiting" and self._ready():
                 self.plan_state = "running"
-            if self.q_meas is None:
+            if self.filter.fault and not self.fault:
+                self.fault = self.filter.fault
+                say(f"fault latched, commanding stopped until an estop release: {self.fault}")
+            if self.fault:
+                reason = f"fault latched ({self.fault}): not commanding until an operator release (estop release)"
+            elif self.plan_state == "failed":
+                reason = f"plan failed: {self.plan_failure}"
+            elif self.q_meas is None:
                 reason = "waiting for drive state"
             elif self.plan is not None and self.plan_state == "waiting":
                 reason = "waiting for estimate" if self.mode == "closed-loop" else "waiting for drives"
@@ -208,13 +368,20 @@ class Controller:
                 reason = f"drives claimed by {self.drives_claimed}: not commanding"
                 self.law.q_cmd = None
             elif status == "unhealthy" and self.mode == "closed-loop":
-                reason = f"estimate unhealthy ({self.filter.status_reason})"
+                reason = self._pause(now, f"estimate unhealthy ({self.filter.status_reason})")
+            elif not np.isfinite(pose).all():
+                reason = self._pause(now, f"estimate not finite ({self.filter.status_reason})")
             else:
+                if self.plan_state == "paused":
+                    self._resume(now)
                 if self.plan is not None:
-                    self.goal = self._plan_goal(now)
+                    self.goal = self._plan_goal(now, pose)
                 if self.goal is None:
                     self.goal = pose.copy()
-                reason, command = self._command(now, pose)
+                if self.plan_state == "failed":
+                    reason = f"plan failed: {self.plan_failure}"
+                else:
+                    reason, command = self._command(now, pose, status)
                 commanding = command is not None
             if command is not None:
                 self.seq += 1
@@ -235,10 +402,11 @@ class Controller:
                 error_pose=tuple(self.last_error.tolist()), kp=self.gains.kp, ki=self.gains.ki,
                 step_index=self.step_index, commanding=commanding, reason=reason,
                 loop_overruns=self.loop_overruns, plan_state=self.plan_state,
-                plan_time_s=0.0 if self.plan_start_ns is None else (now - self.plan_start_ns) * 1e-9)
+                plan_time_s=self.plan_clock_s,
+                fault=self.fault)
         return command, est, stat
 
-    def _command(self, now: int, pose: np.ndarray):
+    def _command(self, now: int, pose: np.ndarray, status: str = "ok"):
         """The slide targets for this cycle, or (reason, None) to stop commanding."""
         if self.law.q_cmd is None:
             self.law.reset(self.q_meas, pose if self.mode == "closed-loop" else self.goal)
@@ -249,17 +417,27 @@ class Controller:
         if self.mode == "open-loop":
             if self.q_goal is None:
                 self._open_loop_jog(self.goal)
+            # all slides along one straight line in q, the slowest at the speed limit: slides clipped one by
+            # one would leave that line and can pass through slide vectors no pose fits
+            dq = self.q_goal - self.law.q_cmd
+            big = float(np.max(np.abs(dq)))
             step = self.gains.max_slide_speed_m_s * dt
-            self.law.q_cmd = self.law.q_cmd + np.clip(self.q_goal - self.law.q_cmd, -step, step)
+            self.law.q_cmd = self.law.q_cmd + (dq * (step / big) if big > step else dq)
             self.last_error = np.asarray(self.goal) - pose
             return "", self.law.q_cmd.copy()
         if self.drives_stopped:
             # Stopped drives do not follow: integrating the error into them would wind up and
-            # jump when they resume. Hold where they stand and start again from there.
-            self.law.reset(self.q_meas, pose)
-            self.p_ref = pose.copy()
+            # jump when they resume. Hold where they stand and start again from there, re-basing
+            # the reference only on an estimate fused from mocap just now ("ok"), never on one coasting
+            # past refused frames.
+            if status == "ok":
+                self.law.reset(self.q_meas, pose)
+                self.p_ref = pose.copy()
             return f"drives stopped ({self.drives_stopped}): holding at the measured position", self.q_meas.copy()
-        self.p_ref = ramp_towards(self.p_ref, self.goal, dt, self.gains)
+        on_path = self._path_reference()
+        # on a path the reference is the path's pose now: its increment is the path's velocity times dt,
+        # fed forward through J_I (eq 19); between point targets, a straight ramp at the reference speeds
+        self.p_ref = on_path if on_path is not None else ramp_towards(self.p_ref, self.goal, dt, self.gains)
         try:
             q_cmd, e = self.law.step(self.p_ref, pose, dt)
         except kinematics.WorkspaceError as exc:
@@ -285,7 +463,7 @@ def load(config: SystemConfig, mode: str | None, plan_path: str | None, gains_pa
     plan_path = plan_path or (str(config.resolve(cfg.plan_file)) if cfg.plan_file else None)
     plan = Plan.from_toml(plan_path) if plan_path else None
     if plan is not None:
-        check_reachable(plan, geom)
+        check_reachable(plan, geom, gains)
     return geom, cfg, gains, plan
 
 
@@ -299,6 +477,7 @@ def run(config: SystemConfig, controller: Controller, stop: threading.Event) -> 
         pub_stat = Publisher(session, keys, ControlStatus)
 
         controller.command_sink = pub_cmd.put
+        controller.clock = clock_for(session, zcfg, "control", log=say)
 
         def publish(result):
             if result is None:
@@ -312,20 +491,28 @@ def run(config: SystemConfig, controller: Controller, stop: threading.Event) -> 
             subscribe(session, keys, DriveState, lambda m: publish(controller.on_drive_state(m)), controller.refusals),
             subscribe(session, keys, MarkerFrame, lambda m: publish(controller.on_markers(m)), controller.refusals),
             subscribe(session, keys, Target, controller.on_target, controller.refusals),
+            subscribe(session, keys, Estop, controller.on_estop, controller.refusals),
         ]
         t_start = time.monotonic()
         warned = False
-        while not stop.wait(0.05):
-            if (not warned and controller.plan_state == "waiting"
-                    and time.monotonic() - t_start > controller.cfg.ready_timeout_s):
-                warned = True
-                print(f"control: not ready after {controller.cfg.ready_timeout_s:.0f} s: {controller.stop_reason}",
-                      file=sys.stderr)
-        for s in subs:
-            s.undeclare()
-        release = controller.release_command()
-        if release is not None:
-            pub_cmd.put(release)  # hand the drives over now, not after the lease
+        try:
+            while not stop.wait(0.05):
+                if (not warned and controller.plan_state == "waiting"
+                        and time.monotonic() - t_start > controller.cfg.ready_timeout_s):
+                    warned = True
+                    say(f"not ready after {controller.cfg.ready_timeout_s:.0f} s: {controller.stop_reason}")
+        finally:
+            # in order: no more commands, no more callbacks, publishers closed (a callback still
+            # running puts into nothing), and only then the session
+            controller.command_sink = None
+            for s in subs:
+                s.undeclare()
+            controller.clock.close()
+            release = controller.release_command()
+            if release is not None:
+                pub_cmd.put(release)  # hand the drives over now, not after the lease
+            for p in (pub_cmd, pub_est, pub_stat):
+                p.close()
     return controller
 
 
@@ -340,13 +527,13 @@ def main(args: argparse.Namespace) -> int:
     config = SystemConfig(args.config)
     geom, cfg, gains, plan = load(config, args.mode, args.plan, args.gains)
     controller = Controller(geom, cfg, gains, plan)
-    realtime(cfg.realtime_priority, log=lambda m: print(f"control: {m}", file=sys.stderr))
+    realtime(cfg.realtime_priority, log=say)
     freeze_startup_objects()
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     run(config, controller, stop)
-    print(f"control: stopped; {controller.seq} commands, refusals {controller.refusals.counts}", file=sys.stderr)
+    say(f"stopped; {controller.seq} commands, refusals {controller.refusals.counts}")
     return 0
 
 

@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 from tse_fb.config import ConfigError, read_toml
+from tse_fb.logs import logger
 from tse_fb.messages import ControlStatus, MessageError, SimControl, decode, now_ns
 from tse_fb.plan import Plan, check_reachable
 from tse_fb.sysconfig import SystemConfig, free_port_block, loopback_mesh, write_config
@@ -34,6 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = REPO / "configs" / "sim.toml"
 PROGRAMS_SIM = ("recorder", "drives", "motive_sim", "mocap", "control")
 MESH = PROGRAMS_SIM + ("runner",)
+say = logger("experiment")
 
 
 def prepare_config(base: Path, run_dir: Path, sim: bool, plant: str | None = None, rate_hz: float | None = None,
@@ -121,11 +123,9 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
     base = Path(config_path or DEFAULT_CONFIG)
     system = SystemConfig(base)
     geom = system.robot()
-    check_reachable(plan, geom)
-    # refuse bad files here, with their names, rather than as a child program's early death
-    if gains:
-        from tse_fb.feedback import Gains
-        Gains.from_toml(gains)
+    # refuse bad files and plans here, with their names, before anything starts or moves
+    from tse_fb.feedback import Gains
+    check_reachable(plan, geom, Gains.from_toml(gains) if gains else None)
     if plant:
         from bridges.plant import PlantConfig
         PlantConfig.from_toml(plant)
@@ -149,13 +149,13 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
         taken = [n for n in programs.dead_names() if "Address already in use" in programs.log_tail(n, 20)]
         if not (taken and port_base is None and attempt < 2 and failure != "interrupted"):
             break
-        print(f"experiment: a port of {', '.join(taken)} was taken; starting again on new ports", file=sys.stderr)
+        say(f"a port of {', '.join(taken)} was taken; starting again on new ports")
 
     if failure:
         failure += "".join(programs.log_tail(name) for name in programs.dead_names())
     note = recover_unclean(log_path, codes.get("recorder"))  # a killed recorder's log: given its summary
     if note:
-        print(f"experiment: {note}", file=sys.stderr)
+        say(note)
     if not log_path.exists():
         raise ConfigError(f"the run recorded nothing ({failure or 'the recorder did not start'}); "
                           f"see the program logs in {run_dir}")
@@ -163,13 +163,15 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
     summary = summarize(log, plan, geom, mode, events)
     summary["run_dir"] = str(run_dir)
     summary["exit_codes"] = codes
-    summary["failure"] = failure
+    # a run that did not complete as planned (a failed or paused plan, or one that never reached its end)
+    # is a failure, whatever the programs did
+    summary["failure"] = failure or summary["not_as_planned"] or None
     summary["mocap_rate_hz"] = float(system.data.get("control", {}).get("mocap_rate_hz", 100.0))
     write_summary(summary, run_dir / "summary.json")
     try:
         plot_run(log, plan, geom, f"{plan.name}: {mode}", run_dir / "report.png")
     except Exception as exc:  # a report is not worth losing the summary for
-        print(f"experiment: report not drawn: {exc}", file=sys.stderr)
+        say(f"report not drawn: {exc}")
     return summary
 
 
@@ -202,7 +204,7 @@ def _watch(system: SystemConfig, plan: Plan, programs: Programs, events: list[di
         except MessageError:
             return
         latest["status"] = s
-        if s.plan_state == "done":
+        if s.plan_state in ("done", "failed"):
             done.set()
 
     bar = None
@@ -233,7 +235,10 @@ def _watch(system: SystemConfig, plan: Plan, programs: Programs, events: list[di
                     ev = pending.pop(0)
                     sim_pub.put(SimControl(seq=len(events) - len(pending), stamp_ns=now_ns(),
                                            mocap_outage_s=ev["mocap_outage_s"], sender="experiment"))
-                if s.plan_time_s > plan.duration_s + 30:
+                if s.fault:  # the controller has stopped until an operator release: the run is over
+                    time.sleep(1.0)  # the recorder sees the plate stay where it stopped
+                    return f"stopped: fault latched: {s.fault}"
+                if s.plan_time_s > plan.max_duration_s(1e-3, 1e-3) + 30:  # the controller times steps out first
                     return "plan did not finish in time"
         finally:
             sub.undeclare()
@@ -264,7 +269,7 @@ def main(args: argparse.Namespace) -> int:
     print(format_table([summary]))
     print(f"run folder: {summary['run_dir']}")
     if summary["failure"]:
-        print(f"experiment: {summary['failure']}", file=sys.stderr)
+        say(f"{summary['failure']}")
         return 1
     return 0
 
@@ -279,8 +284,15 @@ def format_table(summaries: list[dict]) -> str:
     for a in "xyz":
         rows.append((f"achieved/desired {a}", lambda s, a=a: _fmt(s["ratio_achieved_over_desired"][a], 1, 4)))
         rows.append((f"  spread (std) {a}", lambda s, a=a: _fmt(s["ratio_std"][a], 1, 4)))
+    for a in ("roll", "pitch", "yaw"):
+        rows.append((f"achieved/desired {a}", lambda s, a=a: _fmt(s["ratio_achieved_over_desired"].get(a), 1, 4)))
     rows += [
         ("RMS final error (mm)", lambda s: _fmt(s["rms_final_error_truth_m"], 1e3, 4)),
+        ("RMS final rotation error (mrad)", lambda s: _fmt(s.get("rms_final_error_truth_rad"), 1e3, 4)),
+        ("path tracking RMS / max (mm)", lambda s: "{} / {}".format(
+            _fmt(s.get("path_tracking_truth_m", {}).get("rms"), 1e3, 4),
+            _fmt(s.get("path_tracking_truth_m", {}).get("max"), 1e3, 4))),
+        ("completed as planned", lambda s: "yes" if s.get("plan_completed") else "no"),
         ("steps settled (0.1 mm)", lambda s: f"{s['steps_settled']}/{len(s['steps'])}"),
         ("slowest settle (s)", lambda s: _fmt(s["max_settle_s"], 1, 3)),
         ("mocap->command p50 (ms)", lambda s: _fmt(s["latency_mocap_to_command_s"]["p50"], 1e3, 3)),

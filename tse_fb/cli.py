@@ -12,6 +12,7 @@ import importlib
 import sys
 
 from .config import ConfigError
+from .logs import write_line
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -21,9 +22,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "motive-sim": ("bridges.motive_sim", "a simulated OptiTrack Motive speaking NatNet over UDP"),
     "mocap": ("bridges.mocap_bridge", "the mocap bridge: NatNet (or replay) onto zenoh"),
     "control": ("programs.controller", "the controller: state estimation and the feedback law"),
+    "router": ("tse_fb.router", "the lab's zenoh router: mutual TLS, access control by program"),
+    "certs": ("tse_fb.certs", "make a lab CA and one TLS certificate per program"),
     "record": ("tse_fb.recorder", "record every message under the robot prefix into an MCAP file"),
     "experiment": ("programs.experiment", "run a positioning experiment (open or closed loop)"),
     "tune": ("tse_fb.tune", "identify the loop from a run's log and design gains"),
+    "calibrate": ("tse_fb.calibrate", "the robot's geometry, the mocap registration and delay from a run's log"),
     "demo": ("programs.demo", "the README's main job: the paper's jog experiment, open and closed loop, on the simulation"),
 }
 
@@ -46,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(module.main(args) or 0)
     except (ConfigError, FileNotFoundError) as exc:
-        print(f"tse-fb {args.command}: {exc}", file=sys.stderr)
+        write_line(f"tse-fb {args.command}: {exc}")
         return 2
     except KeyboardInterrupt:
         return 130

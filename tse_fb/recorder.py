@@ -17,7 +17,6 @@ import dataclasses
 import io
 import os
 import signal
-import sys
 import threading
 import time
 from pathlib import Path
@@ -25,8 +24,11 @@ from pathlib import Path
 from mcap.data_stream import RecordBuilder
 from mcap.records import DataEnd, Footer
 
+from .access import owner
+from .clock import clock_for
 from .config import ConfigError, field
 from .log_recover import MAGIC, LogRecoveryError, log_writer, recover
+from .logs import write_line
 from .messages import MESSAGE_TYPES, now_ns, schema_bytes
 from .sysconfig import SystemConfig
 from .transport import Keys, open_session
@@ -169,8 +171,14 @@ def record(config: SystemConfig, out: str | Path, stop: threading.Event, metadat
     keys = Keys(zcfg.prefix)
     try:
         with open_session(zcfg) as session:
+            clock = clock_for(session, zcfg, "recorder")
+
             def on_sample(sample):
-                log.write(str(sample.key_expr), sample.payload.to_bytes(), now_ns())
+                key = str(sample.key_expr)
+                data = sample.payload.to_bytes()
+                role = owner(keys.suffix(key))
+                offset = clock.offset_ns(role) if role else 0
+                log.write(key, align(data, offset) if offset else data, now_ns())
 
             sub = session.declare_subscriber(keys.all, on_sample)
             if ready is not None:
@@ -178,9 +186,26 @@ def record(config: SystemConfig, out: str | Path, stop: threading.Event, metadat
             while not stop.wait(0.1):
                 pass
             sub.undeclare()
+            clock.close()
     finally:
         log.close()
     return log.count
+
+
+def align(data: bytes, offset_ns: int) -> bytes:
+    """A message from a host whose clock is ``offset_ns`` ahead of ours, with every absolute time
+    (the ``*_ns`` fields) on our clock: the log holds one clock. Not JSON: as it came."""
+    import msgspec
+    try:
+        msg = msgspec.json.decode(data)
+    except msgspec.DecodeError:
+        return data
+    if not isinstance(msg, dict):
+        return data
+    for k, v in msg.items():
+        if k.endswith("_ns") and type(v) is int and v > 0:
+            msg[k] = v - offset_ns
+    return msgspec.json.encode(msg)
 
 
 def recover_unclean(path: str | Path, exit_code: int | None) -> str | None:
@@ -212,7 +237,7 @@ def main(args: argparse.Namespace) -> int:
     if args.recover is not None:
         if args.config is not None:
             raise ConfigError(f"--recover takes no config (got {args.config!r})")
-        print(f"recorder: {_recovered_line(recover(args.recover, args.out))}", file=sys.stderr)
+        write_line(f"recorder: {_recovered_line(recover(args.recover, args.out))}")
         return 0
     if args.config is None:
         raise ConfigError("a system config TOML is needed to record (or --recover FILE to repair a log)")
@@ -224,5 +249,5 @@ def main(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     t0 = time.monotonic()
     n = record(config, out, stop)
-    print(f"recorder: {n} messages in {time.monotonic() - t0:.1f} s -> {out}", file=sys.stderr)
+    write_line(f"recorder: {n} messages in {time.monotonic() - t0:.1f} s -> {out}")
     return 0
