@@ -26,7 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "certs": ("tse_fb.certs", "make a lab CA and one TLS certificate per program"),
     "record": ("tse_fb.recorder", "record every message under the robot prefix into an MCAP file"),
     "experiment": ("programs.experiment", "run a positioning experiment (open or closed loop)"),
-    "tune": ("tse_fb.tune", "identify the loop from a run's log and design gains"),
+    "tune": ("programs.tune", "identify the loop from a run's log and design gains"),
     "calibrate": ("tse_fb.calibrate", "the robot's geometry, the mocap registration and delay from a run's log"),
     "demo": ("programs.demo", "the README's main job: the paper's jog experiment, open and closed loop, on the simulation"),
 }

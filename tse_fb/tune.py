@@ -10,7 +10,6 @@ being designed (plant, feedback path, loop and reference transfer functions) is
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -27,7 +26,7 @@ import numpy as np  # noqa: E402
 from .config import ConfigError
 from .feedback import Gains
 from .deadband import DeadBand, _jogs, identify_dead_band
-from .identify import (AXES, MIN_SNR, ROTATION, AxisModel, ExcitationError, Identification, LoopData, _Prepared,
+from .identify import (AXES, ROTATION, AxisModel, ExcitationError, Identification, LoopData,
                        display_unit, identify, load_run)
 from .jog_sim import JogResult, SimPlant, logged_goal, simulate, variants
 from .jog_sim import jog_metrics as plan_jog_metrics
@@ -195,7 +194,7 @@ class AxisCheck:
     limited_by: str
     why_kept: str = ""
     ranked: tuple = ()                # the candidates that passed the fast check, best first
-    loop: dict | None = None          # the check through the real loop (tse_fb.loop_check)
+    loop: dict | None = None          # the check through the real loop (programs.tune_check)
 
     def as_json(self) -> dict:
         def cand(c: Candidate):
@@ -317,129 +316,6 @@ def check_axis(data: LoopData, ident: Identification, name: str, design: AxisDes
     return AxisCheck(name, band, current, measured, chosen, False, limit, ranked=ranked)
 
 
-LOOP_RANKS = 2          # candidates per axis tried through the real loop, best of the fast check first
-LOOP_OVERSHOOT_FRACTION = 0.8   # overshoot through the real loop at most this fraction of the allowed
-
-
-def _with_axes(base: Gains, cands: dict[str, Candidate]) -> Gains:
-    kp, ki, rd, rl = list(base.kp), list(base.ki), list(base.ref_delay_s), list(base.ref_lag_s)
-    ff = [list(r) for r in base.ff_matrix]
-    for name, c in cands.items():
-        i = AXES.index(name)
-        kp[i], ki[i], rd[i], rl[i], ff[i][i] = c.kp, c.ki, c.ref_delay_s, c.ref_lag_s, c.ff
-    return dataclasses.replace(base, kp=tuple(kp), ki=tuple(ki), ref_delay_s=tuple(rd), ref_lag_s=tuple(rl),
-                               ff_matrix=tuple(tuple(r) for r in ff))
-
-
-def _loop_plants(ident: Identification, checks: dict[str, "AxisCheck"], k: float = 2.0):
-    """The identified plant for loopsim (nominal; the dead band left out of the axes whose logged jogs it does
-    not reproduce, see loop_verify) and its two corners within ``k`` standard errors: slow (gains low, dead
-    band wide, a frame more delay) and fast (gains high, dead band narrow)."""
-    from .loop_check import PIPELINE_S, AxisPlant
-    nom, slow, fast = {}, {}, {}
-    for name, c in checks.items():
-        i, b, pm = AXES.index(name), c.band, ident.plant[name]
-        w = b.width if math.isfinite(b.width_se) else 0.0
-        se_w = b.width_se if math.isfinite(b.width_se) else 0.0
-        scatter = max([e * math.sqrt(n) for _, _, e, n in b.by_size if math.isfinite(e)] or [0.0])
-        du, dd = max(k * b.gain_up_se, scatter), max(k * b.gain_down_se, scatter)
-        extra = max(0.0, pm.delay_s + pm.lag_s - PIPELINE_S)
-        nom[i] = AxisPlant(b.gain_up, b.gain_down, w, extra)
-        slow[i] = AxisPlant(b.gain_up - du, b.gain_down - dd, w + k * se_w, extra + pm.ts)
-        fast[i] = AxisPlant(b.gain_up + du, b.gain_down + dd, max(0.0, w - k * se_w), extra)
-    return nom, slow, fast
-
-
-def _jog_result(run, name) -> JogResult:
-    return JogResult(run.axis_settle[name], run.axis_overshoot[name], run.axis_hold[name])
-
-
-def loop_verify(run_path: Path, data: LoopData, ident: Identification, checks: dict[str, "AxisCheck"], base: Gains,
-                current_gains: Gains, max_overshoot: float = 10.0) -> dict[str, "AxisCheck"]:
-    """The fast check's best candidates through the real loop (programs.loopsim: the Controller's PoseFilter and
-    feedback law, the drives' SYNC pipeline, mocap) on the identified plant and the logged jog sequence, on the
-    plant and its two corners; an axis takes the first candidate whose predicted worst jog over the three is no
-    slower than the current gains' measured worst jog, that settles every jog in each and overshoots at most
-    LOOP_OVERSHOOT_FRACTION of ``max_overshoot``; else it keeps the current gains and says so.
-
-    The model is first checked against the log itself: the current gains through the loop, with the identified
-    dead band and without it; an axis keeps the dead band only if it reproduces the measured jogs better.
-    """
-    from .loop_check import AxisPlant, marker_noise, plan_from_log, run_estimator, run_loop
-    plan = plan_from_log(data)
-    noise = marker_noise(data)
-    est = run_estimator(run_path)
-    tol = {AXES.index(n): (SETTLE_TOL_RAD if ROTATION[AXES.index(n)] else SETTLE_TOL_M) for n in checks}
-    nom, slow, fast = _loop_plants(ident, checks)
-
-    def go(gains, axes_plant, seed=0):
-        return run_loop(plan, data.rate_hz, gains, axes_plant, noise, tol, seed=seed, estimator=est)
-
-    # which model reproduces the log: the current gains through the loop with and without the dead band
-    no_band = {i: dataclasses.replace(a, width=0.0) for i, a in nom.items()}
-    with_b, without_b = go(current_gains, nom), go(current_gains, no_band)
-    band_used = {}
-    for name, c in checks.items():
-        meas = c.measured.counted
-        err = []
-        for r in (with_b, without_b):
-            pred = _jog_result(r, name).counted
-            n = min(len(pred), len(meas))
-            err.append(float(np.sqrt(np.mean((pred[:n] - meas[:n]) ** 2))) if n else math.inf)
-        band_used[name] = err[0] <= err[1]
-        if not band_used[name]:
-            i = AXES.index(name)
-            nom[i], fast[i] = no_band[i], dataclasses.replace(fast[i], width=0.0)
-            slow[i] = dataclasses.replace(slow[i], width=max(0.0, c.band.width_se if math.isfinite(c.band.width_se)
-                                                             else 0.0) * 2.0)
-    model_err = {name: (with_b if band_used[name] else without_b) for name in checks}
-    out = dict(checks)
-    pending = {n: c for n, c in checks.items() if c.ranked}
-    tried: dict[str, list] = {n: [] for n in checks}
-    final_run = None
-    for rank in range(LOOP_RANKS):
-        trial = {n: c.ranked[min(rank, len(c.ranked) - 1)] for n, c in pending.items()}
-        if not trial:
-            break
-        gains = _with_axes(base, {**{n: out[n].current for n in checks if n not in trial}, **trial})
-        runs = [go(gains, nom), go(gains, slow, 1), go(gains, fast, 2)]
-        for name, cand in trial.items():
-            res = [_jog_result(r, name) for r in runs]
-            worst = max(r.worst_s for r in res)
-            mean = float(np.mean([r.mean_s for r in res]))
-            over = max(r.max_overshoot for r in res)
-            ok_all = all(r.settled == len(r.settle_s) for r in res)
-            c = out[name]
-            tried[name].append({"kp": cand.kp, "ki": cand.ki, "ff": cand.ff, "predicted_worst_s": worst,
-                                "predicted_mean_s": mean, "predicted_overshoot_percent": over, "settled_all": ok_all})
-            if (ok_all and worst <= c.measured.worst_s and mean < c.measured.mean_s
-                    and over <= LOOP_OVERSHOOT_FRACTION * max_overshoot):
-                out[name] = dataclasses.replace(c, kept_current=False, why_kept="", chosen=dataclasses.replace(
-                    cand, nominal=res[0], worst_s=worst, mean_s=mean, overshoot=over, settled_all=ok_all))
-                del pending[name]
-                final_run = runs[0]
-        if not pending:
-            break
-    for name, c in pending.items():
-        t = tried[name][-1]
-        out[name] = dataclasses.replace(c, chosen=c.current, kept_current=True, why_kept=(
-            f"through the real loop the best candidates' predicted worst jog is {t['predicted_worst_s']:.3f} s, mean "
-            f"{t['predicted_mean_s']:.3f} s, overshoot {t['predicted_overshoot_percent']:.1f} %"
-            f"{'' if t['settled_all'] else ', not every jog settled'}: not better than the current gains' measured "
-            f"worst {c.measured.worst_s:.3f} s, mean {c.measured.mean_s:.3f} s"))
-    final = _with_axes(base, {n: out[n].chosen for n in checks})
-    if pending or final_run is None:
-        final_run = go(final, nom)
-    for name in checks:
-        pred_cur = _jog_result(model_err[name], name)
-        out[name] = dataclasses.replace(out[name], loop={
-            "dead_band_used": band_used[name], "current_predicted_settle_s": list(pred_cur.settle_s),
-            "current_predicted_worst_s": pred_cur.worst_s, "current_predicted_mean_s": pred_cur.mean_s,
-            "tried": tried[name], "marker_noise_m": noise,
-            "run_predicted_step_settle_s": list(final_run.step_settle)})
-    return out
-
-
 # --- plain output ---------------------------------------------------------------------
 
 def plain_table(data: LoopData, ident: Identification, checks: dict[str, AxisCheck], skipped: dict[str, str],
@@ -502,7 +378,8 @@ def _input_gains(path: Path, gains_file: str | None) -> Gains:
 def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 60.0, gains_out: str | Path | None = None,
          gains_in: str | None = None, axes: tuple[str, ...] | None = None, jog_m: float = 6.35e-3,
          jog_rad: float = math.radians(1.0), plot: bool = True, data: LoopData | None = None,
-         reference_model: bool = True, feedforward: bool = True, prefix: str | None = None) -> dict:
+         reference_model: bool = True, feedforward: bool = True, prefix: str | None = None,
+         verify=None) -> dict:
     """Identify, design, and write gains TOML, text report and PNG. Returns the result as a dict.
 
     ``gains_in``: the gains whose non-gain fields (limits, speeds) the output
@@ -510,7 +387,9 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
     the built-in defaults). ``reference_model``: design the law with the
     identified delay as its reference model (tse_fb.feedback), else without;
     ``feedforward``: set the feed-forward gain to the inverse of the
-    identified gain, else keep the input's.
+    identified gain, else keep the input's. ``verify``: the check through the real loop,
+    ``verify(run, data, ident, checks, base, current_gains) -> checks`` (programs.tune_check.loop_verify, which
+    ``tse-fb tune`` passes); without it only the fast check (tse_fb.jog_sim) chooses.
     """
     import time
     clock = [time.perf_counter()]
@@ -550,8 +429,8 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
     lap("self_check")
     current_gains = base if logged is None else dataclasses.replace(
         base, kp=tuple(float(v) for v in logged[0]), ki=tuple(float(v) for v in logged[1]))
-    if data.target is not None and data.steps:
-        checks = loop_verify(run, data, ident, checks, base, current_gains)
+    if verify is not None and data.target is not None and data.steps:
+        checks = verify(run, data, ident, checks, base, current_gains)
     lap("loop_check")
     kp, ki = list(base.kp), list(base.ki)
     ref_delay, ref_lag = list(base.ref_delay_s), list(base.ref_lag_s)
@@ -716,37 +595,6 @@ def report_table(ident: Identification, designs: dict[str, AxisDesign], data: Lo
               "logged settle: the same prediction for the gains the run used; 2x err: phase margin and settle "
               "with the plant's gain error doubled (the feed-forward left as tuned)."]
     return "\n".join(lines)
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("run", help="run folder (with log.mcap) or an MCAP log")
-    p.add_argument("--out", help="report folder (default RUN/tune)")
-    p.add_argument("--phase-margin", type=float, default=60.0, help="phase margin to design for (deg, default 60)")
-    p.add_argument("--gains-out", help="gains TOML to write (default OUT/gains.toml)")
-    p.add_argument("--gains", help="gains TOML whose limits and speeds to keep (default: the run's, else built-in)")
-    p.add_argument("--axes", default=None, help="axes to tune, comma separated (default: those the log excites)")
-    p.add_argument("--no-reference-model", dest="reference_model", action="store_false",
-                   help="design the plain law (error against the undelayed reference)")
-    p.add_argument("--no-feedforward", dest="feedforward", action="store_false",
-                   help="keep the input's feed-forward matrix (default: the inverse of the identified gains)")
-    p.add_argument("--prefix", help="robot prefix of the log to tune (default: the log's only robot)")
-    p.add_argument("--no-plot", dest="plot", action="store_false", help="skip the PNG report")
-
-
-def main(args: argparse.Namespace) -> int:
-    axes = tuple(a.strip() for a in args.axes.split(",") if a.strip()) if args.axes else None
-    bad = [a for a in axes or () if a not in AXES]
-    if bad:
-        raise ConfigError(f"--axes: unknown axis {bad[0]!r} (axes are {', '.join(AXES)})")
-    if not 0 < args.phase_margin < 90:
-        raise ConfigError(f"--phase-margin = {args.phase_margin} must be between 0 and 90 degrees")
-    result = tune(args.run, args.out, args.phase_margin, args.gains_out, args.gains, axes, plot=args.plot,
-                  reference_model=args.reference_model, feedforward=args.feedforward, prefix=args.prefix)
-    print(result["table"])
-    print(f"gains: {result['gains_file']} (details: {Path(result['gains_file']).parent / 'tune_report.txt'})")
-    if "report_png" in result:
-        print(f"report: {result['report_png']}")
-    return 0
 
 
 __all__ = ["design_axis", "tune"]
