@@ -76,7 +76,8 @@ class IdentifiedPlant:
         self._c = self.pose.copy()
         self._nut = self.pose.copy()
         self._u = self.pose.copy()
-        self._hist = {i: [self.pose[i]] * (1 + int(round(a.extra_delay_s / sync_s))) for i, a in self.axes.items()}
+        # n SYNCs of delay: n values queued; each update appends the newest and takes the oldest
+        self._hist = {i: [self.pose[i]] * int(round(a.extra_delay_s / sync_s)) for i, a in self.axes.items()}
         self.failures = 0
         self.last_error = ""
 
@@ -186,8 +187,10 @@ def run_estimator(run: Path):
         return None
 
 
-LOOP_RANKS = 2          # candidates per axis tried through the real loop, best of the fast check first
-LOOP_OVERSHOOT_FRACTION = 0.8   # overshoot through the real loop at most this fraction of the allowed
+KP_LADDER = (1.0, 1.5, 2.0, 2.5, 3.0)   # candidate Kp, times the current, up to the phase-margin limit
+KI_BETA = 0.02                          # the one integral candidate: Ki = KI_BETA Kp^2 at the best Kp
+LOOP_OVERSHOOT_FRACTION = 0.8           # overshoot through the loop at most this fraction of the allowed
+CORNER_SE = 2.0                         # the plant's corners: gain and dead band this many standard errors off
 
 
 def _with_axes(base: Gains, cands: dict[str, Candidate]) -> Gains:
@@ -200,112 +203,193 @@ def _with_axes(base: Gains, cands: dict[str, Candidate]) -> Gains:
                                ff_matrix=tuple(tuple(r) for r in ff))
 
 
-def _loop_plants(ident: Identification, checks: dict[str, AxisCheck], k: float = 2.0):
-    """The identified plant for loopsim (nominal; the dead band left out of the axes whose logged jogs it does
-    not reproduce, see loop_verify) and its two corners within ``k`` standard errors: slow (gains low, dead
-    band wide, a frame more delay) and fast (gains high, dead band narrow)."""
-    nom, slow, fast = {}, {}, {}
-    for name, c in checks.items():
-        i, b, pm = AXES.index(name), c.band, ident.plant[name]
-        w = b.width if math.isfinite(b.width_se) else 0.0
-        se_w = b.width_se if math.isfinite(b.width_se) else 0.0
-        scatter = max([e * math.sqrt(n) for _, _, e, n in b.by_size if math.isfinite(e)] or [0.0])
-        du, dd = max(k * b.gain_up_se, scatter), max(k * b.gain_down_se, scatter)
-        extra = max(0.0, pm.delay_s + pm.lag_s - PIPELINE_S)
-        nom[i] = AxisPlant(b.gain_up, b.gain_down, w, extra)
-        slow[i] = AxisPlant(b.gain_up - du, b.gain_down - dd, w + k * se_w, extra + pm.ts)
-        fast[i] = AxisPlant(b.gain_up + du, b.gain_down + dd, max(0.0, w - k * se_w), extra)
-    return nom, slow, fast
-
-
 def _jog_result(run, name) -> JogResult:
     return JogResult(run.axis_settle[name], run.axis_overshoot[name], run.axis_hold[name])
 
 
-def loop_verify(run_path: Path, data: LoopData, ident: Identification, checks: dict[str, AxisCheck], base: Gains,
-                current_gains: Gains, max_overshoot: float = 10.0) -> dict[str, AxisCheck]:
-    """The fast check's best candidates through the real loop (programs.loopsim: the Controller's PoseFilter and
-    feedback law, the drives' SYNC pipeline, mocap) on the identified plant and the logged jog sequence, on the
-    plant and its two corners; an axis takes the first candidate whose predicted worst jog over the three is no
-    slower than the current gains' measured worst jog, that settles every jog in each and overshoots at most
-    LOOP_OVERSHOOT_FRACTION of ``max_overshoot``; else it keeps the current gains and says so.
+def _reproduction_error(pred: JogResult, meas: JogResult) -> float:
+    a, b = pred.counted, meas.counted
+    n = min(len(a), len(b))
+    return float(np.sqrt(np.mean((a[:n] - b[:n]) ** 2))) if n else math.inf
 
-    The model is first checked against the log itself: the current gains through the loop, with the identified
-    dead band and without it; an axis keeps the dead band only if it reproduces the measured jogs better.
+
+def _corners(nom: dict[int, AxisPlant], checks: dict[str, AxisCheck], k: float = CORNER_SE):
+    """The identified plant varied within ``k`` standard errors of what was identified: slow (gains low, dead
+    band wide) and fast (gains high, dead band narrow). The delay is a whole number of frames the fit tells
+    apart, so it stays."""
+    slow, fast = {}, {}
+    for name, c in checks.items():
+        i, b = AXES.index(name), c.band
+        se_w = b.width_se if math.isfinite(b.width_se) else b.width
+        w = nom[i].width
+        wide = w + k * se_w if w > 0 else 0.0     # an axis modelled without a band keeps none
+        slow[i] = dataclasses.replace(nom[i], gain_up=b.gain_up - k * b.gain_up_se,
+                                      gain_down=b.gain_down - k * b.gain_down_se, width=wide)
+        fast[i] = dataclasses.replace(nom[i], gain_up=b.gain_up + k * b.gain_up_se,
+                                      gain_down=b.gain_down + k * b.gain_down_se, width=max(0.0, w - k * se_w))
+    return slow, fast
+
+
+def _limit(chosen: Candidate, ladder: list[Candidate], tried: list[dict], current_kp: float,
+           max_overshoot: float) -> str:
+    """What held Kp where it is: a higher candidate overshot or left a jog unsettled, the phase margin capped
+    the ladder, or the higher ones were simply no faster."""
+    above = [t for t in tried if t["kp"] > chosen.kp * 1.001 and t["ki"] == 0.0]
+    if any(not t["settled_all"] or t["nominal_overshoot_percent"] > LOOP_OVERSHOOT_FRACTION * max_overshoot
+           for t in above):
+        return "overshoot"
+    if ladder and ladder[-1].kp < current_kp * KP_LADDER[-1] * 0.999 and chosen.kp >= ladder[-1].kp * 0.999:
+        return "phase margin"
+    return "no faster above"
+
+
+def loop_verify(run_path: Path, data: LoopData, ident: Identification, checks: dict[str, AxisCheck], base: Gains,
+                current_gains: Gains, max_overshoot: float = 10.0, pm_target: float = 60.0) -> dict[str, AxisCheck]:
+    """Gains chosen through the real loop (programs.loopsim: the Controller's PoseFilter and feedback law, the
+    drives' SYNC pipeline, mocap) on the identified plant and the logged jog sequence.
+
+    1. The model is checked against the log: the current gains through the loop on the plant with and without
+       the identified dead band, with and without the delay the joint fit finds beyond loopsim's own pipeline;
+       each axis keeps the variant that reproduces its measured jogs best.
+    2. Candidates per axis: the feed-forward the inverse of the gain identified beside the dead band, the
+       reference model the feedback path's delay and lag, Kp on KP_LADDER (to the phase-margin limit), Ki 0;
+       and Ki = KI_BETA Kp^2 at the best Kp (integral action against what the dead band leaves).
+    3. The best candidate by mean settle that settles every jog with overshoot <= LOOP_OVERSHOOT_FRACTION of
+       ``max_overshoot`` is run on the plant's two corners (gain and dead band CORNER_SE standard errors off);
+       it is taken only if, over the three, every jog settles, the worst jog is no slower than the current
+       gains' measured worst and the mean is below the current gains' predicted and measured means. Otherwise
+       the next candidate; none left: the axis keeps the current gains and says why.
     """
+    from tse_fb.loop_model import frequency_grid
+    from tse_fb.tune import _kp_for_margin
     plan = plan_from_log(data)
     noise = marker_noise(data)
     est = run_estimator(run_path)
     tol = {AXES.index(n): (SETTLE_TOL_RAD if ROTATION[AXES.index(n)] else SETTLE_TOL_M) for n in checks}
-    nom, slow, fast = _loop_plants(ident, checks)
 
     def go(gains, axes_plant, seed=0):
         return run_loop(plan, data.rate_hz, gains, axes_plant, noise, tol, seed=seed, estimator=est)
 
-    # which model reproduces the log: the current gains through the loop with and without the dead band
-    no_band = {i: dataclasses.replace(a, width=0.0) for i, a in nom.items()}
-    with_b, without_b = go(current_gains, nom), go(current_gains, no_band)
-    band_used = {}
+    # 1. which model reproduces the log
+    options = {}
     for name, c in checks.items():
-        meas = c.measured.counted
-        err = []
-        for r in (with_b, without_b):
-            pred = _jog_result(r, name).counted
-            n = min(len(pred), len(meas))
-            err.append(float(np.sqrt(np.mean((pred[:n] - meas[:n]) ** 2))) if n else math.inf)
-        band_used[name] = err[0] <= err[1]
-        if not band_used[name]:
-            i = AXES.index(name)
-            nom[i], fast[i] = no_band[i], dataclasses.replace(fast[i], width=0.0)
-            slow[i] = dataclasses.replace(slow[i], width=max(0.0, c.band.width_se if math.isfinite(c.band.width_se)
-                                                             else 0.0) * 2.0)
-    model_err = {name: (with_b if band_used[name] else without_b) for name in checks}
-    out = dict(checks)
-    pending = {n: c for n, c in checks.items() if c.ranked}
+        b, pm = c.band, ident.plant[name]
+        extra = max(0.0, b.delay_lag_s - PIPELINE_S) if b.delay_lag_s else max(0.0, pm.delay_s + pm.lag_s - PIPELINE_S)
+        w = b.width if math.isfinite(b.width_se) else 0.0
+        options[name] = [AxisPlant(b.gain_up, b.gain_down, w, extra), AxisPlant(b.gain_up, b.gain_down, 0.0, extra),
+                         AxisPlant(b.gain_up, b.gain_down, w, 0.0), AxisPlant(b.gain_up, b.gain_down, 0.0, 0.0)]
+    repro = [go(current_gains, {AXES.index(n): opts[v] for n, opts in options.items()}) for v in range(4)]
+    nom, model, current_pred = {}, {}, {}
+    for name, c in checks.items():
+        errs = [_reproduction_error(_jog_result(r, name), c.measured) for r in repro]
+        v = int(np.argmin(errs))
+        nom[AXES.index(name)] = options[name][v]
+        current_pred[name] = _jog_result(repro[v], name)
+        model[name] = {"dead_band_used": options[name][v].width > 0, "dead_band_m": options[name][v].width,
+                       "extra_delay_s": options[name][v].extra_delay_s, "reproduction_rms_s": errs[v],
+                       "reproduction_rms_s_by_variant": errs}
+    slow, fast = _corners(nom, checks)
+
+    # 2. the candidates, and each through the loop on the nominal plant
+    ladder: dict[str, list[Candidate]] = {}
+    w_grid = {}
+    for name, c in checks.items():
+        fb = ident.feedback[name]
+        w_grid[name] = w_grid.get(name) or frequency_grid(fb.ts, 1500)
+        kp_max = _kp_for_margin(fb, 0.0, pm_target, w_grid[name])
+        ff = 1.0 / c.band.gain if c.band.gain > 0 else c.current.ff
+        kps = sorted({min(c.current.kp * m, kp_max) for m in KP_LADDER if kp_max > 0})
+        ladder[name] = [Candidate(float(kp), 0.0, float(ff), fb.delay_frames * fb.ts, fb.lag_s) for kp in kps]
+    levels = max(len(v) for v in ladder.values())
     tried: dict[str, list] = {n: [] for n in checks}
-    final_run = None
-    for rank in range(LOOP_RANKS):
-        trial = {n: c.ranked[min(rank, len(c.ranked) - 1)] for n, c in pending.items()}
-        if not trial:
-            break
-        gains = _with_axes(base, {**{n: out[n].current for n in checks if n not in trial}, **trial})
-        runs = [go(gains, nom), go(gains, slow, 1), go(gains, fast, 2)]
+    scored: dict[str, list] = {n: [] for n in checks}
+
+    def score(name, cand, res: JogResult):
+        ok = res.settled == len(res.settle_s) and res.max_overshoot <= LOOP_OVERSHOOT_FRACTION * max_overshoot
+        tried[name].append({"kp": cand.kp, "ki": cand.ki, "ff": cand.ff, "ref_delay_s": cand.ref_delay_s,
+                            "nominal_worst_s": res.worst_s, "nominal_mean_s": res.mean_s,
+                            "nominal_overshoot_percent": res.max_overshoot, "settled_all": res.settled == len(res.settle_s)})
+        if ok:
+            scored[name].append((res.mean_s, res.worst_s, cand))
+
+    for lv in range(levels):
+        trial = {n: ld[min(lv, len(ld) - 1)] for n, ld in ladder.items() if lv < len(ld)}
+        run = go(_with_axes(base, {**{n: ladder[n][-1] for n in checks if n not in trial}, **trial}), nom)
         for name, cand in trial.items():
+            score(name, cand, _jog_result(run, name))
+    best_kp = {n: (min(sc, key=lambda t: (t[0], t[1]))[2] if sc else None) for n, sc in scored.items()}
+    integral = {n: dataclasses.replace(c, ki=KI_BETA * c.kp * c.kp) for n, c in best_kp.items() if c is not None}
+    if integral:
+        run = go(_with_axes(base, {**{n: c for n, c in best_kp.items() if c is not None}, **integral}), nom)
+        for name, cand in integral.items():
+            score(name, cand, _jog_result(run, name))
+
+    # 3. the best on the corners; the next if it fails there
+    out = dict(checks)
+    order = {n: [t[2] for t in sorted(sc, key=lambda t: (t[0], t[1]))] for n, sc in scored.items()}
+    verdict: dict[str, dict] = {}
+    pending = {n for n in checks if order[n]}
+    for _ in range(2):
+        if not pending:
+            break
+        trial = {n: order[n][0] for n in pending}
+        gains = _with_axes(base, {**{n: out[n].chosen if not out[n].kept_current else out[n].current
+                                     for n in checks if n not in trial}, **trial})
+        runs = [go(gains, nom), go(gains, slow, 1), go(gains, fast, 2)]
+        for name in list(pending):
+            cand, c = trial[name], out[name]
             res = [_jog_result(r, name) for r in runs]
             worst = max(r.worst_s for r in res)
             mean = float(np.mean([r.mean_s for r in res]))
             over = max(r.max_overshoot for r in res)
             ok_all = all(r.settled == len(r.settle_s) for r in res)
-            c = out[name]
-            tried[name].append({"kp": cand.kp, "ki": cand.ki, "ff": cand.ff, "predicted_worst_s": worst,
-                                "predicted_mean_s": mean, "predicted_overshoot_percent": over, "settled_all": ok_all})
-            if (ok_all and worst <= c.measured.worst_s and mean < c.measured.mean_s
+            verdict[name] = {"kp": cand.kp, "ki": cand.ki, "ff": cand.ff, "predicted_worst_s": worst,
+                             "predicted_mean_s": mean, "predicted_overshoot_percent": over, "settled_all": ok_all}
+            if (ok_all and worst <= c.measured.worst_s and mean < min(c.measured.mean_s, current_pred[name].mean_s)
                     and over <= LOOP_OVERSHOOT_FRACTION * max_overshoot):
-                out[name] = dataclasses.replace(c, kept_current=False, why_kept="", chosen=dataclasses.replace(
-                    cand, nominal=res[0], worst_s=worst, mean_s=mean, overshoot=over, settled_all=ok_all))
-                del pending[name]
-                final_run = runs[0]
-        if not pending:
-            break
-    for name, c in pending.items():
-        t = tried[name][-1]
-        out[name] = dataclasses.replace(c, chosen=c.current, kept_current=True, why_kept=(
-            f"through the real loop the best candidates' predicted worst jog is {t['predicted_worst_s']:.3f} s, mean "
-            f"{t['predicted_mean_s']:.3f} s, overshoot {t['predicted_overshoot_percent']:.1f} %"
-            f"{'' if t['settled_all'] else ', not every jog settled'}: not better than the current gains' measured "
-            f"worst {c.measured.worst_s:.3f} s, mean {c.measured.mean_s:.3f} s"))
+                limit = _limit(cand, ladder[name], tried[name], c.current.kp, max_overshoot)
+                out[name] = dataclasses.replace(c, kept_current=False, why_kept="", limited_by=limit,
+                                                chosen=dataclasses.replace(cand, nominal=res[0], worst_s=worst,
+                                                                           mean_s=mean, overshoot=over,
+                                                                           settled_all=ok_all))
+                pending.discard(name)
+            else:
+                order[name] = order[name][1:]
+                if not order[name]:
+                    pending.discard(name)
+    for name, c in checks.items():
+        if not out[name].kept_current:
+            continue
+        v = verdict.get(name)
+        cur = current_pred[name]
+        if v is None:
+            why = (f"through the loop no candidate settles every logged jog with overshoot <= "
+                   f"{LOOP_OVERSHOOT_FRACTION * max_overshoot:g} %")
+        else:
+            why = (f"through the loop the best candidate (Kp {v['kp']:.3g}, Ki {v['ki']:.3g}) predicts worst "
+                   f"{v['predicted_worst_s']:.3f} s, mean {v['predicted_mean_s']:.3f} s, overshoot "
+                   f"{v['predicted_overshoot_percent']:.1f} %{'' if v['settled_all'] else ', not every jog settled'} "
+                   f"over the plant and its corners: not better than the current gains (measured worst "
+                   f"{c.measured.worst_s:.3f} s, mean {c.measured.mean_s:.3f} s; predicted mean {cur.mean_s:.3f} s)")
+        out[name] = dataclasses.replace(c, chosen=dataclasses.replace(c.current, nominal=cur, worst_s=cur.worst_s,
+                                                                       mean_s=cur.mean_s, overshoot=cur.max_overshoot,
+                                                                       settled_all=cur.settled == len(cur.settle_s)),
+                                        kept_current=True, why_kept=why, limited_by="-")
+    # the chosen gains on the plant and its corners (other noise seeds): each step's worst of the three
     final = _with_axes(base, {n: out[n].chosen for n in checks})
-    if pending or final_run is None:
-        final_run = go(final, nom)
+    final_runs = [go(final, nom), go(final, slow, 1), go(final, fast, 2)]
+    final_run = final_runs[0]
+    step_worst = [None if any(r.step_settle[k] is None for r in final_runs) else max(r.step_settle[k] for r in final_runs)
+                  for k in range(min(len(r.step_settle) for r in final_runs))]
     for name in checks:
-        pred_cur = _jog_result(model_err[name], name)
+        cur = current_pred[name]
         out[name] = dataclasses.replace(out[name], loop={
-            "dead_band_used": band_used[name], "current_predicted_settle_s": list(pred_cur.settle_s),
-            "current_predicted_worst_s": pred_cur.worst_s, "current_predicted_mean_s": pred_cur.mean_s,
-            "tried": tried[name], "marker_noise_m": noise,
-            "run_predicted_step_settle_s": list(final_run.step_settle)})
+            **model[name], "current_predicted_settle_s": list(cur.settle_s),
+            "current_predicted_worst_s": cur.worst_s, "current_predicted_mean_s": cur.mean_s,
+            "tried": tried[name], "verdict": verdict.get(name), "marker_noise_m": noise,
+            "run_predicted_step_settle_s": step_worst, "run_predicted_nominal_step_settle_s": list(final_run.step_settle),
+            "final_predicted_settle_s": list(_jog_result(final_run, name).settle_s)})
     return out
-
 
 
 __all__ = ["AxisPlant", "IdentifiedPlant", "LoopRun", "PIPELINE_S", "loop_verify", "marker_noise", "plan_from_log",

@@ -52,6 +52,15 @@ class DeadBand:
     gain_down_se: float
     reversals: int        # reversals of the logged plan along this axis (beyond the noise)
     by_size: tuple[tuple[float, float, float, int], ...] = ()  # (jog size, gain, se, jogs)
+    pole: float = 0.0     # the lag's pole and the delay fitted with the band
+    delay_frames: int = 0
+    ts: float = 0.01      # frame period (s)
+
+    @property
+    def delay_lag_s(self) -> float:
+        """The fitted delay plus the lag's time constant (s)."""
+        a = self.pole
+        return self.delay_frames * self.ts + (0.0 if a <= 0 else -self.ts / math.log(a))
 
     @property
     def gain(self) -> float:
@@ -73,19 +82,32 @@ def _fit(c, y, ok, a, d, w):
     return float(r @ r), theta, X
 
 
-def identify_dead_band(data: LoopData, model: AxisModel, y: np.ndarray | None = None) -> DeadBand:
-    """The dead band and the gains per direction and jog size of ``model``'s axis (lag and delay from it).
+POLES = tuple(np.round(np.arange(0.0, 0.91, 0.05), 2))   # the lag's pole searched jointly with the band
+W_COARSE = 4       # the joint search's width grid: every W_COARSE-th point of the fine one
 
-    ``y``: the measured pose of the axis (default the mocap pose).
+
+def identify_dead_band(data: LoopData, model: AxisModel, y: np.ndarray | None = None) -> DeadBand:
+    """The dead band and the gains per direction and jog size of ``model``'s axis, with its lag and delay.
+
+    The dead band and the lag trade off (a play delays the motion after a reversal as a lag does), so they
+    are fitted jointly: the width, the pole (POLES) and the delay (the identified one +- 1 frame) with the
+    least residual, the width then refined on the fine grid at that structure. ``y``: the measured pose of
+    the axis (default the mocap pose).
     """
     i = model.index
     start = int(np.argmax(np.isfinite(data.c).all(axis=1)))
     c = _fill(data.c[start:, i])
     y = (data.m[:, i] if y is None else y)[start:]
     ok = np.isfinite(y)
-    a, d = model.pole, model.delay_frames
     rot = 10.0 if i >= 3 else 1.0  # rad per m: 0.1 m from plate centre to apex
     grid = np.arange(0.0, W_MAX * rot + 1e-12, W_STEP * rot)
+    coarse = grid[::W_COARSE]
+    delays = [d for d in (model.delay_frames - 1, model.delay_frames, model.delay_frames + 1) if d >= 0]
+    # the profile over the structures: per coarse width the least residual over (pole, delay)
+    table = np.array([[[_fit(c, y, ok, a, d, w)[0] for w in coarse] for a in POLES] for d in delays])
+    di, ai, _ = np.unravel_index(int(np.argmin(table)), table.shape)
+    d, a = delays[di], float(POLES[ai])
+    profile = table.min(axis=(0, 1))
     rss = np.array([_fit(c, y, ok, a, d, w)[0] for w in grid])
     j = int(np.argmin(rss))
     n = int(ok.sum())
@@ -96,25 +118,16 @@ def identify_dead_band(data: LoopData, model: AxisModel, y: np.ndarray | None = 
     r = y[ok] - X_j @ theta_j
     r = r - r.mean()
     tau = _autocorrelation_time(r)
-    sigma2 = rss[j] / max(n - 4, 1) * tau
-    # profile: the widths whose residual lies within one noise variance of the best
-    inside = grid[rss <= rss[j] + sigma2]
+    sigma2 = rss[j] / max(n - 5, 1) * tau
     width = float(grid[j])
     if 0 < j < len(grid) - 1:  # a parabola through the minimum and its neighbours
         y0, y1, y2 = rss[j - 1], rss[j], rss[j + 1]
         den = y0 - 2 * y1 + y2
         if den > 0:
             width = float(grid[j] + 0.5 * (grid[1] - grid[0]) * (y0 - y2) / den)
+    # the widths whose residual, with the lag and delay refitted, lies within one noise variance of the best
+    inside = np.concatenate([grid[rss <= rss[j] + sigma2], coarse[profile <= rss[j] + sigma2]])
     width_se = max(0.5 * float(inside.max() - inside.min()), 0.5 * float(grid[1] - grid[0]))
-    # the lag and delay were fixed at the identified ones: their error biases the width. Its spread over the
-    # neighbouring structures (the pole +-0.1; the delay is a whole number of frames the fit tells apart) goes into the standard error
-    alt = []
-    for a2, d2 in ((max(0.0, a - 0.1), d), (min(0.95, a + 0.1), d)):
-        if d2 < 0:
-            continue
-        alt.append(float(grid[int(np.argmin([_fit(c, y, ok, a2, d2, w)[0] for w in grid]))]))
-    if alt:
-        width_se = math.hypot(width_se, 0.5 * (max(alt + [width]) - min(alt + [width])))
     if j == len(grid) - 1:  # the best width at the search's edge: not a dead band the log can tell
         width_se = math.inf
     _, theta, X = _fit(c, y, ok, a, d, max(width, 0.0))
@@ -126,7 +139,8 @@ def identify_dead_band(data: LoopData, model: AxisModel, y: np.ndarray | None = 
     reversals = int(sum(1 for s0, s1 in zip(signs[:-1], signs[1:]) if s0 != s1))
     return DeadBand(axis=model.axis, width=max(width, 0.0), width_se=width_se, gain_up=float(theta[1]),
                     gain_up_se=float(se[1]), gain_down=float(theta[2]), gain_down_se=float(se[2]),
-                    reversals=reversals, by_size=_gain_by_size(data, i, jogs, max(width, 0.0)))
+                    reversals=reversals, by_size=_gain_by_size(data, i, jogs, max(width, 0.0)),
+                    pole=a, delay_frames=int(d), ts=data.ts)
 
 
 def _autocorrelation_time(r: np.ndarray, max_lag: int = 400) -> float:

@@ -142,7 +142,7 @@ def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed:
         t2, y2 = jog_response(doubled_error(plant), doubled_error(fb), kp, ki, jog, speed, duration, fast=True,
                               ref=ref, ff=ff)
         settle2 = jog_metrics(t2, y2, jog, tol)[1]
-        key = (round((settle if settle is not None else math.inf) / fb.ts),
+        key = (round(settle / fb.ts) if settle is not None else math.inf,
                settle2 if settle2 is not None else math.inf, -kp)
         if best is None or key < best[0]:
             best = (key, kp, ki, limit)
@@ -441,7 +441,8 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
         kp[i], ki[i] = round(c.kp, 3), round(c.ki, 3)
         ref_delay[i], ref_lag[i] = round(c.ref_delay_s, 6), round(c.ref_lag_s, 6)
         ff_gain[name] = c.ff
-    ff = feedforward_matrix(ident, base, axes, ff_gain)
+    # an axis that keeps the current gains keeps its feed-forward row too
+    ff = feedforward_matrix(ident, base, tuple(n for n in axes if not checks[n].kept_current), ff_gain)
     note = (f"tse-fb tune {data.source}: {', '.join(axes)} for {phase_margin:g} deg phase margin at "
             f"{data.rate_hz:.0f} Hz" + ("; others kept from the input gains" if len(axes) < 6 else "")
             + "".join(f"; {k} kept the current gains" for k, c in checks.items() if c.kept_current))
