@@ -12,7 +12,7 @@ plate and corrects it at its own pace) is then in the prediction, not assumed aw
 Per pose axis of the plant, on the pose the slides command through the nominal geometry ``c``::
 
     p_k = clip(p_(k-1), c_k - w/2, c_k + w/2)          the dead band w (tse_fb.deadband)
-    u_k = u_(k-1) + g_up max(dp, 0) + g_down min(dp, 0)
+    u_k = u_(k-1) + g_up max(dp, 0) + g_down min(dp, 0) + sum_j k_j dc_j     k: the identified couplings
     y   = u delayed by what the identified plant has beyond loopsim's own pipeline (PIPELINE_S)
 
 The identified delay and lag already hold the drives' SYNC pipeline (command, latch, move over a
@@ -52,6 +52,7 @@ class AxisPlant:
     gain_down: float = 1.0
     width: float = 0.0
     extra_delay_s: float = 0.0
+    coupling: tuple[float, ...] = (0.0,) * 6   # motion of this axis per commanded motion of each other axis
 
 
 class IdentifiedPlant:
@@ -85,13 +86,14 @@ class IdentifiedPlant:
         """Advance to new motor slides; returns (pose (6,), slides (6,), markers (3, 3))."""
         q = np.asarray(q_motor_m, float).reshape(6)
         c = kinematics.forward(q, self.geometry, guess=self._c)
+        dc = c - self._c
         self._c = c
         pose = c.copy()
         for i, a in self.axes.items():
             h = 0.5 * a.width
             new = min(max(self._nut[i], c[i] - h), c[i] + h)
             dn = new - self._nut[i]
-            self._u[i] += a.gain_up * dn if dn > 0 else a.gain_down * dn
+            self._u[i] += (a.gain_up * dn if dn > 0 else a.gain_down * dn) + float(np.dot(a.coupling, dc))
             self._nut[i] = new
             hist = self._hist[i]
             hist.append(self._u[i])
@@ -193,14 +195,20 @@ LOOP_OVERSHOOT_FRACTION = 0.8           # overshoot through the loop at most thi
 CORNER_SE = 2.0                         # the plant's corners: gain and dead band this many standard errors off
 
 
-def _with_axes(base: Gains, cands: dict[str, Candidate]) -> Gains:
+def _with_axes(base: Gains, cands: dict[str, Candidate], ident: Identification | None = None) -> Gains:
+    """``base`` with each candidate's gains on its axis; with ``ident``, the feed-forward matrix tune writes
+    (tse_fb.tune.feedforward_matrix: the identified couplings in the rows of these axes)."""
+    from tse_fb.tune import feedforward_matrix
     kp, ki, rd, rl = list(base.kp), list(base.ki), list(base.ref_delay_s), list(base.ref_lag_s)
     ff = [list(r) for r in base.ff_matrix]
     for name, c in cands.items():
         i = AXES.index(name)
         kp[i], ki[i], rd[i], rl[i], ff[i][i] = c.kp, c.ki, c.ref_delay_s, c.ref_lag_s, c.ff
+    F = tuple(tuple(r) for r in ff)
+    if ident is not None:
+        F = feedforward_matrix(ident, base, tuple(cands), {n: c.ff for n, c in cands.items()})
     return dataclasses.replace(base, kp=tuple(kp), ki=tuple(ki), ref_delay_s=tuple(rd), ref_lag_s=tuple(rl),
-                               ff_matrix=tuple(tuple(r) for r in ff))
+                               ff_matrix=F)
 
 
 def _jog_result(run, name) -> JogResult:
@@ -276,8 +284,9 @@ def loop_verify(run_path: Path, data: LoopData, ident: Identification, checks: d
         b, pm = c.band, ident.plant[name]
         extra = max(0.0, b.delay_lag_s - PIPELINE_S) if b.delay_lag_s else max(0.0, pm.delay_s + pm.lag_s - PIPELINE_S)
         w = b.width if math.isfinite(b.width_se) else 0.0
-        options[name] = [AxisPlant(b.gain_up, b.gain_down, w, extra), AxisPlant(b.gain_up, b.gain_down, 0.0, extra),
-                         AxisPlant(b.gain_up, b.gain_down, w, 0.0), AxisPlant(b.gain_up, b.gain_down, 0.0, 0.0)]
+        k = tuple(float(v) for v in pm.coupling)
+        options[name] = [AxisPlant(b.gain_up, b.gain_down, wv, xv, k) for wv, xv in ((w, extra), (0.0, extra),
+                                                                                     (w, 0.0), (0.0, 0.0))]
     repro = [go(current_gains, {AXES.index(n): opts[v] for n, opts in options.items()}) for v in range(4)]
     nom, model, current_pred = {}, {}, {}
     for name, c in checks.items():
@@ -314,13 +323,13 @@ def loop_verify(run_path: Path, data: LoopData, ident: Identification, checks: d
 
     for lv in range(levels):
         trial = {n: ld[min(lv, len(ld) - 1)] for n, ld in ladder.items() if lv < len(ld)}
-        run = go(_with_axes(base, {**{n: ladder[n][-1] for n in checks if n not in trial}, **trial}), nom)
+        run = go(_with_axes(base, {**{n: ladder[n][-1] for n in checks if n not in trial}, **trial}, ident), nom)
         for name, cand in trial.items():
             score(name, cand, _jog_result(run, name))
     best_kp = {n: (min(sc, key=lambda t: (t[0], t[1]))[2] if sc else None) for n, sc in scored.items()}
     integral = {n: dataclasses.replace(c, ki=KI_BETA * c.kp * c.kp) for n, c in best_kp.items() if c is not None}
     if integral:
-        run = go(_with_axes(base, {**{n: c for n, c in best_kp.items() if c is not None}, **integral}), nom)
+        run = go(_with_axes(base, {**{n: (best_kp[n] or checks[n].current) for n in checks}, **integral}, ident), nom)
         for name, cand in integral.items():
             score(name, cand, _jog_result(run, name))
 
@@ -334,7 +343,7 @@ def loop_verify(run_path: Path, data: LoopData, ident: Identification, checks: d
             break
         trial = {n: order[n][0] for n in pending}
         gains = _with_axes(base, {**{n: out[n].chosen if not out[n].kept_current else out[n].current
-                                     for n in checks if n not in trial}, **trial})
+                                     for n in checks if n not in trial}, **trial}, ident)
         runs = [go(gains, nom), go(gains, slow, 1), go(gains, fast, 2)]
         for name in list(pending):
             cand, c = trial[name], out[name]
@@ -376,7 +385,7 @@ def loop_verify(run_path: Path, data: LoopData, ident: Identification, checks: d
                                                                        settled_all=cur.settled == len(cur.settle_s)),
                                         kept_current=True, why_kept=why, limited_by="-")
     # the chosen gains on the plant and its corners (other noise seeds): each step's worst of the three
-    final = _with_axes(base, {n: out[n].chosen for n in checks})
+    final = _with_axes(base, {n: out[n].chosen for n in checks}, ident)
     final_runs = [go(final, nom), go(final, slow, 1), go(final, fast, 2)]
     final_run = final_runs[0]
     step_worst = [None if any(r.step_settle[k] is None for r in final_runs) else max(r.step_settle[k] for r in final_runs)

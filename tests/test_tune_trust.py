@@ -39,6 +39,14 @@ def paper_log(tmp_path_factory):
     return path
 
 
+@pytest.fixture(scope="module")
+def short_log(tmp_path_factory):
+    """One jog out and back per axis: enough to tune, short enough for the check through the loop."""
+    path = tmp_path_factory.mktemp("short") / "log.mcap"
+    write_log(path, Plan.from_toml(SHORT), 100.0, "closed-loop", Gains(kp=(10.0,) * 6), BACKLASH, seed=4)
+    return path
+
+
 def test_axes_come_from_the_data_and_the_others_are_named(paper_log, tmp_path):
     result = tune(paper_log.parent, out=tmp_path, plot=False)
     assert set(result["axes"]) == {"x", "y", "z"}
@@ -93,8 +101,8 @@ def test_empty_log_is_named(tmp_path):
     assert proc.returncode == 2 and "empty (0 bytes)" in proc.stderr and "Traceback" not in proc.stderr
 
 
-def test_truncated_log_says_so_and_what_is_usable(paper_log, tmp_path):
-    raw = paper_log.read_bytes()
+def test_truncated_log_says_so_and_what_is_usable(short_log, tmp_path):
+    raw = short_log.read_bytes()
     cut = tmp_path / "cut90" / "log.mcap"
     cut.parent.mkdir()
     cut.write_bytes(raw[: int(0.9 * len(raw))])

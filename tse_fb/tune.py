@@ -441,8 +441,9 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
         kp[i], ki[i] = round(c.kp, 3), round(c.ki, 3)
         ref_delay[i], ref_lag[i] = round(c.ref_delay_s, 6), round(c.ref_lag_s, 6)
         ff_gain[name] = c.ff
-    # an axis that keeps the current gains keeps its feed-forward row too
-    ff = feedforward_matrix(ident, base, tuple(n for n in axes if not checks[n].kept_current), ff_gain)
+    # every tuned axis' row of F holds the identified couplings (an axis that keeps its gains keeps its own
+    # feed-forward gain, but other axes' jogs must not disturb it); the loop check ran this F
+    ff = feedforward_matrix(ident, base, axes, ff_gain)
     note = (f"tse-fb tune {data.source}: {', '.join(axes)} for {phase_margin:g} deg phase margin at "
             f"{data.rate_hz:.0f} Hz" + ("; others kept from the input gains" if len(axes) < 6 else "")
             + "".join(f"; {k} kept the current gains" for k, c in checks.items() if c.kept_current))
