@@ -337,12 +337,13 @@ def loop_verify(run_path: Path, data: LoopData, ident: Identification, checks: d
     out = dict(checks)
     order = {n: [t[2] for t in sorted(sc, key=lambda t: (t[0], t[1]))] for n, sc in scored.items()}
     verdict: dict[str, dict] = {}
+    accepted: set[str] = set()   # the fast check's choice counts for nothing here: only what passes this check
     pending = {n for n in checks if order[n]}
     for _ in range(2):
         if not pending:
             break
         trial = {n: order[n][0] for n in pending}
-        gains = _with_axes(base, {**{n: out[n].chosen if not out[n].kept_current else out[n].current
+        gains = _with_axes(base, {**{n: out[n].chosen if n in accepted else out[n].current
                                      for n in checks if n not in trial}, **trial}, ident)
         runs = [go(gains, nom), go(gains, slow, 1), go(gains, fast, 2)]
         for name in list(pending):
@@ -362,12 +363,13 @@ def loop_verify(run_path: Path, data: LoopData, ident: Identification, checks: d
                                                                            mean_s=mean, overshoot=over,
                                                                            settled_all=ok_all))
                 pending.discard(name)
+                accepted.add(name)
             else:
                 order[name] = order[name][1:]
                 if not order[name]:
                     pending.discard(name)
     for name, c in checks.items():
-        if not out[name].kept_current:
+        if name in accepted:
             continue
         v = verdict.get(name)
         cur = current_pred[name]

@@ -9,6 +9,7 @@ import functools
 import numpy as np
 import pytest
 
+from programs import tune_check
 from programs.tune_check import AxisPlant, IdentifiedPlant, loop_verify
 from tse_fb import kinematics
 from tse_fb.feedback import Gains
@@ -17,9 +18,7 @@ from tse_fb.plan import Plan
 from tse_fb.simlog import LoopPlant, write_log
 from tse_fb.tune import tune
 
-from conftest import REPO
 
-SHORT = REPO / "experiments" / "short_jog.toml"
 NOISE = (3e-5, 3e-5, 3e-5, 2.5e-3, 2.5e-3, 1.0e-3)
 # z's dead band (150 um) is wider than the 0.1 mm settle tolerance: a reversing jog ends outside it
 PLANT = LoopPlant(gain=(0.95, 0.96, 0.92, 0.97, 0.97, 1.0), delay_frames=2, pole=0.2, noise=NOISE,
@@ -57,17 +56,38 @@ def test_identified_plant_loses_the_dead_band_on_a_reversal():
     assert up - down == pytest.approx(1e-3 - 1e-4, abs=1e-8)
 
 
+def test_identified_plant_moves_an_axis_by_its_couplings():
+    z0 = CENTRE_POSE[2]
+    plant, geom = _plant({2: AxisPlant(1.0, 1.0, 0.0, 0.0, (0.02, 0.0, 0.0, 0.0, 0.0, 0.0))})
+    pose = plant.update(_slides(geom, dx=1e-3))[0]
+    assert pose[2] - z0 == pytest.approx(0.02e-3, abs=1e-8)   # an x jog moves z by the coupling
+
+
+PLAN_XZ = ('name = "xz"\nstart_pose = [0.0, 0.0, 1.17316, 0.0, 0.0, 0.0]\nstart_hold_s = 1.5\nhold_s = 1.0\n'
+           + "".join(f"[[steps]]\njog_mm = {j}\n" for j in ([6.35, 0, 0], [-6.35, 0, 0], [0, 0, 6.35], [0, 0, -6.35])))
+
+
 @pytest.fixture(scope="module")
 def short_log(tmp_path_factory):
-    path = tmp_path_factory.mktemp("short") / "log.mcap"
-    write_log(path, Plan.from_toml(SHORT), 100.0, "closed-loop", Gains(kp=(10.0,) * 6), PLANT, seed=3)
-    return path
+    """A jog out and back along x and along z (with its 150 um band): each check through the loop is then
+    about a second; a shorter Kp ladder keeps the tests to seconds (the proof runs the whole one)."""
+    d = tmp_path_factory.mktemp("short")
+    (d / "plan.toml").write_text(PLAN_XZ)
+    write_log(d / "log.mcap", Plan.from_toml(d / "plan.toml"), 100.0, "closed-loop", Gains(kp=(10.0,) * 6), PLANT,
+              seed=3)
+    return d / "log.mcap"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def short_ladder():
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(tune_check, "KP_LADDER", (1.0, 2.0))
+        yield
 
 
 @pytest.fixture(scope="module")
 def checked(short_log, tmp_path_factory):
-    return tune(short_log.parent, out=tmp_path_factory.mktemp("t"), plot=False, axes=("x", "y", "z"),
-                verify=loop_verify)
+    return tune(short_log.parent, out=tmp_path_factory.mktemp("t"), plot=False, axes=("x", "z"), verify=loop_verify)
 
 
 def test_the_model_check_keeps_the_dead_band_where_it_reproduces_the_log(checked):
@@ -93,11 +113,11 @@ def test_chosen_gains_are_predicted_faster_than_measured_or_the_current_kept(che
         assert chk["chosen"]["predicted_overshoot_percent"] <= 8.0, name
     assert not all(a["check"]["kept_current"] for a in checked["axes"].values())  # the log leaves room
     steps = checked["axes"]["x"]["check"]["loop"]["run_predicted_step_settle_s"]
-    assert len(steps) == len(Plan.from_toml(SHORT).steps)
+    assert len(steps) == 4
 
 
 def test_the_current_gains_are_kept_and_said_so_when_no_candidate_passes(short_log, tmp_path):
-    strict = functools.partial(loop_verify, max_overshoot=0.0)   # no candidate can pass
+    strict = functools.partial(loop_verify, max_overshoot=-1.0)   # no candidate can pass: overshoot >= 0
     result = tune(short_log.parent, out=tmp_path, plot=False, axes=("x", "z"), verify=strict)
     for name in ("x", "z"):
         assert result["axes"][name]["check"]["kept_current"], name
