@@ -114,8 +114,11 @@ def plan_from_log(data: LoopData, name: str = "logged") -> Plan:
             continue
         poses.append(row)
         holds.append(max((k1 - k0) * data.ts, data.ts))
+    # a step that takes a second longer than the logged one ends the check's run (the plan fails): no
+    # candidate that slow can win, and the simulation need not wait out the default timeout
     steps = tuple(Step(jog_mm=tuple(float(v) for v in (b[:3] - a[:3]) * 1e3),
-                       jog_deg=tuple(float(v) for v in np.degrees(b[3:] - a[3:])), hold_s=float(h))
+                       jog_deg=tuple(float(v) for v in np.degrees(b[3:] - a[3:])), hold_s=float(h),
+                       timeout_s=float(h) + 1.0)
                   for a, b, h in zip(poses[:-1], poses[1:], holds[1:]))
     return Plan(name=name, start_pose=tuple(float(v) for v in poses[0]), start_hold_s=float(holds[0]),
                 hold_s=1.0, steps=steps)
@@ -314,10 +317,11 @@ def loop_verify(run_path: Path, data: LoopData, ident: Identification, checks: d
     scored: dict[str, list] = {n: [] for n in checks}
 
     def score(name, cand, res: JogResult):
-        ok = res.settled == len(res.settle_s) and res.max_overshoot <= LOOP_OVERSHOOT_FRACTION * max_overshoot
+        whole = len(res.settle_s) == len(checks[name].measured.settle_s)   # a failed run leaves jogs out
+        ok = whole and res.settled == len(res.settle_s) and res.max_overshoot <= LOOP_OVERSHOOT_FRACTION * max_overshoot
         tried[name].append({"kp": cand.kp, "ki": cand.ki, "ff": cand.ff, "ref_delay_s": cand.ref_delay_s,
                             "nominal_worst_s": res.worst_s, "nominal_mean_s": res.mean_s,
-                            "nominal_overshoot_percent": res.max_overshoot, "settled_all": res.settled == len(res.settle_s)})
+                            "nominal_overshoot_percent": res.max_overshoot, "settled_all": whole and res.settled == len(res.settle_s)})
         if ok:
             scored[name].append((res.mean_s, res.worst_s, cand))
 
@@ -352,7 +356,7 @@ def loop_verify(run_path: Path, data: LoopData, ident: Identification, checks: d
             worst = max(r.worst_s for r in res)
             mean = float(np.mean([r.mean_s for r in res]))
             over = max(r.max_overshoot for r in res)
-            ok_all = all(r.settled == len(r.settle_s) for r in res)
+            ok_all = all(r.settled == len(r.settle_s) == len(c.measured.settle_s) for r in res)
             verdict[name] = {"kp": cand.kp, "ki": cand.ki, "ff": cand.ff, "predicted_worst_s": worst,
                              "predicted_mean_s": mean, "predicted_overshoot_percent": over, "settled_all": ok_all}
             if (ok_all and worst <= c.measured.worst_s and mean < min(c.measured.mean_s, current_pred[name].mean_s)

@@ -4,8 +4,6 @@ against the log, the candidates, and keeping the current gains.
 A short synthetic log (tse_fb.simlog, experiments/short_jog.toml) with a known plant keeps these to seconds;
 the proof on the full simulation is benchmarks/proof_tune.py.
 """
-import functools
-
 import numpy as np
 import pytest
 
@@ -116,11 +114,14 @@ def test_chosen_gains_are_predicted_faster_than_measured_or_the_current_kept(che
     assert len(steps) == 4
 
 
-def test_the_current_gains_are_kept_and_said_so_when_no_candidate_passes(short_log, tmp_path):
-    strict = functools.partial(loop_verify, max_overshoot=-1.0)   # no candidate can pass: overshoot >= 0
-    result = tune(short_log.parent, out=tmp_path, plot=False, axes=("x", "z"), verify=strict)
-    for name in ("x", "z"):
-        assert result["axes"][name]["check"]["kept_current"], name
-        assert f"{name} keeps the current gains: through the loop no candidate" in result["table"]
+def test_an_axis_whose_dead_band_no_allowed_gain_closes_keeps_its_gains(short_log, tmp_path):
+    """z's 150 um band exceeds the 0.1 mm tolerance: a reversing jog ends outside it until the feedback makes it
+    up. At an 89.5 deg phase margin Kp is held below ~0.5 1/s (the loop's delay), far too slow for that
+    against the run's Kp 10: tune keeps z's gains and says why."""
+    result = tune(short_log.parent, out=tmp_path, plot=False, phase_margin=89.5, axes=("z",), verify=loop_verify)
+    chk = result["axes"]["z"]["check"]
+    assert chk["kept_current"]
+    assert all(t["kp"] < 1.0 for t in chk["loop"]["tried"])
+    assert "z keeps the current gains:" in result["table"]
     written = Gains.from_toml(tmp_path / "gains.toml")
-    assert written.kp[0] == written.kp[2] == 10.0 and written.ki[0] == written.ki[2] == 0.0
+    assert (written.kp[2], written.ki[2], written.ref_delay_s[2]) == (10.0, 0.0, 0.0)

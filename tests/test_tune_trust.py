@@ -71,19 +71,6 @@ def test_dead_band_identified_within_its_uncertainty(paper_log):
     assert not identify_dead_band(data, ident.plant["y"]).identified()
 
 
-def test_self_check_keeps_the_current_gains_when_nothing_is_faster(paper_log, tmp_path):
-    """z has a 120 um dead band, more than the 0.1 mm tolerance: a reversing jog is left outside it until the
-    feedback makes it up. At an 89.5 deg phase margin Kp is held below ~0.5 1/s (the loop's 20 ms delay), far
-    too slow for that against the run's Kp 10 (x's 60 um band stays inside the tolerance, so a slow Kp with an
-    exact feed-forward can be faster there: not this test's axis). Tune keeps z's gains and says why."""
-    result = tune(paper_log.parent, out=tmp_path, plot=False, phase_margin=89.5, axes=("z",))
-    chk = result["axes"]["z"]["check"]
-    assert chk["kept_current"]
-    assert chk["chosen"]["kp"] == 10.0 and chk["chosen"] == chk["current"]
-    assert "z keeps the current gains:" in result["table"]
-    assert Gains.from_toml(tmp_path / "gains.toml").kp[2] == 10.0
-
-
 def test_tuned_gains_are_predicted_no_slower_than_measured(paper_log, tmp_path):
     result = tune(paper_log.parent, out=tmp_path, plot=False)
     for name, a in result["axes"].items():

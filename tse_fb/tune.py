@@ -388,7 +388,7 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
     identified delay as its reference model (tse_fb.feedback), else without;
     ``feedforward``: set the feed-forward gain to the inverse of the
     identified gain, else keep the input's. ``verify``: the check through the real loop,
-    ``verify(run, data, ident, checks, base, current_gains) -> checks`` (programs.tune_check.loop_verify, which
+    ``verify(run, data, ident, checks, base, current_gains, pm_target=phase_margin) -> checks`` (programs.tune_check.loop_verify, which
     ``tse-fb tune`` passes); without it only the fast check (tse_fb.jog_sim) chooses.
     """
     import time
@@ -430,7 +430,7 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
     current_gains = base if logged is None else dataclasses.replace(
         base, kp=tuple(float(v) for v in logged[0]), ki=tuple(float(v) for v in logged[1]))
     if verify is not None and data.target is not None and data.steps:
-        checks = verify(run, data, ident, checks, base, current_gains)
+        checks = verify(run, data, ident, checks, base, current_gains, pm_target=phase_margin)
     lap("loop_check")
     kp, ki = list(base.kp), list(base.ki)
     ref_delay, ref_lag = list(base.ref_delay_s), list(base.ref_lag_s)
