@@ -13,8 +13,9 @@ against the targets: 24/24 settled within 0.5 s, >= 1.5x faster by that mean, no
 defaults by more than 10 %, overshoot <= 10 %, the tuner's predicted worst jog within 20 % of the measured.
 ``--reuse``: keep runs already in OUT (a summary.json there). Writes OUT/proof.json and, only when every
 target is met on every plant, copies the default plant's tuned gains to configs/gains_tuned_sim.toml.
-The predicted worst jog is the tuner's prediction through the real loop (tse_fb.loop_check) of the run's
-per-step settle (all translations, as the summary measures it) with the gains it wrote.
+The predicted worst jog is the tuner's prediction through the real loop (programs.tune_check) of the run's
+per-step settle (all translations, as the summary measures it) with the gains it wrote: each step's worst of its
+runs on the identified plant and its two corners.
 """
 from __future__ import annotations
 
