@@ -432,6 +432,16 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
     if verify is not None and data.target is not None and data.steps:
         checks = verify(run, data, ident, checks, base, current_gains, pm_target=phase_margin)
     lap("loop_check")
+    # the report's loop analysis (margins, Bode, the predicted jog) for the gains chosen, not the linear design's
+    for name, chk in checks.items():
+        d, c = designs[name], chk.chosen
+        duration = max(1.5, 3 * abs(d.jog) / d.speed)
+        tuned = predict(ident.plant[name], ident.feedback[name], c.kp, c.ki, d.jog, d.speed, d.tol, duration,
+                        c.ref_delay_s, c.ref_lag_s, c.ff)
+        doubled = predict(doubled_error(ident.plant[name]), doubled_error(ident.feedback[name]), c.kp, c.ki, d.jog,
+                          d.speed, d.tol, duration, c.ref_delay_s, c.ref_lag_s, c.ff)
+        designs[name] = dataclasses.replace(d, tuned=tuned, doubled=doubled,
+                                            limited_by="kept" if chk.kept_current else chk.limited_by)
     kp, ki = list(base.kp), list(base.ki)
     ref_delay, ref_lag = list(base.ref_delay_s), list(base.ref_lag_s)
     ff_gain = {}

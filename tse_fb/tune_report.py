@@ -144,16 +144,21 @@ def plot_tuning(data: LoopData, ident: Identification, designs: dict[str, AxisDe
             tl, yl = jog_response(plant, fb, d.logged.kp, d.logged.ki, speed_jog, speed, 1.0,
                                   ref=reference_model(fb.ts, d.logged.ref_delay_s, d.logged.ref_lag_s),
                                   ff=d.logged.ff_gain)
-            ax.plot(tl, yl / speed_jog, color="C1", lw=1.2, ls="--", label="predicted, logged gains")
+            ax.plot(tl, yl / speed_jog, color="C1", lw=1.2, ls="--", label="linear model, logged gains")
         tt, yt = jog_response(plant, fb, d.tuned.kp, d.tuned.ki, speed_jog, speed, 1.0,
                               ref=reference_model(fb.ts, d.tuned.ref_delay_s, d.tuned.ref_lag_s),
                               ff=d.tuned.ff_gain)
-        ax.plot(tt, yt / speed_jog, color="C2", lw=1.6, label="predicted, tuned gains")
+        ax.plot(tt, yt / speed_jog, color="C2", lw=1.6, label="linear model, tuned gains")
         band = d.tol / abs(speed_jog)
         ax.axhspan(1 - band, 1 + band, color="C2", alpha=0.12, label=f"+-{d.tol * scale:.2g} {unit}")
         ax.set_ylim(-0.1, 1.3)
-        ax.set_title(f"{name}: jog of {speed_jog * scale:.3g} {unit}, settle predicted "
-                     f"{_s(d.tuned.settle_s)} tuned / {_s(d.logged.settle_s if d.logged else None)} logged", fontsize=9)
+        if chk is not None and chk.measured.settle_s:  # the self-check's figures: the logged jogs themselves
+            ax.set_title(f"{name}: worst jog {chk.measured.worst_s:.3f} s logged, {chk.chosen.worst_s:.3f} s "
+                         f"predicted with the {'current (kept)' if chk.kept_current else 'new'} gains", fontsize=9)
+        else:
+            ax.set_title(f"{name}: jog of {speed_jog * scale:.3g} {unit}, settle predicted "
+                         f"{_s(d.tuned.settle_s)} tuned / {_s(d.logged.settle_s if d.logged else None)} logged",
+                         fontsize=9)
         ax.set_xlabel("time since the step (s)")
         ax.set_ylabel("response / jog")
         ax.legend(fontsize=7, loc="lower right")
@@ -178,8 +183,8 @@ def _worst_jog(ax, data: LoopData, i: int, chk, tm) -> None:
     ax.plot(tm[:n], (y[k0:k0 + n, i] - base) / jog, color="C3", lw=1.4,
             label=f"worst logged jog (#{k + 1}), settle {_s(chk.measured.settle_s[k])}")
     if chk.chosen.nominal is not None:
-        ax.text(0.02, 0.02, f"worst jog predicted with the new gains: {chk.chosen.worst_s:.3f} s", fontsize=7,
-                transform=ax.transAxes)
+        ax.text(0.02, 0.97, f"worst jog predicted with the chosen gains: {chk.chosen.worst_s:.3f} s", fontsize=7,
+                transform=ax.transAxes, va="top")
 
 
 def _s(v) -> str:
