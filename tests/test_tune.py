@@ -86,6 +86,18 @@ def test_model_transfer_function_matches_its_simulation():
     assert np.allclose(resp.outputs, m.simulate(u), atol=1e-12)
 
 
+def test_design_without_a_gain_in_bounds_falls_back_to_the_run_gains(closed_data):
+    """No Kp keeps the linear jog's overshoot under a bound of -1 %: with the run's gains given, the design
+    analyses those (the check through the loop decides); without, it refuses naming the axis."""
+    ident = identify(closed_data, ("x",))
+    d = design_axis(ident.plant["x"], ident.feedback["x"], pm_target=60.0, speed=0.04, max_overshoot=-1.0,
+                    logged=(7.0, 0.5, 0.02, 0.0, 1.05))
+    assert (d.tuned.kp, d.tuned.ki, d.tuned.ff_gain) == (7.0, 0.5, 1.05)
+    assert d.limited_by.startswith("linear model: the jog overshoots")
+    with pytest.raises(ConfigError, match="axis x: no gains for the identified loop"):
+        design_axis(ident.plant["x"], ident.feedback["x"], pm_target=60.0, speed=0.04, max_overshoot=-1.0)
+
+
 def test_design_meets_its_phase_margin_on_the_identified_model(closed_data):
     ident = identify(closed_data, ("x",))
     quiet = dataclasses.replace(ident.feedback["x"], noise_std=1e-6, residual_std=1e-6)  # the margin sets Kp

@@ -147,9 +147,16 @@ def design_axis(plant: AxisModel, fb: AxisModel, pm_target: float = 60.0, speed:
         if best is None or key < best[0]:
             best = (key, kp, ki, limit)
     if best is None:
-        raise ConfigError(f"axis {plant.axis}: no gains for the identified loop (gain {fb.gain:.3g}, delay "
-                          f"{fb.delay_frames} frames): {why}")
-    _, kp, ki, limit = best
+        if not logged:
+            raise ConfigError(f"axis {plant.axis}: no gains for the identified loop (gain {fb.gain:.3g}, delay "
+                              f"{fb.delay_frames} frames): {why}")
+        # the linear model finds nothing within its bounds: its analysis is of the run's gains, and the check
+        # through the loop (which judges the logged jogs themselves) decides
+        kp, ki = logged[:2]
+        ref_delay, ref_lag, ff = tuple(logged[2:5]) if len(logged) >= 5 else (0.0, 0.0, 1.0)
+        limit = f"linear model: {why}"
+    else:
+        _, kp, ki, limit = best
     tuned = predict(plant, fb, kp, ki, jog, speed, tol, duration, ref_delay, ref_lag, ff)
     logged_p = predict(plant, fb, *logged[:2], jog, speed, tol, duration, *logged[2:]) if logged else None
     doubled = predict(doubled_error(plant), doubled_error(fb), kp, ki, jog, speed, tol, duration, ref_delay, ref_lag,
