@@ -39,8 +39,14 @@ def main() -> int:
     out = Path(args.out or tempfile.mkdtemp(prefix="bench_hosts-"))
     results = {}
     if not args.faults_only:
-        results["clean"] = figures(run_lab(out / "clean", stranger=True))
-        print("clean:", json.dumps(results["clean"], indent=1), flush=True)
+        results["clean"] = c = figures(run_lab(out / "clean", stranger=True))
+        print("clean:", json.dumps(c, indent=1), flush=True)
+        settled = int(c["steps_settled"].split("/")[0])
+        for what, ok in ((f"every jog settled within 0.5 s: {c['steps_settled']}", settled == 24),
+                         (f"RMS final error {c['rms_final_error_mm']:.4f} mm <= 0.1 mm", c["rms_final_error_mm"] <= 0.1),
+                         (f"mocap->command p99 {c['mocap_to_command_p99_ms']:.2f} ms <= 5 ms",
+                          c["mocap_to_command_p99_ms"] <= 5.0)):
+            print(f"target {'met   ' if ok else 'MISSED'} {what}", flush=True)
     results["faults"] = figures(run_lab(out / "faults", faults=True))
     print("faults:", json.dumps(results["faults"], indent=1), flush=True)
     print(f"runs in {out}")

@@ -16,13 +16,13 @@ router closes them, and clients reconnect through the relay to the restarted one
 from __future__ import annotations
 
 import argparse
-import collections
+import heapq
 import os
 import random
+import selectors
 import signal
 import socket
 import sys
-import threading
 import time
 
 
@@ -31,86 +31,131 @@ def _addr(text: str) -> tuple[str, int]:
     return host, int(port)
 
 
-class _Direction:
-    """One direction of one connection: a reader that stamps each chunk with its due time, a writer
-    that sends it then (TCP keeps order, so due times never decrease)."""
+class _Link:
+    """One relayed connection: two sockets, and per direction the chunks waiting for their due time."""
 
-    def __init__(self, src: socket.socket, dst: socket.socket, delay_s: float, jitter_s: float,
-                 close_both, rng: random.Random):
-        self.src, self.dst = src, dst
-        self.delay_s, self.jitter_s = delay_s, jitter_s
-        self.close_both = close_both
-        self.rng = rng
-        self.queue: collections.deque = collections.deque()
-        self.ready = threading.Condition()
-        self.last_due = 0.0
+    def __init__(self, client: socket.socket, up: socket.socket, delay_s: float):
+        self.socks = (client, up)
+        self.delay_s = delay_s
+        self.last_due = [0.0, 0.0]   # per direction (0: client -> up, 1: up -> client): TCP keeps order
+        self.out = [bytearray(), bytearray()]   # per socket: due bytes its kernel buffer had no room for
+        self.closed = False
 
-    def start(self):
-        threading.Thread(target=self._read, daemon=True).start()
-        threading.Thread(target=self._write, daemon=True).start()
-
-    def _read(self):
-        while True:
-            try:
-                data = self.src.recv(65536)
-            except OSError:
-                data = b""
-            now = time.monotonic()
-            d = max(0.0, self.rng.gauss(self.delay_s, self.jitter_s)) if self.delay_s > 0 else 0.0
-            self.last_due = max(self.last_due, now + d)
-            with self.ready:
-                self.queue.append((self.last_due, data))
-                self.ready.notify()
-            if not data:
-                return
-
-    def _write(self):
-        while True:
-            with self.ready:
-                while not self.queue:
-                    self.ready.wait()
-                due, data = self.queue.popleft()
-            wait = due - time.monotonic()
-            if wait > 0:
-                time.sleep(wait)
-            if not data:
-                self.close_both()
-                return
-            try:
-                self.dst.sendall(data)
-            except OSError:
-                self.close_both()
-                return
-
-
-def _serve(client: socket.socket, peer, upstream: tuple[str, int], undelayed: set, delay_s: float,
-           jitter_s: float, rng: random.Random):
-    try:
-        up = socket.create_connection(upstream, timeout=2.0)
-    except OSError:
-        client.close()   # the router is down: the client sees its connection closed, as it would
-        return
-    up.settimeout(None)
-    for s in (client, up):
-        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    lock = threading.Lock()
-    closed = []
-
-    def close_both():
-        with lock:
-            if closed:
-                return
-            closed.append(True)
-        for s in (client, up):
+    def close(self):
+        if self.closed:
+            return
+        self.closed = True
+        for s in self.socks:
             try:
                 s.shutdown(socket.SHUT_RDWR)
             except OSError:
                 pass
             s.close()
 
-    d = 0.0 if peer[0] in undelayed else delay_s   # the control host's own programs use its loopback
-    _Direction(client, up, d, jitter_s, close_both, rng).start()
-    _Direction(up, client, d, jitter_s, close_both, rng).start()
+
+class Relay:
+    """Every connection in one thread: a selector for what arrives, a heap of (due time, chunk) for
+    what leaves. (A thread per direction costs a wake-up of two threads per chunk: on a small
+    machine the relay then takes the CPU that the lab's programs need.)"""
+
+    def __init__(self, listen: tuple[str, int], upstream: tuple[str, int], delay_s: float, jitter_s: float,
+                 undelayed: set, rng: random.Random):
+        self.upstream, self.delay_s, self.jitter_s = upstream, delay_s, jitter_s
+        self.undelayed, self.rng = undelayed, rng
+        self.server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.server.bind(listen)
+        self.server.listen(64)
+        self.sel = selectors.DefaultSelector()
+        self.sel.register(self.server, selectors.EVENT_READ, None)
+        self.due: list = []          # heap of (due, n, link, direction, chunk); chunk b"" means closed
+        self.n = 0
+
+    def _accept(self):
+        client, peer = self.server.accept()
+        try:
+            up = socket.create_connection(self.upstream, timeout=2.0)
+        except OSError:
+            client.close()           # the router is down: the client sees its connection closed, as it would
+            return
+        for sock in (client, up):
+            sock.setblocking(False)  # a stalled peer (a cut link) must not stall the other links
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        d = 0.0 if peer[0] in self.undelayed else self.delay_s   # the relay's own host uses its loopback
+        link = _Link(client, up, d)
+        self.sel.register(client, selectors.EVENT_READ, (link, 0))
+        self.sel.register(up, selectors.EVENT_READ, (link, 1))
+
+    def _read(self, link: _Link, direction: int):
+        try:
+            data = link.socks[direction].recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            data = b""
+        if not data:                 # closed: the other side is closed once what came before is sent
+            try:
+                self.sel.unregister(link.socks[direction])
+            except (KeyError, ValueError):
+                pass
+        now = time.monotonic()
+        d = max(0.0, self.rng.gauss(link.delay_s, self.jitter_s)) if link.delay_s > 0 else 0.0
+        link.last_due[direction] = max(link.last_due[direction], now + d)
+        self.n += 1
+        heapq.heappush(self.due, (link.last_due[direction], self.n, link, direction, data))
+
+    def _send_due(self):
+        now = time.monotonic()
+        while self.due and self.due[0][0] <= now:
+            _, _, link, direction, data = heapq.heappop(self.due)
+            if link.closed:
+                continue
+            if not data:              # one side closed: close both, once what came before it is sent
+                self._close(link)
+                continue
+            link.out[1 - direction] += data
+            self._flush(link, 1 - direction)
+
+    def _flush(self, link: _Link, index: int):
+        """Send what waits for socket ``index``; what does not fit waits for EVENT_WRITE."""
+        buf = link.out[index]
+        try:
+            while buf:
+                sent = link.socks[index].send(buf)
+                del buf[:sent]
+        except (BlockingIOError, InterruptedError):
+            pass
+        except OSError:
+            self._close(link)
+            return
+        events = selectors.EVENT_READ | (selectors.EVENT_WRITE if buf else 0)
+        try:
+            self.sel.modify(link.socks[index], events, (link, index))
+        except (KeyError, ValueError):   # its read side already ended
+            if buf:
+                self.sel.register(link.socks[index], selectors.EVENT_WRITE, (link, index))
+
+    def _close(self, link: _Link):
+        for sock in link.socks:
+            try:
+                self.sel.unregister(sock)
+            except (KeyError, ValueError):
+                pass
+        link.close()
+
+    def serve_forever(self):
+        while True:
+            timeout = max(0.0, self.due[0][0] - time.monotonic()) if self.due else None
+            for key, events in self.sel.select(timeout):
+                if key.data is None:
+                    self._accept()
+                    continue
+                link, index = key.data
+                if events & selectors.EVENT_WRITE and not link.closed:
+                    self._flush(link, index)
+                if events & selectors.EVENT_READ and not link.closed:
+                    self._read(link, index)
+            self._send_due()
 
 
 def main(argv=None) -> int:
@@ -126,22 +171,17 @@ def main(argv=None) -> int:
                    help="clients from this address are forwarded without delay (the relay's own host)")
     args = p.parse_args(argv)
     listen, upstream = _addr(args.listen), _addr(args.upstream)
-    rng = random.Random(args.seed)
     if args.realtime > 0:
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.realtime))   # its threads inherit it
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.realtime))
         except (PermissionError, OSError) as exc:
             print(f"delay_link: SCHED_FIFO {args.realtime} not granted ({exc})", flush=True)
-    server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    server.bind(listen)
-    server.listen(64)
+    relay = Relay(listen, upstream, args.delay_ms / 1e3, args.jitter_ms / 1e3, set(args.undelayed),
+                  random.Random(args.seed))
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     print(f"delay_link: {listen[0]}:{listen[1]} -> {upstream[0]}:{upstream[1]}, "
           f"delay {args.delay_ms} ms +- {args.jitter_ms} ms", flush=True)
-    while True:
-        client, peer = server.accept()
-        _serve(client, peer, upstream, set(args.undelayed), args.delay_ms / 1e3, args.jitter_ms / 1e3, rng)
+    relay.serve_forever()
 
 
 if __name__ == "__main__":

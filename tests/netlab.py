@@ -148,14 +148,19 @@ class NetLab:
         self.down()
 
 
-def lab_config(run_dir: Path, router_listen: str = f"tls/{HOSTS['control']}:{ROUTER_PORT}") -> Path:
+CONTROL_HOST_ROLES = ("control", "recorder", "runner")   # the programs the experiment runner starts there
+
+
+def lab_config(run_dir: Path, router_listen: str = f"tls/{HOSTS['control']}:{ROUTER_PORT}",
+               local_connect: str | None = None) -> Path:
     """configs/sim.toml turned into a lab of three hosts: clients of the router on "control"
-    over mutual TLS, clock offsets measured every second, certificates in run_dir/certs."""
+    over mutual TLS, clock offsets measured every second, certificates in run_dir/certs.
+    ``local_connect``: where the control host's own programs reach the router (its loopback)."""
     from tse_fb.access import ROLES
     from tse_fb.certs import make_certs
     from tse_fb.config import read_toml
     from tse_fb.sysconfig import write_config
-    make_certs(run_dir / "certs", list(ROLES), (HOSTS["control"],), days=2)
+    make_certs(run_dir / "certs", list(ROLES), (HOSTS["control"], "127.0.0.1"), days=2)
     data = read_toml(REPO / "configs" / "sim.toml")
     data["robot_file"] = str((REPO / "configs" / data["robot_file"]).resolve())
     for section, key in (("drives", "plant_file"), ("control", "gains_file")):
@@ -173,6 +178,8 @@ def lab_config(run_dir: Path, router_listen: str = f"tls/{HOSTS['control']}:{ROU
         section = {k: v for k, v in data.get(role, {}).items() if k != "zenoh"}
         section["zenoh"] = {"tls": {"certificate": str(certs / f"{role}.pem"),
                                     "private_key": str(certs / f"{role}.key")}}
+        if local_connect and role in CONTROL_HOST_ROLES:
+            section["zenoh"]["connect"] = [local_connect]
         data[role] = section
     data["drives"]["backend"] = "sim"
     return write_config(data, run_dir / "lab.toml")
@@ -221,7 +228,8 @@ def run_lab(run_dir: Path, plan: str = "paper_jog.toml", faults: bool = False, s
         if lab.netem_applied:
             cfg = lab_config(run_dir)
         else:   # the router behind the delaying relay, which takes its address on the control host
-            cfg = lab_config(run_dir, router_listen=f"tls/127.0.0.1:{ROUTER_PORT + 1}")
+            local = f"tls/127.0.0.1:{ROUTER_PORT + 1}"
+            cfg = lab_config(run_dir, router_listen=local, local_connect=local)
             lab.start("control", "delay_link", [str(REPO / "tests" / "delay_link.py"),
                                                 f"{HOSTS['control']}:{ROUTER_PORT}", f"127.0.0.1:{ROUTER_PORT + 1}",
                                                 "--delay-ms", str(DELAY_MS), "--jitter-ms", str(JITTER_MS),
