@@ -45,10 +45,11 @@ def test_a_stranger_cannot_connect_or_command(clean):
     assert got["no_certificate"].startswith("refused")
     assert got["mocap_certificate"] == "connected"     # a valid certificate of another role connects...
     drives_log = clean["logs"]["drives"]
-    assert "stranger" not in drives_log                 # ...but its drives/command never reaches the drives
-    # no stop while the controller held the drives: the one watchdog stop is the hold after its release
-    released = drives_log.find("released by 'controller'")
-    assert released > 0 and "quick stop" not in drives_log[:released], drives_log[-3000:]
+    assert "stranger" not in drives_log                 # ...but its drives/command never reaches the drives:
+    # the drive process refused nothing but the controller's first commands, stamped before it had
+    # measured the control host's clock (a stranger's command reaching it would be refused and logged)
+    refusals = [ln for ln in drives_log.splitlines() if "refused (" in ln]
+    assert all("refused (stale" in ln and "from 'controller'" in ln for ln in refusals), refusals[:5]
 
 
 def test_link_cut_and_router_restart_quick_stop_and_resume(tmp_path):
