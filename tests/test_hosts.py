@@ -1,6 +1,8 @@
 """The proof across hosts: three network namespaces with their own wall clocks (mocap +2.5 s,
 drives -1.3 s), the router and mutual TLS, a stranger, a cut link and a restarted router.
 Needs root, iproute2 and libfaketime (tests/netlab.py); skips with the reason otherwise."""
+import re
+
 import pytest
 
 from netlab import why_not, run_lab
@@ -35,8 +37,12 @@ def test_paper_jog_closed_loop_across_hosts(clean):
     print(f"\nacross hosts: {_settled(s)}/24 within 0.5 s, RMS {s['rms_final_error_truth_m'] * 1e3:.4f} mm, "
           f"mocap->command p50 {lat['p50'] * 1e3:.2f} ms p99 {lat['p99'] * 1e3:.2f} ms; link delay: {clean['netem']}")
     # every program measured the clocks it compares: the offsets of the hosts, within their uncertainty
+    # (the drive PC's clock is 1.3 s behind the control PC's: it must see the control host 1300 ms ahead)
     logs = clean["logs"]
-    assert "control -1300." not in logs["drives"] and "control +1300." in logs["drives"], logs["drives"][-2000:]
+    offsets = [(float(o), float(u)) for o, u in
+               re.findall(r"\bcontrol ([+-]\d+\.\d+) ms \+-(\d+\.\d+) ms", logs["drives"])]
+    assert offsets, logs["drives"][-2000:]
+    assert all(abs(o - 1300.0) <= u + 0.5 for o, u in offsets), offsets   # the echo's bound, plus reading
 
 
 def test_a_stranger_cannot_connect_or_command(clean):
