@@ -5,13 +5,12 @@ the router on the "control" host. Where ``sch_netem`` is missing, this relay tak
 address on that host and forwards each connection to the router, which then listens on the host's
 loopback only. Each chunk is held ``delay`` ± ``jitter`` (normal, clipped at 0) before it is
 forwarded, in order, in both directions: the client's and the control host's egress delay that
-``tc netem delay 1ms 0.2ms`` on each host's link would add. Connections from the control host itself
-go over its loopback in the real lab, so they are forwarded undelayed. TLS passes through untouched
+``tc netem delay 1ms 0.2ms`` on each host's link would add. The control host's own programs reach the
+router on its loopback, not through the relay, as they would in the real lab. TLS passes through untouched
 (the relay sees ciphertext only). A cut link stalls the relay's connections like any other; a killed
 router closes them, and clients reconnect through the relay to the restarted one.
 
     python tests/delay_link.py LISTEN_HOST:PORT UPSTREAM_HOST:PORT [--delay-ms 1] [--jitter-ms 0.2]
-                               [--undelayed HOST]
 """
 from __future__ import annotations
 
@@ -34,9 +33,8 @@ def _addr(text: str) -> tuple[str, int]:
 class _Link:
     """One relayed connection: two sockets, and per direction the chunks waiting for their due time."""
 
-    def __init__(self, client: socket.socket, up: socket.socket, delay_s: float):
+    def __init__(self, client: socket.socket, up: socket.socket):
         self.socks = (client, up)
-        self.delay_s = delay_s
         self.last_due = [0.0, 0.0]   # per direction (0: client -> up, 1: up -> client): TCP keeps order
         self.out = [bytearray(), bytearray()]   # per socket: due bytes its kernel buffer had no room for
         self.closed = False
@@ -59,9 +57,9 @@ class Relay:
     machine the relay then takes the CPU that the lab's programs need.)"""
 
     def __init__(self, listen: tuple[str, int], upstream: tuple[str, int], delay_s: float, jitter_s: float,
-                 undelayed: set, rng: random.Random):
+                 rng: random.Random):
         self.upstream, self.delay_s, self.jitter_s = upstream, delay_s, jitter_s
-        self.undelayed, self.rng = undelayed, rng
+        self.rng = rng
         self.server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self.server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.server.bind(listen)
@@ -81,8 +79,7 @@ class Relay:
         for sock in (client, up):
             sock.setblocking(False)  # a stalled peer (a cut link) must not stall the other links
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        d = 0.0 if peer[0] in self.undelayed else self.delay_s   # the relay's own host uses its loopback
-        link = _Link(client, up, d)
+        link = _Link(client, up)
         self.sel.register(client, selectors.EVENT_READ, (link, 0))
         self.sel.register(up, selectors.EVENT_READ, (link, 1))
 
@@ -99,7 +96,7 @@ class Relay:
             except (KeyError, ValueError):
                 pass
         now = time.monotonic()
-        d = max(0.0, self.rng.gauss(link.delay_s, self.jitter_s)) if link.delay_s > 0 else 0.0
+        d = max(0.0, self.rng.gauss(self.delay_s, self.jitter_s)) if self.delay_s > 0 else 0.0
         link.last_due[direction] = max(link.last_due[direction], now + d)
         self.n += 1
         heapq.heappush(self.due, (link.last_due[direction], self.n, link, direction, data))
@@ -167,8 +164,6 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--realtime", type=int, default=0, metavar="PRIORITY",
                    help="SCHED_FIFO priority of the relay's threads: a wire is never late for want of a CPU")
-    p.add_argument("--undelayed", action="append", default=[], metavar="HOST",
-                   help="clients from this address are forwarded without delay (the relay's own host)")
     args = p.parse_args(argv)
     listen, upstream = _addr(args.listen), _addr(args.upstream)
     if args.realtime > 0:
@@ -176,8 +171,7 @@ def main(argv=None) -> int:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.realtime))
         except (PermissionError, OSError) as exc:
             print(f"delay_link: SCHED_FIFO {args.realtime} not granted ({exc})", flush=True)
-    relay = Relay(listen, upstream, args.delay_ms / 1e3, args.jitter_ms / 1e3, set(args.undelayed),
-                  random.Random(args.seed))
+    relay = Relay(listen, upstream, args.delay_ms / 1e3, args.jitter_ms / 1e3, random.Random(args.seed))
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     print(f"delay_link: {listen[0]}:{listen[1]} -> {upstream[0]}:{upstream[1]}, "
           f"delay {args.delay_ms} ms +- {args.jitter_ms} ms", flush=True)

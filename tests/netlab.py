@@ -233,7 +233,7 @@ def run_lab(run_dir: Path, plan: str = "paper_jog.toml", faults: bool = False, s
             lab.start("control", "delay_link", [str(REPO / "tests" / "delay_link.py"),
                                                 f"{HOSTS['control']}:{ROUTER_PORT}", f"127.0.0.1:{ROUTER_PORT + 1}",
                                                 "--delay-ms", str(DELAY_MS), "--jitter-ms", str(JITTER_MS),
-                                                "--undelayed", HOSTS["control"], "--realtime", "30"],
+                                                "--realtime", "30"],
                       run_dir)
         lab.start("control", "router", ["router", str(cfg)], run_dir)
         time.sleep(1.0)

@@ -61,20 +61,17 @@ def _relay(args):
     return p, port
 
 
-def test_each_direction_is_delayed_in_order_and_a_local_client_is_not():
+def test_each_direction_is_delayed_in_order():
     srv = _echo_server()
     up = f"127.0.0.1:{srv.getsockname()[1]}"
     delayed, port = _relay([up, "--delay-ms", "5", "--jitter-ms", "0.5"])
-    local, port2 = _relay([up, "--delay-ms", "5", "--undelayed", "127.0.0.1"])
     try:
         rtt = _round_trips(port)
         assert 9.0e-3 < np.median(rtt) < 14e-3, rtt       # 5 ms out and 5 ms back
         assert rtt.min() > 8.0e-3                          # jitter 0.5 ms: never near zero
-        assert np.median(_round_trips(port2)) < 3e-3       # the relay's own host: undelayed
     finally:
-        for p in (delayed, local):
-            p.terminate()
-            p.wait(5)
+        delayed.terminate()
+        delayed.wait(5)
         srv.close()
 
 
