@@ -58,6 +58,7 @@ from tse_fb.config import ConfigError, field, positive
 from tse_fb.frames import MOTIVE2BASE_Y_UP, RigidTransform
 from tse_fb.logs import logger
 from tse_fb.messages import MarkerFrame, encode, now_ns
+from tse_fb.mocap_error import MocapError
 from tse_fb.runtime import realtime_priority
 
 from .mocap_source import MocapSource, SourceFrame, import_modules, lookup, sources
@@ -93,6 +94,8 @@ class MocapConfig:
     mocap2base: RigidTransform = field(
         default_factory=lambda: RigidTransform(MOTIVE2BASE_Y_UP, (0.0, 0.0, 0.0)),
         doc="the calibrated Motive -> base transform: p_base = R p_motive + t (Motive Y up, base z up)")
+    error: MocapError = field(default_factory=MocapError,
+                              doc="the mocap's smooth systematic error, for tse-fb calibrate's measurement model")
     congestion: Literal["block", "drop"] = field(
         "block", doc="when a zenoh link cannot keep up: 'block' (the receive socket's buffer holds the frames "
                      "meanwhile; none is lost) or 'drop' (the newest frames are dropped, counted by subscribers)")

@@ -7,6 +7,7 @@ written as the recorder writes them.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -25,6 +26,7 @@ from tse_fb.frames import RigidTransform
 from tse_fb.geometry import Geometry, ScissorErrors
 from tse_fb.messages import DriveState, MarkerFrame, encode
 from tse_fb.mocap_delay import estimate_delay
+from tse_fb.mocap_error import MocapError
 from tse_fb.sysconfig import SystemConfig
 
 GEOM = Geometry.reference()
@@ -192,6 +194,59 @@ def test_too_few_and_too_alike_poses_are_refused():
 PREFIX = "tse/tse1"
 
 
+# --- the mocap's smooth error as the measurement model ---------------------------------------------------
+
+def _biased(S, seed):
+    """S with the simulated Motive's smooth bias field (bridges.motive_bias, its default bounds) on its markers."""
+    from bridges.motive_bias import BiasConfig, MarkerBias
+    m = S.markers_motive_m + MarkerBias(BiasConfig(enabled=True, seed=seed))(S.markers_motive_m)
+    return dataclasses.replace(S, markers_motive_m=m, markers_base_m=m @ M2B.R.T + M2B.t)
+
+
+@pytest.fixture(scope="module")
+def wide_poses():
+    return _samples(_poses(120, seed=21))
+
+
+@pytest.mark.parametrize("seed", [2, 5])
+def test_mocap_error_model_keeps_a_smooth_bias_out_of_the_registration(wide_poses, seed):
+    S0, xt = wide_poses
+    S = _biased(S0, seed)
+    err = {}
+    for name, me in (("plain", None), ("model", MocapError(enabled=True))):
+        cal = cb.fit(S, GEOM, mocap_error=me)
+        reg_true = cal.model.registration(cb._regauge(cal.model, xt))
+        err[name] = cal.registration.t - reg_true.t
+        sig = cal.sigma[3:6]
+    # the plain fit carries the 0.3 mm bias into the registration amplified (the z translation trades off
+    # against the scissor lengths); the model keeps it within the issue's 0.1 mm, and its sigmas cover it
+    assert np.linalg.norm(err["plain"]) > 3e-4
+    assert np.linalg.norm(err["model"]) < 1e-4 and np.linalg.norm(err["model"]) < np.linalg.norm(err["plain"]) / 4
+    assert np.all(np.abs(err["model"]) < 3 * sig), (err["model"], sig)
+    assert cal.mocap_error == MocapError(enabled=True)
+    assert cb.summary(cal)["measurement_model"]["along_m"] == 3e-4
+
+
+def test_mocap_error_model_without_a_bias_still_recovers_the_registration(wide_poses):
+    S, xt = wide_poses
+    cal = cb.fit(S, GEOM, mocap_error=MocapError(enabled=True))
+    reg_true = cal.model.registration(cb._regauge(cal.model, xt))
+    assert np.linalg.norm(cal.registration.t - reg_true.t) < 1e-4
+    assert _rot_err_deg(cal.registration.R, reg_true.R) < 0.02
+    # off (the default) is the plain fit
+    assert cb.fit(S, GEOM, mocap_error=MocapError()).mocap_error is None
+
+
+def test_mocap_error_covariance_is_anisotropic_and_smooth():
+    me = MocapError(enabled=True, line_of_sight=(0.0, -1.0, 0.0), across_m=1e-4, along_m=3e-4, wavelength_m=1.0)
+    pts = np.array([[[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [2.0, 0.0, 0.0]]])
+    C = me.covariance(pts, M2B.R)
+    assert np.all(np.linalg.eigvalsh(C + 1e-14 * np.eye(9)) > -1e-15)
+    # Motive's -Y is the base's -z (M2B): the variance along base z is the along one
+    assert np.allclose(np.diag(C[:3, :3]), [1e-8, 1e-8, 9e-8])
+    assert C[2, 5] > 0.99 * C[2, 2] and abs(C[2, 8]) < 0.2 * C[2, 2]   # 10 mm apart share it, 2 m apart not
+
+
 def _write_run(run, P, latency_s=0.008, fixed_delay_s=0.003, prefix=PREFIX, occlude_pose=None, hold_s=1.0,
                move_s=0.5, rate_hz=100.0, seed=4, glitch_every=None):
     """A calibration run's log (static poses P joined by smooth moves) and its config.toml.
@@ -290,6 +345,28 @@ def test_calibrate_command_writes_files_that_load_back(run_dir, capsys):
     assert abs(cal["delay"]["config_value_s"] - 0.008) < 5e-4 and cal["delay"]["config_key"].endswith("fixed_delay_s")
     assert (d / "report.png").stat().st_size > 10_000
     assert "fixed_delay_s = 0.008" in out.out
+
+
+def test_calibrate_takes_the_mocap_error_model_from_the_config(tmp_path, run_dir, capsys):
+    run, reg_true = run_dir
+    cfg = read_toml(run / "config.toml")
+    cfg["mocap"]["error"] = {"enabled": True, "line_of_sight": [0.0, 0.0, 0.0]}
+    (tmp_path / "bad.toml").write_text(dumps_toml(cfg))
+    code, out = _cli(run, "--config", tmp_path / "bad.toml", "--out", tmp_path / "bad", capsys=capsys)
+    assert code == 2 and "mocap.error.line_of_sight" in out.err and "Traceback" not in out.err
+    assert not (tmp_path / "bad").exists()
+    cfg["mocap"]["error"]["line_of_sight"] = [0.0, -1.0, 0.0]
+    (tmp_path / "good.toml").write_text(dumps_toml(cfg))
+    code, out = _cli(run, "--config", tmp_path / "good.toml", "--out", tmp_path / "good", capsys=capsys)
+    assert code == 0, out.err
+    cal = json.loads((tmp_path / "good" / "calibration.json").read_text())
+    assert cal["measurement_model"]["enabled"] is True and cal["measurement_model"]["along_m"] == 3e-4
+    m2b = read_toml(tmp_path / "good" / "mocap2base.toml")["mocap"]["mocap2base"]
+    assert _rot_err_deg(np.asarray(m2b["rotation"]), reg_true.R) < 0.02
+    # this log has no bias: the model costs precision (60 poses), which its sigmas state
+    sig = {p["name"]: p["sigma"] for p in cal["parameters"]}
+    dt = (np.asarray(m2b["translation_m"]) - reg_true.t) * 1e3
+    assert all(abs(dt[i]) < 3 * sig[f"registration.t{a}"] for i, a in enumerate("xyz")), (dt, sig)
 
 
 def test_delay_only(run_dir, capsys):

@@ -52,6 +52,13 @@ def _inputs(args):
     return run, run_dir, cfg, geom, m2b, prefix
 
 
+def _mocap_error(cfg):
+    """``[mocap.error]`` of the config (the fit's measurement model; off when absent)."""
+    from .mocap_error import MocapError
+    table = cfg.data.get("mocap", {}).get("error")
+    return None if table is None else from_mapping(MocapError, table, "mocap.error")
+
+
 def main(args) -> int:
     from . import calibration as cb
     from .calibration_log import calibration_samples, log_path
@@ -65,7 +72,7 @@ def main(args) -> int:
         return 0
 
     samples = calibration_samples(run, prefix=prefix, unrecorded_mocap2base=m2b)
-    cal = cb.fit(samples, geom)
+    cal = cb.fit(samples, geom, mocap_error=_mocap_error(cfg))
     # the delay on the calibrated model: the logged markers re-registered, the slides through the fitted
     # lead and zero (samples.mocap2base is the transform the bridge applied)
     delay, delay_why = None, ""

@@ -31,6 +31,7 @@ from .config import ConfigError
 from .frames import RigidTransform, pose_from_markers
 from .calibration_log import CalibrationSamples
 from .geometry import Actuators, Geometry, ScissorErrors
+from .mocap_error import MocapError
 
 MIN_POSES = 12
 """Fewest valid static poses a calibration accepts (fit set; the validation set comes on top)."""
@@ -220,6 +221,7 @@ class Calibration:
     outliers: list[int]               # pose indices (of the samples) down-weighted as outliers
     noise_m: float
     nfev: int
+    mocap_error: MocapError | None = None  # the measurement model's smooth error (None: white noise only)
 
     @property
     def registration(self) -> RigidTransform:
@@ -258,16 +260,16 @@ def _choose_hold(v, names, prm, free_idx):
 
 
 def fit(samples: CalibrationSamples, geom: Geometry, free: dict[str, bool] | None = None,
-        validation_every: int = VALIDATION_EVERY) -> Calibration:
+        validation_every: int = VALIDATION_EVERY, mocap_error: MocapError | None = None) -> Calibration:
     """Calibrate from static poses (see the module doc). Raises CalibrationError on input that cannot.
 
     ``free`` frees (True) or holds (False) parameters by name prefix (``{"lead_scale": False}``).
     """
     with _one_blas_thread():
-        return _fit(samples, geom, free, validation_every)
+        return _fit(samples, geom, free, validation_every, mocap_error)
 
 
-def _fit(samples, geom, free, validation_every):
+def _fit(samples, geom, free, validation_every, mocap_error=None):
     from scipy.optimize import least_squares
 
     n = samples.n
@@ -298,9 +300,24 @@ def _fit(samples, geom, free, validation_every):
 
     noise = max(NOISE_FLOOR_M, float(np.median(samples.marker_std_m / np.sqrt(samples.frame_counts[:, None, None]))))
 
+    # the measurement model: white noise per coordinate, plus (mocap_error) the mocap's smooth bias, whose
+    # correlation over the poses the fit then weighs (generalised least squares: residuals whitened by the
+    # Cholesky factor of their covariance, scaled back to the noise so the robust loss keeps its meaning)
+    whiten = None
+    if mocap_error is not None and mocap_error.enabled:
+        C = mocap_error.covariance(samples.markers_motive_m[fit_idx], samples.mocap2base.R)
+        C[np.diag_indices_from(C)] += noise ** 2
+        whiten = np.linalg.cholesky(C / noise ** 2)
+
+    whitening = [whiten is not None]
+
     def fun_all(xf, rows):
         r = _residuals(model, xf, rows, samples, guess)
-        return np.full(9 * len(rows), 1.0) if r is None else r.reshape(-1)
+        r = np.full(9 * len(rows), 1.0) if r is None else r.reshape(-1)
+        if whitening[0] and rows is fit_idx:
+            from scipy.linalg import solve_triangular
+            r = solve_triangular(whiten, r, lower=True, check_finite=False)
+        return r
 
     held: dict[str, str] = {names[k]: "not freed by the caller" for k in np.flatnonzero(~isfree)}
     for nm in GAUGE_HELD:  # the frames' own freedom: exact symmetries of the cost, fixed by convention later
@@ -321,11 +338,18 @@ def _fit(samples, geom, free, validation_every):
             xf[fi] = z * scale[fi]
             return _jacobian(lambda w: fun_all(w, fit_idx), xf, isfree, fun_all(xf, fit_idx), scale) * scale[fi]
 
-        # plain least squares from the nominal (far from the solution every residual is large), then twice a
-        # loss that stops listening to outliers (Cauchy), scaled by the residuals' robust sigma, never below the noise
+        # plain least squares from the nominal (far from the solution every residual is large; unweighted, which
+        # converges from there), then twice a loss that stops listening to outliers (Cauchy), scaled by the
+        # residuals' robust sigma, never below the noise, in the measurement model's weighting
+        whitening[0] = False
         res = least_squares(fun, x[fi] / scale[fi], jac=jac, method="trf", tr_solver=TR_SOLVER,
                             xtol=1e-10, ftol=1e-12, gtol=1e-12, max_nfev=MAX_NFEV)
         evals = res.nfev
+        whitening[0] = whiten is not None
+        if whitening[0]:
+            res = least_squares(fun, res.x, jac=jac, method="trf", tr_solver=TR_SOLVER,
+                                xtol=1e-10, ftol=1e-12, gtol=1e-12, max_nfev=MAX_NFEV)
+            evals += res.nfev
         for _ in range(2):
             f_scale = 3.0 * max(noise, 1.4826 * float(np.median(np.abs(res.fun))))
             res = least_squares(fun, res.x, jac=jac, loss="cauchy", f_scale=f_scale, method="trf",
@@ -384,9 +408,14 @@ def _fit(samples, geom, free, validation_every):
     out_fit = np.flatnonzero(np.abs(r_fit).max(axis=1) > OUTLIER_SIGMAS * sig)
     inl = np.setdiff1d(np.arange(len(fit_idx)), out_fit)
     # sigmas from the inliers' residual variance and (J'J)^-1, in the gauge the fit held
-    Jn = J[np.repeat(inl * 9, 9) + np.tile(np.arange(9), len(inl))]
-    dof = max(1, Jn.shape[0] - len(fi))
-    s2 = float(np.sum(r_fit[inl] ** 2)) / dof
+    if whiten is None:
+        Jn = J[np.repeat(inl * 9, 9) + np.tile(np.arange(9), len(inl))]
+        dof = max(1, Jn.shape[0] - len(fi))
+        s2 = float(np.sum(r_fit[inl] ** 2)) / dof
+    else:  # whitened rows mix the poses: all of them, the variance of the whitened residual
+        Jn = J
+        dof = max(1, Jn.shape[0] - len(fi))
+        s2 = float(np.sum(fun_all(x_solved, fit_idx) ** 2)) / dof
     cov = s2 * np.linalg.pinv(Jn.T @ Jn)
     sigma = np.full(_NP, np.nan)
     sigma[fi] = np.sqrt(np.clip(np.diag(cov), 0, None))
@@ -400,7 +429,7 @@ def _fit(samples, geom, free, validation_every):
         before_rms_m=float(np.sqrt(np.mean(flat(before) ** 2))),
         residual_fit=r_fit.reshape(-1, 3, 3), residual_val=r_val.reshape(-1, 3, 3), residual_before=before,
         fit_idx=fit_idx, val_idx=val_idx, outliers=[int(fit_idx[k]) for k in out_fit], noise_m=noise,
-        nfev=nfev)
+        nfev=nfev, mocap_error=mocap_error if whiten is not None else None)
 
 
 def _dropped_text(samples) -> str:
@@ -477,6 +506,8 @@ def summary(cal: Calibration, truth: dict | None = None) -> dict:
         "mocap2base": {"rotation": reg.R.tolist(), "translation_m": reg.t.tolist()},
         "parameters": rows,
         "function_evaluations": cal.nfev,
+        "measurement_model": ({"white_noise_m": cal.noise_m, **dataclasses.asdict(cal.mocap_error)}
+                              if cal.mocap_error else {"white_noise_m": cal.noise_m}),
     }
 
 
