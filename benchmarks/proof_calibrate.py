@@ -27,7 +27,19 @@ The sim config is configs/sim.toml with three changes, stated here:
   use the mocap, so the estimator's fault over the uncalibrated robot's large model error is reported
   and does not stop it; the calibrated config (made from the calibration run's) has them too;
 - for the "bias on" pass, [motive_sim.bias] enabled (seed 1, 0.1 mm across / 0.3 mm along the line
-  of sight, as configs/sim.toml describes it).
+  of sight, as configs/sim.toml describes it), and the config states that sensor's error for the
+  calibration's measurement model ([mocap.error], tse_fb/mocap_error.py): its line of sight, 0.1 / 0.3 mm
+  (the field's bounds, taken as standard deviations) and its shortest wavelength, 1 m: what a lab states
+  about its cameras, never the field itself (its seed). The "bias off" pass's sensor has no such error,
+  and its config states none; what the model would cost there is reported beside it (the same
+  calibration run calibrated again with [mocap.error] on: registration and predicted closed-loop error).
+
+Bias on, two floors are printed, labelled: the issue's (the RMS of the mocap's own bias at the targets,
+the closed loop to stay within 0.05 mm above it) and the floor a calibration that knew the robot
+exactly would leave (the bias at the targets less its rigid fit over the calibration poses: Motive's
+frame is arbitrary, so a rigid part of the bias is a registration to any calibration). Beside them the
+closed-loop error at the targets predicted from the calibrated files, split into the bias, the
+registration error and the marker placement error (``target_decomposition_mm``).
 
 Per pass: experiments/calibrate.toml open loop; `tse-fb calibrate`; experiments/paper_jog.toml open and
 closed loop with the shipped (uncalibrated) files and with RUN/calibration/config.toml. Every error is
@@ -88,7 +100,7 @@ def experiment(*argv: str, out: Path, attempts: int = 3) -> dict:
     return s
 
 
-def sim_config(out: Path, bias: bool, wide_bounds: bool = False) -> Path:
+def sim_config(out: Path, bias: bool, wide_bounds: bool = False, error_model: bool = False) -> Path:
     """configs/sim.toml with the proof's changes (module doc), its paths absolute."""
     src = REPO / "configs" / "sim.toml"
     data = read_toml(src)
@@ -102,13 +114,17 @@ def sim_config(out: Path, bias: bool, wide_bounds: bool = False) -> Path:
     ms["latency_s"] = LATENCY_S
     ms["camera_timestamps"] = False
     ms["bias"]["enabled"] = bias
+    if bias or error_model:  # the sensor's stated error, for the calibration's measurement model
+        b = ms["bias"]
+        data["mocap"]["error"] = {"enabled": True, "line_of_sight": b["line_of_sight"], "across_m": b["across_m"],
+                                  "along_m": b["along_m"], "wavelength_m": b["wavelength_m"]}
     if wide_bounds:  # the uncalibrated closed loop: mocap and encoders disagree beyond the shipped bounds
         est = data["control"]["estimator"]
         est["max_model_error_m"] = est["max_model_error_rad"] = 0.2
         est["max_model_change_m"] = est["max_model_change_rad"] = 0.2
     data["mocap"]["natnet"]["capture_time"] = "fixed"
     data["mocap"]["natnet"]["fixed_delay_s"] = 0.0
-    path = out / f"sim_bias_{'on' if bias else 'off'}{'_wide' if wide_bounds else ''}.toml"
+    path = out / f"sim_bias_{'on' if bias else 'off'}{'_wide' if wide_bounds else ''}{'_model' if error_model else ''}.toml"
     path.write_text(dumps_toml(data))
     return path
 
@@ -171,6 +187,61 @@ def bias_at_targets_mm(cfg_path: Path, jog_run: Path) -> float:
         b = bias(b2m.apply(mk)) @ b2m.R   # Motive-frame bias back into the base frame (a direction)
         out.append(np.linalg.norm(b.mean(axis=0)) * 1e3)
     return float(np.sqrt(np.mean(np.square(out))))
+
+
+def target_decomposition_mm(cfg_path: Path, cal_run: Path, cal_dir: Path, jog_run: Path) -> dict:
+    """What the closed loop's error at the jog targets is made of (RMS over the targets, mm; no run needed).
+
+    The closed loop drives the plate position it makes of the markers onto the target, so at a target
+    its error is that position's error. ``predicted``: the calibrated registration and marker placement on
+    the biased markers; ``bias_only``: the true ones on the biased markers; ``registration_only`` and
+    ``markers_only``: the calibrated one of each on unbiased markers. ``rigid_floor``: a calibration that
+    knew the robot exactly: the registration fitted (rigid least squares) to the calibration run's
+    recorded markers against the true markers of its fit poses, on the biased markers at the targets.
+    Motive's frame is arbitrary, so the rigid part of the bias over the calibration poses is a registration
+    to any calibration against this sensor; what it leaves at the targets is the floor none removes."""
+    from bridges.motive_bias import MarkerBias
+    from bridges.motive_sim import MotiveSimConfig, true_base2motive
+    from bridges.plant import Plant, PlantConfig
+    from tse_fb import kinematics
+    from tse_fb.calibration import VALIDATION_EVERY
+    from tse_fb.calibration_log import calibration_samples
+    from tse_fb.frames import RigidTransform, pose_from_markers
+    from tse_fb.geometry import Geometry
+    from tse_fb.sysconfig import SystemConfig
+    system = SystemConfig(cfg_path)
+    sim = system.section("motive_sim", MotiveSimConfig)
+    b2m = true_base2motive(system, sim)
+    m2b_true = b2m.inverse()
+    bias = MarkerBias(sim.bias)
+    true_g = Plant(PlantConfig.from_toml(PLANT)).geometry
+    cal_g = Geometry.from_toml(cal_dir / "robot.toml")
+    m = read_toml(cal_dir / "mocap2base.toml")["mocap"]["mocap2base"]
+    cal_reg = RigidTransform(tuple(map(tuple, m["rotation"])), tuple(m["translation_m"]))
+    s = json.loads((jog_run / "summary.json").read_text())
+    pos = np.asarray(s["start"]["target_m"]) + np.cumsum([st["desired_m"] for st in s["steps"]], axis=0)
+    targets = np.array([[*p, 0.0, 0.0, 0.0] for p in pos])
+
+    def motive(poses, biased=True):
+        mk = b2m.apply(kinematics.markers(poses, true_g))
+        return mk + bias(mk) if biased else mk
+
+    def err(reg, g, biased=True):
+        est = pose_from_markers(reg.apply(motive(targets, biased)), g)
+        return float(np.sqrt(np.mean(np.sum((est[:, :3] - targets[:, :3]) ** 2, axis=1)))) * 1e3
+
+    cs = calibration_samples(cal_run)
+    fit = np.setdiff1d(np.arange(cs.n), np.arange(VALIDATION_EVERY - 1, cs.n, VALIDATION_EVERY))
+    src = cs.markers_motive_m[fit].reshape(-1, 3)
+    dst = kinematics.markers(cs.truth_pose[fit], true_g).reshape(-1, 3)
+    c_s, c_d = src.mean(axis=0), dst.mean(axis=0)
+    U, _, Vt = np.linalg.svd((src - c_s).T @ (dst - c_d))
+    R = Vt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))]) @ U.T
+    rigid = RigidTransform(tuple(map(tuple, R.tolist())), tuple((c_d - R @ c_s).tolist()))
+    return {"predicted": err(cal_reg, cal_g), "bias_only": err(m2b_true, true_g),
+            "registration_only": err(cal_reg, true_g, False), "markers_only": err(m2b_true, cal_g, False),
+            "rigid_floor": err(rigid, true_g),
+            "rigid_floor_registration_mm": float(np.linalg.norm(np.asarray(rigid.t) - m2b_true.t) * 1e3)}
 
 
 def frame_lateness_ms(run: Path, rate_hz: float) -> dict:
@@ -277,6 +348,24 @@ def one_pass(out: Path, bias: bool) -> dict:
             res[f"{files} {mode}"] = jog_row(s)
             print(f"[{tag}] {files} {mode}: {res[f'{files} {mode}']}", flush=True)
     res["bias_rms_at_targets_mm"] = bias_at_targets_mm(cfg, out / "jog_calibrated_closed-loop")
+    res["target_decomposition_mm"] = target_decomposition_mm(cfg, out / "calrun", cal_dir,
+                                                             out / "jog_calibrated_closed-loop")
+    if not bias:  # what the measurement model would cost on a sensor without the bias: the same run again
+        alt = out / "calrun" / "calibration_with_error_model"
+        t0 = time.perf_counter()
+        alt_cfg = read_toml(out / "calrun" / "config.toml")  # the run's own config, the sensor's stated error added
+        alt_cfg["mocap"]["error"] = read_toml(sim_config(out, bias, error_model=True))["mocap"]["error"]
+        (out / "calrun" / "config_with_error_model.toml").write_text(dumps_toml(alt_cfg))
+        run("calibrate", str(out / "calrun"), "--config", str(out / "calrun" / "config_with_error_model.toml"),
+            "--out", str(alt))
+        m2b = read_toml(alt / "mocap2base.toml")["mocap"]["mocap2base"]
+        h_rms, h_max, _ = holdout_error_mm(out / "calrun", alt)
+        res["with_error_model"] = {
+            "calibrate_wall_s": time.perf_counter() - t0, "m2b_rot_err_deg": rot_deg(m2b["rotation"], truth.R),
+            "m2b_trans_err_mm": float(np.linalg.norm(np.asarray(m2b["translation_m"]) - truth.t) * 1e3),
+            "holdout_rms_mm": h_rms, "holdout_max_mm": h_max,
+            "target_decomposition_mm": target_decomposition_mm(cfg, out / "calrun", alt,
+                                                               out / "jog_calibrated_closed-loop")}
     return res
 
 
@@ -311,9 +400,28 @@ def verdicts(r: dict) -> list[tuple[str, str, bool]]:
          r["calibrate_wall_s"] <= T["calibrate_s"]),
     ]
     if floor:
-        rows.append(("closed-loop error above the mocap's own bias RMS at the targets",
+        dec = r["target_decomposition_mm"]
+        rows.append(("closed-loop error above the issue's floor, the mocap's own bias RMS at the targets",
                      f"{cl['rms_mm'] - floor:+.4f} mm (bias RMS {floor:.4f} mm)", cl["rms_mm"] - floor <= T["bias_margin_mm"]))
+        rows.append(("closed-loop error above the floor of a calibration that knew the robot exactly (the bias at "
+                     "the targets less its rigid fit over the calibration poses)",
+                     f"{cl['rms_mm'] - dec['rigid_floor']:+.4f} mm (that floor {dec['rigid_floor']:.4f} mm)",
+                     cl["rms_mm"] - dec["rigid_floor"] <= T["bias_margin_mm"]))
     return rows
+
+
+def decomposition_text(r: dict) -> str:
+    d = r["target_decomposition_mm"]
+    text = (f"      at the targets, predicted from the calibrated files (RMS, mm): {d['predicted']:.4f}; the bias alone "
+            f"{d['bias_only']:.4f}, the registration error alone {d['registration_only']:.4f}, the marker placement "
+            f"alone {d['markers_only']:.4f}; exact-robot floor {d['rigid_floor']:.4f} (its registration "
+            f"{d['rigid_floor_registration_mm']:.3f} mm off)")
+    w = r.get("with_error_model")
+    if w:
+        text += (f"\n      the same run with [mocap.error] on (a bias the sensor does not have): mocap2base "
+                 f"{w['m2b_rot_err_deg']:.4f} deg / {w['m2b_trans_err_mm']:.3f} mm, held-out absolute "
+                 f"{w['holdout_rms_mm']:.3f} mm, closed loop predicted {w['target_decomposition_mm']['predicted']:.4f} mm")
+    return text
 
 
 def main() -> int:
@@ -333,6 +441,7 @@ def main() -> int:
         print(f"\n=== {r['pass']} ===")
         for name, value, ok in verdicts(r):
             print(f"{'PASS' if ok else 'MISS'}  {name}: {value}")
+        print(decomposition_text(r))
         for k in ("uncalibrated open-loop", "calibrated open-loop", "uncalibrated closed-loop", "calibrated closed-loop"):
             print(f"      {k}: {r[k]}")
         sys.stdout.flush()
