@@ -27,12 +27,15 @@ The sim config is configs/sim.toml with three changes, stated here:
   use the mocap, so the estimator's fault over the uncalibrated robot's large model error is reported
   and does not stop it; the calibrated config (made from the calibration run's) has them too;
 - for the "bias on" pass, [motive_sim.bias] enabled (seed 1, 0.1 mm across / 0.3 mm along the line
-  of sight, as configs/sim.toml describes it), and the config states that sensor's error for the
-  calibration's measurement model ([mocap.error], tse_fb/mocap_error.py): its line of sight, 0.1 / 0.3 mm
-  (the field's bounds, taken as standard deviations) and its shortest wavelength, 1 m: what a lab states
-  about its cameras, never the field itself (its seed). The "bias off" pass's sensor has no such error,
-  and its config states none; what the model would cost there is reported beside it (the same
-  calibration run calibrated again with [mocap.error] on: registration and predicted closed-loop error).
+  of sight, as configs/sim.toml describes it).
+
+The paper_jog runs use the shipped calibration (plain least squares, [mocap.error] off). In both passes
+the same calibration run is calibrated again with the measurement model on ([mocap.error],
+tse_fb/mocap_error.py), stating the simulated sensor's line of sight, its bounds 0.1 / 0.3 mm as
+standard deviations and its shortest wavelength 1 m: what a lab states about its cameras, never the
+field itself (its seed). For that calibration the registration, the held-out absolute error and the
+closed-loop error predicted at the targets are reported (the prediction matched the measured closed
+loop to 0.001 mm on the runs that measured both).
 
 Bias on, two floors are printed, labelled: the issue's (the RMS of the mocap's own bias at the targets,
 the closed loop to stay within 0.05 mm above it) and the floor a calibration that knew the robot
@@ -114,7 +117,7 @@ def sim_config(out: Path, bias: bool, wide_bounds: bool = False, error_model: bo
     ms["latency_s"] = LATENCY_S
     ms["camera_timestamps"] = False
     ms["bias"]["enabled"] = bias
-    if bias or error_model:  # the sensor's stated error, for the calibration's measurement model
+    if error_model:  # the sensor's stated error, for the calibration's measurement model
         b = ms["bias"]
         data["mocap"]["error"] = {"enabled": True, "line_of_sight": b["line_of_sight"], "across_m": b["across_m"],
                                   "along_m": b["along_m"], "wavelength_m": b["wavelength_m"]}
@@ -187,6 +190,12 @@ def bias_at_targets_mm(cfg_path: Path, jog_run: Path) -> float:
         b = bias(b2m.apply(mk)) @ b2m.R   # Motive-frame bias back into the base frame (a direction)
         out.append(np.linalg.norm(b.mean(axis=0)) * 1e3)
     return float(np.sqrt(np.mean(np.square(out))))
+
+
+def sigma_tz_mm(cal_dir: Path) -> float:
+    """The standard deviation calibration.json states for the registration's z translation (mm)."""
+    cal = json.loads((cal_dir / "calibration.json").read_text())
+    return next(p["sigma"] for p in cal["parameters"] if p["name"] == "registration.tz")
 
 
 def target_decomposition_mm(cfg_path: Path, cal_run: Path, cal_dir: Path, jog_run: Path) -> dict:
@@ -340,6 +349,7 @@ def one_pass(out: Path, bias: bool) -> dict:
     calcfg_path = cal_dir / "config_with_delay.toml"
     calcfg_path.write_text(dumps_toml(calcfg))
     res["holdout_rms_mm"], res["holdout_max_mm"], res["holdout_n"] = holdout_error_mm(out / "calrun", cal_dir)
+    res["sigma_tz_mm"] = sigma_tz_mm(cal_dir)
     plan = str(REPO / "experiments" / "paper_jog.toml")
     for files, path in (("uncalibrated", sim_config(out, bias, wide_bounds=True)), ("calibrated", calcfg_path)):
         for mode in ("open-loop", "closed-loop"):
@@ -350,22 +360,22 @@ def one_pass(out: Path, bias: bool) -> dict:
     res["bias_rms_at_targets_mm"] = bias_at_targets_mm(cfg, out / "jog_calibrated_closed-loop")
     res["target_decomposition_mm"] = target_decomposition_mm(cfg, out / "calrun", cal_dir,
                                                              out / "jog_calibrated_closed-loop")
-    if not bias:  # what the measurement model would cost on a sensor without the bias: the same run again
-        alt = out / "calrun" / "calibration_with_error_model"
-        t0 = time.perf_counter()
-        alt_cfg = read_toml(out / "calrun" / "config.toml")  # the run's own config, the sensor's stated error added
-        alt_cfg["mocap"]["error"] = read_toml(sim_config(out, bias, error_model=True))["mocap"]["error"]
-        (out / "calrun" / "config_with_error_model.toml").write_text(dumps_toml(alt_cfg))
-        run("calibrate", str(out / "calrun"), "--config", str(out / "calrun" / "config_with_error_model.toml"),
-            "--out", str(alt))
-        m2b = read_toml(alt / "mocap2base.toml")["mocap"]["mocap2base"]
-        h_rms, h_max, _ = holdout_error_mm(out / "calrun", alt)
-        res["with_error_model"] = {
-            "calibrate_wall_s": time.perf_counter() - t0, "m2b_rot_err_deg": rot_deg(m2b["rotation"], truth.R),
-            "m2b_trans_err_mm": float(np.linalg.norm(np.asarray(m2b["translation_m"]) - truth.t) * 1e3),
-            "holdout_rms_mm": h_rms, "holdout_max_mm": h_max,
-            "target_decomposition_mm": target_decomposition_mm(cfg, out / "calrun", alt,
-                                                               out / "jog_calibrated_closed-loop")}
+    # the same run calibrated with the measurement model (the simulated sensor's stated error)
+    alt = out / "calrun" / "calibration_with_error_model"
+    t0 = time.perf_counter()
+    alt_cfg = read_toml(out / "calrun" / "config.toml")  # the run's own config, the sensor's stated error added
+    alt_cfg["mocap"]["error"] = read_toml(sim_config(out, bias, error_model=True))["mocap"]["error"]
+    (out / "calrun" / "config_with_error_model.toml").write_text(dumps_toml(alt_cfg))
+    run("calibrate", str(out / "calrun"), "--config", str(out / "calrun" / "config_with_error_model.toml"),
+        "--out", str(alt))
+    m2b = read_toml(alt / "mocap2base.toml")["mocap"]["mocap2base"]
+    h_rms, h_max, _ = holdout_error_mm(out / "calrun", alt)
+    res["with_error_model"] = {
+        "calibrate_wall_s": time.perf_counter() - t0, "m2b_rot_err_deg": rot_deg(m2b["rotation"], truth.R),
+        "m2b_trans_err_mm": float(np.linalg.norm(np.asarray(m2b["translation_m"]) - truth.t) * 1e3),
+        "holdout_rms_mm": h_rms, "holdout_max_mm": h_max, "sigma_tz_mm": sigma_tz_mm(alt),
+        "target_decomposition_mm": target_decomposition_mm(cfg, out / "calrun", alt,
+                                                           out / "jog_calibrated_closed-loop")}
     return res
 
 
@@ -418,9 +428,11 @@ def decomposition_text(r: dict) -> str:
             f"{d['rigid_floor_registration_mm']:.3f} mm off)")
     w = r.get("with_error_model")
     if w:
-        text += (f"\n      the same run with [mocap.error] on (a bias the sensor does not have): mocap2base "
+        text += (f"\n      the same run calibrated with [mocap.error] on: mocap2base "
                  f"{w['m2b_rot_err_deg']:.4f} deg / {w['m2b_trans_err_mm']:.3f} mm, held-out absolute "
-                 f"{w['holdout_rms_mm']:.3f} mm, closed loop predicted {w['target_decomposition_mm']['predicted']:.4f} mm")
+                 f"{w['holdout_rms_mm']:.3f} mm, closed loop predicted {w['target_decomposition_mm']['predicted']:.4f} mm "
+                 f"(the registration alone {w['target_decomposition_mm']['registration_only']:.4f}); registration z sigma "
+                 f"stated {w['sigma_tz_mm']:.3f} mm (plain fit: {r['sigma_tz_mm']:.3f} mm)")
     return text
 
 

@@ -14,6 +14,8 @@ column-scaled Jacobian and held at nominal, one at a time (see
 property) is held the same way and then fixed by convention: the base origin
 at the mean slide intersection offset, its x axis by the mean slide yaw, the
 plate frame on the apex triangle. Every 5th pose is held out as validation.
+With a :class:`~tse_fb.mocap_error.MocapError` (``[mocap.error]``) the residuals
+are weighed by the mocap's smooth error (generalised least squares).
 The derivation and the rules are in docs/calibration.md.
 """
 from __future__ import annotations
