@@ -1,6 +1,13 @@
 """What a smooth mocap bias leaves after calibration, and where it goes: the fit on a biased Motive, no processes.
 
-    .venv/bin/python benchmarks/calibration_bias.py [--seeds 1-10] [--los 0,-1,0] [--out FILE.json]
+    .venv/bin/python benchmarks/calibration_bias.py [--seeds 1-10] [--los 0,-1,0] [--wavelength M]
+        [--bias-scale K] [--weighted [--model-los X,Y,Z] [--model-wavelength M] [--sigma ACROSS,ALONG]]
+        [--absorbed] [--out FILE.json]
+
+``--weighted`` fits with the measurement model ([mocap.error], tse_fb/mocap_error.py), by default stating
+the field's own line of sight, its bounds as standard deviations and a shortest wavelength of 1 m (the
+statistics, never the field's seed); the --model-* options state them wrong on purpose. Each field
+has its own white-noise draw (seed: the field's seed plus --noise-seed).
 
 The plant of benchmarks/proof_calibrate.py (configs/plant_calibration.toml: per-scissor geometry, lead and
 zero errors, the issue's misregistration; no backlash), the poses of experiments/calibrate.toml put there
@@ -115,8 +122,8 @@ def bias_rms_mm(world: World, targets) -> float:
     return float(np.sqrt(np.mean(np.sum(b.mean(axis=1) ** 2, axis=1)))) * 1e3
 
 
-def analyse(world: World, nominal, m2b_cfg, poses, targets, fit_kw: dict) -> dict:
-    s = samples_on(world, nominal, m2b_cfg, poses)
+def analyse(world: World, nominal, m2b_cfg, poses, targets, fit_kw: dict, noise_seed: int = 0) -> dict:
+    s = samples_on(world, nominal, m2b_cfg, poses, seed=noise_seed)
     t0 = time.perf_counter()
     cal = cb.fit(s, nominal, **fit_kw)
     fit_s = time.perf_counter() - t0
@@ -202,6 +209,7 @@ def main() -> int:
     ap.add_argument("--bias-scale", type=float, default=1.0, help="the field's amplitude times this (0: no bias)")
     ap.add_argument("--wavelength", type=float, default=0.0, help="the field's shortest wavelength (m; default sim.toml)")
     ap.add_argument("--absorbed", action="store_true", help="also the linearised absorption per parameter group")
+    ap.add_argument("--noise-seed", type=int, default=0, help="the white noise's seed (plus the bias seed)")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     seeds = (list(range(int(args.seeds.split("-")[0]), int(args.seeds.split("-")[1]) + 1)) if "-" in args.seeds
@@ -233,8 +241,9 @@ def main() -> int:
                 mlos = tuple(float(v) for v in args.model_los.split(",")) if args.model_los else los_v
                 kw["mocap_error"] = MocapError(enabled=True, line_of_sight=mlos, across_m=sig[0], along_m=sig[1],
                                                wavelength_m=args.model_wavelength)
-            row, cal, s = analyse(world, nominal, m2b_cfg, poses, targets, kw)
-            row = {"seed": seed, "los": los_v, "weighted": args.weighted, **row}
+            row, cal, s = analyse(world, nominal, m2b_cfg, poses, targets, kw, args.noise_seed + seed)
+            row = {"seed": seed, "los": los_v, "wavelength_m": bc.wavelength_m, "bias_scale": args.bias_scale,
+                   "weighted": args.weighted, **row}
             if args.absorbed:
                 row["absorbed_mm"] = absorbed(world, nominal, m2b_cfg, poses, targets, cal, s)
             rows.append(row)
