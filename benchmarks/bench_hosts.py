@@ -24,6 +24,7 @@ def figures(got: dict) -> dict:
             "mocap_to_command_p50_ms": s["latency_mocap_to_command_s"]["p50"] * 1e3,
             "mocap_to_command_p99_ms": s["latency_mocap_to_command_s"]["p99"] * 1e3,
             "watchdog_stops": wd.get("n"), "watchdog_stop_max_s": wd.get("max"),
+            "drives_cpu_per_cycle_ms": (st.get("cpu_per_cycle_s") or 0) * 1e3, "drives_overruns": st.get("overruns"),
             "failure": s.get("failure"), "stranger": got.get("stranger"), "netem": got.get("netem")}
 
 

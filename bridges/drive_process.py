@@ -182,6 +182,7 @@ class DriveProcess:
         self.watchdog_delay_s: list[float] = []        # last obeyed command -> quick-stop RPDOs sent
         self.sync_ns: list[int] = []                   # host time of every SYNC
         self.realtime = False                          # SCHED_FIFO granted
+        self._cpu_start: tuple[float, int] | None = None  # process CPU time and cycle count when the cycle began
         self.tpdo_wait_s: list[float] = []             # SYNC sent -> every drive's TPDO in
         self.publish_delay_s: list[float] = []         # SYNC sent -> drives/state published
 
@@ -499,6 +500,7 @@ class DriveProcess:
                 # drive heartbeats are watched from the first SYNC: until the cycle runs nothing serves
                 # simulated drives, and start-up above can take longer than 3 heartbeat periods
                 self.master.watch_heartbeats()
+                self._cpu_start = (time.process_time(), self.counters.cycles)
                 next_t = time.monotonic()
                 while not self.stop_event.is_set():
                     sync_ns = time.time_ns()
@@ -549,6 +551,9 @@ class DriveProcess:
                 "tpdo_wait_s": pct(self.tpdo_wait_s), "sync_to_state_publish_s": pct(self.publish_delay_s),
                 "watchdog_stop_after_last_command_s": pct(self.watchdog_delay_s),
                 "watchdog_s": self.cfg.watchdog_s, **dataclasses.asdict(self.counters),
+                # the whole process (every thread; with --sim the simulated drives too) per SYNC cycle
+                "cpu_per_cycle_s": ((time.process_time() - self._cpu_start[0])
+                                    / max(self.counters.cycles - self._cpu_start[1], 1)) if self._cpu_start else None,
                 "refused": self.refusals.total}
 
     # --- zero --------------------------------------------------------------------------------

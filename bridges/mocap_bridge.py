@@ -28,7 +28,8 @@ UDP arrival to its zenoh publication stays well under a millisecond
 priority, and blocks rather than drops when a link is slow (``congestion``):
 the UDP receive buffer holds the frames meanwhile. ``realtime_priority`` puts
 the receive thread under SCHED_FIFO so that other programs on the machine
-cannot delay a frame.
+cannot delay a frame; ``tse-fb mocap`` gives it to zenoh's threads too, which
+write the frame to the link.
 
 Like natnet_zenoh it also offers, under the robot prefix: ``mocap/server_info``,
 ``mocap/model`` and ``mocap/stats`` answerable by zenoh ``get`` (JSON), a
@@ -96,9 +97,9 @@ class MocapConfig:
     congestion: Literal["block", "drop"] = field(
         "block", doc="when a zenoh link cannot keep up: 'block' (the receive socket's buffer holds the frames "
                      "meanwhile; none is lost) or 'drop' (the newest frames are dropped, counted by subscribers)")
-    realtime_priority: int = field(0, doc="SCHED_FIFO priority (1-99) of the receive thread, so other programs "
-                                          "cannot delay a frame (needs root or CAP_SYS_NICE; 0: normal "
-                                          "scheduling)", check=lambda v: None if 0 <= v <= 99 else "must be 0 .. 99")
+    realtime_priority: int = field(0, doc="SCHED_FIFO priority (1-99) of the receive thread and zenoh's threads, "
+                                          "so other programs cannot delay a frame (needs root or CAP_SYS_NICE; "
+                                          "0: normal scheduling)", check=lambda v: None if 0 <= v <= 99 else "must be 0 .. 99")
     stats_period_s: float = field(1.0, doc="period of the statistics on mocap/stats (s)", check=positive)
     latency_window: int = field(2000, doc="frames over which latency percentiles are taken", check=positive)
     tables: dict = field(default_factory=dict, doc="not a key: the [mocap.<kind>] tables given, typed by their "
@@ -496,6 +497,9 @@ def main(args) -> int:
         from tse_fb.clock import clock_for
         clock = clock_for(session, zcfg, "mocap")  # answers the others' clock echoes
         freeze_startup_objects()   # no full garbage collection through the start-up objects mid-frame
+        # zenoh's own threads write each frame to the link: a program of normal priority must not
+        # hold them up either (the receive thread took the priority itself when it started)
+        realtime_priority(mcfg.realtime_priority, whole_process=True, log=bridge.log)
         try:
             bridge.wait()
         except KeyboardInterrupt:

@@ -185,6 +185,7 @@ class SimDrive:
         self._homing_error = False
         self.frames_sent = 0
         self._od_cache: dict = {}
+        self._values: dict = {}   # (index, sub) -> (stored raw bytes, its value): see _get
 
         for (index, sub), value in _starting_values(node_id, self._start_counts, self.params).items():
             self._put(index, sub, value)
@@ -208,7 +209,15 @@ class SimDrive:
 
     def _put(self, index: int, sub: int, value) -> None:
         """Store a value without running the write callbacks (the drive's own updates)."""
-        self.node.data_store.setdefault(index, {})[sub] = self._od(index, sub).encode_raw(value)
+        slot = self.node.data_store.setdefault(index, {})
+        key = (index, sub)
+        known = self._values.get(key)
+        if known is not None and known[0] is slot.get(sub) and type(known[1]) is type(value) and known[1] == value:
+            return  # the same value stored already (most actual values of a standing axis)
+        raw = self._od(index, sub).encode_raw(value)
+        slot[sub] = raw
+        if type(value) is int:  # an int stored is read back exactly; anything else is decoded once by _get
+            self._values[key] = (raw, value)
 
     def _put_supported_modes(self) -> None:
         """0x6502: the modes this simulation implements. Stored raw, since the Copley EDS pins the
@@ -224,11 +233,20 @@ class SimDrive:
         return self.node.get_data(index, sub) if raw is None else raw
 
     def _get(self, index: int, sub: int = 0):
-        """An object's present value (the stored one, else the EDS default)."""
+        """An object's present value (the stored one, else the EDS default).
+
+        Decoded once per stored value: the value is kept with the very bytes object it came from,
+        and every write (ours, an SDO download, an RPDO) stores a new one, so an identity check
+        tells a kept value from a stale one without any bookkeeping at the writers."""
         raw = self.node.data_store.get(index, {}).get(sub)
-        if raw is None:
-            raw = self.node.get_data(index, sub)
-        return self._od(index, sub).decode_raw(raw)
+        key = (index, sub)
+        known = self._values.get(key)
+        if known is not None and known[0] is raw:   # (bytes are immutable: the same object, the same value)
+            return known[1]
+        value = self._od(index, sub).decode_raw(self.node.get_data(index, sub) if raw is None else raw)
+        if raw is None or type(raw) is bytes:
+            self._values[key] = (raw, value)   # raw None: the EDS default, which never changes
+        return value
 
     # --- public state ------------------------------------------------------------------
     @property

@@ -7,6 +7,11 @@ host end, and its own wall clock (libfaketime). Nothing is added to the root nam
 :meth:`NetLab.down` removes everything. On a kernel without ``sch_netem`` the same delay is made
 in user space: every cross-host link is a connection to the router, so tests/delay_link.py takes
 the router's address on the control host and delays what it forwards in both directions.
+
+The hosts share this machine's CPUs, which three PCs do not: on a machine of two or more, the
+drive host's programs (the drive process with its six simulated drives, the busiest of the lab)
+are held to a CPU of their own (:func:`host_cpus`), so that they cannot take the other hosts'
+CPU as a drive PC could not; the others may use every CPU.
 """
 from __future__ import annotations
 
@@ -51,6 +56,14 @@ def why_not() -> str | None:
 def _ip(*args, ns: str | None = None):
     cmd = ["ip"] + (["-n", ns] if ns else []) + list(args)
     subprocess.run(cmd, check=True, capture_output=True, text=True)
+
+
+def host_cpus(host: str) -> str | None:
+    """The CPUs (a taskset list) that ``host``'s programs run on, None: every CPU of this process."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if host == "drives" and len(cpus) >= 2 and shutil.which("taskset"):
+        return str(cpus[-1])
+    return None
 
 
 class NetLab:
@@ -99,7 +112,9 @@ class NetLab:
         env["PYTHONPATH"] = f"{REPO / 'tests' / 'faketime_shim'}{os.pathsep}{REPO}"  # time.sleep by select
         py = [sys.executable] + ([argv[0]] + argv[1:] if argv[0].endswith(".py") else ["-m", "tse_fb", *argv])
         out = open(log_dir / f"{name}.log", "w")
-        p = subprocess.Popen(["ip", "netns", "exec", self.ns(host), "env", "-i",
+        cpus = host_cpus(host)
+        pin = ["taskset", "-c", cpus] if cpus else []
+        p = subprocess.Popen(pin + ["ip", "netns", "exec", self.ns(host), "env", "-i",
                               *[f"{k}={v}" for k, v in env.items()], *py],
                              stdout=out, stderr=subprocess.STDOUT, cwd=str(log_dir), start_new_session=True)
         self.procs.append((name, p, out))
