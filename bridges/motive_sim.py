@@ -49,6 +49,7 @@ from tse_fb.frames import BASE2MOTIVE_Y_UP, RigidTransform, markers_plate, matri
 from tse_fb.geometry import Geometry
 from tse_fb.logs import logger
 from tse_fb.messages import SimControl, Truth, now_ns
+from tse_fb.runtime import realtime_priority
 
 from . import natnet as nn
 from .motive_bias import BiasConfig, MarkerBias
@@ -117,6 +118,10 @@ class MotiveSimConfig:
                                             "(frames carry no plate markers)", check=positive)
     client_timeout_s: float = field(10.0, doc="a unicast client silent this long (no keep-alive) is dropped",
                                     check=positive)
+    realtime_priority: int = field(0, doc="SCHED_FIFO priority (1-99) of the frame thread: cameras expose on "
+                                          "their own clock whatever else the PC runs (needs root or "
+                                          "CAP_SYS_NICE; 0: normal scheduling)",
+                                   check=lambda v: None if 0 <= v <= 99 else "must be 0 .. 99")
     base2motive: RigidTransform = field(
         default_factory=lambda: RigidTransform(BASE2MOTIVE_Y_UP, (0.0, 0.0, 0.0)),
         doc="the true base -> Motive transform: p_motive = R p_base + t (Y up by default)")
@@ -514,6 +519,8 @@ class MotiveSim:
                         self.log(f"cannot send a frame to {a}: {exc}")
 
     def _frame_loop(self):
+        if realtime_priority(self.cfg.realtime_priority, log=self.log):   # this thread only
+            self.log(f"frame thread runs SCHED_FIFO priority {self.cfg.realtime_priority}")
         period_ns = int(round(1e9 / self.cfg.rate_hz))
         latency_ns = int(self.cfg.latency_s * 1e9)
         pending: list = []   # (due_ns, seq, frame), a heap

@@ -61,6 +61,7 @@ _ZERO = (0.0, 0.0, 0.0)
 HINT_AFTER_RECONNECTS = 3     # connections without a frame before the multicast hint
 DRAIN_MAX = 256               # datagrams read behind a frame before the newest is published (a flood
                               # must not hold the frame back forever)
+MAX_SYSTEM_LATENCY_S = 1.0    # exposure -> transmit by Motive's stamps beyond this: the frame is dropped
 WRONG_SOURCES_KEPT = 16       # distinct wrong (address, port) sources listed in server_info
 
 
@@ -484,21 +485,34 @@ class NatNetSource(MocapSource):
                 self.counts["non-finite markers"] += 1
                 pos.append(_ZERO)
                 valid.append(False)
-        emit(SourceFrame(f.frame_number, tuple(pos), tuple(valid), "mocap", received_ns,
-                         self.capture_ns(f, received_ns)))
+        capture = self.capture_ns(f, received_ns)
+        if capture is None:
+            return
+        emit(SourceFrame(f.frame_number, tuple(pos), tuple(valid), "mocap", received_ns, capture))
 
     _models_changed_seen = False
 
-    def capture_ns(self, f, received_ns: int) -> int:
-        """Capture (mid-exposure) time of frame ``f`` on this host's clock."""
+    def capture_ns(self, f, received_ns: int) -> int | None:
+        """Capture (mid-exposure) time of frame ``f`` on this host's clock; None: the frame is dropped.
+
+        A frame whose own stamps say it was exposed more than ``MAX_SYSTEM_LATENCY_S`` before Motive sent
+        it (a Motive PC that stalled, then sent its backlog) is dropped and counted: dated by its arrival
+        instead, it would put an old plate pose at the present one's time, which the estimator must never see."""
         freq = self.info.clock_frequency_hz if self.info else None
         mid, tx = f.stamp_camera_mid_exposure, f.stamp_transmit
         if self.cfg.capture_time == "auto" and mid and freq and tx >= mid:
             system_latency_s = (tx - mid) / freq
-            if system_latency_s < 1.0:
+            if system_latency_s < MAX_SYSTEM_LATENCY_S:
                 self.counts["camera-stamped frames"] += 1
                 return received_ns - int((system_latency_s + self.transit_s) * 1e9)
-            self.counts["implausible camera stamps"] += 1
+            self.counts["frames exposed long before sent (dropped)"] += 1
+            n = self.counts["frames exposed long before sent (dropped)"]
+            if n in (1, 10) or n % 1000 == 0:
+                self.log(f"frame {f.frame_number} dropped (#{n}): Motive's stamps put its exposure "
+                         f"{system_latency_s:.3f} s before it was sent (more than {MAX_SYSTEM_LATENCY_S:g} s)")
+            return None
+        if self.cfg.capture_time == "auto" and mid and freq:
+            self.counts["implausible camera stamps"] += 1   # sent before exposed: the stamps cannot be used
         return received_ns - int(self.cfg.fixed_delay_s * 1e9)
 
     # --- introspection ---------------------------------------------------------------------------

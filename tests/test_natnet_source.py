@@ -261,3 +261,27 @@ def test_the_print_line_shows_backpressure():
     assert "behind: kernel drops 0 skipped 7 late 2" in line, line
     assert bridge.stats()["backpressure"] == {"kernel_drops": 0, "stale_backlog": 7, "late_frames": 2,
                                               "late_bound_s": 0.005}
+
+
+def test_a_frame_exposed_long_before_it_was_sent_is_dropped_not_dated_by_its_arrival():
+    """A Motive PC that stalls sends its backlog late: by its own stamps such a frame is old, and dated by its
+    arrival it would put an old plate pose at the present one's time. Frames with a system latency under the
+    bound are dated by their stamps; those over it are dropped and counted."""
+    from bridges.natnet_client import MAX_SYSTEM_LATENCY_S
+    lines = []
+    src = NatNetSource(NatNetConfig(), lines.append)
+    hz = 10_000_000
+    src.info = nn.ServerInfo("Motive", nn.Version(3, 1), V41, clock_frequency_hz=hz)
+    src.transit_s = 0.0002
+    received = 5_000_000_000
+    fresh = nn.FrameOfData(frame_number=7, stamp_camera_mid_exposure=10 * hz, stamp_transmit=10 * hz + hz // 100)
+    assert src.capture_ns(fresh, received) == received - int((0.01 + 0.0002) * 1e9)
+    old = fresh._replace(frame_number=8, stamp_transmit=10 * hz + int(1.2 * hz))
+    assert 1.2 > MAX_SYSTEM_LATENCY_S
+    assert src.capture_ns(old, received) is None
+    assert src.counts["frames exposed long before sent (dropped)"] == 1
+    assert any("frame 8 dropped" in line and "1.200 s" in line for line in lines)
+    # stamps that cannot be right (sent before exposed) fall back to the fixed delay, counted
+    bad = fresh._replace(stamp_transmit=9 * hz)
+    assert src.capture_ns(bad, received) == received
+    assert src.counts["implausible camera stamps"] == 1
