@@ -216,6 +216,25 @@ def test_sdo_configuration_and_refusals(wire):
     assert w.sdo_read(cia402.POSITION_ACTUAL) == 1000
 
 
+
+def test_a_value_written_over_sdo_or_by_the_drive_is_read_back_at_once(wire):
+    """The drive decodes each stored object once and keeps the value with the bytes it came from: every
+    write (an SDO download, the drive's own update, a reset to power-up values) must be seen at once."""
+    w, drive = wire
+    for value in (1234, 5678, 5678, 91011):
+        assert w.sdo_write(VELOCITY_LIMIT, 0, value, 4)[0] == 0x60
+        assert drive._get(VELOCITY_LIMIT) == value
+        assert w.sdo_read(VELOCITY_LIMIT) == value
+    drive._put(cia402.POSITION_ACTUAL, 0, 4321)
+    assert drive._get(cia402.POSITION_ACTUAL) == 4321 and w.sdo_read(cia402.POSITION_ACTUAL) == 4321
+    drive._put(cia402.POSITION_ACTUAL, 0, 4321)     # the same value again: nothing to store
+    drive._put(cia402.POSITION_ACTUAL, 0, -7)
+    assert drive._get(cia402.POSITION_ACTUAL) == -7 and w.sdo_read(cia402.POSITION_ACTUAL) == -7
+    w.send(0x000, [0x81, NODE])                     # NMT reset node: every object back to power-up
+    time.sleep(0.05)
+    assert drive._get(VELOCITY_LIMIT) != 91011
+    assert w.sdo_read(VELOCITY_LIMIT) == drive._get(VELOCITY_LIMIT)
+
 CSP_SETUP = [  # RPDO1 = controlword + target position, TPDO1 = statusword + position actual, both on SYNC
     (0x1400, 1, 0x80000200 + NODE, 4), (0x1600, 0, 0, 1), (0x1600, 1, 0x60400010, 4),
     (0x1600, 2, 0x607A0020, 4), (0x1600, 0, 2, 1), (0x1400, 2, 1, 1), (0x1400, 1, 0x200 + NODE, 4),
