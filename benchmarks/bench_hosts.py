@@ -10,7 +10,10 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from netlab import run_lab, why_not  # noqa: E402
 
 
@@ -28,6 +31,21 @@ def figures(got: dict) -> dict:
             "failure": s.get("failure"), "stranger": got.get("stranger"), "netem": got.get("netem")}
 
 
+def latency_split(log_path: Path) -> dict:
+    """mocap -> command split at the controller's callback (the command's stamp): the frame's way from the
+    bridge's receipt through the router (its host's clock moved onto the control host's by the measured
+    offset), and the controller's own work (one clock). p50 / p99 in ms."""
+    from tse_fb.log_reader import read_log
+    commands = [c for c in read_log(log_path).get("drives/command", []) if c.source_received_ns > 0]
+    out = {}
+    for name, values in (("transport", [c.stamp_ns - c.source_received_ns for c in commands]),
+                         ("controller", [c.publish_ns - c.stamp_ns for c in commands])):
+        a = np.asarray(values, dtype=float) * 1e-6
+        out[f"{name}_p50_ms"], out[f"{name}_p99_ms"] = (float(np.percentile(a, 50)), float(np.percentile(a, 99))) \
+            if a.size else (None, None)
+    return out
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--out", help="folder for the runs (default: a temporary one)")
@@ -41,6 +59,7 @@ def main() -> int:
     results = {}
     if not args.faults_only:
         results["clean"] = c = figures(run_lab(out / "clean", stranger=True))
+        c.update(latency_split(out / "clean" / "run" / "log.mcap"))
         print("clean:", json.dumps(c, indent=1), flush=True)
         settled = int(c["steps_settled"].split("/")[0])
         for what, ok in ((f"every jog settled within 0.5 s: {c['steps_settled']}", settled == 24),
