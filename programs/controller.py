@@ -304,12 +304,15 @@ class Controller:
                       and float(np.max(np.abs(self.q_goal - self.law.q_cmd))) < 1e-9)
             else:
                 e = np.asarray(tgt["pose"]) - pose
-                at = (np.linalg.norm(e[:3]) <= plan.settle_tol_mm * 1e-3
-                      and np.linalg.norm(e[3:]) <= plan.settle_tol_mrad * 1e-3)
-                if at and cov is not None:  # and the estimate is sure of it
-                    k = plan.settle_sigma_fraction
-                    at = (float(np.linalg.eigvalsh(cov[:3, :3])[-1]) <= (k * plan.settle_tol_mm * 1e-3) ** 2
-                          and float(np.linalg.eigvalsh(cov[3:, 3:])[-1]) <= (k * plan.settle_tol_mrad * 1e-3) ** 2)
+                # the plate, not only the estimate, within the tolerance: the estimate's distance plus
+                # settle_sigmas of its uncertainty (largest direction), so a noisy estimate waits to sharpen
+                m_p = m_r = 0.0
+                if cov is not None:
+                    k = plan.settle_sigmas
+                    m_p = k * float(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3])[-1], 0.0)))
+                    m_r = k * float(np.sqrt(max(np.linalg.eigvalsh(cov[3:, 3:])[-1], 0.0)))
+                at = (np.linalg.norm(e[:3]) + m_p <= plan.settle_tol_mm * 1e-3
+                      and np.linalg.norm(e[3:]) + m_r <= plan.settle_tol_mrad * 1e-3)
             at = at and (path is None or elapsed >= path.duration_s)
             if not at:
                 self.settled_since = None

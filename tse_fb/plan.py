@@ -46,8 +46,9 @@ A step may also be a continuous path (``path``), travelled at ``speed_mm_s``::
     speed_mm_s = 10.0
 
 Steps wait: a step ends when its target (a path's end) is reached and settled
-(the estimate within ``settle_tol_mm`` and ``settle_tol_mrad`` of it, and its standard deviation within
-``settle_sigma_fraction`` of those, for ``settle_s``), and not before ``hold_s`` from its start; then it dwells
+(the estimate's distance from it plus ``settle_sigmas`` times the estimate's standard deviation
+within ``settle_tol_mm`` and ``settle_tol_mrad``, for ``settle_s``: the plate itself is then within the
+tolerance at about that many sigmas), and not before ``hold_s`` from its start; then it dwells
 ``dwell_s``. A step not settled within its ``timeout_s`` (default: twice the
 travel at the reference speeds plus 10 s) fails the run. The start pose is
 step 0 and waits the same way.
@@ -158,10 +159,10 @@ class Plan:
     settle_tol_mm: float = field(0.1, doc="a target is reached when the estimate is this close in position (mm)", check=positive)
     settle_tol_mrad: float = field(0.5, doc="... and this close in rotation (mrad, norm of roll pitch yaw)", check=positive)
     settle_s: float = field(0.3, doc="... for this long (s)", check=non_negative)
-    settle_sigma_fraction: float = field(
-        0.5, doc="... with the estimate's standard deviation (largest direction; position and rotation) at most "
-                       "this fraction of those tolerances: an estimate within 0.5 mrad but 0.4 mrad uncertain is not "
-                       "a settled plate", check=positive)
+    settle_sigmas: float = field(
+        3.0, doc="... counting this many of the estimate's standard deviations (largest direction; position and "
+                 "rotation) into its distance from the target: an estimate 0.2 mrad off and 0.15 mrad uncertain "
+                 "is not surely a plate within 0.5 mrad", check=non_negative)
     timeout_s: float | None = field(None, doc="a step not settled by then fails the run (s); default: twice its travel "
                                               "at the reference speeds (or its path's time) plus 10 s",
                                     check=lambda v: None if v is None or v > 0 else "must be > 0")
