@@ -87,6 +87,7 @@ APPROACH_STILL_M = 1e-6
 APPROACH_STILL_STATES = 3
 """... for this many drive states in a row before the approach's last travel starts."""
 APPROACH_WAIT_S = 0.5
+MAX_LEARNT_GAIN = 0.5  # the largest learnt gain error fed forward (spectral norm of a block of G D)
 """... or this long at most after the ramp reached it."""
 say = logger("control")
 
@@ -303,16 +304,7 @@ class Controller:
                 at = (self.law.q_cmd is not None and self.q_goal is not None
                       and float(np.max(np.abs(self.q_goal - self.law.q_cmd))) < 1e-9)
             else:
-                e = np.asarray(tgt["pose"]) - pose
-                # the plate, not only the estimate, within the tolerance: the estimate's distance plus
-                # settle_sigmas of its uncertainty (largest direction), so a noisy estimate waits to sharpen
-                m_p = m_r = 0.0
-                if cov is not None:
-                    k = plan.settle_sigmas
-                    m_p = k * float(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3])[-1], 0.0)))
-                    m_r = k * float(np.sqrt(max(np.linalg.eigvalsh(cov[3:, 3:])[-1], 0.0)))
-                at = (np.linalg.norm(e[:3]) + m_p <= plan.settle_tol_mm * 1e-3
-                      and np.linalg.norm(e[3:]) + m_r <= plan.settle_tol_mrad * 1e-3)
+                at = plan.within_tolerance(np.asarray(tgt["pose"]) - pose, cov)
             at = at and (path is None or elapsed >= path.duration_s)
             if not at:
                 self.settled_since = None
@@ -481,6 +473,23 @@ class Controller:
                 fault=self.fault)
         return command, est, stat
 
+    def _plant_gain(self) -> np.ndarray | None:
+        """The plate's motion per model motion the filter has learnt, ``I + G D`` (D: the gain states' lever on
+        the rotation columns), block-diagonal: translation per translation and rotation per rotation, each
+        only while its spectral norm is below MAX_LEARNT_GAIN (a block driven up by the loop's own small
+        corrections, as the rotation block during a translation path, is not a learnt gain). The cross terms
+        are left to the feedback. None for a filter without gain states."""
+        if not self.filter.config.initial_sigma_gain:
+            return None
+        GD = self.filter.gain.copy()
+        GD[:, 3:] *= self.filter.config.gain_lever_m
+        out = np.eye(6)
+        for b in (slice(0, 3), slice(3, 6)):
+            blk = GD[b, b]
+            if np.all(np.isfinite(blk)) and np.linalg.norm(blk, 2) < MAX_LEARNT_GAIN:
+                out[b, b] += blk
+        return out
+
     def _command(self, now: int, pose: np.ndarray, status: str = "ok"):
         """The slide targets for this cycle, or (reason, None) to stop commanding."""
         if self.law.q_cmd is None:
@@ -514,7 +523,7 @@ class Controller:
         # fed forward through J_I (eq 19); between point targets, a straight ramp at the reference speeds
         self.p_ref = on_path if on_path is not None else ramp_towards(self.p_ref, self.goal, dt, self.gains)
         try:
-            q_cmd, e = self.law.step(self.p_ref, pose, dt)
+            q_cmd, e = self.law.step(self.p_ref, pose, dt, self._plant_gain() if self.gains.ff_gain_states else None)
         except kinematics.WorkspaceError as exc:
             return f"estimate outside the workspace: {exc}", None
         self.last_error = np.asarray(self.goal) - pose

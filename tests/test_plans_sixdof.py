@@ -176,3 +176,40 @@ def test_the_iso9283_figures_get_a_report_page_of_their_own(tmp_path):
     out = plot_iso9283(figures, "iso9283", tmp_path / "iso9283.png")
     assert out.stat().st_size > 20_000
     assert plot_iso9283({"path_line": figures["path_line"]}, "no poses", tmp_path / "b.png").stat().st_size > 5_000
+
+
+def test_a_target_is_reached_when_the_estimate_and_its_uncertainty_are_within_the_tolerance():
+    p = plan()  # 0.1 mm, 0.5 mrad, 3 sigmas
+    cov = np.diag([1e-10] * 3 + [1e-8] * 3)  # 10 um, 0.1 mrad
+    assert p.within_tolerance([0, 0, 0.05e-3, 0.15e-3, 0, 0], cov)           # 0.05 + 0.03; 0.15 + 0.3
+    assert not p.within_tolerance([0, 0, 0, 0.25e-3, 0, 0], cov)             # 0.25 + 0.3 mrad > 0.5
+    assert not p.within_tolerance([0.08e-3, 0, 0, 0, 0, 0], cov)             # 0.08 + 0.03 mm > 0.1
+    assert p.within_tolerance([0, 0, 0, 0.45e-3, 0, 0])                      # no covariance: the estimate alone
+    big = np.diag([1e-10] * 3 + [0.04e-6, 1e-8, 1e-8])                       # 0.2 mrad about x: the largest
+    assert not p.within_tolerance([0, 0, 0, 0, 0, 0], big)
+    assert dataclasses.replace(p, settle_sigmas=2.0).within_tolerance([0, 0, 0, 0.05e-3, 0, 0], big)
+
+
+def test_each_step_ends_with_the_plate_surely_within_its_tolerance():
+    """Offsets and a tilt at 0.7 m, the kind of step that ended 0.5-0.7 mrad off while a step settled on an
+    estimate within 0.5 mrad whose sigma was at most half of it: every step now ends with the estimate's
+    error plus three sigmas within the tolerance, and the plate within it."""
+    z = 700.0
+    p = plan(Step(position_mm=(-16.4, 0.0, z)), Step(position_mm=(0.0, -14.6, z)),
+             Step(position_mm=(0.0, 0.0, z), rpy_deg=(5.0, 0.0, 0.0)), Step(position_mm=(0.0, 0.0, z)),
+             start_pose=(0.0, 0.0, z * 1e-3, 0.0, 0.0, 0.0), start_hold_s=0.5, hold_s=0.3)
+    s = run(p, 100.0, 1, keep_log=True)
+    assert s["plan_completed"], s["not_as_planned"]
+    est = s["log"]["estimate"]
+    te = np.array([m.stamp_ns for m in est])
+    targets = {t["index"]: np.asarray(t["pose"]) for t in p.targets()}
+    from tse_fb.summary import step_windows
+    for idx, _, end in step_windows(s["log"]["control/status"]):
+        if idx == 0:
+            continue
+        m = est[int(np.searchsorted(te, end, side="right")) - 1]
+        cov = np.asarray(m.cov_pose).reshape(6, 6)
+        e = targets[idx] - np.asarray(m.pose)
+        assert np.linalg.norm(e[3:]) + 3 * np.sqrt(np.linalg.eigvalsh(cov[3:, 3:])[-1]) <= 0.5e-3 + 0.05e-3, idx
+    for st in s["steps"]:
+        assert st["final_error_truth_m"] < 0.1e-3 and st["final_error_truth_rad"] < 0.5e-3, st

@@ -69,6 +69,11 @@ class Gains:
         doc="feed-forward matrix on the reference increments (rows: commanded axis, columns: reference axis); "
             "G^-1 of the plant's gain matrix cancels the systematic jog error; identity: the paper's jog",
         check=_invertible)
+    ff_gain_states: bool = field(
+        True, doc="closed loop: divide each cycle's pose increment by the plate's motion per model motion that the "
+                  "estimator has learnt (I + G, its gain states), so the reference's velocity reaches the plate "
+                  "through the model's Jacobian corrected by the robot's gain error; false where ff_matrix already "
+                  "cancels that error (tuned gains)")
     note: str = field("", doc="where these gains came from")
 
     @classmethod
@@ -147,13 +152,21 @@ class FeedbackLaw:
         self._m = a * self._m + (1.0 - a) * delayed
         return self._m
 
-    def step(self, p_ref: np.ndarray, p_hat: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """One cycle: returns (q_cmd, e). Raises kinematics.WorkspaceError if p_hat has no Jacobian."""
+    def step(self, p_ref: np.ndarray, p_hat: np.ndarray, dt: float,
+             plant_gain: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """One cycle: returns (q_cmd, e). Raises kinematics.WorkspaceError if p_hat has no Jacobian.
+
+        ``plant_gain`` (6, 6): the plate's motion per motion of the model's pose (``I + d delta / d f`` from the
+        estimator's gain states); the reference's increment is divided by it, so the plate, not the model, moves
+        by it (the feedback term is left to the loop: along axes the reference has not moved G is unlearnt)."""
         p_ref = np.asarray(p_ref, float)
         target = self._reference_model(p_ref, dt) if self._model else p_ref
         e = target - np.asarray(p_hat, float)
         integral = np.clip(self.integral + e * dt, -self._ilim, self._ilim)
-        dp = self._ff @ (p_ref - self.p_ref_prev) + dt * (self._kp * e + self._ki * integral)
+        ff = self._ff @ (p_ref - self.p_ref_prev)
+        if plant_gain is not None:
+            ff = np.linalg.solve(plant_gain, ff)
+        dp = ff + dt * (self._kp * e + self._ki * integral)
         dq = kinematics.inverse_jacobian(p_hat, self.geom) @ dp  # eq 19
         step_max = self.gains.max_slide_speed_m_s * dt
         limited = np.abs(dq) > step_max

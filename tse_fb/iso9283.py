@@ -85,16 +85,22 @@ __all__ = ["cube_poses", "pose_figures", "path_figures", "from_summary_steps"]
 
 
 def plan_text(centre_m=(0.0, 0.0, 1.35), side_m: float = 0.16, cycles: int = 30, path_cycles: int = 3,
-              speed_mm_s: float = 10.0) -> str:
+              speed_mm_s: float = 10.0, settle_tol_mm: float = 0.025, timeout_s: float = 60.0) -> str:
     """The ISO 9283 plan TOML: ``cycles`` times P1..P5 (each labelled), then ``path_cycles`` times the line
-    P2 -> P4 and back, and a circle of a quarter of the side's radius about P1 in the horizontal plane."""
+    P2 -> P4 and back, and a circle of a quarter of the side's radius about P1 in the horizontal plane.
+    Each target is taken as attained once the plate is within ``settle_tol_mm`` of it at three sigmas of the
+    estimate (the plan's ``settle_sigmas``), so the pose figures measure the robot, not the estimate's noise."""
     P = cube_poses(centre_m, side_m)
     mm = lambda v: ", ".join(f"{x * 1e3:.3f}" for x in v)  # noqa: E731
     lines = [f"# ISO 9283 pose and path test: the cube (side {side_m * 1e3:.0f} mm) centred at ({mm(centre_m)}) mm,",
              f"# its five poses P1..P5 on the diagonal plane, {cycles} cycles; the line P2-P4 and a circle,",
              f"# {path_cycles} cycles at {speed_mm_s:g} mm/s. Made by: python -m tse_fb.iso9283",
              'name = "iso9283"', 'description = "ISO 9283 pose accuracy/repeatability and path accuracy/repeatability"',
-             f"start_pose = [{', '.join(f'{x:.5f}' for x in P[0])}]", "start_hold_s = 1.0", "hold_s = 0.3", ""]
+             f"start_pose = [{', '.join(f'{x:.5f}' for x in P[0])}]", "start_hold_s = 1.0", "hold_s = 0.3",
+             "# the standard takes the attained pose once it is stable: here once the estimate puts the plate",
+             f"# within {settle_tol_mm * 1e3:g} um of it at three sigmas (RP is to show 30 um; with 0.3 mm markers at 100 Hz",
+             "# that takes 6-9 s of averaging at each pose)",
+             f"settle_tol_mm = {settle_tol_mm:g}", f"timeout_s = {timeout_s:g}", ""]
     for _ in range(cycles):
         for j, p in enumerate(P, start=1):
             lines += ["[[steps]]", f'label = "P{j}"', f"position_mm = [{mm(p[:3])}]", "dwell_s = 0.2", ""]

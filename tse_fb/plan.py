@@ -172,6 +172,20 @@ class Plan:
     steps: tuple[Step, ...] = field((), doc="the jogs, in order")
     events: tuple[Event, ...] = field((), doc="timed events (simulation)")
 
+    def within_tolerance(self, error, cov=None) -> bool:
+        """Whether a target counts as reached: the estimate's error ``error`` (6,: target - estimate, m and rad)
+        plus ``settle_sigmas`` of its standard deviation (``cov`` 6x6, largest direction) within the
+        tolerances, position and rotation each; the plate itself is then within them at about that many
+        sigmas, not only the estimate."""
+        e = np.asarray(error, float)
+        m_p = m_r = 0.0
+        if cov is not None:
+            c = np.asarray(cov, float)
+            m_p = self.settle_sigmas * math.sqrt(max(float(np.linalg.eigvalsh(c[:3, :3])[-1]), 0.0))
+            m_r = self.settle_sigmas * math.sqrt(max(float(np.linalg.eigvalsh(c[3:, 3:])[-1]), 0.0))
+        return bool(np.linalg.norm(e[:3]) + m_p <= self.settle_tol_mm * 1e-3
+                    and np.linalg.norm(e[3:]) + m_r <= self.settle_tol_mrad * 1e-3)
+
     @classmethod
     def from_toml(cls, path: str | Path) -> "Plan":
         plan = from_mapping(cls, read_toml(path), f"plan {Path(path).name}")

@@ -465,7 +465,7 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
             f"{data.rate_hz:.0f} Hz" + ("; others kept from the input gains" if len(axes) < 6 else "")
             + "".join(f"; {k} kept the current gains" for k, c in checks.items() if c.kept_current))
     gains = dataclasses.replace(base, kp=tuple(kp), ki=tuple(ki), ref_delay_s=tuple(ref_delay),
-                                ref_lag_s=tuple(ref_lag), ff_matrix=ff, note=note)
+                                ref_lag_s=tuple(ref_lag), ff_matrix=ff, ff_gain_states=False, note=note)
     out.mkdir(parents=True, exist_ok=True)
     gains_path = Path(gains_out) if gains_out else out / "gains.toml"
     table = plain_table(data, ident, checks, skipped, gains_path)
