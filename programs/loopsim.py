@@ -52,8 +52,7 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
         plant=None, stamp_error_s: float = 0.0, phase_s: float | None = None,
         demand: bool = True, forge: tuple[float, float, float, tuple[float, float, float]] | None = None,
         release_at_s: float | None = None, keep_log: bool = False, max_s: float | None = None,
-        outage: tuple[float, float] | None = None, geom: Geometry | None = None, mocap2base=None,
-        mode: str = "closed-loop") -> dict:
+        outage: tuple[float, float] | None = None) -> dict:
     """One closed-loop run; returns the summary (and, with ``trace``, time series under ``"trace"``).
 
     ``stamp_error_s`` is added to every frame's capture stamp (a mis-calibrated mocap latency: positive means
@@ -67,38 +66,17 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
     genuine ones, the true markers shifted by ``offset_base_m`` (3,), from ``start_s`` after the start on.
     ``release_at_s``: the operator's estop release then. ``keep_log``: the messages under ``"log"`` and the
     controller under ``"controller"``. ``max_s``: stop the simulation then at the latest (s).
-    ``outage = (start_s, duration_s)``: no genuine frame is exposed then (s after the start).
-
-    ``geom``: the controller's robot (default the reference robot), e.g. a calibrated robot file; its
-    actuators map the slides to encoder counts, the plant's robot maps the same counts to its motors, as
-    on the real robot. ``mocap2base``: a RigidTransform applied to every genuine frame (a calibrated
-    registration; the simulated mocap reports the base frame of the plant's robot). ``mode``: the
-    controller's ("open-loop": the paper's jogging, as a calibration run does)."""
-    geom = geom if geom is not None else Geometry.reference()
+    ``outage = (start_s, duration_s)``: no genuine frame is exposed then (s after the start)."""
+    geom = Geometry.reference()
     rng = np.random.default_rng(seed)
     est_cfg = estimator if estimator is not None else EstimatorConfig.from_mapping(
         read_toml(REPO / "configs" / "sim.toml")["control"]["estimator"], "control.estimator")
-    ctl = Controller(geom, ControlConfig(estimator=est_cfg, mode=mode), gains or Gains(), plan)
+    ctl = Controller(geom, ControlConfig(estimator=est_cfg), gains or Gains(), plan)
     q0 = kinematics.inverse(np.asarray(CENTRE_POSE), geom)
-    # slides (the controller's robot) <-> encoder counts <-> the motors of the plant's robot
-    act = geom.actuators
-    cpm = np.asarray(act.direction, float) * np.asarray(act.counts_per_m, float)
-    zc = np.asarray(act.zero_counts, float)
     if not hasattr(plant, "update"):  # a PlantConfig (or None): the simulated robot; else a ready plant model
-        pcfg = plant if plant is not None else PlantConfig.from_toml(DEFAULT_PLANT_FILE)
-        pa = pcfg.robot().actuators
-        pcpm = np.asarray(pa.direction, float) * np.asarray(pa.counts_per_m, float)
-        pzc = np.asarray(pa.zero_counts, float)
-        plant = Plant(pcfg, (zc + cpm * q0 - pzc) / pcpm)
-    else:
-        pcpm, pzc = cpm, zc
-
-    def motor(q):  # the plant's motor-side slides for the controller's slide values q
-        return (zc + cpm * q - pzc) / pcpm
-
-    def encoder(q):  # what the encoders read for slides q (quantised to counts)
-        return (np.round(zc + cpm * q) - zc) / cpm
+        plant = Plant(plant if plant is not None else PlantConfig.from_toml(DEFAULT_PLANT_FILE), q0)
     gen = SetpointGenerator(q0, sync_s, geom.actuators.max_speed_m_s, 1.0)
+    cpm = np.asarray(geom.actuators.counts_per_m, float)
     T = int(round(sync_s * 1e9))
     g = ctl.gains
     # the plan waits for each target: run until it is done or failed (and 1 s more), at most its timeouts
@@ -107,8 +85,7 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
         duration_ns = min(duration_ns, int(max_s * 1e9))
     end_ns = None
 
-    log = {k: [] for k in ("control/status", "sim/truth", "mocap/markers", "drives/command", "estimate",
-                           "drives/state")}
+    log = {k: [] for k in ("control/status", "sim/truth", "mocap/markers", "drives/command", "estimate")}
     tr = {k: [] for k in ("t", "est", "truth_at_est", "status")}
     events = []  # (time, order, kind, payload)
     seq = [0]
@@ -161,7 +138,7 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
                                       markers_base_m=tuple(map(tuple, markers.tolist()))))
         truth_hist.append((t, markers, pose))
 
-    add_truth(T0_NS, -1, motor(q0))
+    add_truth(T0_NS, -1, q0)
     frame_no = 0
     while events:
         t, _, kind, payload = heapq.heappop(events)
@@ -177,11 +154,10 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
             q_motor = s_prev  # where the motor is at this SYNC (it now heads for s_now)
             # the truth of the next SYNC is known now, as in the drive process (its simulated axes are
             # integrated one period ahead): a frame need not wait for the SYNC after its exposure
-            add_truth(t + T, payload, motor(s_now))
-            q_enc = encoder(q_motor)
+            add_truth(t + T, payload, s_now)
+            q_enc = np.round(q_motor * cpm) / cpm
             msg = DriveState(seq=payload, stamp_ns=t, q_m=tuple(q_enc.tolist()),
                              q_demand_m=tuple(s_now.tolist()) if demand else (), **CAB)
-            log["drives/state"].append(msg)
             push(t + int(state_delay_s * 1e9), "state", msg)
             gen.plan(target if target is not None else gen.q)
         elif kind == "state":
@@ -213,8 +189,6 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
                 push(t, "frame", msg)
                 continue
             meas = m_true + rng.normal(0.0, noise_m, (3, 3))
-            if mocap2base is not None:
-                meas = mocap2base.apply(meas)
             if outage is not None and 0.0 <= (t_exp - T0_NS) * 1e-9 - outage[0] < outage[1]:
                 continue  # the noise is drawn either way: the frames after the outage stay the seed's
             frame_no += 1
@@ -226,7 +200,7 @@ def run(plan: Plan, rate_hz: float, seed: int, estimator: EstimatorConfig | None
             push(max(arrive, t), "frame", msg)
         elif kind == "frame":
             outputs(ctl.on_markers(payload, t), t)
-    summary = summarize(log, plan, geom, mode)
+    summary = summarize(log, plan, geom, "closed-loop")
     if keep_log:
         summary["log"], summary["controller"] = log, ctl
     if trace:

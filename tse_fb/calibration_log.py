@@ -24,8 +24,7 @@ from .frames import RigidTransform
 from .log_reader import read_topics
 from .summary import step_windows
 
-__all__ = ["CalibrationSamples", "CalibrationLogError", "calibration_samples", "log_path", "read_run_columns",
-           "samples_from_messages"]
+__all__ = ["CalibrationSamples", "CalibrationLogError", "calibration_samples", "log_path", "read_run_columns"]
 
 FRAME_OUTLIER_SIGMAS = 8.0
 """Frames of a hold farther than this many robust sigmas from its median are left out of its average."""
@@ -240,29 +239,16 @@ def calibration_samples(run_dir_or_log, *, mocap2base: RigidTransform | None = N
         m2b = unrecorded_mocap2base
     else:
         m2b = _registration(stats)
-    return samples_from_messages(states, all_frames, data["sim/truth"].items, data["control/status"].items, m2b,
-                                 still_tol_m=still_tol_m, settle_s=settle_s, min_hold_s=min_hold_s,
-                                 min_frames=min_frames, source=str(path))
-
-
-def samples_from_messages(states, all_frames, truth, status, m2b: RigidTransform, *, still_tol_m: float = 1e-5,
-                          settle_s: float = 0.3, min_hold_s: float = 0.4, min_frames: int = 20,
-                          source: str = "") -> CalibrationSamples:
-    """The static poses from a run's messages (drives/state, mocap/markers, sim/truth, control/status, any
-    objects with their fields), the frames in the base frame of ``m2b`` (see :func:`calibration_samples`)."""
-    path = source or "the messages"
-    if not states or not all_frames:
-        raise CalibrationLogError(f"{path}: {len(all_frames)} mocap frames and {len(states)} drive states: "
-                                  f"nothing to calibrate from")
     frames = [f for f in all_frames if all(f.valid)]
     if not frames:
         raise CalibrationLogError(f"{path}: no mocap/markers frame with all three markers valid")
     t_q = np.array([s.stamp_ns for s in states])
     Q = np.array([s.q_m for s in states])
-    windows = step_windows(status) or _still_windows(t_q, Q)
+    windows = step_windows(data["control/status"].items) or _still_windows(t_q, Q)
     t_m = np.array([f.stamp_ns for f in frames])
     M = np.array([f.markers_base_m for f in frames])
     t_bad = np.array([f.stamp_ns for f in all_frames if not all(f.valid)], dtype=np.int64)
+    truth = data["sim/truth"].items
     t_t = np.array([t.stamp_ns for t in truth]) if truth else None
     T = np.array([t.pose for t in truth]) if truth else None
     TQ = np.array([t.q_true_m for t in truth]) if truth else None
