@@ -22,6 +22,7 @@ sys.path.insert(0, str(REPO))
 from bridges.plant import DEFAULT_PLANT_FILE, PlantConfig  # noqa: E402
 from programs.loopsim import run  # noqa: E402
 from tse_fb import kinematics  # noqa: E402
+from tse_fb.calibration_plan import margin_geometry  # noqa: E402
 from tse_fb.feedback import Gains  # noqa: E402
 from tse_fb.geometry import Geometry  # noqa: E402
 from tse_fb.plan import Plan, Step  # noqa: E402
@@ -29,13 +30,19 @@ from tse_fb.plan import Plan, Step  # noqa: E402
 GEOM = Geometry.reference()
 
 
+# kept from the slide travel and the alpha stops, by the model and by the simulated robot: the loop's transients
+# and the model's error near a stop (at 1.55 m a true scissor within 0.3 deg of its stop reached it) need room
+MARGIN_M, MARGIN_RAD = 1e-3, np.radians(1.0)
+
+
 def reach_check(plant: PlantConfig | None = None):
-    """Whether a true pose is reachable: by the nominal model (the plan's own check) and, given a simulated robot,
-    by it too (its true slides inside its travel and alpha stops, the load's deflection undone)."""
+    """Whether a true pose is reachable with the margins: by the nominal model (the plan's own check) and, given a
+    simulated robot, by it too (its true slides inside its travel and alpha stops, the load's deflection undone)."""
+    model = margin_geometry(GEOM, MARGIN_M, MARGIN_RAD)
     if plant is None:
-        return lambda p: bool(kinematics.reachable(p, GEOM))
-    truth = plant.true_geometry(plant.robot())
-    return lambda p: bool(kinematics.reachable(p, GEOM)) and bool(kinematics.reachable(plant.undeflect(p), truth))
+        return lambda p: bool(kinematics.reachable(p, model))
+    truth = margin_geometry(plant.true_geometry(plant.robot()), MARGIN_M, MARGIN_RAD)
+    return lambda p: bool(kinematics.reachable(p, model)) and bool(kinematics.reachable(plant.undeflect(p), truth))
 
 
 def largest(pose, axis, sign, hi, ok=None, frac=0.9):

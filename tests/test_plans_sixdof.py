@@ -213,3 +213,19 @@ def test_each_step_ends_with_the_plate_surely_within_its_tolerance():
         assert np.linalg.norm(e[3:]) + 3 * np.sqrt(np.linalg.eigvalsh(cov[3:, 3:])[-1]) <= 0.5e-3 + 0.05e-3, idx
     for st in s["steps"]:
         assert st["final_error_truth_m"] < 0.1e-3 and st["final_error_truth_rad"] < 0.5e-3, st
+
+
+def test_a_path_is_fed_forward_through_the_learnt_gain_error():
+    """The 50 mm circle at 10 mm/s on the doubled-error robot: through the model's Jacobian alone the plate
+    falls behind by the robot's gain error over the feedback gain (0.14 mm RMS); through the estimator's
+    learnt gain (I + G) it follows within 0.1 mm."""
+    from bridges.plant import PlantConfig
+    from programs.loopsim import REPO
+    from tse_fb.feedback import Gains
+    z = C[2]
+    p = plan(Step(path="arc", centre_mm=(0.0, 0.0, z * 1e3), sweep_deg=360.0, speed_mm_s=10.0),
+             start_pose=(0.025, 0.0, z, 0.0, 0.0, 0.0), hold_s=0.3)
+    plant = PlantConfig.from_toml(REPO / "configs" / "plant_doubled_error.toml")
+    rms = {on: run(p, 100.0, 1, plant=plant, gains=dataclasses.replace(Gains(), ff_gain_states=on))
+           ["path_tracking_truth_m"]["rms"] for on in (True, False)}
+    assert rms[True] < 0.1e-3 < rms[False] and rms[True] < 0.7 * rms[False], rms
