@@ -121,7 +121,43 @@ def workspace_rows(rows: list, ws: Plan, plant: PlantConfig, pname: str, label: 
                         et <= 1e-4 and er <= 5e-4 and len(done) == len(ws.steps)))
     rows.append(row(f"{name}: unhealthy pauses / completed", pname, f"{len(s['pauses'])} / {s['plan_completed']}",
                     "0 / True", not s["pauses"] and s["plan_completed"]))
+    for d in missed_steps(s, ws):
+        print(f"    step {d['index']} {d['final_mm']:.3f} mm {d['final_mrad']:.3f} mrad: estimate - truth "
+              f"{d['est_mrad']:.3f} mrad (NEES {d['nees_rot']:.1f} of 3 dof), target - estimate {d['residual_mrad']:.3f} "
+              f"mrad, estimate sigma {d['sigma_mrad']:.3f} mrad", flush=True)
     return bool(s["plan_completed"])
+
+
+def missed_steps(s: dict, ws: Plan) -> list[dict]:
+    """Per step that ended over 0.1 mm or 0.5 mrad: what the final error is made of, over the step's last 50 ms
+    (as the summary's final error): the estimate's error against the truth (with its NEES against the
+    estimate's own covariance: about 3 when the filter is consistent, far more for a bias) and what the
+    controller left between the target and the estimate."""
+    from tse_fb.summary import step_windows
+    log = s["log"]
+    tt = np.array([m.stamp_ns for m in log["sim/truth"]])
+    tp = np.array([m.pose for m in log["sim/truth"]])
+    te = np.array([m.stamp_ns for m in log["estimate"]])
+    targets = {t["index"]: np.asarray(t["pose"]) for t in ws.targets()}
+    out = []
+    for x in s["steps"]:
+        if x["final_error_truth_m"] is None or (x["final_error_truth_m"] <= 1e-4 and x["final_error_truth_rad"] <= 5e-4):
+            continue
+        end = [b for i, _, b in step_windows(log["control/status"]) if i == x["index"]][-1]
+        sel = np.flatnonzero((te <= end) & (te > end - 50_000_000))
+        if not len(sel):
+            continue
+        ep = np.array([log["estimate"][k].pose for k in sel])
+        truth = np.stack([np.interp(te[sel], tt, tp[:, i]) for i in range(6)], 1)
+        d = (ep - truth).mean(axis=0)
+        cov = np.asarray(log["estimate"][sel[-1]].cov_pose).reshape(6, 6)
+        r = targets[x["index"]] - ep.mean(axis=0)
+        out.append({"index": x["index"], "final_mm": x["final_error_truth_m"] * 1e3,
+                    "final_mrad": x["final_error_truth_rad"] * 1e3, "est_mrad": float(np.linalg.norm(d[3:])) * 1e3,
+                    "nees_rot": float(d[3:] @ np.linalg.solve(cov[3:, 3:], d[3:])),
+                    "residual_mrad": float(np.linalg.norm(r[3:])) * 1e3,
+                    "sigma_mrad": float(np.sqrt(np.linalg.eigvalsh(cov[3:, 3:])[-1])) * 1e3})
+    return out
 
 
 def main() -> int:

@@ -71,7 +71,9 @@ def test_closed_loop_reaches_the_target_despite_the_model_error():
     assert sim.c.plan_state == "running" and sim.c.step_index == 0
     goal0 = np.array(CENTRE_POSE)
     assert np.linalg.norm(sim.p_true[:3] - goal0[:3]) < 1e-4  # at the start pose though the model is 1 % off
-    sim.run(3.0)  # the start pose settles once the estimate is sure of it (settle_sigma_fraction): ~2 s
+    # each target settles once the estimate plus three of its sigmas is within the tolerance (settle_sigmas):
+    # the start pose ~3.5 s, the jog ~4 s more (the rotation's sigma averages down to 0.15 mrad at rest)
+    sim.run(8.0)
     goal1 = goal0 + [0.00635, 0, 0, 0, 0, 0]
     assert sim.c.plan_state == "done"
     assert np.linalg.norm(sim.p_true[:3] - goal1[:3]) < 1e-4
