@@ -87,7 +87,7 @@ APPROACH_STILL_M = 1e-6
 APPROACH_STILL_STATES = 3
 """... for this many drive states in a row before the approach's last travel starts."""
 APPROACH_WAIT_S = 0.5
-MAX_LEARNT_GAIN = 0.5  # the largest learnt gain error fed forward (spectral norm of a block of G D)
+MAX_LEARNT_GAIN = 0.5  # the largest learnt gain error fed forward (spectral norm of G's translation block)
 """... or this long at most after the ramp reached it."""
 say = logger("control")
 
@@ -474,20 +474,19 @@ class Controller:
         return command, est, stat
 
     def _plant_gain(self) -> np.ndarray | None:
-        """The plate's motion per model motion the filter has learnt, ``I + G D`` (D: the gain states' lever on
-        the rotation columns), block-diagonal: translation per translation and rotation per rotation, each
-        only while its spectral norm is below MAX_LEARNT_GAIN (a block driven up by the loop's own small
-        corrections, as the rotation block during a translation path, is not a learnt gain). The cross terms
-        are left to the feedback. None for a filter without gain states."""
+        """On a path, the plate's translation per model translation the filter has learnt, ``I + G_xyz,xyz``
+        (6x6, identity in the rotation), while that block's spectral norm is below MAX_LEARNT_GAIN; None
+        for a filter without gain states. Its rotation block is left out: the loop's own small corrections
+        during a translation path drive it past 0.5 rad/rad, values no plate has. Point moves do not use
+        it: fed forward (both blocks) over the workspace plan's large moves and tilts, the learnt gain
+        spoilt the filter's consistency (rotation NEES 11 instead of 3) and a tilt at 0.4 m never settled;
+        a point move settles on the feedback, the feed-forward only shapes its transient."""
         if not self.filter.config.initial_sigma_gain:
             return None
-        GD = self.filter.gain.copy()
-        GD[:, 3:] *= self.filter.config.gain_lever_m
+        A = self.filter.gain[:3, :3]
         out = np.eye(6)
-        for b in (slice(0, 3), slice(3, 6)):
-            blk = GD[b, b]
-            if np.all(np.isfinite(blk)) and np.linalg.norm(blk, 2) < MAX_LEARNT_GAIN:
-                out[b, b] += blk
+        if np.all(np.isfinite(A)) and np.linalg.norm(A, 2) < MAX_LEARNT_GAIN:
+            out[:3, :3] += A
         return out
 
     def _command(self, now: int, pose: np.ndarray, status: str = "ok"):
@@ -523,7 +522,8 @@ class Controller:
         # fed forward through J_I (eq 19); between point targets, a straight ramp at the reference speeds
         self.p_ref = on_path if on_path is not None else ramp_towards(self.p_ref, self.goal, dt, self.gains)
         try:
-            q_cmd, e = self.law.step(self.p_ref, pose, dt, self._plant_gain() if self.gains.ff_gain_states else None)
+            gain = self._plant_gain() if self.gains.ff_gain_states and on_path is not None else None
+            q_cmd, e = self.law.step(self.p_ref, pose, dt, gain)
         except kinematics.WorkspaceError as exc:
             return f"estimate outside the workspace: {exc}", None
         self.last_error = np.asarray(self.goal) - pose

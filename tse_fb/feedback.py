@@ -70,10 +70,10 @@ class Gains:
             "G^-1 of the plant's gain matrix cancels the systematic jog error; identity: the paper's jog",
         check=_invertible)
     ff_gain_states: bool = field(
-        True, doc="closed loop: divide each cycle's pose increment by the plate's motion per model motion that the "
-                  "estimator has learnt (I + G, its gain states), so the reference's velocity reaches the plate "
-                  "through the model's Jacobian corrected by the robot's gain error; false where ff_matrix already "
-                  "cancels that error (tuned gains)")
+        True, doc="closed loop, on paths: divide the reference's increment by the plate's translation per model "
+                  "translation that the estimator has learnt (I + G, its gain states), so the path's velocity "
+                  "reaches the plate through the model's Jacobian corrected by the robot's gain error; false "
+                  "where ff_matrix already cancels that error (tuned gains)")
     note: str = field("", doc="where these gains came from")
 
     @classmethod
