@@ -50,7 +50,7 @@ Steps wait: a step ends when its target (a path's end) is reached and settled
 within ``settle_tol_mm`` and ``settle_tol_mrad``, for ``settle_s``: the plate itself is then within the
 tolerance at about that many sigmas), and not before ``hold_s`` from its start; then it dwells
 ``dwell_s``. A step not settled within its ``timeout_s`` (default: twice the
-travel at the reference speeds plus 10 s) fails the run. The start pose is
+travel at the reference speeds plus 20 s) fails the run. The start pose is
 step 0 and waits the same way.
 """
 from __future__ import annotations
@@ -164,7 +164,7 @@ class Plan:
                  "rotation) into its distance from the target: an estimate 0.2 mrad off and 0.15 mrad uncertain "
                  "is not surely a plate within 0.5 mrad", check=non_negative)
     timeout_s: float | None = field(None, doc="a step not settled by then fails the run (s); default: twice its travel "
-                                              "at the reference speeds (or its path's time) plus 10 s",
+                                              "at the reference speeds (or its path's time) plus 20 s",
                                     check=lambda v: None if v is None or v > 0 else "must be > 0")
     accel_mm_s2: float = field(100.0, doc="paths: acceleration at their start and end (mm/s^2)", check=positive)
     max_pause_s: float = field(10.0, doc="an unhealthy estimate that lasts longer than this fails the run (s)", check=positive)
@@ -249,13 +249,19 @@ def travel_s(a: np.ndarray, b: np.ndarray, ref_speed_m_s: float, ref_rot_speed_r
     return max(float(np.linalg.norm(d[:3])) / ref_speed_m_s, float(np.linalg.norm(d[3:])) / ref_rot_speed_rad_s)
 
 
+# the time a step may take beyond twice its travel: the estimate averages at rest until it is sure of the
+# target (3 sigmas within the tolerance), at 100 Hz with 0.3 mm markers up to 10-14 s after a tilt at 0.4 m
+SETTLE_SLACK_S = 20.0
+
+
 def step_timeout_s(target: dict, previous_pose: np.ndarray, ref_speed_m_s: float, ref_rot_speed_rad_s: float) -> float:
-    """A step's timeout: its own, else twice its travel (a path's time) plus 10 s, at least its hold plus 10 s."""
+    """A step's timeout: its own, else twice its travel (a path's time) plus SETTLE_SLACK_S, at least its hold plus
+    that."""
     if target["timeout_s"] is not None:
         return float(target["timeout_s"])
     move = (target["path"].duration_s if target["path"] is not None
             else travel_s(previous_pose, target["pose"], ref_speed_m_s, ref_rot_speed_rad_s))
-    return max(2.0 * move, target["hold_s"]) + 10.0
+    return max(2.0 * move, target["hold_s"]) + SETTLE_SLACK_S
 
 
 def _move_samples(target: dict, prev_pose: np.ndarray, ref_speed_m_s: float, ref_rot_speed_rad_s: float):
