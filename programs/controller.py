@@ -87,8 +87,9 @@ APPROACH_STILL_M = 1e-6
 APPROACH_STILL_STATES = 3
 """... for this many drive states in a row before the approach's last travel starts."""
 APPROACH_WAIT_S = 0.5
-MAX_LEARNT_GAIN = 0.5  # the largest learnt gain error fed forward (spectral norm of G's translation block)
 """... or this long at most after the ramp reached it."""
+MAX_LEARNT_GAIN = 0.5
+"""The largest learnt gain error fed forward on a path (spectral norm of G's translation block)."""
 say = logger("control")
 
 
