@@ -120,8 +120,11 @@ def plan_from_log(data: LoopData, name: str = "logged") -> Plan:
                        jog_deg=tuple(float(v) for v in np.degrees(b[3:] - a[3:])), hold_s=float(h),
                        timeout_s=float(h) + 1.0)
                   for a, b, h in zip(poses[:-1], poses[1:], holds[1:]))
+    # settle_sigmas 0: a step ends on its logged length once the estimate is within the tolerance, as the
+    # logged steps did; the check's settle times are the truth's, and waiting for the estimate's certainty
+    # (seconds at rest) would outlast every logged step's timeout
     return Plan(name=name, start_pose=tuple(float(v) for v in poses[0]), start_hold_s=float(holds[0]),
-                hold_s=1.0, steps=steps)
+                hold_s=1.0, steps=steps, settle_sigmas=0.0)
 
 
 def marker_noise(data: LoopData) -> float:
