@@ -64,10 +64,11 @@ class EstimatorConfig:
     marker_sigma_m: float = field(
         0.3e-3, doc="standard deviation of each marker coordinate from mocap, base frame (m)", check=positive)
     drift_m_per_sqrt_s: float = field(
-        1e-6, doc="random-walk density of the position model error in time (m/sqrt(s)); it sets how long the filter "
+        2e-6, doc="random-walk density of the position model error in time (m/sqrt(s)); it sets how long the filter "
                   "averages the marker noise at rest (the estimate's sigma about (drift^2 sigma_m^2 / rate)^(1/4)); "
-                  "a standing robot's error drifts thermally by about a micrometre a minute, 1e-6 allows 8 um in a "
-                  "minute and 60 um in an hour", check=non_negative)
+                  "a standing robot's error drifts thermally by about a micrometre a minute, 2e-6 allows 15 um in a "
+                  "minute and 120 um in an hour (1e-6 adapted too slowly after a jog whose frames were stamped "
+                  "10 ms off)", check=non_negative)
     drift_rad_per_sqrt_s: float = field(
         1e-5, doc="random-walk density of the rotation model error in time (rad/sqrt(s)); 1e-5 allows 0.08 mrad in a "
                   "minute (a micrometre a minute across the 0.1 m plate is 0.01 mrad)", check=non_negative)
