@@ -99,7 +99,7 @@ def plan_text(centre_m=(0.0, 0.0, 1.35), side_m: float = 0.16, cycles: int = 30,
              f"start_pose = [{', '.join(f'{x:.5f}' for x in P[0])}]", "start_hold_s = 1.0", "hold_s = 0.3",
              "# the standard takes the attained pose once it is stable: here once the estimate puts the plate",
              f"# within {settle_tol_mm * 1e3:g} um of it at three sigmas (RP is to show 30 um; with 0.3 mm markers at 100 Hz",
-             "# that takes 6-9 s of averaging at each pose)",
+             "# that takes 8-12 s at each pose)",
              f"settle_tol_mm = {settle_tol_mm:g}", f"timeout_s = {timeout_s:g}", ""]
     for _ in range(cycles):
         for j, p in enumerate(P, start=1):
