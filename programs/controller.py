@@ -88,6 +88,8 @@ APPROACH_STILL_STATES = 3
 """... for this many drive states in a row before the approach's last travel starts."""
 APPROACH_WAIT_S = 0.5
 """... or this long at most after the ramp reached it."""
+MAX_LEARNT_GAIN = 0.5
+"""The largest learnt gain error fed forward on a path (spectral norm of G's translation block)."""
 say = logger("control")
 
 
@@ -303,13 +305,7 @@ class Controller:
                 at = (self.law.q_cmd is not None and self.q_goal is not None
                       and float(np.max(np.abs(self.q_goal - self.law.q_cmd))) < 1e-9)
             else:
-                e = np.asarray(tgt["pose"]) - pose
-                at = (np.linalg.norm(e[:3]) <= plan.settle_tol_mm * 1e-3
-                      and np.linalg.norm(e[3:]) <= plan.settle_tol_mrad * 1e-3)
-                if at and cov is not None:  # and the estimate is sure of it
-                    k = plan.settle_sigma_fraction
-                    at = (float(np.linalg.eigvalsh(cov[:3, :3])[-1]) <= (k * plan.settle_tol_mm * 1e-3) ** 2
-                          and float(np.linalg.eigvalsh(cov[3:, 3:])[-1]) <= (k * plan.settle_tol_mrad * 1e-3) ** 2)
+                at = plan.within_tolerance(np.asarray(tgt["pose"]) - pose, cov)
             at = at and (path is None or elapsed >= path.duration_s)
             if not at:
                 self.settled_since = None
@@ -478,6 +474,22 @@ class Controller:
                 fault=self.fault)
         return command, est, stat
 
+    def _plant_gain(self) -> np.ndarray | None:
+        """On a path, the plate's translation per model translation the filter has learnt, ``I + G_xyz,xyz``
+        (6x6, identity in the rotation), while that block's spectral norm is below MAX_LEARNT_GAIN; None
+        for a filter without gain states. Its rotation block is left out: the loop's own small corrections
+        during a translation path drive it past 0.5 rad/rad, values no plate has. Point moves do not use
+        it: fed forward (both blocks) over the workspace plan's large moves and tilts, the learnt gain
+        spoilt the filter's consistency (rotation NEES 11 instead of 3) and a tilt at 0.4 m never settled;
+        a point move settles on the feedback, the feed-forward only shapes its transient."""
+        if not self.filter.config.initial_sigma_gain:
+            return None
+        A = self.filter.gain[:3, :3]
+        out = np.eye(6)
+        if np.all(np.isfinite(A)) and np.linalg.norm(A, 2) < MAX_LEARNT_GAIN:
+            out[:3, :3] += A
+        return out
+
     def _command(self, now: int, pose: np.ndarray, status: str = "ok"):
         """The slide targets for this cycle, or (reason, None) to stop commanding."""
         if self.law.q_cmd is None:
@@ -511,7 +523,8 @@ class Controller:
         # fed forward through J_I (eq 19); between point targets, a straight ramp at the reference speeds
         self.p_ref = on_path if on_path is not None else ramp_towards(self.p_ref, self.goal, dt, self.gains)
         try:
-            q_cmd, e = self.law.step(self.p_ref, pose, dt)
+            gain = self._plant_gain() if self.gains.ff_gain_states and on_path is not None else None
+            q_cmd, e = self.law.step(self.p_ref, pose, dt, gain)
         except kinematics.WorkspaceError as exc:
             return f"estimate outside the workspace: {exc}", None
         self.last_error = np.asarray(self.goal) - pose

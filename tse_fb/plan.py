@@ -46,10 +46,11 @@ A step may also be a continuous path (``path``), travelled at ``speed_mm_s``::
     speed_mm_s = 10.0
 
 Steps wait: a step ends when its target (a path's end) is reached and settled
-(the estimate within ``settle_tol_mm`` and ``settle_tol_mrad`` of it, and its standard deviation within
-``settle_sigma_fraction`` of those, for ``settle_s``), and not before ``hold_s`` from its start; then it dwells
+(the estimate's distance from it plus ``settle_sigmas`` times the estimate's standard deviation
+within ``settle_tol_mm`` and ``settle_tol_mrad``, for ``settle_s``: the plate itself is then within the
+tolerance at about that many sigmas), and not before ``hold_s`` from its start; then it dwells
 ``dwell_s``. A step not settled within its ``timeout_s`` (default: twice the
-travel at the reference speeds plus 10 s) fails the run. The start pose is
+travel at the reference speeds plus 20 s) fails the run. The start pose is
 step 0 and waits the same way.
 """
 from __future__ import annotations
@@ -158,18 +159,32 @@ class Plan:
     settle_tol_mm: float = field(0.1, doc="a target is reached when the estimate is this close in position (mm)", check=positive)
     settle_tol_mrad: float = field(0.5, doc="... and this close in rotation (mrad, norm of roll pitch yaw)", check=positive)
     settle_s: float = field(0.3, doc="... for this long (s)", check=non_negative)
-    settle_sigma_fraction: float = field(
-        0.5, doc="... with the estimate's standard deviation (largest direction; position and rotation) at most "
-                       "this fraction of those tolerances: an estimate within 0.5 mrad but 0.4 mrad uncertain is not "
-                       "a settled plate", check=positive)
+    settle_sigmas: float = field(
+        3.0, doc="... counting this many of the estimate's standard deviations (largest direction; position and "
+                 "rotation) into its distance from the target: an estimate 0.2 mrad off and 0.15 mrad uncertain "
+                 "is not surely a plate within 0.5 mrad", check=non_negative)
     timeout_s: float | None = field(None, doc="a step not settled by then fails the run (s); default: twice its travel "
-                                              "at the reference speeds (or its path's time) plus 10 s",
+                                              "at the reference speeds (or its path's time) plus 20 s",
                                     check=lambda v: None if v is None or v > 0 else "must be > 0")
     accel_mm_s2: float = field(100.0, doc="paths: acceleration at their start and end (mm/s^2)", check=positive)
     max_pause_s: float = field(10.0, doc="an unhealthy estimate that lasts longer than this fails the run (s)", check=positive)
     description: str = field("", doc="what the plan is for")
     steps: tuple[Step, ...] = field((), doc="the jogs, in order")
     events: tuple[Event, ...] = field((), doc="timed events (simulation)")
+
+    def within_tolerance(self, error, cov=None) -> bool:
+        """Whether a target counts as reached: the estimate's error ``error`` (6,: target - estimate, m and rad)
+        plus ``settle_sigmas`` of its standard deviation (``cov`` 6x6, largest direction) within the
+        tolerances, position and rotation each; the plate itself is then within them at about that many
+        sigmas, not only the estimate."""
+        e = np.asarray(error, float)
+        m_p = m_r = 0.0
+        if cov is not None:
+            c = np.asarray(cov, float)
+            m_p = self.settle_sigmas * math.sqrt(max(float(np.linalg.eigvalsh(c[:3, :3])[-1]), 0.0))
+            m_r = self.settle_sigmas * math.sqrt(max(float(np.linalg.eigvalsh(c[3:, 3:])[-1]), 0.0))
+        return bool(np.linalg.norm(e[:3]) + m_p <= self.settle_tol_mm * 1e-3
+                    and np.linalg.norm(e[3:]) + m_r <= self.settle_tol_mrad * 1e-3)
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "Plan":
@@ -234,13 +249,19 @@ def travel_s(a: np.ndarray, b: np.ndarray, ref_speed_m_s: float, ref_rot_speed_r
     return max(float(np.linalg.norm(d[:3])) / ref_speed_m_s, float(np.linalg.norm(d[3:])) / ref_rot_speed_rad_s)
 
 
+# the time a step may take beyond twice its travel: the estimate averages at rest until it is sure of the
+# target (3 sigmas within the tolerance), at 100 Hz with 0.3 mm markers up to 10-14 s after a tilt at 0.4 m
+SETTLE_SLACK_S = 20.0
+
+
 def step_timeout_s(target: dict, previous_pose: np.ndarray, ref_speed_m_s: float, ref_rot_speed_rad_s: float) -> float:
-    """A step's timeout: its own, else twice its travel (a path's time) plus 10 s, at least its hold plus 10 s."""
+    """A step's timeout: its own, else twice its travel (a path's time) plus SETTLE_SLACK_S, at least its hold plus
+    that."""
     if target["timeout_s"] is not None:
         return float(target["timeout_s"])
     move = (target["path"].duration_s if target["path"] is not None
             else travel_s(previous_pose, target["pose"], ref_speed_m_s, ref_rot_speed_rad_s))
-    return max(2.0 * move, target["hold_s"]) + 10.0
+    return max(2.0 * move, target["hold_s"]) + SETTLE_SLACK_S
 
 
 def _move_samples(target: dict, prev_pose: np.ndarray, ref_speed_m_s: float, ref_rot_speed_rad_s: float):
