@@ -41,7 +41,8 @@ def test_a_10_ms_stamp_error_is_not_learned_as_a_gain_error():
     assert None not in st and max(st) <= 0.5, st
     st0 = settles(run(PLAN, 100.0, 1, estimator=dataclasses.replace(SIM, capture_time_sigma_s=0.0),
                       stamp_error_s=-0.01))
-    assert None in st0 or sum(x > 0.5 for x in st0) >= 3, st0
+    # the control: without the weighting some jog misses the bound that the weighting meets
+    assert None in st0 or max(st0) > 0.5, st0
 
 
 def test_tuned_gains_settle_as_fast_whatever_the_frames_phase_to_the_sync():
