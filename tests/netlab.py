@@ -106,10 +106,11 @@ class NetLab:
     def start(self, host: str, name: str, argv: list[str], log_dir: Path) -> subprocess.Popen:
         """``python -m tse_fb ARGV`` (or ``python FILE`` if argv[0] ends in .py) on ``host``, with its clock."""
         env = {"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "PYTHONUNBUFFERED": "1",
-               "PYTHONPATH": str(REPO), "HOME": os.environ.get("HOME", "/root"),
-               "LD_PRELOAD": FAKETIME_LIB, "FAKETIME": f"{CLOCK_OFFSET_S[host]:+.3f}",
-               "FAKETIME_DONT_FAKE_MONOTONIC": "1"}
-        env["PYTHONPATH"] = f"{REPO / 'tests' / 'faketime_shim'}{os.pathsep}{REPO}"  # time.sleep by select
+               "PYTHONPATH": str(REPO), "HOME": os.environ.get("HOME", "/root")}
+        if CLOCK_OFFSET_S[host]:   # the control host's clock is the reference: its programs run unshifted
+            env.update({"LD_PRELOAD": FAKETIME_LIB, "FAKETIME": f"{CLOCK_OFFSET_S[host]:+.3f}",
+                        "FAKETIME_DONT_FAKE_MONOTONIC": "1",
+                        "PYTHONPATH": f"{REPO / 'tests' / 'faketime_shim'}{os.pathsep}{REPO}"})  # sleep by select
         py = [sys.executable] + ([argv[0]] + argv[1:] if argv[0].endswith(".py") else ["-m", "tse_fb", *argv])
         out = open(log_dir / f"{name}.log", "w")
         cpus = host_cpus(host)
