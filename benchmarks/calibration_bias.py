@@ -46,17 +46,16 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+import calibration_sag  # noqa: E402  (benchmarks/, the synthetic static samples)
 from bridges.motive_bias import BiasConfig, MarkerBias  # noqa: E402
 from bridges.plant import Plant, PlantConfig  # noqa: E402
 from tse_fb import calibration as cb  # noqa: E402
-from tse_fb import kinematics  # noqa: E402
 from tse_fb.calibration_log import CalibrationSamples  # noqa: E402
 from tse_fb.frames import RigidTransform, pose_from_markers  # noqa: E402
 from tse_fb.mocap_error import MocapError  # noqa: E402
 from tse_fb.plan import Plan  # noqa: E402
 from tse_fb.sysconfig import SystemConfig  # noqa: E402
 
-NOISE_M, FRAMES = 5e-5, 100
 
 
 def misregistered(m2b_cfg: RigidTransform) -> RigidTransform:
@@ -91,23 +90,7 @@ class World:
 
 
 def samples_on(world: World, nominal, m2b_cfg, poses, seed=0) -> CalibrationSamples:
-    rng = np.random.default_rng(seed)
-    q = kinematics.inverse(poses, nominal)
-    truth, keep = [], []
-    for k, qk in enumerate(q):
-        try:
-            truth.append(world.plant._solve(world.plant.true_slides(qk), poses[k]))
-            keep.append(k)
-        except kinematics.WorkspaceError:
-            continue
-    truth, q = np.array(truth), q[keep]
-    motive = world.motive(truth) + rng.normal(0, NOISE_M / np.sqrt(FRAMES), (len(q), 3, 3))
-    n = len(q)
-    return CalibrationSamples(
-        markers_motive_m=motive, markers_base_m=m2b_cfg.apply(motive), marker_std_m=np.full((n, 3, 3), NOISE_M),
-        frame_counts=np.full(n, FRAMES), q_m=q, q_std_m=np.zeros((n, 6)), truth_pose=truth, truth_q_m=q,
-        step_index=np.arange(n), hold_start_ns=np.zeros(n, int), hold_end_ns=np.ones(n, int), mocap2base=m2b_cfg,
-        source="synthetic")
+    return calibration_sag.samples_on(world.plant, nominal, m2b_cfg, world.m2b_true, poses, seed, bias=world.bias)
 
 
 def target_error_mm(world: World, targets, reg: RigidTransform, geom, biased=True) -> float:

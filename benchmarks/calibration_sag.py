@@ -37,8 +37,10 @@ from tse_fb.sysconfig import SystemConfig  # noqa: E402
 NOISE_M, FRAMES = 5e-5, 100
 
 
-def samples_on(plant: Plant, nominal, m2b_cfg: RigidTransform, m2b_true: RigidTransform, poses, seed=0):
-    """Static samples of ``poses`` reached open loop with the nominal model on ``plant``."""
+def samples_on(plant: Plant, nominal, m2b_cfg: RigidTransform, m2b_true: RigidTransform, poses, seed=0,
+               bias=None):
+    """Static samples of ``poses`` reached open loop with the nominal model on ``plant``; ``bias``: a
+    systematic marker error of the Motive frame (markers (n, 3, 3) -> their error), added before the noise."""
     rng = np.random.default_rng(seed)
     q = kinematics.inverse(poses, nominal)                      # what the open loop commands (encoder slides)
     truth, keep = [], []
@@ -50,6 +52,8 @@ def samples_on(plant: Plant, nominal, m2b_cfg: RigidTransform, m2b_true: RigidTr
             continue
     truth, q = np.array(truth), q[keep]
     motive = m2b_true.inverse().apply(plant.markers(truth))
+    if bias is not None:
+        motive = motive + bias(motive)
     motive = motive + rng.normal(0, NOISE_M / np.sqrt(FRAMES), motive.shape)
     n = len(q)
     return CalibrationSamples(
