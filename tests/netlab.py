@@ -232,9 +232,10 @@ print(json.dumps(out), flush=True)
 
 
 def run_lab(run_dir: Path, plan: str = "paper_jog.toml", faults: bool = False, stranger: bool = False,
-            log=print) -> dict:
+            fault_at_s: tuple[float, float] = (15.0, 25.0), log=print) -> dict:
     """One closed-loop run of ``plan`` across the hosts; with ``faults`` the control host's link is cut
-    for 1 s mid-jog, and later the router is killed and restarted after 1 s. Returns what it saw."""
+    for 1 s at ``fault_at_s[0]`` after the runner started, and at ``fault_at_s[1]`` the router is killed
+    and restarted after 1 s (both must fall inside the plan). Returns what it saw."""
     run_dir.mkdir(parents=True, exist_ok=True)
     out: dict = {"faults": []}
     lab = NetLab()
@@ -267,8 +268,8 @@ def run_lab(run_dir: Path, plan: str = "paper_jog.toml", faults: bool = False, s
             s = lab.start("stranger", "stranger", [str(run_dir / "stranger.py"), str(cfg)], run_dir)
             s.wait(60)
         if faults:
-            # the plan starts some 5-10 s after the runner (20 fused frames); 25.5 s of jogs follow
-            for at_s, what in ((15.0, "link"), (25.0, "router")):
+            # the plan starts some 5-10 s after the runner (20 fused frames and the start pose settled)
+            for at_s, what in zip(fault_at_s, ("link", "router")):
                 while time.monotonic() - t0 < at_s and exp.poll() is None:
                     time.sleep(0.05)
                 t_cut = time.time()
@@ -280,7 +281,7 @@ def run_lab(run_dir: Path, plan: str = "paper_jog.toml", faults: bool = False, s
                     lab.stop("router", signal.SIGKILL)
                     time.sleep(1.0)
                     lab.start("control", "router", ["router", str(cfg)], run_dir)
-                out["faults"].append({"what": what, "at_unix_s": t_cut})
+                out["faults"].append({"what": what, "at_unix_s": t_cut, "experiment_running": exp.poll() is None})
                 log(f"bench_hosts: {what} cut for 1 s")
         exp.wait(240)
         out["experiment_exit"] = exp.returncode

@@ -59,8 +59,11 @@ def test_a_stranger_cannot_connect_or_command(clean):
 
 
 def test_link_cut_and_router_restart_quick_stop_and_resume(tmp_path):
-    got = run_lab(tmp_path / "hosts-faults", faults=True)
+    # short_jog's six jogs take 20-30 s (each waits for its settle, then holds 1 s): the link cut falls
+    # in the first jogs, the router restart in the later ones, wherever between 5 and 10 s the plan starts
+    got = run_lab(tmp_path / "hosts-faults", plan="short_jog.toml", faults=True, fault_at_s=(11.0, 18.0))
     s, st = got["summary"], got["drives_stats"]
+    assert [f["experiment_running"] for f in got["faults"]] == [True, True], got["faults"]
     wd = st["watchdog_stop_after_last_command_s"]
     # both faults stopped the drives by their watchdog, within the watchdog and one SYNC period
     assert wd["n"] >= 2 and st["stops"] >= 2, st
