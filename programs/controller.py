@@ -471,6 +471,7 @@ class Controller:
                 step_index=self.step_index, commanding=commanding, reason=reason,
                 loop_overruns=self.loop_overruns, plan_state=self.plan_state,
                 plan_time_s=self.plan_clock_s,
+                step_settled_s=-1.0 if self.settled_since is None else self.plan_clock_s - self.settled_since,
                 fault=self.fault)
         return command, est, stat
 

@@ -131,7 +131,7 @@ def run_experiment(plan_path: str | Path, mode: str = "closed-loop", config_path
         PlantConfig.from_toml(plant)
     run_dir = Path(out or Path("runs") / f"{plan.name}-{mode}-{time.strftime('%Y%m%d-%H%M%S')}").resolve()  # the programs run inside it
     run_dir.mkdir(parents=True, exist_ok=True)
-    events = [{"at_s": e.at_s, "mocap_outage_s": e.mocap_outage_s} for e in plan.events]
+    events = [{"at_s": e.at_s, "step": e.step, "mocap_outage_s": e.mocap_outage_s} for e in plan.events]
     log_path = run_dir / "log.mcap"
     for attempt in range(3):
         run_cfg = prepare_config(base, run_dir, sim, plant, rate_hz, port_base)
@@ -217,7 +217,13 @@ def _watch(system: SystemConfig, plan: Plan, programs: Programs, events: list[di
         from tqdm import tqdm
         bar = tqdm(total=round(plan.duration_s, 1), unit="s", desc=f"{plan.name} {mode}", leave=True,
                    bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} s {postfix}")
-    pending = sorted(events, key=lambda e: e["at_s"])
+    pending = list(events)
+
+    def due(ev, s) -> bool:
+        if ev.get("step") is None:
+            return s.plan_time_s >= ev["at_s"]
+        return s.step_index > ev["step"] or (s.step_index == ev["step"] and 0.0 <= ev["at_s"] <= s.step_settled_s)
+
     ready_deadline = time.monotonic() + 45.0
     with open_session(zcfg) as session:
         sub = session.declare_subscriber(keys("control/status"), on_status)
@@ -236,9 +242,10 @@ def _watch(system: SystemConfig, plan: Plan, programs: Programs, events: list[di
                     bar.n = min(round(s.plan_time_s, 1), bar.total)
                     bar.set_postfix_str(f"step {s.step_index} err {1e3 * sum(x * x for x in s.error_pose[:3]) ** 0.5:.3f} mm")
                     bar.refresh()
-                while pending and s.plan_time_s >= pending[0]["at_s"]:
-                    ev = pending.pop(0)
-                    sim_pub.put(SimControl(seq=len(events) - len(pending), stamp_ns=now_ns(),
+                for ev in [e for e in pending if due(e, s)]:
+                    pending.remove(ev)
+                    ev["sent_ns"] = now_ns()
+                    sim_pub.put(SimControl(seq=len(events) - len(pending), stamp_ns=ev["sent_ns"],
                                            mocap_outage_s=ev["mocap_outage_s"], sender="experiment"))
                 if s.fault:  # the controller has stopped until an operator release: the run is over
                     time.sleep(1.0)  # the recorder sees the plate stay where it stopped

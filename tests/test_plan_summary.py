@@ -35,6 +35,12 @@ def test_plan_errors(tmp_path):
     p.write_text('start_pose = [0, 0, 1.17316, 0, 0, 0]\n[[steps]]\njog_mm = [1, 0, 0]\n')
     with pytest.raises(ConfigError, match="missing key plan p.toml.name"):
         Plan.from_toml(p)
+    one = 'name = "x"\nstart_pose = [0, 0, 1.17316, 0, 0, 0]\n[[steps]]\njog_mm = [1, 0, 0]\n'
+    p.write_text(one + "[[events]]\nstep = 2\nat_s = 1.0\nmocap_outage_s = 2.0\n")
+    with pytest.raises(ConfigError, match=r"\[\[events\]\] number 1: step = 2, but the plan has steps 0 .* to 1"):
+        Plan.from_toml(p)
+    p.write_text(one + "[[events]]\nstep = 1\nat_s = 1.0\nmocap_outage_s = 2.0\n")
+    assert Plan.from_toml(p).events[0].step == 1
 
 
 def _rot(rpy):
@@ -87,7 +93,7 @@ def test_summary_of_a_synthetic_run():
     assert s["plan_completed"]
 
 
-def _outage(statuses_after, statuses_during=("coasting",) * 10):
+def _outage(statuses_after, statuses_during=("coasting",) * 10, event=None, sent=()):
     """outage_report on a synthetic run: plan starts at t=0, a 1 s outage at 2 s, estimates every 0.1 s."""
     from tse_fb.summary import outage_report
     s0 = 10**18
@@ -98,8 +104,24 @@ def _outage(statuses_after, statuses_during=("coasting",) * 10):
     sts = ["ok"] * 20 + list(statuses_during) + list(statuses_after)
     est = [m.PoseEstimate(seq=k, stamp_ns=s0 + k * 10**8 + 1, pose=(0.0,) * 6, cov_pose=(0.0,) * 36, status=st)
            for k, st in enumerate(sts)]
-    (r,) = outage_report([{"at_s": 2.0, "mocap_outage_s": 1.0}], status, est, [])
+    (r,) = outage_report([event or {"at_s": 2.0, "mocap_outage_s": 1.0}], status, est, [], sent)
     return r
+
+
+def test_outage_window_starts_when_the_runner_sent_it():
+    """A step-timed outage (sent when the step had settled) is judged from its logged send, not at_s."""
+    s0 = 10**18
+    sent = [m.SimControl(seq=1, stamp_ns=s0 + 2 * 10**9, mocap_outage_s=1.0, sender="experiment")]
+    ev = {"at_s": 0.5, "step": 1, "mocap_outage_s": 1.0, "sent_ns": s0 + 2 * 10**9 + 5}
+    assert _outage(["coasting", "ok"] + ["ok"] * 38, event=ev, sent=sent)["coasted"]
+    # the same at_s from the plan's start puts the window at 0.5-1.5 s, where the estimate was ok
+    early = {"at_s": 0.5, "mocap_outage_s": 1.0}
+    assert not _outage(["coasting", "ok"] + ["ok"] * 38, event=early)["coasted"]
+    # a step-timed event that was never sent (the plan ended first) is not reported
+    from tse_fb.summary import outage_report
+    assert outage_report([{"at_s": 1.0, "step": 3, "mocap_outage_s": 1.0}], [m.ControlStatus(
+        seq=0, stamp_ns=s0, mode="closed-loop", target_pose=(0.0,) * 6, error_pose=(0.0,) * 6, kp=(1.0,) * 6,
+        ki=(0.0,) * 6, plan_state="running")], [], []) == []
 
 
 def test_outage_report_coasting_recovery_and_failures():

@@ -209,6 +209,7 @@ class ControlStatus(Message, frozen=True):
     loop_overruns: Count = 0
     plan_state: Text = ""  # "waiting" (for drives/estimate), "running", "done", or "" without a plan
     plan_time_s: float = 0.0  # seconds since the plan started
+    step_settled_s: float = -1.0  # plan seconds since the present step's target settled; -1 while it has not
     fault: Text = ""  # latched fault (mocap and encoders disagree beyond the model's bounds); estop release clears it
 
 

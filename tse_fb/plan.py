@@ -20,6 +20,11 @@ A plan file::
     at_s = 12.0                    # seconds after the plan starts
     mocap_outage_s = 2.0           # simulation: the simulated Motive sends nothing for this long
 
+    [[events]]
+    step = 1                       # optional: at_s counts from when step 1 (the first jog) settled
+    at_s = 1.0
+    mocap_outage_s = 2.0
+
 Millimetres and degrees are the human edge; everything is converted to SI here.
 The first step is implicit: go to ``start_pose`` and hold (step index 0).
 A step is a jog (``jog_mm``/``jog_deg``, relative to the previous target) or
@@ -146,7 +151,11 @@ class Step:
 
 @dataclasses.dataclass(frozen=True)
 class Event:
-    at_s: float = field(doc="seconds after the plan starts", check=non_negative)
+    at_s: float = field(doc="seconds after the plan starts, or with step after that step settled", check=non_negative)
+    step: int | None = field(None, doc="at_s counts from when this step's target was reached and settled (the first "
+                                       "jog is step 1, the start pose 0): steps wait for their settle, so the plan's "
+                                       "clock does not say when a hold begins",
+                             check=lambda v: None if v is None or v >= 0 else "must be >= 0")
     mocap_outage_s: float = field(0.0, doc="simulated Motive goes silent for this long (s)", check=non_negative)
 
 
@@ -195,6 +204,10 @@ class Plan:
             problem = step.problem()
             if problem:
                 raise ConfigError(f"plan {str(path)!r} step {i} ([[steps]] number {i}): {problem}")
+        for i, ev in enumerate(plan.events, start=1):
+            if ev.step is not None and ev.step > len(plan.steps):
+                raise ConfigError(f"plan {str(path)!r} [[events]] number {i}: step = {ev.step}, but the plan has "
+                                  f"steps 0 (the start pose) to {len(plan.steps)}")
         return plan
 
     def targets(self) -> list[dict]:

@@ -46,10 +46,11 @@ def router_zenoh(config: SystemConfig) -> ZenohConfig:
     return cfg
 
 
-def open_router(config: SystemConfig):
-    """The router's zenoh session (router mode, TLS, access control)."""
+def open_router(config: SystemConfig, rcfg: RouterConfig | None = None):
+    """The router's zenoh session (router mode, TLS, access control); ``rcfg``: ``[router]``, read if not given."""
     import zenoh
-    rcfg = config.section("router", RouterConfig, required=False)
+    if rcfg is None:
+        rcfg = config.section("router", RouterConfig, required=False)
     zcfg = router_zenoh(config)
     conf = zcfg.to_zenoh()
     if rcfg.access_control:
@@ -76,7 +77,7 @@ def main(args: argparse.Namespace) -> int:
     rcfg = config.section("router", RouterConfig, required=False)
     # before the session opens: zenoh's runtime threads, started by it, inherit the policy
     realtime_priority(rcfg.realtime_priority, log=write_line, hint=" for the router")
-    session, zcfg = open_router(config)
+    session, zcfg = open_router(config, rcfg)
     with session:
         write_line(f"router: listening on {list(zcfg.listen)}, prefix {zcfg.prefix}, "
               f"{'mutual TLS' if zcfg.tls.enable_mtls and zcfg.tls.enabled else 'TLS' if zcfg.tls.enabled else 'plain TCP'}"

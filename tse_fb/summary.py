@@ -210,7 +210,7 @@ def summarize(log: dict, plan: Plan, geom: Geometry, mode: str, events: list[dic
         "not_as_planned": not_as_planned,
         "pauses": pauses,
         "iso9283": iso_figures(steps, plan, path_runs),
-        "outages": outage_report(events or [], status, estimates, truth),
+        "outages": outage_report(events or [], status, estimates, truth, log.get("sim/control", [])),
     }
     return summary
 
@@ -269,8 +269,12 @@ def path_tracking(path, t0: int, t1: int, t_truth, p_truth) -> dict | None:
             "length_m": path.length_m, "duration_s": path.duration_s}
 
 
-def outage_report(events: list[dict], status, estimates, truth) -> list[dict]:
-    """For each simulated mocap outage: did the estimator coast, hold position, and recover?"""
+def outage_report(events: list[dict], status, estimates, truth, sent=()) -> list[dict]:
+    """For each simulated mocap outage: did the estimator coast, hold position, and recover?
+
+    The outage starts when the runner sent it: the logged ``sim/control`` messages (``sent``, in the
+    events' sending order), else ``ev["sent_ns"]``, else (a plan-time event) the plan's start plus ``at_s``.
+    """
     out = []
     if not events or not status:
         return out
@@ -278,10 +282,21 @@ def outage_report(events: list[dict], status, estimates, truth) -> list[dict]:
     if not running:
         return out
     plan_t0 = running[0].stamp_ns - int(running[0].plan_time_s * 1e9)
+    sent_outages = sorted(int(m.stamp_ns) for m in sent if m.mocap_outage_s > 0)
+    order = sorted((ev for ev in events if ev.get("mocap_outage_s", 0) > 0),
+                   key=lambda ev: ev.get("sent_ns", float("inf")))
     for ev in events:
         if ev.get("mocap_outage_s", 0) <= 0:
             continue
-        a = plan_t0 + int(ev["at_s"] * 1e9)
+        k = order.index(ev)
+        if "sent_ns" in ev and k < len(sent_outages):
+            a = sent_outages[k]
+        elif "sent_ns" in ev:
+            a = int(ev["sent_ns"])
+        elif ev.get("step") is None:
+            a = plan_t0 + int(ev["at_s"] * 1e9)
+        else:
+            continue  # a step-timed event that was never sent (the plan ended first)
         b = a + int(ev["mocap_outage_s"] * 1e9)
         during = [e for e in estimates if a <= e.stamp_ns <= b]
         # back to "ok" within 1 s of the outage's end, and not unhealthy in the 2 s after that (a
