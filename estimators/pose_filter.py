@@ -31,6 +31,7 @@ from tse_fb.messages import DriveState, MarkerFrame, PoseEstimate
 
 from . import core as filter_core
 from .history import EncoderHistory, HistoryError
+from .sensitivity import ParameterSensitivity
 from .models import (DIM_X, ProcessNoise, gain_input, marker_rows, measure, pose_map, predict_markers,
                      transition)
 
@@ -175,6 +176,15 @@ class EstimatorConfig:
                  "travel can make (|J| |dq|, J the Jacobian of eq 19, each axis), since it was last confirmed; a lead "
                  "error e gives e, link errors near the bottom of the range more: the simulated plants need 0.21 "
                  "(plant_default.toml) and 0.35 (plant_doubled_error.toml)", check=non_negative)
+    model_uncertainty_L_m: float = field(
+        0.0165, doc="plausibility: the stated uncertainty of each scissor's L in the model (m; 1 % of the reference "
+                    "robot's): the band of allowed model errors also widens by how much the model error such a "
+                    "parameter error makes changes with the slide travel (large where the scissors are flat); 0 off",
+        check=non_negative)
+    model_uncertainty_l0_m: float = field(
+        0.0004, doc="... of each scissor's l0 (m; 1 %)", check=non_negative)
+    model_uncertainty_d_m: float = field(
+        0.003, doc="... of each scissor's slide intersection distance d (m; 1 %)", check=non_negative)
     confirm_tolerance_m: float = field(
         0.01, doc="plausibility: a fused full frame confirms the model error to within this (m, each axis): the "
                   "band of allowed model errors shrinks to the frame's plus and minus this, and then only widens "
@@ -355,6 +365,8 @@ class PoseFilter:
         except ValueError as exc:
             raise ValueError(f"estimator zero_pose = {list(cfg.zero_pose)} is not reachable: {exc}") from None
         self._frame_d: np.ndarray | None = None  # this frame's pose fit minus the encoder pose (full frames)
+        self._sensitivity = ParameterSensitivity(geom, cfg.model_uncertainty_L_m, cfg.model_uncertainty_l0_m,
+                                                 cfg.model_uncertainty_d_m)
         self._reset_band()
         self._inputs = 0  # inputs taken (drive states and frames): an estimate is cached per (now, inputs)
         self._last_estimate: tuple[int, int, Estimate] | None = None
@@ -572,40 +584,64 @@ class PoseFilter:
 
     def _abs_jacobian(self, p_model: np.ndarray) -> np.ndarray:
         """|J| (6, 6), J = J_I^-1 (eq 19) at the encoder pose: row k times |dq| is the most pose coordinate k can
-        change for slide moves dq (solved every frame: near the bottom of the range the gear ratios change fast)."""
+        change for slide moves dq (solved every frame: near the bottom of the range the gear ratios change fast).
+        Keeps J and the pose for :meth:`_band_sensitivity`."""
         J_I = np.asarray(kinematics.inverse_jacobian(p_model, self.geom), dtype=float)
-        return np.abs(np.linalg.inv(J_I))
+        self._j_inv = np.linalg.inv(J_I)
+        self._j_pose = p_model
+        return np.abs(self._j_inv)
+
+    def _band_sensitivity(self, p_model: np.ndarray) -> np.ndarray | None:
+        """S sigma (6, n) at the model pose: the model error the stated parameter uncertainties make there."""
+        if self._j_pose is not p_model:
+            self._abs_jacobian(p_model)
+        return self._sensitivity.of(p_model, self._j_inv)
 
     def _reset_band(self) -> None:
         """The band before any confirmation: max_model_error_m/_rad about zero at zero_pose."""
         self._band_lo, self._band_hi = -self._band_prior.copy(), self._band_prior.copy()
         self._band_q = self._q_zero.copy()
         self._band_pose = np.asarray(self.config.zero_pose, dtype=float)
+        self._j_pose = None
+        self._band_s = self._band_sensitivity(self._band_pose)
 
     def _widen_band(self, q: np.ndarray, p_model: np.ndarray, abs_j: np.ndarray) -> None:
-        """Widen the band by model_error_per_travel x |J| |dq| for the slide travel dq since it was last widened.
+        """Widen the band for the slide travel dq since it was last widened: by model_error_per_travel x |J| |dq|
+        (a gain error of the model), plus by how much the model error the stated parameter uncertainties make
+        changed, sum_k |S_k(now) - S_k(then)| sigma_k (estimators/sensitivity.py: it grows fast where the
+        scissors flatten, where a linear-in-travel bound fell short).
 
         Frames come every few ms, so dq is small and |J| at the frame's pose serves. Over a long way (the first
-        frame, far from zero_pose; after an outage during a move) |J| is integrated along the straight slide path,
-        in steps of 2 mm of the slide that moved most: near the bottom of the range the gear ratios change fast.
+        frame, far from zero_pose; after an outage during a move) |J| and S are integrated along the straight
+        slide path, in steps of 2 mm of the slide that moved most: near the bottom of the range the gear ratios
+        change fast.
         """
         frac = self.config.model_error_per_travel
         dq = np.abs(q - self._band_q)
-        if frac > 0.0 and dq.max() > 0.0:
+        if dq.max() > 0.0:
             n = int(min(200, math.ceil(dq.max() / 2e-3)))
-            inc = abs_j @ dq
+            inc = frac * (abs_j @ dq)
+            s_now = self._band_sensitivity(p_model)
             if n > 1:
-                total, guess = np.zeros(6), self._band_pose
+                total, guess, s_prev = np.zeros(6), self._band_pose, self._band_s
                 try:
                     for k in range(n):
-                        qk = self._band_q + ((k + 0.5) / n) * (q - self._band_q)
-                        guess = np.asarray(kinematics.forward(qk, self.geom, guess=guess), dtype=float)
-                        total += self._abs_jacobian(guess) @ (dq / n)
+                        qk = self._band_q + ((k + 1.0) / n) * (q - self._band_q)
+                        guess = (p_model if k == n - 1 else
+                                 np.asarray(kinematics.forward(qk, self.geom, guess=guess), dtype=float))
+                        total += frac * (self._abs_jacobian(guess) @ (dq / n))
+                        s_k = s_now if k == n - 1 else self._band_sensitivity(guess)
+                        if s_k is not None and s_prev is not None:
+                            total += np.abs(s_k - s_prev).sum(axis=1)
+                        s_prev = s_k
                     inc = np.maximum(inc, total)
                 except (ValueError, np.linalg.LinAlgError):  # a path through a singularity: the end's |J| only
                     pass
-            self._band_lo = self._band_lo - frac * inc
-            self._band_hi = self._band_hi + frac * inc
+            elif s_now is not None and self._band_s is not None:
+                inc = inc + np.abs(s_now - self._band_s).sum(axis=1)
+            self._band_lo = self._band_lo - inc
+            self._band_hi = self._band_hi + inc
+            self._band_s = s_now
         self._band_q = q.copy()
         self._band_pose = p_model
 
