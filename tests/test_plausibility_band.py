@@ -3,6 +3,8 @@ move on a robot whose model error grows with travel stays plausible, and shrinks
 forged stream cannot drag the estimate away while the plate stands."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from bridges.plant import DEFAULT_PLANT_FILE, Plant, PlantConfig
@@ -11,6 +13,7 @@ from tse_fb import kinematics
 from tse_fb.geometry import CENTRE_POSE, Geometry
 
 GEOM = Geometry.reference()
+REPO = Path(__file__).resolve().parents[1]
 T0 = 10**18
 DT = 10_000_000  # 100 Hz, frames and drive states alike
 
@@ -79,3 +82,86 @@ def test_a_long_move_whose_model_error_grows_with_travel_stays_plausible():
     assert np.linalg.norm(est.pose[:3] - pose[:3]) < 0.2e-3
     res = feed(f, q, markers + np.array([0.02, 0.0, 0.0]), t, rng)
     assert not res.fused and "implausible" in res.reason
+
+
+def test_the_parameter_sensitivity_is_the_pose_change_a_link_error_makes():
+    """S sigma of estimators/sensitivity.py against forward kinematics solved with scissor 2's l0 and scissor 1's
+    L actually off (by a hundredth of the stated uncertainty, where first order holds), at a low pose where the
+    scissors are flat and at the centre: in z it is 2.6 times larger at the bottom."""
+    import dataclasses
+    from estimators.sensitivity import ParameterSensitivity
+    sens = ParameterSensitivity(GEOM, 0.0165, 0.0004, 0.003)
+    assert sens.size == 9
+    size = {}
+    for z in (0.45, CENTRE_POSE[2]):
+        p = np.array([0.0, 0.0, z, 0.0, 0.0, 0.0])
+        S = sens.of(p, np.linalg.inv(kinematics.inverse_jacobian(p, GEOM)))
+        q = kinematics.inverse(p, GEOM)
+        e = GEOM.scissors
+        for col, name, i, sigma in ((0, "L_m", 0, 0.0165), (4, "l0_m", 1, 0.0004)):
+            v = list(getattr(e, name))
+            v[i] += 0.01 * sigma
+            g = dataclasses.replace(GEOM, scissors=dataclasses.replace(e, **{name: tuple(v)}))
+            moved = (kinematics.forward(q, g, guess=p) - p) / 0.01
+            # first order: the rest is the second-order coupling of the tilt (under 0.1 % of the column)
+            assert np.abs(S[:, col] - moved).max() <= 0.01 * np.abs(moved).max(), (z, name, S[:, col], moved)
+        size[z] = np.abs(S[2]).sum()
+    assert size[0.45] > 2 * size[CENTRE_POSE[2]], size  # 61 mm against 24 mm of z
+
+
+def _descend(cfg, plant_file, z_end, seconds=12.0):
+    """Genuine frames of a simulated robot while its encoders run from the centre pose's straight to where the
+    robot stands at z_end (open loop)."""
+    f = PoseFilter(GEOM, cfg)
+    pc = PlantConfig.from_toml(plant_file)
+    plant = Plant(pc, kinematics.inverse(np.asarray(CENTRE_POSE), GEOM))
+    rng = np.random.default_rng(6)
+    qa = kinematics.inverse(np.asarray(CENTRE_POSE), GEOM)
+    s_true = kinematics.inverse(pc.undeflect(np.array([0.0, 0.0, z_end, 0.0, 0.0, 0.0])), pc.true_geometry(pc.robot()))
+    ref = plant.lead_reference_m  # the encoders of those true slides (Plant.true_slides inverted)
+    qb = ref + (s_true - plant.zero_offset - ref) / (1.0 + plant.lead)
+    n, t = int(seconds / (DT * 1e-9)), T0
+    for k in range(n + 100):
+        q = qa + min(k / n, 1.0) * (qb - qa)
+        pose, _, markers = plant.update(q)
+        feed(f, q, markers, t, rng)
+        t += DT
+    return f, q, pose, markers, t, rng
+
+
+def test_the_doubled_plants_descent_stays_plausible_where_the_model_error_outgrows_the_linear_bound():
+    """The doubled robot's encoders from the centre pose down to where it stands at 0.51 m (the nominal model
+    reads 0.17 m there: a model error of 340 mm): near the bottom that error grows faster than
+    model_error_per_travel (0.5) of the pose change |J| |dq| the slide travel can make. With the link-parameter term every frame
+    is plausible and the estimate follows the plate; without it (uncertainties 0) a fault latches on the way.
+    At the end a frame 60 mm off the plate is still refused."""
+    doubled = REPO / "configs" / "plant_doubled_error.toml"
+    f, q, pose, markers, t, rng = _descend(EstimatorConfig(), doubled, 0.51)
+    assert pose[2] - kinematics.forward(q, f.geom)[2] > 0.2  # the model error the test is about (no alpha stops)
+    assert f.counters.frames_implausible == 0 and not f.fault, f.last_refusal
+    est = f.estimate(t)
+    assert est.status == "ok", est.reason
+    assert np.linalg.norm(np.asarray(est.pose[:3]) - pose[:3]) < 1e-3
+    res = feed(f, q, markers + np.array([0.0, 0.0, 0.06]), t, rng)
+    assert not res.fused and "implausible" in res.reason, res.reason
+    off = EstimatorConfig(model_uncertainty_L_m=0.0, model_uncertainty_l0_m=0.0, model_uncertainty_d_m=0.0)
+    f0, *_ = _descend(off, doubled, 0.51)
+    assert f0.fault and "outside the" in f0.fault, f0.fault
+
+
+def test_standing_still_the_parameter_term_adds_nothing():
+    """At rest the band only shrinks, with the link-parameter term as without it: the band after 2 s of genuine
+    frames at the centre pose is the same for both."""
+    bands = []
+    for cfg in (EstimatorConfig(), EstimatorConfig(model_uncertainty_L_m=0.0, model_uncertainty_l0_m=0.0,
+                                                   model_uncertainty_d_m=0.0)):
+        f = PoseFilter(GEOM, cfg)
+        rng = np.random.default_rng(4)
+        q = kinematics.inverse(np.asarray(CENTRE_POSE), GEOM)
+        m = np.asarray(kinematics.markers(np.asarray(CENTRE_POSE) + np.array([2e-3, 0, 1e-3, 0, 0, 0]), GEOM))
+        t = T0
+        for _ in range(200):
+            feed(f, q, m, t, rng)
+            t += DT
+        bands.append(np.concatenate(f.model_error_band))
+    assert np.array_equal(bands[0], bands[1])
