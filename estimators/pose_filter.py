@@ -969,7 +969,9 @@ class PoseFilter:
                 self._p_guess = p
                 self._model_error = ""
             except ValueError as exc:
-                self._model_error = f"forward kinematics failed at the newest encoder state: {exc}"
+                self._model_error = (f"forward kinematics failed at the newest encoder state: {exc} (the nominal model "
+                                     f"has no pose for these slides: uncalibrated, it does not describe this robot "
+                                     f"here; calibrate, docs/calibration.md)")
         return self._model_pose
 
     def estimate(self, now_ns: int) -> Estimate:
