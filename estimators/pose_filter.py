@@ -174,8 +174,8 @@ class EstimatorConfig:
     model_error_per_travel: float = field(
         0.5, doc="plausibility: the model error may change by at most this fraction of the pose change the slide "
                  "travel can make (|J| |dq|, J the Jacobian of eq 19, each axis), since it was last confirmed; a lead "
-                 "error e gives e, link errors near the bottom of the range more: the simulated plants need 0.21 "
-                 "(plant_default.toml) and 0.35 (plant_doubled_error.toml)", check=non_negative)
+                 "error e gives e; the faster change of a link error's near the bottom of the range is the "
+                 "model_uncertainty_* term's", check=non_negative)
     model_uncertainty_L_m: float = field(
         0.0165, doc="plausibility: the stated uncertainty of each scissor's L in the model (m; 1 % of the reference "
                     "robot's): the band of allowed model errors also widens by how much the model error such a "
