@@ -620,8 +620,10 @@ class PoseFilter:
         dq = np.abs(q - self._band_q)
         if dq.max() > 0.0:
             n = int(min(200, math.ceil(dq.max() / 2e-3)))
-            inc = frac * (abs_j @ dq)
             s_now = self._band_sensitivity(p_model)
+            inc = frac * (abs_j @ dq)
+            if s_now is not None and self._band_s is not None:
+                inc = inc + np.abs(s_now - self._band_s).sum(axis=1)
             if n > 1:
                 total, guess, s_prev = np.zeros(6), self._band_pose, self._band_s
                 try:
@@ -635,10 +637,8 @@ class PoseFilter:
                             total += np.abs(s_k - s_prev).sum(axis=1)
                         s_prev = s_k
                     inc = np.maximum(inc, total)
-                except (ValueError, np.linalg.LinAlgError):  # a path through a singularity: the end's |J| only
+                except (ValueError, np.linalg.LinAlgError):  # a path through a singularity: the ends' only
                     pass
-            elif s_now is not None and self._band_s is not None:
-                inc = inc + np.abs(s_now - self._band_s).sum(axis=1)
             self._band_lo = self._band_lo - inc
             self._band_hi = self._band_hi + inc
             self._band_s = s_now
@@ -969,9 +969,9 @@ class PoseFilter:
                 self._p_guess = p
                 self._model_error = ""
             except ValueError as exc:
-                self._model_error = (f"forward kinematics failed at the newest encoder state: {exc} (the nominal model "
-                                     f"has no pose for these slides: uncalibrated, it does not describe this robot "
-                                     f"here; calibrate, docs/calibration.md)")
+                self._model_error = (f"forward kinematics failed at the newest encoder state: {exc} (the model has no "
+                                     f"pose for these slides: it does not describe the robot here; calibrate, "
+                                     f"docs/calibration.md)")
         return self._model_pose
 
     def estimate(self, now_ns: int) -> Estimate:

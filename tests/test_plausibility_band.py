@@ -109,9 +109,9 @@ def test_the_parameter_sensitivity_is_the_pose_change_a_link_error_makes():
     assert size[0.45] > 2 * size[CENTRE_POSE[2]], size  # 61 mm against 24 mm of z
 
 
-def _descend(cfg, plant_file, z_end, seconds=12.0):
+def _descend(cfg, plant_file, z_end, seconds=12.0, outage=None):
     """Genuine frames of a simulated robot while its encoders run from the centre pose's straight to where the
-    robot stands at z_end (open loop)."""
+    robot stands at z_end (open loop); no frames in ``outage = (first, last)`` (frame numbers)."""
     f = PoseFilter(GEOM, cfg)
     pc = PlantConfig.from_toml(plant_file)
     plant = Plant(pc, kinematics.inverse(np.asarray(CENTRE_POSE), GEOM))
@@ -124,7 +124,10 @@ def _descend(cfg, plant_file, z_end, seconds=12.0):
     for k in range(n + 100):
         q = qa + min(k / n, 1.0) * (qb - qa)
         pose, _, markers = plant.update(q)
-        feed(f, q, markers, t, rng)
+        if outage is not None and outage[0] <= k <= outage[1]:
+            f.on_drive_state(q, t)
+        else:
+            feed(f, q, markers, t, rng)
         t += DT
     return f, q, pose, markers, t, rng
 
@@ -134,9 +137,11 @@ def test_the_doubled_plants_descent_stays_plausible_where_the_model_error_outgro
     reads 0.17 m there: a model error of 340 mm): near the bottom that error grows faster than
     model_error_per_travel (0.5) of the pose change |J| |dq| the slide travel can make. With the link-parameter term every frame
     is plausible and the estimate follows the plate; without it (uncertainties 0) a fault latches on the way.
-    At the end a frame 60 mm off the plate is still refused."""
+    A 4 s outage on the way (frames 700-1100: the slides move 4.6 mm, the model error grows 130 mm) takes the
+    band's stepwise widening along the slide path of the gap, both terms. At the end a frame 60 mm off the
+    plate is still refused."""
     doubled = REPO / "configs" / "plant_doubled_error.toml"
-    f, q, pose, markers, t, rng = _descend(EstimatorConfig(), doubled, 0.51)
+    f, q, pose, markers, t, rng = _descend(EstimatorConfig(), doubled, 0.51, outage=(700, 1100))
     assert pose[2] - kinematics.forward(q, f.geom)[2] > 0.2  # the model error the test is about (no alpha stops)
     assert f.counters.frames_implausible == 0 and not f.fault, f.last_refusal
     est = f.estimate(t)
@@ -165,3 +170,4 @@ def test_standing_still_the_parameter_term_adds_nothing():
             t += DT
         bands.append(np.concatenate(f.model_error_band))
     assert np.array_equal(bands[0], bands[1])
+
