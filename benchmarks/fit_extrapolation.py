@@ -1,10 +1,10 @@
 """Does data from the upper range support a model that describes the robot near the bottom?
 
-``python benchmarks/fit_extrapolation.py [--plant FILE] [--z-low 0.56] [--offset-mm 40] [--seed 1]``
+``python benchmarks/fit_extrapolation.py [--plant FILE] [--z-low 0.56] [--offset-mm 40] [--seed 1] [--no-leads]``
 
 The nominal model has no pose for the doubled plant's encoders below about 0.5 m (docs/estimator.md,
 plausibility). This fits L, l0 and d of each scissor and the six leads (15 parameters; registration, sag,
-compliance, slide angles and marker offsets not fitted) to static poses of a simulated robot from the centre
+compliance, slide angles and marker offsets not fitted; ``--no-leads``: the nine link parameters only) to static poses of a simulated robot from the centre
 height down to ``--z-low`` (40 heights; at each the centre and, with ``--offset-mm``, offsets of that size
 along +x, +y and -x), measured with 0.1 mm / 0.1 mrad of noise (the plate's true pose, as a calibrated
 mocap's pose fit would give it), and prints the fitted model's error (pose from the robot's encoders minus the
@@ -39,6 +39,7 @@ def main() -> int:
     ap.add_argument("--z-low", type=float, default=0.56, help="lowest height of the data (m)")
     ap.add_argument("--offset-mm", type=float, default=40.0, help="x-y offsets at each height (0: centre only)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--no-leads", action="store_true", help="fit the link parameters only (leads held at 0)")
     a = ap.parse_args()
     try:
         pc = PlantConfig.from_toml(a.plant)
@@ -84,9 +85,17 @@ def main() -> int:
             out.append((f - m) * w)
         return np.concatenate(out)
 
-    sol = least_squares(residuals, np.zeros(15), diff_step=1e-4,
-                        x_scale=np.array([0.01] * 3 + [0.001] * 3 + [0.005] * 3 + [0.05] * 6))
-    x = sol.x
+    free = np.array([True] * 9 + [not a.no_leads] * 6)
+
+    def free_residuals(y):
+        x = np.zeros(15)
+        x[free] = y
+        return residuals(x)
+
+    sol = least_squares(free_residuals, np.zeros(int(free.sum())), diff_step=1e-4,
+                        x_scale=np.array([0.01] * 3 + [0.001] * 3 + [0.005] * 3 + [0.05] * 6)[free])
+    x = np.zeros(15)
+    x[free] = sol.x
     print(f"data: {len(P)} poses, {CENTRE_POSE[2]:.2f} -> {a.z_low:.2f} m, offsets {a.offset_mm:g} mm; "
           f"fit RMS {np.sqrt(np.mean(sol.fun ** 2)) * 1e3:.3f} mm")
     print(f"fitted L {np.round(x[0:3] * 1e3, 1)} mm (plant {pc.L_error_m}), l0 {np.round(x[3:6] * 1e3, 2)} mm "
