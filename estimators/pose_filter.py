@@ -163,8 +163,9 @@ class EstimatorConfig:
         1.0, doc="... or earlier than the receiver's clock by more than this (s)", check=positive)
     max_model_error_m: float = field(
         0.025, doc="plausibility: the model error (mocap pose minus the encoder pose forward(q)) allowed at zero_pose, "
-                   "before any frame has confirmed it (m, each axis); away from zero_pose it widens with the slide "
-                   "travel (model_error_per_travel)", check=positive)
+                   "before any frame has confirmed it (m, each axis), beside the model error the model_uncertainty_* "
+                   "of the links make there; away from zero_pose it widens with the slide travel "
+                   "(model_error_per_travel)", check=positive)
     max_model_error_rad: float = field(
         0.1, doc="... and of rotation (rad, each axis)", check=positive)
     zero_pose: tuple[float, float, float, float, float, float] = field(
@@ -367,6 +368,14 @@ class PoseFilter:
         self._frame_d: np.ndarray | None = None  # this frame's pose fit minus the encoder pose (full frames)
         self._sensitivity = ParameterSensitivity(geom, cfg.model_uncertainty_L_m, cfg.model_uncertainty_l0_m,
                                                  cfg.model_uncertainty_d_m)
+        # The drives are zeroed by their slides, not by the plate: at zero_pose the stated link uncertainties alone
+        # may put the plate sum_k |S_k| sigma_k from forward(q) (24 mm of z at the centre pose for 1 % each), on top
+        # of max_model_error_m. Translation only: the tilt terms take each scissor's errors as independent, far more
+        # than a robot's three scissors differ, and max_model_error_rad stays the rotation's bound.
+        self._j_pose = None
+        s_zero = self._band_sensitivity(np.asarray(cfg.zero_pose, dtype=float))
+        if s_zero is not None:
+            self._band_prior[:3] += np.abs(s_zero[:3]).sum(axis=1)
         self._reset_band()
         self._inputs = 0  # inputs taken (drive states and frames): an estimate is cached per (now, inputs)
         self._last_estimate: tuple[int, int, Estimate] | None = None
@@ -598,7 +607,8 @@ class PoseFilter:
         return self._sensitivity.of(p_model, self._j_inv)
 
     def _reset_band(self) -> None:
-        """The band before any confirmation: max_model_error_m/_rad about zero at zero_pose."""
+        """The band before any confirmation: max_model_error_m/_rad (plus, in translation, the model error the
+        stated link uncertainties make there) about zero at zero_pose."""
         self._band_lo, self._band_hi = -self._band_prior.copy(), self._band_prior.copy()
         self._band_q = self._q_zero.copy()
         self._band_pose = np.asarray(self.config.zero_pose, dtype=float)

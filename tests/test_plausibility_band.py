@@ -171,3 +171,29 @@ def test_standing_still_the_parameter_term_adds_nothing():
         bands.append(np.concatenate(f.model_error_band))
     assert np.array_equal(bands[0], bands[1])
 
+
+
+def test_a_robot_whose_link_errors_add_up_at_the_zero_pose_starts_without_a_fault():
+    """The drives are zeroed by their slides: a robot 20 mm short in L and 1 mm short in l0 (errors of the doubled
+    plant's size, signs that add) stands 40 mm below forward(q) at the zero pose, beyond max_model_error_m (25 mm).
+    Its first frames are plausible with the link-uncertainty term, a fault latches without it, and a frame 80 mm
+    off is refused with it."""
+    import dataclasses
+    plant_cfg = dataclasses.replace(PlantConfig.from_toml(DEFAULT_PLANT_FILE), L_error_m=-0.020, l0_error_m=-0.001)
+    q = kinematics.inverse(np.asarray(CENTRE_POSE), GEOM)
+    plant = Plant(plant_cfg, q)
+    pose, _, markers = plant.update(q)
+    assert pose[2] - CENTRE_POSE[2] < -0.035  # the error the test is about
+    for cfg, plausible in ((EstimatorConfig(), True),
+                           (EstimatorConfig(model_uncertainty_L_m=0.0, model_uncertainty_l0_m=0.0,
+                                            model_uncertainty_d_m=0.0), False)):
+        f = PoseFilter(GEOM, cfg)
+        rng = np.random.default_rng(5)
+        t = T0
+        for _ in range(100):
+            feed(f, q, markers, t, rng)
+            t += DT
+        assert (f.counters.frames_implausible == 0 and not f.fault) == plausible, (f.fault, f.last_refusal)
+    f = PoseFilter(GEOM, EstimatorConfig())
+    res = feed(f, q, np.asarray(markers) + np.array([0.0, 0.0, -0.08]), T0, np.random.default_rng(5))
+    assert not res.fused and "implausible" in res.reason, res.reason
