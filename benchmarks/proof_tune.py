@@ -10,7 +10,8 @@ For each plant (configs/plant_default.toml, configs/plant_doubled_error.toml, co
 It prints per run, from the summary (settling on the simulation's truth): jogs settled into 0.1 mm, the mean
 settle counting an unsettled jog at the hold time, the slowest, the largest overshoot along a jog, and
 against the targets: 24/24 settled within 0.5 s, >= 1.5x faster by that mean, no jog slower than under the
-defaults by more than 10 %, overshoot <= 10 %, the tuner's predicted worst jog within 20 % of the measured.
+defaults by more than 10 %, overshoot <= 10 % (the plan's jogs; the approach to the start pose, about 1 mm from
+where the plate stood, is printed beside it), the tuner's predicted worst jog within 20 % of the measured.
 ``--reuse``: keep runs already in OUT (a summary.json there). Writes OUT/proof.json and, only when every
 target is met on every plant, copies the default plant's tuned gains to configs/gains_tuned_sim.toml.
 The predicted worst jog is the tuner's prediction through the real loop (programs.tune_check) of the run's
@@ -62,13 +63,15 @@ def experiment(*argv: str, out: Path, attempts: int = 5) -> None:
     raise SystemExit(f"{out.name}: the drives stopped during the plan in {attempts} attempts")
 
 
-def overshoot_percent(run_dir: Path) -> float:
-    """Largest overshoot of the true plate along a jog, beyond its target, in percent of the jog."""
+def overshoot_percent(run_dir: Path, start: bool = False) -> float:
+    """Largest overshoot of the true plate along a jog, beyond its target, in percent of the jog; with ``start``,
+    of the approach to the start pose instead (step 0: from where the plate stood, about 1 mm, not one of the
+    plan's jogs)."""
     from tse_fb.identify import load_run
     d = load_run(run_dir)
     worst = 0.0
-    for _, k0, k1 in d.steps:
-        if k0 < 2:
+    for index, k0, k1 in d.steps:
+        if k0 < 2 or (index == 0) != start:
             continue
         before, after = d.target[k0 - 2, :3], d.target[min(k0 + 2, d.n - 1), :3]
         jog = after - before
@@ -92,6 +95,7 @@ def describe(name: str, run_dir: Path) -> dict:
         "run": name, "dir": str(run_dir), "settled": sum(v is not None for v in settle), "jogs": len(settle),
         "settle_s": settle, "mean_counted_s": float(np.mean(counted)), "max_counted_s": float(np.max(counted)),
         "overshoot_percent": overshoot_percent(run_dir),
+        "start_overshoot_percent": overshoot_percent(run_dir, start=True),
         "failure": s["failure"], "loop_overruns": s["loop_overruns"],
     }
 
@@ -136,16 +140,17 @@ def main() -> int:
                        "slower_than_default_10pct": slower, "predicted_worst_s": predicted,
                        "prediction_error": predicted / tuned["max_counted_s"] - 1.0})
         print((d_tune / "tune_report.txt").read_text().split("\n\n\n")[0][:3000])
-    fmt = "{:10} {:>9} {:>9} {:>9} {:>9} {:>8} {:>7} {:>9} {:>9} {:>7}"
+    fmt = "{:10} {:>9} {:>9} {:>9} {:>11} {:>8} {:>10} {:>9} {:>9} {:>8} {:>10}"
     print(fmt.format("plant", "default", "tuned", "<=0.5 s", "mean s", "speedup", "over %", "slower>10", "pred wst",
-                     "meas wst"))
+                     "meas wst", "start ov %"))
     for r in report:
         d, t = r["default"], r["tuned"]
         print(fmt.format(r["plant"], f"{d['settled']}/{d['jogs']}", f"{t['settled']}/{t['jogs']}",
                          f"{r['within_0_5']}/{t['jogs']}", f"{d['mean_counted_s']:.3f}>{t['mean_counted_s']:.3f}",
                          f"{r['speedup']:.2f}x", f"{d['overshoot_percent']:.1f}>{t['overshoot_percent']:.1f}",
                          str(len(r["slower_than_default_10pct"])), f"{r['predicted_worst_s']:.3f}",
-                         f"{t['max_counted_s']:.3f}"))
+                         f"{t['max_counted_s']:.3f}",
+                         f"{d['start_overshoot_percent']:.0f}>{t['start_overshoot_percent']:.0f}"))
     (out / "proof.json").write_text(json.dumps(report, indent=2))
     met = [r["within_0_5"] == r["tuned"]["jogs"] and r["speedup"] >= 1.5 and not r["slower_than_default_10pct"]
            and r["tuned"]["overshoot_percent"] <= 10.0 and abs(r["prediction_error"]) <= 0.2 for r in report]

@@ -102,6 +102,16 @@ class EstimatorConfig:
     initial_sigma_gain: float = field(
         0.1, doc="prior standard deviation of each position gain-error entry d delta_xyz / d f (m/m); "
                  "0 with zero gain noises: no gain states (a pure random walk of delta)", check=non_negative)
+    initial_gain: tuple[float, float, float, float, float, float, float, float, float] = field(
+        (0.0,) * 9, doc="prior mean of the position-by-position block of G (m/m, row-major: x y z rows by x y z "
+                        "columns): the model's gain error where it is known before any frame, e.g. from tse-fb "
+                        "tune's identification (its gains file's model_gain minus identity); zeros: unknown",
+        check=lambda v: None if len(v) == 9 and all(math.isfinite(x) and abs(x) < 1.0 for x in v)
+        else "must be 9 finite values in (-1, 1)")
+    initial_sigma_gain_known: float = field(
+        0.01, doc="prior standard deviation of those entries when initial_gain is given (m/m): the identified "
+                  "gain holds where it was identified; the simulated plants' gain errors change by about 0.01 "
+                  "over a 13 mm jog sequence", check=positive)
     initial_sigma_gain_rad_per_m: float = field(
         0.5, doc="prior standard deviation of each rotation gain-error entry d delta_rpy / d f (rad/m)",
         check=non_negative)
@@ -311,7 +321,14 @@ class PoseFilter:
                                       cfg.backlash_m, cfg.motion_deadband_m)
         self._P0 = np.diag([cfg.initial_sigma_m ** 2] * 3 + [cfg.initial_sigma_rad ** 2] * 3
                            + [cfg.initial_sigma_gain ** 2] * 18 + [cfg.initial_sigma_gain_rad_per_m ** 2] * 18)
-        self._core = filter_core.make(cfg.kind, self._P0)
+        # the prior of G's position block: known (initial_gain, e.g. from tse-fb tune) or zero and wide
+        self._x0 = np.zeros(DIM_X)
+        if any(cfg.initial_gain):
+            for k, g in enumerate(cfg.initial_gain):
+                j = 6 + 6 * (k // 3) + k % 3  # G[i, j] sits at x[6 + 6 i + j]
+                self._x0[j] = g
+                self._P0[j, j] = cfg.initial_sigma_gain_known ** 2
+        self._core = filter_core.make(cfg.kind, self._P0, self._x0)
         self._Q = np.zeros((DIM_X, DIM_X))  # process noise and transition, rewritten in place each frame
         self._F = np.eye(DIM_X)
         self._var_marker = cfg.marker_sigma_m ** 2
@@ -651,7 +668,7 @@ class PoseFilter:
         self._reset_reason = (f"filter state not finite after {stage} (x {int((~np.isfinite(x)).sum())}, "
                               f"P {int((~np.isfinite(P)).sum())} non-finite entries): reset to acquisition")
         self._refuse("non-finite state", self._reset_reason)
-        self._core.reset(np.zeros(DIM_X), self._P0)
+        self._core.reset(self._x0.copy(), self._P0)
         self._acquiring = True
         self.counters.resets += 1
         return False

@@ -120,6 +120,15 @@ class ControlConfig:
                                       check=positive)
 
 
+def estimator_config(est, gains: Gains):
+    """The estimator's settings for these gains: with a ``model_gain`` (tse-fb tune's identified plant gain) its
+    gain states start there (``initial_gain`` = model_gain - I) rather than at zero."""
+    if not gains.model_gain:
+        return est
+    g = np.asarray(gains.model_gain, float).reshape(3, 3) - np.eye(3)
+    return dataclasses.replace(est, initial_gain=tuple(float(v) for v in g.ravel()))
+
+
 class Controller:
     """The control logic, free of transport: feed it messages, it returns what to publish."""
 
@@ -132,7 +141,7 @@ class Controller:
             OPEN_LOOP_GAINS, max_slide_speed_m_s=gains.max_slide_speed_m_s)
         self.plan = plan
         self.targets = plan.targets() if plan is not None else None
-        self.filter = PoseFilter(geom, cfg.estimator)
+        self.filter = PoseFilter(geom, estimator_config(cfg.estimator, self.gains))
         self.law = FeedbackLaw(geom, self.gains)
         self.refusals = RefusalCounter(log=say)
         self.lock = threading.Lock()

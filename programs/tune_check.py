@@ -204,17 +204,19 @@ CORNER_SE = 2.0                         # the plant's corners: gain and dead ban
 def _with_axes(base: Gains, cands: dict[str, Candidate], ident: Identification | None = None) -> Gains:
     """``base`` with each candidate's gains on its axis; with ``ident``, the feed-forward matrix tune writes
     (tse_fb.tune.feedforward_matrix: the identified couplings in the rows of these axes)."""
-    from tse_fb.tune import feedforward_matrix
+    from tse_fb.tune import feedforward_matrix, model_gain
     kp, ki, rd, rl = list(base.kp), list(base.ki), list(base.ref_delay_s), list(base.ref_lag_s)
     ff = [list(r) for r in base.ff_matrix]
     for name, c in cands.items():
         i = AXES.index(name)
         kp[i], ki[i], rd[i], rl[i], ff[i][i] = c.kp, c.ki, c.ref_delay_s, c.ref_lag_s, c.ff
     F = tuple(tuple(r) for r in ff)
+    mg = base.model_gain
     if ident is not None:
         F = feedforward_matrix(ident, base, tuple(cands), {n: c.ff for n, c in cands.items()})
+        mg = model_gain(ident, tuple(cands)) or mg   # the estimator's warm start the written gains carry
     return dataclasses.replace(base, kp=tuple(kp), ki=tuple(ki), ref_delay_s=tuple(rd), ref_lag_s=tuple(rl),
-                               ff_matrix=F)
+                               ff_matrix=F, model_gain=mg)
 
 
 def _jog_result(run, name) -> JogResult:

@@ -174,6 +174,24 @@ def test_backlash_model_removes_the_reversal_error():
     assert rms[8e-6] < 70e-6 and rms[8e-6] < 0.75 * rms[0.0], rms
 
 
+def test_initial_gain_is_the_prior_of_the_gain_states_and_survives_a_reset():
+    """A known gain error (tse-fb tune's model_gain - I) is G's prior mean, at initial_sigma_gain_known."""
+    g = (0.05, -0.01, 0.0, 0.02, 0.06, 0.0, 0.01, 0.0, 0.11)
+    f = make(initial_gain=g, initial_sigma_gain_known=0.004)
+    assert np.allclose(f.gain[:3, :3], np.reshape(g, (3, 3))) and not f.gain[3:].any() and not f.gain[:3, 3:].any()
+    _, P = f.state
+    assert P[6, 6] == pytest.approx(0.004 ** 2) and P[6 + 6 * 2 + 2, 6 + 6 * 2 + 2] == pytest.approx(0.004 ** 2)
+    assert P[6 + 3, 6 + 3] == pytest.approx(EstimatorConfig().initial_sigma_gain ** 2)   # a rotation column: unknown
+    assert not make().gain.any()   # default: unknown, zero
+    x, P = f.state
+    x[0] = np.nan
+    f._core.reset(x, P)
+    assert not f._check_finite("a test")   # a non-finite state resets to the prior, the known gain included
+    assert np.allclose(f.gain[:3, :3], np.reshape(g, (3, 3)))
+    with pytest.raises(ConfigError, match="initial_gain"):
+        EstimatorConfig.from_mapping({"initial_gain": [0.0] * 8}, "e")
+
+
 # ---------------------------------------------------------------- late frames
 def test_late_frames_fused_at_capture_time_beat_ignoring_the_delay(run1):
     sc, f, rep = run1

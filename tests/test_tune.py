@@ -186,6 +186,12 @@ def test_gains_file_round_trips_into_the_controller(closed_log, tmp_path):
     assert g2 == gains
     ctl = Controller(geom, ccfg, g2)
     assert ctl.gains.kp == gains.kp and np.allclose(ctl.law._kp, gains.kp)
+    # the identified plant gain (x, y, z with couplings) is written and starts the estimator's gain states
+    G = np.asarray(gains.model_gain, float).reshape(3, 3)
+    for i, a in enumerate("xyz"):
+        assert G[i, i] == pytest.approx(tuned[a]["plant"]["gain"], abs=1e-6)
+    assert np.allclose(np.asarray(ctl.filter.config.initial_gain).reshape(3, 3), G - np.eye(3))
+    assert np.allclose(ctl.filter.gain[:3, :3], G - np.eye(3))   # before any frame: the prior mean
 
 
 def test_report_png_is_written(closed_log, tmp_path):

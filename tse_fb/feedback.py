@@ -20,6 +20,7 @@ from the encoders: exactly the paper's jogging.
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -74,6 +75,14 @@ class Gains:
                   "translation that the estimator has learnt (I + G, its gain states), so the path's velocity "
                   "reaches the plate through the model's Jacobian corrected by the robot's gain error; false "
                   "where ff_matrix already cancels that error (tuned gains)")
+    model_gain: tuple[float, ...] = field(
+        (), doc="the plate's translation per commanded model translation (3x3, row-major: x y z by x y z) that "
+                "tse-fb tune identified; the closed loop starts the estimator's gain states there "
+                "(estimator initial_gain = this minus identity), so the first jog along an axis is predicted, "
+                "not learnt from the markers; empty: unknown",
+        check=lambda v: None if len(v) in (0, 9) and all(math.isfinite(x) and 0.0 < x + (k % 4 != 0) < 2.0
+                                                         for k, x in enumerate(v))
+        else "must be empty or 9 finite numbers (diagonal in (0, 2), off-diagonal in (-1, 1))")
     note: str = field("", doc="where these gains came from")
 
     @classmethod

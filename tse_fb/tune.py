@@ -465,7 +465,8 @@ def tune(run: str | Path, out: str | Path | None = None, phase_margin: float = 6
             f"{data.rate_hz:.0f} Hz" + ("; others kept from the input gains" if len(axes) < 6 else "")
             + "".join(f"; {k} kept the current gains" for k, c in checks.items() if c.kept_current))
     gains = dataclasses.replace(base, kp=tuple(kp), ki=tuple(ki), ref_delay_s=tuple(ref_delay),
-                                ref_lag_s=tuple(ref_lag), ff_matrix=ff, ff_gain_states=False, note=note)
+                                ref_lag_s=tuple(ref_lag), ff_matrix=ff, ff_gain_states=False,
+                                model_gain=model_gain(ident, axes), note=note)
     out.mkdir(parents=True, exist_ok=True)
     gains_path = Path(gains_out) if gains_out else out / "gains.toml"
     table = plain_table(data, ident, checks, skipped, gains_path)
@@ -503,6 +504,20 @@ def feedforward_matrix(ident: Identification, base: Gains, axes: tuple[str, ...]
     F = np.linalg.inv(G)
     F[np.abs(F) < 1e-9] = 0.0
     return tuple(tuple(round(float(v), 6) for v in row) for row in F)
+
+
+def model_gain(ident: Identification, axes) -> tuple:
+    """The plant's identified translation gain matrix (3x3 row-major; row i: how axis i of the plate moves per
+    commanded model motion of x, y, z: the gain on the diagonal, the couplings beside it), for the gains file's
+    ``model_gain`` (the estimator's gain states start there); () unless x, y and z were all identified."""
+    if not all(a in axes for a in AXES[:3]):
+        return ()
+    G = np.zeros((3, 3))
+    for i, name in enumerate(AXES[:3]):
+        m = ident.plant[name]
+        G[i] = np.asarray(m.coupling, float)[:3]
+        G[i, i] = m.gain
+    return tuple(round(float(v), 6) for v in G.ravel())
 
 
 def feedback_error_after_jogs(data: LoopData, axis: int, window_s: float = 0.5, smooth_s: float = 0.05) -> float | None:
