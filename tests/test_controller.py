@@ -219,10 +219,13 @@ def test_open_loop_approach_takes_up_the_backlash_the_same_way():
 
 @pytest.mark.parametrize("mode", ["open-loop", "closed-loop"])
 def test_the_estimators_fault_stops_the_closed_loop_only(mode):
-    """A robot 23 mm from its model (1 % long scissors) with a 5 mm plausibility bound: the filter latches its
-    fault. The closed loop stops for it; the open loop, which does not use the mocap, says so and goes on."""
+    """A robot 23 mm from its model (1 % long scissors) with a 5 mm plausibility bound (and no link uncertainty
+    stated, which would widen it by the 1 % itself): the filter latches its fault. The closed loop stops for it;
+    the open loop, which does not use the mocap, says so and goes on."""
     from estimators.pose_filter import EstimatorConfig
-    cfg = ControlConfig(mode=mode, ready_frames=5, estimator=EstimatorConfig(max_model_error_m=0.005))
+    bound = EstimatorConfig(max_model_error_m=0.005, model_uncertainty_L_m=0.0, model_uncertainty_l0_m=0.0,
+                            model_uncertainty_d_m=0.0)
+    cfg = ControlConfig(mode=mode, ready_frames=5, estimator=bound)
     c = Controller(NOMINAL, cfg, Gains(), PLAN)
     sim = LoopSim(c).run(3.0)
     assert c.filter.fault, "the filter should latch on a 23 mm model error with a 5 mm bound"
