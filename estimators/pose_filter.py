@@ -390,9 +390,9 @@ class PoseFilter:
         # of max_model_error_m. Translation only: the tilt terms take each scissor's errors as independent, far more
         # than a robot's three scissors differ, and max_model_error_rad stays the rotation's bound.
         self._j_pose = None
-        s_zero = self._band_sensitivity(np.asarray(cfg.zero_pose, dtype=float))
-        if s_zero is not None:
-            self._band_prior[:3] += np.abs(s_zero[:3]).sum(axis=1)
+        self._s_zero = self._band_sensitivity(np.asarray(cfg.zero_pose, dtype=float))  # every reset starts here
+        if self._s_zero is not None:
+            self._band_prior[:3] += np.abs(self._s_zero[:3]).sum(axis=1)
         self._reset_band()
         self._inputs = 0  # inputs taken (drive states and frames): an estimate is cached per (now, inputs)
         self._last_estimate: tuple[int, int, Estimate] | None = None
@@ -629,8 +629,7 @@ class PoseFilter:
         self._band_lo, self._band_hi = -self._band_prior.copy(), self._band_prior.copy()
         self._band_q = self._q_zero.copy()
         self._band_pose = np.asarray(self.config.zero_pose, dtype=float)
-        self._j_pose = None
-        self._band_s = self._band_sensitivity(self._band_pose)
+        self._band_s = self._s_zero
 
     def _widen_band(self, q: np.ndarray, p_model: np.ndarray, abs_j: np.ndarray) -> None:
         """Widen the band for the slide travel dq since it was last widened: by model_error_per_travel x |J| |dq|

@@ -93,7 +93,7 @@ def test_summary_of_a_synthetic_run():
     assert s["plan_completed"]
 
 
-def _outage(statuses_after, statuses_during=("coasting",) * 10, event=None, sent=()):
+def _outage(statuses_after, statuses_during=("coasting",) * 10, event=None):
     """outage_report on a synthetic run: plan starts at t=0, a 1 s outage at 2 s, estimates every 0.1 s."""
     from tse_fb.summary import outage_report
     s0 = 10**18
@@ -104,16 +104,15 @@ def _outage(statuses_after, statuses_during=("coasting",) * 10, event=None, sent
     sts = ["ok"] * 20 + list(statuses_during) + list(statuses_after)
     est = [m.PoseEstimate(seq=k, stamp_ns=s0 + k * 10**8 + 1, pose=(0.0,) * 6, cov_pose=(0.0,) * 36, status=st)
            for k, st in enumerate(sts)]
-    (r,) = outage_report([event or {"at_s": 2.0, "mocap_outage_s": 1.0}], status, est, [], sent)
+    (r,) = outage_report([event or {"at_s": 2.0, "mocap_outage_s": 1.0}], status, est, [])
     return r
 
 
 def test_outage_window_starts_when_the_runner_sent_it():
-    """A step-timed outage (sent when the step had settled) is judged from its logged send, not at_s."""
+    """A step-timed outage (sent when the step had settled) is judged from its send, not at_s."""
     s0 = 10**18
-    sent = [m.SimControl(seq=1, stamp_ns=s0 + 2 * 10**9, mocap_outage_s=1.0, sender="experiment")]
-    ev = {"at_s": 0.5, "step": 1, "mocap_outage_s": 1.0, "sent_ns": s0 + 2 * 10**9 + 5}
-    assert _outage(["coasting", "ok"] + ["ok"] * 38, event=ev, sent=sent)["coasted"]
+    ev = {"at_s": 0.5, "step": 1, "mocap_outage_s": 1.0, "sent_ns": s0 + 2 * 10**9}
+    assert _outage(["coasting", "ok"] + ["ok"] * 38, event=ev)["coasted"]
     # the same at_s from the plan's start puts the window at 0.5-1.5 s, where the estimate was ok
     early = {"at_s": 0.5, "mocap_outage_s": 1.0}
     assert not _outage(["coasting", "ok"] + ["ok"] * 38, event=early)["coasted"]

@@ -210,7 +210,7 @@ def summarize(log: dict, plan: Plan, geom: Geometry, mode: str, events: list[dic
         "not_as_planned": not_as_planned,
         "pauses": pauses,
         "iso9283": iso_figures(steps, plan, path_runs),
-        "outages": outage_report(events or [], status, estimates, truth, log.get("sim/control", [])),
+        "outages": outage_report(events or [], status, estimates, truth),
     }
     return summary
 
@@ -269,11 +269,11 @@ def path_tracking(path, t0: int, t1: int, t_truth, p_truth) -> dict | None:
             "length_m": path.length_m, "duration_s": path.duration_s}
 
 
-def outage_report(events: list[dict], status, estimates, truth, sent=()) -> list[dict]:
+def outage_report(events: list[dict], status, estimates, truth) -> list[dict]:
     """For each simulated mocap outage: did the estimator coast, hold position, and recover?
 
-    The outage starts when the runner sent it: the logged ``sim/control`` messages (``sent``, in the
-    events' sending order), else ``ev["sent_ns"]``, else (a plan-time event) the plan's start plus ``at_s``.
+    The outage starts when the runner sent it (``ev["sent_ns"]``, the stamp of its ``sim/control``
+    message), else, for a plan-time event, at the plan's start plus ``at_s``.
     """
     out = []
     if not events or not status:
@@ -282,16 +282,10 @@ def outage_report(events: list[dict], status, estimates, truth, sent=()) -> list
     if not running:
         return out
     plan_t0 = running[0].stamp_ns - int(running[0].plan_time_s * 1e9)
-    sent_outages = sorted(int(m.stamp_ns) for m in sent if m.mocap_outage_s > 0)
-    order = sorted((ev for ev in events if ev.get("mocap_outage_s", 0) > 0),
-                   key=lambda ev: ev.get("sent_ns", float("inf")))
     for ev in events:
         if ev.get("mocap_outage_s", 0) <= 0:
             continue
-        k = order.index(ev)
-        if "sent_ns" in ev and k < len(sent_outages):
-            a = sent_outages[k]
-        elif "sent_ns" in ev:
+        if "sent_ns" in ev:
             a = int(ev["sent_ns"])
         elif ev.get("step") is None:
             a = plan_t0 + int(ev["at_s"] * 1e9)
